@@ -1,0 +1,129 @@
+//! Publishers and subscribers with equibridge's QoS: frames are droppable, actions are not.
+//!
+//! Frames use congestion control DROP at data priority, so a slow learner never blocks a
+//! simulator; actions and control use BLOCK at interactive priority, above frames. Receivers
+//! get a bounded queue: when the consumer falls behind, new samples are dropped and counted
+//! rather than buffered without limit.
+
+use crate::error::BridgeError;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
+use tokio::sync::mpsc;
+use zenoh::bytes::ZBytes;
+use zenoh::pubsub::{Publisher, Subscriber};
+use zenoh::qos::{CongestionControl, Priority};
+use zenoh::Session;
+
+/// What a stream carries, which decides its QoS.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Stream {
+    /// Camera frame bundles: droppable, data priority.
+    Frames,
+    /// Actions to apply: reliable, blocking, interactive priority.
+    Actions,
+}
+
+impl Stream {
+    fn qos(self) -> (CongestionControl, Priority) {
+        match self {
+            Stream::Frames => (CongestionControl::Drop, Priority::Data),
+            Stream::Actions => (CongestionControl::Block, Priority::InteractiveHigh),
+        }
+    }
+}
+
+/// Declares a publisher with the stream's QoS.
+pub async fn publisher(
+    session: &Session,
+    key: String,
+    stream: Stream,
+) -> Result<Publisher<'static>, BridgeError> {
+    let (cc, prio) = stream.qos();
+    session
+        .declare_publisher(key)
+        .congestion_control(cc)
+        .priority(prio)
+        .await
+        .map_err(BridgeError::zenoh)
+}
+
+/// Waits up to `timeout` for a publisher to have a matching subscriber, since puts made before
+/// routing is established are lost. Returns whether one matched.
+pub async fn wait_matching(publisher: &Publisher<'_>, timeout: std::time::Duration) -> bool {
+    let deadline = tokio::time::Instant::now() + timeout;
+    loop {
+        if publisher
+            .matching_status()
+            .await
+            .map(|m| m.matching())
+            .unwrap_or(false)
+        {
+            return true;
+        }
+        if tokio::time::Instant::now() >= deadline {
+            return false;
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(5)).await;
+    }
+}
+
+/// A received sample: its key and its payload bytes.
+#[derive(Debug)]
+pub struct Received {
+    pub key: String,
+    pub payload: ZBytes,
+}
+
+impl Received {
+    /// The payload as one contiguous slice (copies only when Zenoh delivered it in pieces).
+    pub fn bytes(&self) -> std::borrow::Cow<'_, [u8]> {
+        self.payload.to_bytes()
+    }
+}
+
+/// A subscriber feeding a bounded queue; samples that find it full are dropped and counted.
+pub struct BoundedSubscriber {
+    pub rx: mpsc::Receiver<Received>,
+    dropped: Arc<AtomicU64>,
+    _sub: Subscriber<()>,
+}
+
+impl BoundedSubscriber {
+    /// Samples dropped because the consumer was behind.
+    pub fn dropped(&self) -> u64 {
+        self.dropped.load(Ordering::Relaxed)
+    }
+    /// A shared handle on the drop counter.
+    pub fn dropped_counter(&self) -> Arc<AtomicU64> {
+        self.dropped.clone()
+    }
+}
+
+/// Subscribes to `key` (wildcards allowed) with a queue of `capacity` samples.
+pub async fn subscribe_bounded(
+    session: &Session,
+    key: String,
+    capacity: usize,
+) -> Result<BoundedSubscriber, BridgeError> {
+    let (tx, rx) = mpsc::channel(capacity.max(1));
+    let dropped = Arc::new(AtomicU64::new(0));
+    let d = dropped.clone();
+    let sub = session
+        .declare_subscriber(key)
+        .callback(move |sample| {
+            let r = Received {
+                key: sample.key_expr().as_str().to_string(),
+                payload: sample.payload().clone(),
+            };
+            if tx.try_send(r).is_err() {
+                d.fetch_add(1, Ordering::Relaxed);
+            }
+        })
+        .await
+        .map_err(BridgeError::zenoh)?;
+    Ok(BoundedSubscriber {
+        rx,
+        dropped,
+        _sub: sub,
+    })
+}

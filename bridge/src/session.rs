@@ -1,0 +1,230 @@
+//! Zenoh session set-up from the command line, shared by every equibridge command, in the
+//! style of zenoh's examples: `-c FILE`, `--cfg KEY:VALUE`, `-m`, `-e`, `-l`,
+//! `--no-multicast-scouting`, plus `--prefix` for the key space.
+
+use crate::error::BridgeError;
+use crate::keys::{KeySpace, DEFAULT_PREFIX};
+use std::path::PathBuf;
+use zenoh::{Config, Session};
+
+/// Port of the default one-machine rendezvous (see [`ZenohArgs::open`]).
+pub const RENDEZVOUS_PORT: u16 = 7447;
+
+/// Zenoh flags every subcommand takes.
+#[derive(clap::Args, Clone, Debug, Default, PartialEq)]
+pub struct ZenohArgs {
+    /// A Zenoh configuration file (JSON5), e.g. configs/zenoh/peer.json5.
+    #[arg(short = 'c', long = "zenoh-config", value_name = "FILE")]
+    pub config: Option<PathBuf>,
+    /// Zenoh mode.
+    #[arg(short = 'm', long, value_parser = ["peer", "client", "router"])]
+    pub mode: Option<String>,
+    /// Endpoints to connect to, e.g. tcp/10.0.0.2:7447 (repeatable).
+    #[arg(short = 'e', long = "connect", value_name = "ENDPOINT")]
+    pub connect: Vec<String>,
+    /// Endpoints to listen on, e.g. tcp/0.0.0.0:7447 (repeatable).
+    #[arg(short = 'l', long = "listen", value_name = "ENDPOINT")]
+    pub listen: Vec<String>,
+    /// Disable multicast scouting.
+    #[arg(long)]
+    pub no_multicast_scouting: bool,
+    /// Any Zenoh configuration key, as KEY:VALUE with a JSON5 value (repeatable), e.g.
+    /// --cfg 'transport/shared_memory/enabled:false'.
+    #[arg(long = "cfg", value_name = "KEY:VALUE")]
+    pub cfg: Vec<String>,
+    /// Key-space prefix shared by every node of an experiment.
+    #[arg(long, default_value = DEFAULT_PREFIX, env = "EQUIBRIDGE_PREFIX")]
+    pub prefix: String,
+}
+
+fn json_list(items: &[String]) -> String {
+    serde_json::to_string(items).unwrap_or_else(|_| "[]".to_string())
+}
+
+impl ZenohArgs {
+    /// A loopback-only profile for tests: no scouting, only `tcp/127.0.0.1`.
+    pub fn loopback(prefix: &str, listen_port: Option<u16>, connect_ports: &[u16]) -> Self {
+        ZenohArgs {
+            mode: Some("peer".into()),
+            listen: listen_port
+                .map(|p| vec![format!("tcp/127.0.0.1:{p}")])
+                .unwrap_or_default(),
+            connect: connect_ports
+                .iter()
+                .map(|p| format!("tcp/127.0.0.1:{p}"))
+                .collect(),
+            no_multicast_scouting: true,
+            prefix: prefix.into(),
+            ..Default::default()
+        }
+    }
+
+    pub fn key_space(&self) -> Result<KeySpace, BridgeError> {
+        Ok(KeySpace::new(&self.prefix)?)
+    }
+
+    /// The flags as command-line arguments, to start child processes on the same network.
+    pub fn to_args(&self) -> Vec<String> {
+        let mut a = Vec::new();
+        if let Some(c) = &self.config {
+            a.extend(["-c".into(), c.display().to_string()]);
+        }
+        if let Some(m) = &self.mode {
+            a.extend(["-m".into(), m.clone()]);
+        }
+        for e in &self.connect {
+            a.extend(["-e".into(), e.clone()]);
+        }
+        for l in &self.listen {
+            a.extend(["-l".into(), l.clone()]);
+        }
+        if self.no_multicast_scouting {
+            a.push("--no-multicast-scouting".into());
+        }
+        for c in &self.cfg {
+            a.extend(["--cfg".into(), c.clone()]);
+        }
+        a.extend(["--prefix".into(), self.prefix.clone()]);
+        a
+    }
+
+    /// The Zenoh configuration these flags describe.
+    pub fn to_config(&self) -> Result<Config, BridgeError> {
+        let cfg_err = |e: zenoh::Error| BridgeError::Config(e.to_string());
+        let mut config = match &self.config {
+            Some(path) => Config::from_file(path).map_err(|e| {
+                BridgeError::Config(format!("{}: {e}", path.display()))
+            })?,
+            None => Config::default(),
+        };
+        if let Some(mode) = &self.mode {
+            config
+                .insert_json5("mode", &format!("{mode:?}"))
+                .map_err(cfg_err)?;
+        }
+        if !self.connect.is_empty() {
+            config
+                .insert_json5("connect/endpoints", &json_list(&self.connect))
+                .map_err(cfg_err)?;
+        }
+        if !self.listen.is_empty() {
+            config
+                .insert_json5("listen/endpoints", &json_list(&self.listen))
+                .map_err(cfg_err)?;
+        }
+        if self.no_multicast_scouting {
+            config
+                .insert_json5("scouting/multicast/enabled", "false")
+                .map_err(cfg_err)?;
+        }
+        for kv in &self.cfg {
+            let (k, v) = kv.split_once(':').ok_or_else(|| {
+                BridgeError::Config(format!("--cfg {kv:?}: expected KEY:VALUE"))
+            })?;
+            config
+                .insert_json5(k, v)
+                .map_err(|e| BridgeError::Config(format!("--cfg {kv:?}: {e}")))?;
+        }
+        Ok(config)
+    }
+
+    /// Whether the user said anything about where this node listens or connects.
+    fn has_topology(&self) -> bool {
+        self.config.is_some()
+            || !self.connect.is_empty()
+            || !self.listen.is_empty()
+            || self.mode.as_deref().is_some_and(|m| m != "peer")
+            || self
+                .cfg
+                .iter()
+                .any(|c| c.starts_with("listen") || c.starts_with("connect"))
+    }
+
+    /// Opens the session. Without any topology flag, nodes on one machine find each other with
+    /// no multicast (which containers and CI often lack): the first node listens on
+    /// `tcp/127.0.0.1:7447`, later ones connect to it and listen on an ephemeral port, and
+    /// Zenoh's gossip introduces them to each other.
+    pub async fn open(&self) -> Result<Session, BridgeError> {
+        let config = self.to_config()?;
+        if self.has_topology() {
+            return zenoh::open(config).await.map_err(BridgeError::zenoh);
+        }
+        let rendezvous = format!("tcp/127.0.0.1:{RENDEZVOUS_PORT}");
+        let mut first = config.clone();
+        first
+            .insert_json5("listen/endpoints", &json_list(std::slice::from_ref(&rendezvous)))
+            .map_err(|e| BridgeError::Config(e.to_string()))?;
+        match zenoh::open(first).await {
+            Ok(s) => Ok(s),
+            Err(e) => {
+                tracing::debug!("rendezvous port taken ({e}); connecting to it instead");
+                let mut later = config;
+                later
+                    .insert_json5("listen/endpoints", r#"["tcp/127.0.0.1:0"]"#)
+                    .and_then(|_| later.insert_json5("connect/endpoints", &json_list(&[rendezvous])))
+                    .map_err(|e| BridgeError::Config(e.to_string()))?;
+                zenoh::open(later).await.map_err(BridgeError::zenoh)
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    #[derive(Parser)]
+    struct Cli {
+        #[command(flatten)]
+        z: ZenohArgs,
+    }
+
+    #[test]
+    fn flags_become_config() {
+        let cli = Cli::parse_from([
+            "x",
+            "-m",
+            "client",
+            "-e",
+            "tcp/127.0.0.1:9000",
+            "-l",
+            "tcp/127.0.0.1:9001",
+            "--no-multicast-scouting",
+            "--cfg",
+            "transport/shared_memory/enabled:false",
+            "--prefix",
+            "lab/v1",
+        ]);
+        let c = cli.z.to_config().unwrap();
+        assert_eq!(c.get_json("mode").unwrap(), "\"client\"");
+        assert!(c.get_json("connect/endpoints").unwrap().contains("127.0.0.1:9000"));
+        assert!(c.get_json("listen/endpoints").unwrap().contains("127.0.0.1:9001"));
+        assert_eq!(c.get_json("scouting/multicast/enabled").unwrap(), "false");
+        assert_eq!(c.get_json("transport/shared_memory/enabled").unwrap(), "false");
+        assert_eq!(cli.z.key_space().unwrap().prefix(), "lab/v1");
+        // The flags survive a trip through to_args, so child processes join the same network.
+        let again = Cli::parse_from(std::iter::once("x".to_string()).chain(cli.z.to_args()));
+        assert_eq!(again.z, cli.z);
+    }
+
+    #[test]
+    fn bad_cfg_is_a_clear_error() {
+        let z = ZenohArgs {
+            cfg: vec!["no-colon".into()],
+            ..Default::default()
+        };
+        assert!(z.to_config().unwrap_err().to_string().contains("KEY:VALUE"));
+        let z = ZenohArgs {
+            config: Some("/nonexistent.json5".into()),
+            ..Default::default()
+        };
+        assert!(z.to_config().unwrap_err().to_string().contains("nonexistent"));
+    }
+}
+
+/// A TCP port on 127.0.0.1 that was free a moment ago, for tests and local tools that start
+/// several nodes.
+pub fn free_tcp_port() -> std::io::Result<u16> {
+    Ok(std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port())
+}

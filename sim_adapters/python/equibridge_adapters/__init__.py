@@ -1,0 +1,1 @@
+"""equibridge simulator adapters speaking bridge/PROTOCOL.md over Zenoh."""
