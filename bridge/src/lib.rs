@@ -3,6 +3,7 @@
 //! request/reply helpers and the live-parameter service. It knows nothing of torch or of any
 //! simulator.
 
+pub mod bench;
 pub mod codec;
 pub mod discovery;
 pub mod error;

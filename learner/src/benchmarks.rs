@@ -1,0 +1,280 @@
+//! Throughput and latency figures on synthetic data (for `equibridge bench train`):
+//! representation-learning samples/s and images/s (one sample = one multi-camera tuple; all
+//! three loss terms, backward and the Adam step), policy-learning samples/s (MLP on embeddings),
+//! and policy inference latency (raw RGB8 bytes → encoder → policy → actions) at batch 1 and 16.
+//! `scripts/bench-pytorch` runs the same models and batch sizes in PyTorch for comparison.
+
+use crate::error::Result;
+use crate::losses::{policy_loss, representation_losses, LossWeights};
+use crate::models::{u8_hwc_to_float, ModelConfig, RepresentationModel, Variant};
+use crate::optim::{Adam, AdamConfig};
+use crate::policy::Policy;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use std::fmt;
+use std::time::Instant;
+use tch::{Device, Kind, Tensor};
+
+/// What to measure.
+#[derive(Clone, Debug)]
+pub struct BenchOptions {
+    pub device: Device,
+    pub variants: Vec<Variant>,
+    /// Cameras per sample (3 = ground, 5 = flying).
+    pub n_cams: usize,
+    pub n_actions: i64,
+    /// Training batch size (paper: 64).
+    pub batch: usize,
+    /// Timed representation-learning steps (after `warmup`).
+    pub repr_steps: usize,
+    pub policy_steps: usize,
+    pub latency_runs: usize,
+    pub warmup: usize,
+    /// torch intra-op threads (None: leave as is).
+    pub threads: Option<i32>,
+}
+
+impl Default for BenchOptions {
+    fn default() -> Self {
+        Self {
+            device: Device::Cpu,
+            variants: vec![Variant::Pilotnet, Variant::Quick],
+            n_cams: 3,
+            n_actions: 1,
+            batch: 64,
+            repr_steps: 5,
+            policy_steps: 200,
+            latency_runs: 30,
+            warmup: 2,
+            threads: None,
+        }
+    }
+}
+
+/// Figures for one model variant.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct VariantBench {
+    pub variant: Variant,
+    pub height: i64,
+    pub width: i64,
+    pub n_cams: usize,
+    pub batch: usize,
+    pub parameters: i64,
+    pub repr_samples_per_s: f64,
+    pub repr_images_per_s: f64,
+    pub policy_samples_per_s: f64,
+    /// Median milliseconds per `Policy::act` call.
+    pub latency_b1_ms: f64,
+    pub latency_b16_ms: f64,
+}
+
+/// All figures of one run.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct BenchReport {
+    pub device: String,
+    pub threads: i32,
+    pub rows: Vec<VariantBench>,
+}
+
+impl fmt::Display for BenchReport {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        writeln!(f, "device {}, {} torch threads", self.device, self.threads)?;
+        writeln!(
+            f,
+            "| model | input | cams | batch | params | repr samples/s | repr images/s | policy samples/s | act b=1 ms | act b=16 ms |"
+        )?;
+        writeln!(f, "|---|---|---|---|---|---|---|---|---|---|")?;
+        for r in &self.rows {
+            writeln!(
+                f,
+                "| {} | 3x{}x{} | {} | {} | {} | {:.1} | {:.1} | {:.0} | {:.2} | {:.2} |",
+                r.variant,
+                r.height,
+                r.width,
+                r.n_cams,
+                r.batch,
+                r.parameters,
+                r.repr_samples_per_s,
+                r.repr_images_per_s,
+                r.policy_samples_per_s,
+                r.latency_b1_ms,
+                r.latency_b16_ms
+            )?;
+        }
+        Ok(())
+    }
+}
+
+fn random_bytes(n: usize, seed: u64) -> Vec<u8> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    (0..n).map(|_| rng.gen()).collect()
+}
+
+fn sync(device: Device) {
+    if let Device::Cuda(i) = device {
+        tch::Cuda::synchronize(i as i64);
+    }
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+/// Benchmarks one variant.
+pub fn bench_variant(variant: Variant, o: &BenchOptions) -> Result<VariantBench> {
+    let cfg = ModelConfig {
+        variant,
+        ..ModelConfig::default()
+    };
+    let (h, w) = (cfg.height(), cfg.width());
+    let dev = o.device;
+    tch::manual_seed(0);
+    let model = RepresentationModel::new(&cfg, o.n_cams, dev)?;
+    let mut adam = Adam::new(&model.vs, AdamConfig::default());
+    let b = o.batch as i64;
+    let n = o.n_cams as i64;
+    let bytes = random_bytes((b * n * h * w * 3) as usize, 1);
+    let raw = Tensor::from_slice(&bytes).view([b, n, h, w, 3]);
+    let weights = LossWeights::default();
+    let mut repr_step = || {
+        // Includes the u8 → float conversion and transfer, as in training.
+        let x = u8_hwc_to_float(&raw, dev);
+        adam.zero_grad();
+        let l = representation_losses(&model, &x, &weights);
+        l.total.backward();
+        adam.step();
+    };
+    for _ in 0..o.warmup {
+        repr_step();
+    }
+    sync(dev);
+    let t = Instant::now();
+    for _ in 0..o.repr_steps {
+        repr_step();
+    }
+    sync(dev);
+    let repr_sps = (o.repr_steps as f64 * o.batch as f64) / t.elapsed().as_secs_f64();
+
+    // Policy learning on embeddings.
+    let mut policy = Policy::new(&cfg, o.n_actions, "bench", dev)?;
+    let mut padam = Adam::new(&policy.vs, AdamConfig::default());
+    let z = Tensor::randn([b, cfg.embedding()], (Kind::Float, dev));
+    let a = Tensor::randn([b, o.n_actions], (Kind::Float, dev));
+    let mut pstep = |p: &mut Policy| {
+        padam.zero_grad();
+        policy_loss(&p.head.forward(&z), &a).backward();
+        padam.step();
+    };
+    for _ in 0..o.warmup * 5 {
+        pstep(&mut policy);
+    }
+    sync(dev);
+    let t = Instant::now();
+    for _ in 0..o.policy_steps {
+        pstep(&mut policy);
+    }
+    sync(dev);
+    let pol_sps = (o.policy_steps as f64 * o.batch as f64) / t.elapsed().as_secs_f64();
+
+    // Inference latency on raw bytes.
+    let img = random_bytes((h * w * 3) as usize, 2);
+    let lat = |batch: usize| -> Result<f64> {
+        let imgs: Vec<&[u8]> = (0..batch).map(|_| img.as_slice()).collect();
+        for _ in 0..o.warmup.max(1) {
+            policy.act(&imgs)?;
+        }
+        let mut times = Vec::with_capacity(o.latency_runs);
+        for _ in 0..o.latency_runs.max(1) {
+            let t = Instant::now();
+            policy.act(&imgs)?;
+            times.push(t.elapsed().as_secs_f64() * 1e3);
+        }
+        Ok(median(times))
+    };
+    let l1 = lat(1)?;
+    let l16 = lat(16)?;
+    Ok(VariantBench {
+        variant,
+        height: h,
+        width: w,
+        n_cams: o.n_cams,
+        batch: o.batch,
+        parameters: model.parameter_count(),
+        repr_samples_per_s: repr_sps,
+        repr_images_per_s: repr_sps * o.n_cams as f64,
+        policy_samples_per_s: pol_sps,
+        latency_b1_ms: l1,
+        latency_b16_ms: l16,
+    })
+}
+
+/// Runs every requested variant.
+pub fn run_benchmarks(o: &BenchOptions) -> Result<BenchReport> {
+    if let Some(t) = o.threads {
+        tch::set_num_threads(t);
+    }
+    let rows = o
+        .variants
+        .iter()
+        .map(|&v| bench_variant(v, o))
+        .collect::<Result<Vec<_>>>()?;
+    Ok(BenchReport {
+        device: format!("{:?}", o.device),
+        threads: tch::get_num_threads(),
+        rows,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn quick_bench_runs() {
+        let _g = crate::fixture::torch_lock();
+        let o = BenchOptions {
+            variants: vec![Variant::Quick],
+            batch: 4,
+            repr_steps: 1,
+            policy_steps: 2,
+            latency_runs: 2,
+            warmup: 1,
+            threads: Some(2),
+            ..Default::default()
+        };
+        let r = run_benchmarks(&o).unwrap();
+        assert_eq!(r.rows.len(), 1);
+        assert!(r.rows[0].repr_samples_per_s > 0.0 && r.rows[0].latency_b16_ms > 0.0);
+        let s = r.to_string();
+        eprintln!("{s}");
+        assert!(s.contains("| quick | 3x32x96 | 3 | 4 |"), "{s}");
+    }
+}
+
+#[cfg(test)]
+mod probe {
+    use super::*;
+    #[test]
+    #[ignore]
+    fn probe_parts() {
+        tch::set_num_threads(2);
+        let cfg = ModelConfig::quick();
+        let m = RepresentationModel::new(&cfg, 3, Device::Cpu).unwrap();
+        let x = Tensor::rand([192, 3, 32, 96], (Kind::Float, Device::Cpu));
+        for _ in 0..2 {
+            let t = Instant::now();
+            let z = m.encode(&x);
+            let t1 = t.elapsed();
+            z.sum(Kind::Float).backward();
+            let t2 = t.elapsed();
+            let z = m.encode(&x).detach();
+            let t = Instant::now();
+            let y = m.decoder.forward(&z);
+            let t3 = t.elapsed();
+            y.sum(Kind::Float).backward();
+            let t4 = t.elapsed();
+            eprintln!("enc fwd {t1:?} fwd+bwd {t2:?}; dec fwd {t3:?} fwd+bwd {t4:?}");
+        }
+    }
+}

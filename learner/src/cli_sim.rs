@@ -1,0 +1,165 @@
+//! `equibridge sim`: serve N built-in simulators from this process, or write a rig snapshot.
+
+use anyhow::{Context, Result};
+use bridge::wire::Family;
+use bridge::{NodeId, ZenohArgs};
+use clap::{Args, Subcommand};
+use sim_adapters::adapter::{Adapter, AdapterConfig};
+use sim_adapters::{default_rig, RigConfig};
+use std::path::PathBuf;
+use std::time::Duration;
+
+#[derive(Args)]
+#[command(args_conflicts_with_subcommands = true)]
+pub struct SimArgs {
+    #[command(subcommand)]
+    pub sub: Option<SimSub>,
+    #[command(flatten)]
+    pub serve: ServeArgs,
+}
+
+#[derive(Subcommand)]
+pub enum SimSub {
+    /// Write a PNG of a whole camera rig, side by side.
+    Snapshot(SnapshotArgs),
+}
+
+#[derive(Args)]
+pub struct ServeArgs {
+    /// ground or flying.
+    #[arg(long, default_value = "ground")]
+    pub family: Family,
+    /// Simulators served by this process.
+    #[arg(long, default_value_t = 1)]
+    pub count: usize,
+    /// Node id (with -0, -1 … appended when --count > 1). Default: {family}-{pid}.
+    #[arg(long)]
+    pub id: Option<String>,
+    /// Forward speed, m/s (default: the family's).
+    #[arg(long)]
+    pub speed: Option<f32>,
+    /// Lateral offset of the side cameras, m.
+    #[arg(long)]
+    pub camera_offset: Option<f32>,
+    #[arg(long)]
+    pub width: Option<u32>,
+    #[arg(long)]
+    pub height: Option<u32>,
+    /// Lockstep action deadline, ms.
+    #[arg(long, default_value_t = 1000)]
+    pub deadline_ms: u64,
+    /// Run in real time with the latest action instead of lockstep.
+    #[arg(long)]
+    pub free_running: bool,
+    /// Default episode length, steps.
+    #[arg(long, default_value_t = 600)]
+    pub max_steps: u32,
+    #[command(flatten)]
+    pub zenoh: ZenohArgs,
+}
+
+#[derive(Args)]
+pub struct SnapshotArgs {
+    #[arg(long, default_value = "ground")]
+    pub family: Family,
+    /// rural or urban (ground), park or city (flying); default: the family's first.
+    #[arg(long)]
+    pub theme: Option<String>,
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Where along the route, in [0, 1].
+    #[arg(long, default_value_t = 0.1)]
+    pub progress: f32,
+    #[arg(long)]
+    pub width: Option<u32>,
+    #[arg(long)]
+    pub height: Option<u32>,
+    /// Pixel scale of the PNG.
+    #[arg(long, default_value_t = 2)]
+    pub scale: u32,
+    #[arg(long, short)]
+    pub out: PathBuf,
+}
+
+fn rig(family: Family, offset: Option<f32>, width: Option<u32>, height: Option<u32>) -> RigConfig {
+    let d = default_rig(family);
+    RigConfig {
+        camera_offset: offset.unwrap_or(d.camera_offset),
+        width: width.unwrap_or(d.width),
+        height: height.unwrap_or(d.height),
+    }
+}
+
+pub fn default_speed(family: Family) -> f32 {
+    match family {
+        Family::Ground => sim_adapters::ground::DEFAULT_SPEED,
+        Family::Flying => sim_adapters::flying::DEFAULT_SPEED,
+    }
+}
+
+pub async fn run(args: SimArgs) -> Result<()> {
+    match args.sub {
+        Some(SimSub::Snapshot(s)) => {
+            let theme = s.theme.clone().unwrap_or_else(|| match s.family {
+                Family::Ground => "rural".into(),
+                Family::Flying => "park".into(),
+            });
+            let r = rig(s.family, None, s.width, s.height);
+            sim_adapters::write_rig_snapshot(&s.out, s.family, &theme, s.seed, s.progress, &r, s.scale)
+                .with_context(|| format!("writing {}", s.out.display()))?;
+            println!("{}", s.out.display());
+            Ok(())
+        }
+        None => serve(args.serve).await,
+    }
+}
+
+/// Builds the adapters of `args` on one session; used by `sim` and by `run`'s embedded sims.
+pub async fn serve(args: ServeArgs) -> Result<()> {
+    let ks = args.zenoh.key_space()?;
+    let session = args.zenoh.open().await?;
+    let base = args.id.clone().unwrap_or_else(|| format!("{}-{}", args.family, std::process::id()));
+    let mut tasks = Vec::new();
+    let (stop_tx, _) = tokio::sync::broadcast::channel::<()>(1);
+    for i in 0..args.count.max(1) {
+        let id = if args.count > 1 { format!("{base}-{i}") } else { base.clone() };
+        let id = NodeId::new(id)?;
+        let mut cfg = AdapterConfig::new(
+            id,
+            args.speed.unwrap_or(default_speed(args.family)),
+            rig(args.family, args.camera_offset, args.width, args.height),
+        );
+        cfg.lockstep = !args.free_running;
+        cfg.action_deadline = Duration::from_millis(args.deadline_ms);
+        cfg.max_steps = args.max_steps;
+        let sim = sim_adapters::builtin(args.family, cfg.rig.clone());
+        let adapter = Adapter::new(session.clone(), ks.clone(), sim, cfg)?;
+        let mut stop = stop_tx.subscribe();
+        tasks.push(tokio::spawn(adapter.run(async move {
+            let _ = stop.recv().await;
+        })));
+    }
+    shutdown_signal().await;
+    let _ = stop_tx.send(());
+    for t in tasks {
+        t.await??;
+    }
+    session.close().await.map_err(|e| anyhow::anyhow!("closing session: {e}"))?;
+    Ok(())
+}
+
+/// Ctrl-C or SIGTERM.
+pub async fn shutdown_signal() {
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(_) => std::future::pending::<()>().await,
+        }
+    };
+    tokio::select! {
+        _ = tokio::signal::ctrl_c() => {}
+        _ = term => {}
+    }
+}

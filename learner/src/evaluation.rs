@@ -1,0 +1,137 @@
+//! Evaluation rows (one per family, setup, seed and DAgger iteration) and their aggregation
+//! over seeds: mean ± 95% confidence interval (Student's t).
+
+use crate::experiment::ExperimentConfig;
+use crate::simpool::EpisodeOutcome;
+use bridge::wire::Family;
+use serde::{Deserialize, Serialize};
+
+/// Metrics of one policy on the held-out routes.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct EvalRow {
+    pub family: Family,
+    pub setup: String,
+    pub seed: u64,
+    pub iteration: u32,
+    /// Mean over episodes of the per-episode mean |cross-track error|, m.
+    pub mean_cte_m: f64,
+    /// Interventions summed over the held-out episodes.
+    pub interventions: u32,
+    /// Autonomy over all held-out driving, %.
+    pub autonomy_pct: f64,
+    pub policy_train_s: f64,
+    pub episodes: Vec<EpisodeOutcome>,
+}
+
+impl EvalRow {
+    pub fn from_outcomes(family: Family, setup: &str, seed: u64, iteration: u32, eps: &[EpisodeOutcome], train_s: f64) -> Self {
+        let n = eps.len().max(1) as f64;
+        let interventions: u32 = eps.iter().map(|e| e.interventions).sum();
+        let elapsed: f64 = eps.iter().map(|e| e.sim_time_s).sum::<f64>().max(1e-9);
+        // Every built-in and protocol simulator declares a 6 s takeover (DESIGN §1.7).
+        let takeover = 6.0;
+        EvalRow {
+            family,
+            setup: setup.to_string(),
+            seed,
+            iteration,
+            mean_cte_m: eps.iter().map(|e| e.mean_cte_m).sum::<f64>() / n,
+            interventions,
+            autonomy_pct: ((1.0 - interventions as f64 * takeover / elapsed) * 100.0).max(0.0),
+            policy_train_s: train_s,
+            episodes: eps.to_vec(),
+        }
+    }
+}
+
+/// A live-parameter change and where it took effect.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct ParamChangeRecord {
+    pub name: String,
+    pub value: String,
+    pub applied_at: String,
+    pub elapsed_s: f64,
+}
+
+/// Everything `results.json` holds.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct Results {
+    pub name: String,
+    pub config: ExperimentConfig,
+    pub rows: Vec<EvalRow>,
+    pub param_changes: Vec<ParamChangeRecord>,
+}
+
+/// Mean and 95% half-interval of `xs` (0 for a single value).
+pub fn mean_ci(xs: &[f64]) -> (f64, f64) {
+    let n = xs.len();
+    if n == 0 {
+        return (f64::NAN, 0.0);
+    }
+    let mean = xs.iter().sum::<f64>() / n as f64;
+    if n < 2 {
+        return (mean, 0.0);
+    }
+    let var = xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1) as f64;
+    // Two-sided 97.5% quantiles of Student's t for 1..=30 degrees of freedom.
+    const T: [f64; 30] = [
+        12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145, 2.131, 2.120, 2.110, 2.101,
+        2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048, 2.045, 2.042,
+    ];
+    let t = T.get(n - 2).copied().unwrap_or(1.96);
+    (mean, t * (var / n as f64).sqrt())
+}
+
+/// One aggregated table cell set.
+#[derive(Clone, Debug, Serialize)]
+pub struct Aggregate {
+    pub setup: String,
+    pub iteration: u32,
+    pub seeds: usize,
+    pub cte: (f64, f64),
+    pub interventions: (f64, f64),
+    pub autonomy: (f64, f64),
+}
+
+/// Aggregates rows of `family` per setup and iteration, in the configured setup order.
+pub fn aggregate(results: &Results, family: Family) -> Vec<Aggregate> {
+    let mut setups: Vec<String> = results.config.setups.clone();
+    for r in &results.rows {
+        if !setups.contains(&r.setup) {
+            setups.push(r.setup.clone());
+        }
+    }
+    let mut out = Vec::new();
+    for s in setups {
+        let mut its: Vec<u32> = results.rows.iter().filter(|r| r.family == family && r.setup == s).map(|r| r.iteration).collect();
+        its.sort_unstable();
+        its.dedup();
+        for it in its {
+            let rows: Vec<&EvalRow> = results.rows.iter().filter(|r| r.family == family && r.setup == s && r.iteration == it).collect();
+            let f = |g: fn(&EvalRow) -> f64| mean_ci(&rows.iter().map(|r| g(r)).collect::<Vec<_>>());
+            out.push(Aggregate {
+                setup: s.clone(),
+                iteration: it,
+                seeds: rows.len(),
+                cte: f(|r| r.mean_cte_m),
+                interventions: f(|r| r.interventions as f64),
+                autonomy: f(|r| r.autonomy_pct),
+            });
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn confidence_interval() {
+        let (m, h) = mean_ci(&[1.0, 2.0, 3.0]);
+        assert!((m - 2.0).abs() < 1e-12);
+        // sd = 1, n = 3: 4.303 / sqrt(3).
+        assert!((h - 4.303 / 3f64.sqrt()).abs() < 1e-9);
+        assert_eq!(mean_ci(&[5.0]), (5.0, 0.0));
+    }
+}

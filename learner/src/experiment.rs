@@ -1,0 +1,257 @@
+//! Experiment configuration: TOML presets (`configs/*.toml`) with `--set key=value` overrides.
+//! Every field has a default, so a preset only says what differs.
+
+use crate::error::{LearnerError, Result};
+use crate::losses::LossWeights;
+use crate::models::ModelConfig;
+use crate::training::TrainConfig;
+use bridge::wire::Family;
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+/// Themes of one family: the representation of the out-of-distribution rows is trained in
+/// `representation`, every policy is trained and tested in `policy`.
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct FamilyThemes {
+    pub representation: String,
+    pub policy: String,
+}
+
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct ThemesConfig {
+    pub ground: FamilyThemes,
+    pub flying: FamilyThemes,
+}
+
+impl Default for ThemesConfig {
+    fn default() -> Self {
+        ThemesConfig {
+            ground: FamilyThemes { representation: "rural".into(), policy: "urban".into() },
+            flying: FamilyThemes { representation: "park".into(), policy: "city".into() },
+        }
+    }
+}
+
+impl ThemesConfig {
+    pub fn of(&self, f: Family) -> &FamilyThemes {
+        match f {
+            Family::Ground => &self.ground,
+            Family::Flying => &self.flying,
+        }
+    }
+}
+
+/// Episodes on a set of route seeds.
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct RoutesConfig {
+    pub routes: Vec<u64>,
+    /// Steps per episode.
+    pub steps: u32,
+}
+
+impl Default for RoutesConfig {
+    fn default() -> Self {
+        RoutesConfig { routes: vec![1, 2, 3, 4], steps: 400 }
+    }
+}
+
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct DaggerConfig {
+    /// DAgger iterations after iteration 0 (expert data only).
+    pub iterations: u32,
+    /// β of iteration i is `beta^i`: the probability that the expert's action is applied.
+    pub beta: f32,
+    pub routes: Vec<u64>,
+    pub steps: u32,
+}
+
+impl Default for DaggerConfig {
+    fn default() -> Self {
+        DaggerConfig { iterations: 2, beta: 0.5, routes: vec![1, 2], steps: 400 }
+    }
+}
+
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct RepresentationSection {
+    pub train: TrainConfig,
+    pub loss: LossWeights,
+}
+
+impl Default for RepresentationSection {
+    fn default() -> Self {
+        RepresentationSection { train: TrainConfig::default(), loss: LossWeights::default() }
+    }
+}
+
+/// How the embedded simulators are started (ignored with `--external`).
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct SimsConfig {
+    /// Simulators per family.
+    pub per_family: usize,
+    /// Lateral offset of the side cameras, m (default: the family's).
+    pub camera_offset: Option<f32>,
+    pub deadline_ms: u64,
+    /// How long to wait for simulators to appear, s.
+    pub discovery_timeout_s: f64,
+}
+
+impl Default for SimsConfig {
+    fn default() -> Self {
+        SimsConfig { per_family: 2, camera_offset: None, deadline_ms: 5000, discovery_timeout_s: 30.0 }
+    }
+}
+
+/// A whole experiment.
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct ExperimentConfig {
+    pub name: String,
+    /// Where runs go; the run directory is `{runs_dir}/{name}`.
+    pub runs_dir: String,
+    pub families: Vec<Family>,
+    /// Repetitions: each seed trains its own policies (and representations unless
+    /// `share_representation`) and is evaluated separately; the report gives mean ± 95% CI.
+    pub seeds: Vec<u64>,
+    /// One representation per family and theme for all seeds (cheaper; the quick preset).
+    pub share_representation: bool,
+    /// Setups, by name: center, equivariant, all-cameras, noise-σ, random-map, translation-map.
+    pub setups: Vec<String>,
+    /// Add the row "equivariant (in-dist)": maps trained in the policy's own theme.
+    pub in_distribution_row: bool,
+    pub model: ModelConfig,
+    pub representation: RepresentationSection,
+    pub policy: TrainConfig,
+    pub collect: RoutesConfig,
+    pub eval: RoutesConfig,
+    pub dagger: DaggerConfig,
+    pub themes: ThemesConfig,
+    pub sims: SimsConfig,
+    /// cpu, cuda or auto.
+    pub device: String,
+    /// torch intra-op threads (0: libtorch's default).
+    pub threads: i32,
+}
+
+impl Default for ExperimentConfig {
+    fn default() -> Self {
+        ExperimentConfig {
+            name: "experiment".into(),
+            runs_dir: "runs".into(),
+            families: vec![Family::Ground, Family::Flying],
+            seeds: vec![0, 1, 2],
+            share_representation: false,
+            setups: ["center", "equivariant", "all-cameras", "noise-0.05", "random-map", "translation-map"]
+                .iter()
+                .map(|s| s.to_string())
+                .collect(),
+            in_distribution_row: true,
+            model: ModelConfig::default(),
+            representation: RepresentationSection::default(),
+            policy: TrainConfig::default(),
+            collect: RoutesConfig::default(),
+            eval: RoutesConfig { routes: vec![101, 102], steps: 400 },
+            dagger: DaggerConfig::default(),
+            themes: ThemesConfig::default(),
+            sims: SimsConfig::default(),
+            device: "auto".into(),
+            threads: 0,
+        }
+    }
+}
+
+/// Sets `path` (dotted) in a TOML tree to `value` (parsed as TOML, else taken as a string).
+fn set_path(root: &mut toml::Value, path: &str, value: &str) -> Result<()> {
+    let parsed: toml::Value = toml::from_str::<toml::Table>(&format!("v = {value}"))
+        .ok()
+        .and_then(|mut t| t.remove("v"))
+        .unwrap_or_else(|| toml::Value::String(value.to_string()));
+    let mut cur = root;
+    let parts: Vec<&str> = path.split('.').collect();
+    for (i, p) in parts.iter().enumerate() {
+        let table = cur
+            .as_table_mut()
+            .ok_or_else(|| LearnerError::Config(format!("--set {path}: {} is not a table", parts[..i].join("."))))?;
+        if i + 1 == parts.len() {
+            table.insert(p.to_string(), parsed);
+            return Ok(());
+        }
+        cur = table.entry(p.to_string()).or_insert_with(|| toml::Value::Table(toml::Table::new()));
+    }
+    Err(LearnerError::Config(format!("--set {path}: empty key")))
+}
+
+impl ExperimentConfig {
+    /// Loads a preset (or the defaults) and applies `key=value` overrides.
+    pub fn load(path: Option<&Path>, overrides: &[String]) -> Result<Self> {
+        let mut tree = match path {
+            Some(p) => {
+                let text = std::fs::read_to_string(p)
+                    .map_err(|e| LearnerError::Config(format!("{}: {e}", p.display())))?;
+                toml::from_str::<toml::Value>(&text)
+                    .map_err(|e| LearnerError::Config(format!("{}: {e}", p.display())))?
+            }
+            None => toml::Value::Table(toml::Table::new()),
+        };
+        for o in overrides {
+            let (k, v) = o
+                .split_once('=')
+                .ok_or_else(|| LearnerError::Config(format!("--set {o:?}: expected key=value")))?;
+            set_path(&mut tree, k.trim(), v.trim())?;
+        }
+        let cfg: ExperimentConfig = tree
+            .try_into()
+            .map_err(|e: toml::de::Error| LearnerError::Config(e.to_string()))?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    pub fn validate(&self) -> Result<()> {
+        if self.families.is_empty() || self.seeds.is_empty() || self.setups.is_empty() {
+            return Err(LearnerError::Config("families, seeds and setups must not be empty".into()));
+        }
+        for s in &self.setups {
+            s.parse::<crate::setups::Setup>().map_err(|e| LearnerError::Config(format!("setup {s:?}: {e}")))?;
+        }
+        if self.collect.routes.is_empty() || self.eval.routes.is_empty() {
+            return Err(LearnerError::Config("collect.routes and eval.routes must not be empty".into()));
+        }
+        if let Some(r) = self.eval.routes.iter().find(|r| self.collect.routes.contains(r) || self.dagger.routes.contains(r)) {
+            return Err(LearnerError::Config(format!("eval route {r} is also a training route: held-out routes must be unseen")));
+        }
+        if !(0.0..=1.0).contains(&self.dagger.beta) {
+            return Err(LearnerError::Config("dagger.beta must be in [0, 1]".into()));
+        }
+        self.model.validate()?;
+        Ok(())
+    }
+
+    pub fn to_toml(&self) -> String {
+        toml::to_string_pretty(self).unwrap_or_default()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn overrides_apply_and_are_validated() {
+        let c = ExperimentConfig::load(None, &["dagger.iterations=1".into(), "name=x".into(), "seeds=[4, 5]".into(), "policy.adam.lr=0.001".into()]).unwrap();
+        assert_eq!(c.dagger.iterations, 1);
+        assert_eq!(c.name, "x");
+        assert_eq!(c.seeds, vec![4, 5]);
+        assert!((c.policy.adam.lr - 0.001).abs() < 1e-12);
+        assert!(ExperimentConfig::load(None, &["eval.routes=[1]".into()]).is_err());
+        assert!(ExperimentConfig::load(None, &["setups=[\"bogus\"]".into()]).is_err());
+        assert!(ExperimentConfig::load(None, &["nonsense=1".into()]).is_err());
+        // The defaults survive a round trip through TOML, so runs can record their config.
+        let again: ExperimentConfig = toml::from_str(&c.to_toml()).unwrap();
+        assert_eq!(again, c);
+    }
+}

@@ -1,0 +1,47 @@
+//! equibridge learner core: the method of "Augmenting Imitation Experience via Equivariant
+//! Representations" on top of tch (libtorch).
+//!
+//! - [`models`]: PilotNet encoder, mirrored decoder, equivariant maps M_{i→j}, random and
+//!   translation baseline maps, policy MLP (pilotnet and quick variants).
+//! - [`losses`]: L_rc, L_eq, L_eq-rc (per-element means) and the policy loss.
+//! - [`dataset`]: crash-safe, chunked, memory-mapped multi-camera dataset; image resizing.
+//! - [`optim`]: Adam on VarStore tensors with saveable state.
+//! - [`checkpoint`]: atomic checkpoints (weights, optimizer, counters) for exact resume.
+//! - [`training`]: representation learning and policy learning loops.
+//! - [`setups`]: policy training data for every setup (center, equivariant, all-cameras,
+//!   noise-σ, random-map, translation-map).
+//! - [`policy`]: the deployable encoder + policy with batched inference.
+//! - [`device`]: `--device cpu|cuda|auto`.
+//! - [`benchmarks`]: training and inference throughput on synthetic data.
+
+pub mod benchmarks;
+pub mod dagger;
+pub mod evaluation;
+pub mod experiment;
+pub mod report;
+pub mod simpool;
+pub mod checkpoint;
+pub mod dataset;
+pub mod device;
+pub mod error;
+pub mod losses;
+pub mod models;
+pub mod optim;
+pub mod policy;
+pub mod setups;
+pub mod training;
+
+#[cfg(test)]
+pub(crate) mod fixture;
+
+pub use dataset::{resize_rgb8, Dataset, DatasetSpec, Sample, SampleMeta};
+pub use device::{parse_device, DeviceChoice};
+pub use error::{LearnerError, Result};
+pub use losses::{LossValues, LossWeights};
+pub use models::{ModelConfig, RepresentationModel, Variant};
+pub use policy::Policy;
+pub use setups::{Setup, SetupConfig};
+pub use training::{
+    train_policy, train_representation, PolicyTrainConfig, RepresentationTrainConfig,
+    TrainConfig,
+};

@@ -1,0 +1,312 @@
+//! Representation-learning losses (paper eqs. 2–5, DESIGN §1.2) and the policy loss (eq. 6).
+//!
+//! Every ‖·‖² of the paper is implemented as a **per-element mean** squared error (the mean over
+//! the batch and over all elements of one image or embedding), and the sums over cameras `i` and
+//! ordered camera pairs `(i, j)`, `i ≠ j`, are kept as sums:
+//!
+//! - `L_rc    = Σ_i        mean((I_i − p(z(I_i)))²)`
+//! - `L_eq    = Σ_i Σ_{j≠i} mean((z(I_j) − M_{i→j}(z(I_i)))²)`
+//! - `L_eq-rc = Σ_i Σ_{j≠i} mean((I_j − p(M_{i→j}(z(I_i))))²)`
+//! - `L = λ1·L_rc + λ2·L_eq + λ3·L_eq-rc`, λ = (1, 10, 1) by default.
+//!
+//! Per-element means keep the three terms on comparable scales regardless of image size and D,
+//! which is what the paper's choice of λ assumes. In `L_eq` the target `z(I_j)` is not detached:
+//! θ receives gradient through both sides, as in the paper's joint optimisation of θ and M.
+
+use crate::models::RepresentationModel;
+use serde::{Deserialize, Serialize};
+use tch::{Kind, Reduction, Tensor};
+
+/// The weights λ1..λ3 of the combined loss.
+#[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct LossWeights {
+    /// λ1, reconstruction.
+    pub rc: f64,
+    /// λ2, equivariance in embedding space.
+    pub eq: f64,
+    /// λ3, reconstruction through the maps.
+    pub eq_rc: f64,
+}
+
+impl Default for LossWeights {
+    fn default() -> Self {
+        Self {
+            rc: 1.0,
+            eq: 10.0,
+            eq_rc: 1.0,
+        }
+    }
+}
+
+/// The loss terms of one batch (scalar tensors, graph attached).
+#[derive(Debug)]
+pub struct LossTerms {
+    pub rc: Tensor,
+    pub eq: Tensor,
+    pub eq_rc: Tensor,
+    /// λ1·rc + λ2·eq + λ3·eq_rc.
+    pub total: Tensor,
+}
+
+impl LossTerms {
+    /// Plain numbers for logging.
+    pub fn values(&self) -> LossValues {
+        LossValues {
+            rc: self.rc.double_value(&[]),
+            eq: self.eq.double_value(&[]),
+            eq_rc: self.eq_rc.double_value(&[]),
+            total: self.total.double_value(&[]),
+        }
+    }
+}
+
+/// Loss terms as numbers (per batch, or averaged over an epoch).
+#[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq, Default)]
+pub struct LossValues {
+    pub rc: f64,
+    pub eq: f64,
+    pub eq_rc: f64,
+    pub total: f64,
+}
+
+impl LossValues {
+    pub(crate) fn add_scaled(&mut self, o: &LossValues, s: f64) {
+        self.rc += o.rc * s;
+        self.eq += o.eq * s;
+        self.eq_rc += o.eq_rc * s;
+        self.total += o.total * s;
+    }
+}
+
+impl std::fmt::Display for LossValues {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "total {:.5} (rc {:.5}, eq {:.5}, eq-rc {:.5})",
+            self.total, self.rc, self.eq, self.eq_rc
+        )
+    }
+}
+
+/// Which terms to compute (all by default); a term that is off is a zero constant, and its
+/// weight is irrelevant.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct Terms {
+    pub rc: bool,
+    pub eq: bool,
+    pub eq_rc: bool,
+}
+
+impl Terms {
+    pub const ALL: Terms = Terms {
+        rc: true,
+        eq: true,
+        eq_rc: true,
+    };
+}
+
+/// Computes the three terms and the weighted total on a batch `images: [B, n_cams, 3, H, W]`
+/// of floats in `[0, 1]` (on the model's device).
+pub fn representation_losses(
+    model: &RepresentationModel,
+    images: &Tensor,
+    w: &LossWeights,
+) -> LossTerms {
+    representation_losses_terms(model, images, w, Terms::ALL)
+}
+
+pub(crate) fn representation_losses_terms(
+    model: &RepresentationModel,
+    images: &Tensor,
+    w: &LossWeights,
+    terms: Terms,
+) -> LossTerms {
+    let s = images.size();
+    let (b, n) = (s[0], s[1]);
+    let flat = images.view([b * n, s[2], s[3], s[4]]);
+    let z = model.encode(&flat); // [B*n, D]
+    let d = z.size()[1];
+    let zc = z.view([b, n, d]);
+    let zero = || Tensor::zeros([], (Kind::Float, images.device()));
+
+    // Σ_i mean_i: per-camera means over batch and pixels, then summed over cameras.
+    let rc = if terms.rc {
+        let rec = model.decoder.forward(&z);
+        (rec - &flat)
+            .square()
+            .view([b, n, -1])
+            .mean_dim([0i64, 2].as_slice(), false, Kind::Float)
+            .sum(Kind::Float)
+    } else {
+        zero()
+    };
+
+    let pairs = model.pairs();
+    let (mut eq, mut eq_rc) = (zero(), zero());
+    if terms.eq || terms.eq_rc {
+        let mapped: Vec<Tensor> = pairs
+            .iter()
+            .map(|&(i, j)| {
+                let m = model.learned_map(i, j).expect("pairs() yields i != j in range");
+                m.forward(&zc.select(1, i as i64))
+            })
+            .collect();
+        if terms.eq {
+            for (&(_, j), zp) in pairs.iter().zip(&mapped) {
+                eq = eq + zp.mse_loss(&zc.select(1, j as i64), Reduction::Mean);
+            }
+        }
+        if terms.eq_rc {
+            // Decode all mapped embeddings in one call: [P*B, D] → [P, B, 3, H, W].
+            let p = pairs.len() as i64;
+            let dec = model
+                .decoder
+                .forward(&Tensor::cat(&mapped, 0))
+                .view([p, b, s[2], s[3], s[4]]);
+            let js: Vec<i64> = pairs.iter().map(|&(_, j)| j as i64).collect();
+            let idx = Tensor::from_slice(&js).to_device(images.device());
+            let targets = images.index_select(1, &idx).transpose(0, 1); // [P, B, 3, H, W]
+            eq_rc = (dec - targets)
+                .square()
+                .view([p, -1])
+                .mean_dim(1, false, Kind::Float)
+                .sum(Kind::Float);
+        }
+    }
+    let total = &rc * w.rc + &eq * w.eq + &eq_rc * w.eq_rc;
+    LossTerms {
+        rc,
+        eq,
+        eq_rc,
+        total,
+    }
+}
+
+/// Policy loss `mean((a − π(Z))²)` (per-element mean of eq. 6).
+pub fn policy_loss(pred: &Tensor, actions: &Tensor) -> Tensor {
+    pred.mse_loss(actions, Reduction::Mean)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::models::{ModelConfig, PolicyNet};
+    use tch::{nn, Device};
+
+    fn small_cfg() -> ModelConfig {
+        ModelConfig {
+            embedding_dim: Some(16),
+            map_hidden: Some(16),
+            ..ModelConfig::quick()
+        }
+    }
+
+    fn batch(m: &RepresentationModel, b: i64) -> Tensor {
+        Tensor::rand(
+            [b, m.n_cams as i64, 3, m.cfg.height(), m.cfg.width()],
+            (Kind::Float, Device::Cpu),
+        )
+    }
+
+    /// Names of variables whose gradient is defined and non-zero after `loss.backward()`.
+    fn reached(vs: &nn::VarStore, loss: &Tensor) -> Vec<String> {
+        for t in vs.trainable_variables() {
+            let mut t = t;
+            t.zero_grad();
+        }
+        loss.backward();
+        let mut out: Vec<String> = vs
+            .variables()
+            .into_iter()
+            .filter(|(_, t)| {
+                let g = t.grad();
+                g.defined() && g.abs().sum(Kind::Double).double_value(&[]) > 0.0
+            })
+            .map(|(n, _)| n)
+            .collect();
+        out.sort();
+        out
+    }
+
+    #[test]
+    fn terms_match_hand_computation() {
+        let _g = crate::fixture::torch_lock();
+        tch::set_num_threads(2);
+        tch::manual_seed(1);
+        let m = RepresentationModel::new(&small_cfg(), 3, Device::Cpu).unwrap();
+        let x = batch(&m, 2);
+        let t = representation_losses(&m, &x, &LossWeights::default());
+        // L_rc by hand, camera by camera.
+        let mut rc = 0.0;
+        let mut eq = 0.0;
+        let mut eq_rc = 0.0;
+        for i in 0..3 {
+            let xi = x.select(1, i);
+            let zi = m.encode(&xi);
+            rc += (m.decoder.forward(&zi) - &xi).square().mean(Kind::Float).double_value(&[]);
+            for j in 0..3 {
+                if i == j {
+                    continue;
+                }
+                let xj = x.select(1, j);
+                let zj = m.encode(&xj);
+                let zp = m.learned_map(i as usize, j as usize).unwrap().forward(&zi);
+                eq += (&zj - &zp).square().mean(Kind::Float).double_value(&[]);
+                eq_rc += (m.decoder.forward(&zp) - &xj).square().mean(Kind::Float).double_value(&[]);
+            }
+        }
+        let v = t.values();
+        assert!((v.rc - rc).abs() < 1e-5 * rc.max(1.0), "{} vs {rc}", v.rc);
+        assert!((v.eq - eq).abs() < 1e-5 * eq.max(1.0), "{} vs {eq}", v.eq);
+        assert!((v.eq_rc - eq_rc).abs() < 1e-5 * eq_rc.max(1.0));
+        assert!((v.total - (rc + 10.0 * eq + eq_rc)).abs() < 1e-4 * v.total.max(1.0));
+    }
+
+    #[test]
+    fn gradients_reach_exactly_the_right_parameters() {
+        let _g = crate::fixture::torch_lock();
+        tch::set_num_threads(2);
+        tch::manual_seed(2);
+        let m = RepresentationModel::new(&small_cfg(), 3, Device::Cpu).unwrap();
+        let x = batch(&m, 2);
+        let w = LossWeights::default();
+        let all: Vec<String> = {
+            let mut v: Vec<String> = m.vs.variables().into_keys().collect();
+            v.sort();
+            v
+        };
+        let only = |prefix: &[&str]| -> Vec<String> {
+            all.iter()
+                .filter(|n| prefix.iter().any(|p| n.starts_with(p)))
+                .cloned()
+                .collect()
+        };
+        let t = |terms| representation_losses_terms(&m, &x, &w, terms).total;
+        let rc = t(Terms { rc: true, eq: false, eq_rc: false });
+        assert_eq!(reached(&m.vs, &rc), only(&["encoder.", "decoder."]));
+        let eq = t(Terms { rc: false, eq: true, eq_rc: false });
+        assert_eq!(reached(&m.vs, &eq), only(&["encoder.", "maps."]));
+        let eq_rc = t(Terms { rc: false, eq: false, eq_rc: true });
+        assert_eq!(reached(&m.vs, &eq_rc), all);
+        let total = representation_losses(&m, &x, &w).total;
+        assert_eq!(reached(&m.vs, &total), all);
+
+        // Policy loss on frozen-encoder embeddings reaches only the policy.
+        let pvs = nn::VarStore::new(Device::Cpu);
+        let pol = PolicyNet::new(&pvs.root(), 16, &[100, 50, 10], 2);
+        let z = tch::no_grad(|| m.encode(&x.select(1, 1)));
+        let a = Tensor::rand([2, 2], (Kind::Float, Device::Cpu));
+        for v in m.vs.trainable_variables() {
+            let mut v = v;
+            v.zero_grad();
+        }
+        let pl = policy_loss(&pol.forward(&z), &a);
+        let names = reached(&pvs, &pl);
+        assert_eq!(names.len(), pvs.variables().len());
+        for (_, t) in m.vs.variables() {
+            let g = t.grad();
+            assert!(!g.defined() || g.abs().sum(Kind::Double).double_value(&[]) == 0.0);
+        }
+    }
+}

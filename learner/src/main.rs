@@ -1,0 +1,171 @@
+//! `equibridge`: the command line. Every subcommand takes the shared Zenoh flags.
+
+mod cli_run;
+mod cli_sim;
+
+use anyhow::{bail, Context, Result};
+use bridge::params;
+use bridge::ZenohArgs;
+use clap::{Parser, Subcommand};
+use std::time::Duration;
+
+#[derive(Parser)]
+#[command(name = "equibridge", version, about = "Equivariant imitation learning across simulators over Zenoh")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// The whole experiment: embedded simulators (unless --external), learner, report.
+    Run(cli_run::RunArgs),
+    /// Only the learner: the experiment on the simulators found on the bridge.
+    Learn(cli_run::RunArgs),
+    /// Serve built-in simulators over the bridge (or `sim snapshot` to look at a rig).
+    Sim(cli_sim::SimArgs),
+    /// Benchmarks: print figures, assert nothing.
+    Bench {
+        #[command(subcommand)]
+        what: BenchCommand,
+    },
+    /// Read or change live parameters of any node.
+    Params {
+        #[command(subcommand)]
+        op: ParamsCommand,
+    },
+}
+
+#[derive(Subcommand)]
+enum BenchCommand {
+    /// Protocol cost on top of Zenoh: raw puts vs FrameBundle, round-trip latency.
+    Bridge {
+        #[arg(long, default_value_t = 5000)]
+        messages: u64,
+        #[arg(long, default_value_t = 2000)]
+        round_trips: usize,
+        /// Also run with Zenoh shared memory (both sessions in this process).
+        #[arg(long)]
+        shm: bool,
+    },
+    /// Camera frames/s of the built-in renderer per family and theme.
+    Render {
+        /// Seconds spent per case and thread setting.
+        #[arg(long, default_value_t = 2.0)]
+        seconds: f32,
+    },
+    /// Representation and policy learning throughput, inference latency.
+    Train {
+        /// cpu, cuda or auto.
+        #[arg(long, default_value = "auto")]
+        device: String,
+        /// Cameras per sample (3 ground, 5 flying).
+        #[arg(long, default_value_t = 3)]
+        cameras: usize,
+        #[arg(long, default_value_t = 5)]
+        repr_steps: usize,
+    },
+}
+
+#[derive(Subcommand)]
+enum ParamsCommand {
+    /// Print parameters: `NODE/NAME`, `NODE` (all of a node), `*/NAME`, or `*`.
+    Get {
+        #[arg(default_value = "*")]
+        selector: String,
+        #[arg(long, default_value_t = 2000)]
+        timeout_ms: u64,
+        #[command(flatten)]
+        zenoh: ZenohArgs,
+    },
+    /// Set `NODE/NAME` to VALUE (validated by the node).
+    Set {
+        target: String,
+        value: String,
+        #[arg(long, default_value_t = 2000)]
+        timeout_ms: u64,
+        #[command(flatten)]
+        zenoh: ZenohArgs,
+    },
+}
+
+fn init_tracing() {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info,zenoh=warn,zenoh_transport=warn"));
+    tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
+}
+
+fn main() -> Result<()> {
+    init_tracing();
+    let cli = Cli::parse();
+    let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
+    rt.block_on(async move {
+        match cli.command {
+            Command::Run(args) => {
+                let ext = args.external;
+                cli_run::run(args, ext).await
+            }
+            Command::Learn(args) => cli_run::run(args, true).await,
+            Command::Sim(args) => cli_sim::run(args).await,
+            Command::Bench { what } => bench(what).await,
+            Command::Params { op } => params_cmd(op).await,
+        }
+    })
+}
+
+async fn bench(what: BenchCommand) -> Result<()> {
+    match what {
+        BenchCommand::Bridge { messages, round_trips, shm } => {
+            let mut cfg = bridge::bench::BenchConfig { messages, round_trips, ..Default::default() };
+            println!("{}", bridge::bench::run(&cfg).await?);
+            if shm {
+                cfg.shared_memory = true;
+                println!("\n{}", bridge::bench::run(&cfg).await?);
+            }
+        }
+        BenchCommand::Render { seconds } => {
+            let report = tokio::task::spawn_blocking(move || sim_adapters::bench_render(seconds)).await?;
+            println!("{report}");
+        }
+        BenchCommand::Train { device, cameras, repr_steps } => {
+            let device = learner::parse_device(&device)?;
+            let opts = learner::benchmarks::BenchOptions {
+                device,
+                n_cams: cameras,
+                n_actions: if cameras == 5 { 2 } else { 1 },
+                repr_steps,
+                ..Default::default()
+            };
+            let report = tokio::task::spawn_blocking(move || learner::benchmarks::run_benchmarks(&opts)).await??;
+            println!("{report}");
+        }
+    }
+    Ok(())
+}
+
+async fn params_cmd(op: ParamsCommand) -> Result<()> {
+    match op {
+        ParamsCommand::Get { selector, timeout_ms, zenoh } => {
+            let ks = zenoh.key_space()?;
+            let session = zenoh.open().await?;
+            let sel = ks.param_selector(&selector)?;
+            let replies = params::get(&session, &sel, Duration::from_millis(timeout_ms)).await?;
+            for r in replies {
+                println!("{}/{} = {}    # {:?}, {}", r.node, r.name, r.value, r.kind, r.description);
+            }
+        }
+        ParamsCommand::Set { target, value, timeout_ms, zenoh } => {
+            let ks = zenoh.key_space()?;
+            let Some((node, name)) = target.split_once('/') else {
+                bail!("expected NODE/NAME, got {target:?}");
+            };
+            let node = bridge::NodeId::new(node)?;
+            let session = zenoh.open().await?;
+            let r = params::set(&session, &ks, &node, name, params::parse_value(&value), Duration::from_millis(timeout_ms))
+                .await
+                .with_context(|| format!("setting {target}"))?;
+            println!("{}/{} = {}", r.node, r.name, r.value);
+        }
+    }
+    Ok(())
+}

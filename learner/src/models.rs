@@ -1,0 +1,707 @@
+//! Neural networks of the method (paper §III, DESIGN §1.9): the PilotNet image encoder z_θ, a
+//! decoder p_φ mirroring it, the equivariant maps M_{i→j} for every ordered camera pair, the two
+//! non-learned baseline maps (random, translation) and the policy MLP π(Z).
+//!
+//! Image tensors entering the networks are `[N, 3, H, W]` floats in `[0, 1]` (bytes / 255, see
+//! [`images_to_tensor`]). The encoder then applies PilotNet's *fixed* normalization layer
+//! `x ↦ 2x − 1` (to `[−1, 1]`, no parameters, so it adds nothing to the parameter count), its
+//! convolutions (ReLU after each), flattens, and a linear embedding layer to `R^D` (no
+//! activation), followed by a parameter-free layer norm over D (`normalize_embedding`, default
+//! on; it keeps L_eq from being minimised by collapsing the embedding scale). The decoder is the mirror image:
+//! linear `D → C·h·w` + ReLU, transposed convolutions whose output paddings are computed from the
+//! encoder's feature sizes so that the output is exactly `H × W` for any admissible input size,
+//! and a sigmoid, giving images in `[0, 1]` again.
+//!
+//! Two variants: `pilotnet` (3×66×200; conv 24, 36, 48 5×5 stride 2, conv 64, 64 3×3; flatten
+//! 64×1×18 = 1152) and `quick` (3×32×96; conv 16, 32 5×5 stride 2, conv 48, 48 3×3; flatten
+//! 48×1×17 = 816), the small one used for the demo preset and the tests.
+
+use crate::error::{LearnerError, Result};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use std::fmt;
+use std::str::FromStr;
+use tch::nn::{self, Module};
+use tch::{Device, Kind, Tensor};
+
+/// Which encoder architecture.
+#[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq, Eq, Default, Hash)]
+#[serde(rename_all = "lowercase")]
+pub enum Variant {
+    /// NVIDIA PilotNet at 3×66×200 (the paper's encoder).
+    #[default]
+    Pilotnet,
+    /// A smaller, faster network at 3×32×96 (demo and tests).
+    Quick,
+}
+
+impl Variant {
+    /// `(out_channels, kernel, stride)` of each convolution.
+    pub fn conv_layers(self) -> &'static [(i64, i64, i64)] {
+        match self {
+            Variant::Pilotnet => &[(24, 5, 2), (36, 5, 2), (48, 5, 2), (64, 3, 1), (64, 3, 1)],
+            Variant::Quick => &[(16, 5, 2), (32, 5, 2), (48, 3, 1), (48, 3, 1)],
+        }
+    }
+    /// Default input `(height, width)`.
+    pub fn default_image_size(self) -> (i64, i64) {
+        match self {
+            Variant::Pilotnet => (66, 200),
+            Variant::Quick => (32, 96),
+        }
+    }
+    /// Default embedding size D.
+    pub fn default_embedding_dim(self) -> i64 {
+        match self {
+            Variant::Pilotnet => 128,
+            Variant::Quick => 64,
+        }
+    }
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Variant::Pilotnet => "pilotnet",
+            Variant::Quick => "quick",
+        }
+    }
+}
+
+impl fmt::Display for Variant {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+impl FromStr for Variant {
+    type Err = LearnerError;
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "pilotnet" => Ok(Variant::Pilotnet),
+            "quick" => Ok(Variant::Quick),
+            o => Err(LearnerError::Config(format!(
+                "unknown model variant {o:?} (expected pilotnet or quick)"
+            ))),
+        }
+    }
+}
+
+/// Network hyper-parameters. Every field has a default (`#[serde(default)]`); unset sizes take
+/// the variant's defaults (see [`Variant`]).
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct ModelConfig {
+    pub variant: Variant,
+    /// Embedding size D (default: pilotnet 128, quick 64).
+    pub embedding_dim: Option<i64>,
+    /// Input image height (default: pilotnet 66, quick 32).
+    pub image_height: Option<i64>,
+    /// Input image width (default: pilotnet 200, quick 96).
+    pub image_width: Option<i64>,
+    /// Hidden width of each equivariant map MLP D → hidden → D (default: 2·D).
+    pub map_hidden: Option<i64>,
+    /// Maps are residual, `M(z) = z + MLP(z)` (start near the identity). Default true.
+    pub map_residual: bool,
+    /// Hidden widths of the policy MLP (paper: 100, 50, 10).
+    pub policy_hidden: Vec<i64>,
+    /// Normalise each embedding (layer norm over D, no parameters). Default true: without it
+    /// the λ2-weighted L_eq is most cheaply reduced by shrinking every embedding towards a
+    /// constant (observed: per-dimension variance 1e-5 after 100 steps), which the paper's
+    /// reconstruction terms only slowly undo.
+    pub normalize_embedding: bool,
+}
+
+impl Default for ModelConfig {
+    fn default() -> Self {
+        Self {
+            variant: Variant::Pilotnet,
+            embedding_dim: None,
+            image_height: None,
+            image_width: None,
+            map_hidden: None,
+            map_residual: true,
+            policy_hidden: vec![100, 50, 10],
+            normalize_embedding: true,
+        }
+    }
+}
+
+impl ModelConfig {
+    /// The paper's PilotNet at 66×200.
+    pub fn pilotnet() -> Self {
+        Self::default()
+    }
+    /// The quick variant at 32×96.
+    pub fn quick() -> Self {
+        Self {
+            variant: Variant::Quick,
+            ..Self::default()
+        }
+    }
+    pub fn height(&self) -> i64 {
+        self.image_height
+            .unwrap_or(self.variant.default_image_size().0)
+    }
+    pub fn width(&self) -> i64 {
+        self.image_width.unwrap_or(self.variant.default_image_size().1)
+    }
+    pub fn embedding(&self) -> i64 {
+        self.embedding_dim
+            .unwrap_or(self.variant.default_embedding_dim())
+    }
+    pub fn map_hidden_dim(&self) -> i64 {
+        self.map_hidden.unwrap_or(2 * self.embedding())
+    }
+    /// Spatial sizes `(h, w)` before each conv and after the last: `len = layers + 1`.
+    pub fn feature_sizes(&self) -> Result<Vec<(i64, i64)>> {
+        let mut sizes = vec![(self.height(), self.width())];
+        for &(_, k, s) in self.variant.conv_layers() {
+            let (h, w) = *sizes.last().expect("sizes starts non-empty");
+            if h < k || w < k {
+                return Err(LearnerError::Config(format!(
+                    "image {}x{} too small for the {} encoder",
+                    self.height(),
+                    self.width(),
+                    self.variant
+                )));
+            }
+            sizes.push(((h - k) / s + 1, (w - k) / s + 1));
+        }
+        Ok(sizes)
+    }
+    /// Channels × height × width of the flattened conv output (1152 for PilotNet at 66×200).
+    pub fn flat_dim(&self) -> Result<i64> {
+        let (h, w) = *self.feature_sizes()?.last().expect("non-empty");
+        let c = self.variant.conv_layers().last().expect("non-empty").0;
+        Ok(c * h * w)
+    }
+    /// Checks that the configuration describes a buildable network.
+    pub fn validate(&self) -> Result<()> {
+        self.feature_sizes()?;
+        if self.embedding() < 1 || self.map_hidden_dim() < 1 {
+            return Err(LearnerError::Config("embedding and map sizes must be ≥ 1".into()));
+        }
+        if self.policy_hidden.iter().any(|&h| h < 1) {
+            return Err(LearnerError::Config("policy hidden widths must be ≥ 1".into()));
+        }
+        Ok(())
+    }
+    /// Bytes of one H×W×3 image at the model's input size.
+    pub fn image_bytes(&self) -> usize {
+        (self.height() * self.width() * 3) as usize
+    }
+}
+
+/// Converts a batch of RGB8 HWC images (`n × H × W × 3` bytes, concatenated) into the model's
+/// `[n, 3, H, W]` float tensor in `[0, 1]` on `device`.
+pub fn images_to_tensor(bytes: &[u8], n: i64, h: i64, w: i64, device: Device) -> Result<Tensor> {
+    if bytes.len() as i64 != n * h * w * 3 {
+        return Err(LearnerError::Shape(format!(
+            "{} bytes for {n} images of {h}x{w}x3",
+            bytes.len()
+        )));
+    }
+    Ok(u8_hwc_to_float(
+        &Tensor::from_slice(bytes).view([n, h, w, 3]),
+        device,
+    ))
+}
+
+/// `[..., H, W, 3]` u8 → `[..., 3, H, W]` float in `[0, 1]` on `device` (the byte transfer happens
+/// before the conversion, so a GPU receives 1 byte per pixel channel).
+pub(crate) fn u8_hwc_to_float(t: &Tensor, device: Device) -> Tensor {
+    let d = t.dim() as i64;
+    let mut perm: Vec<i64> = (0..d - 3).collect();
+    perm.extend([d - 1, d - 3, d - 2]);
+    t.to_device(device)
+        .permute(perm.as_slice())
+        .to_kind(Kind::Float)
+        / 255.0
+}
+
+/// The image encoder z_θ.
+#[derive(Debug)]
+pub struct Encoder {
+    convs: Vec<nn::Conv2D>,
+    embed: nn::Linear,
+    normalize: bool,
+    dim: i64,
+}
+
+impl Encoder {
+    pub fn new(p: &nn::Path, cfg: &ModelConfig) -> Result<Self> {
+        cfg.validate()?;
+        let mut convs = Vec::new();
+        let mut cin = 3;
+        for (i, &(c, k, s)) in cfg.variant.conv_layers().iter().enumerate() {
+            let conf = nn::ConvConfig {
+                stride: s,
+                ..Default::default()
+            };
+            convs.push(nn::conv2d(p / format!("conv{i}"), cin, c, k, conf));
+            cin = c;
+        }
+        let embed = nn::linear(
+            p / "embed",
+            cfg.flat_dim()?,
+            cfg.embedding(),
+            Default::default(),
+        );
+        Ok(Self {
+            convs,
+            embed,
+            normalize: cfg.normalize_embedding,
+            dim: cfg.embedding(),
+        })
+    }
+
+    /// Conv features flattened, `[N, flat_dim]`.
+    pub fn features(&self, x: &Tensor) -> Tensor {
+        let mut h = x * 2.0 - 1.0; // fixed PilotNet normalization to [-1, 1]
+        for c in &self.convs {
+            h = c.forward(&h).relu();
+        }
+        h.flatten(1, -1)
+    }
+
+    /// `[N, 3, H, W]` in `[0, 1]` → embeddings `[N, D]`.
+    pub fn forward(&self, x: &Tensor) -> Tensor {
+        let z = self.embed.forward(&self.features(x));
+        if self.normalize {
+            z.layer_norm([self.dim], None::<Tensor>, None::<Tensor>, 1e-5, false)
+        } else {
+            z
+        }
+    }
+
+    /// Parameters of the convolutions only (not the embedding layer).
+    pub fn conv_parameter_count(&self) -> i64 {
+        self.convs
+            .iter()
+            .map(|c| c.ws.numel() as i64 + c.bs.as_ref().map_or(0, |b| b.numel() as i64))
+            .sum()
+    }
+}
+
+#[derive(Debug)]
+struct ConvT {
+    ws: Tensor,
+    bs: Tensor,
+    stride: i64,
+    output_padding: [i64; 2],
+}
+
+/// The image decoder p_φ, mirroring the encoder.
+#[derive(Debug)]
+pub struct Decoder {
+    fc: nn::Linear,
+    start: [i64; 3],
+    layers: Vec<ConvT>,
+}
+
+impl Decoder {
+    pub fn new(p: &nn::Path, cfg: &ModelConfig) -> Result<Self> {
+        let sizes = cfg.feature_sizes()?;
+        let convs = cfg.variant.conv_layers();
+        let (h_last, w_last) = *sizes.last().expect("non-empty");
+        let c_last = convs.last().expect("non-empty").0;
+        let fc = nn::linear(
+            p / "fc",
+            cfg.embedding(),
+            c_last * h_last * w_last,
+            Default::default(),
+        );
+        let mut layers = Vec::new();
+        // Layer l of the decoder inverts encoder conv (n-1-l).
+        for (l, idx) in (0..convs.len()).rev().enumerate() {
+            let (cin, k, s) = convs[idx];
+            let cout = if idx == 0 { 3 } else { convs[idx - 1].0 };
+            let (hi, wi) = sizes[idx + 1];
+            let (ht, wt) = sizes[idx];
+            let op = [ht - ((hi - 1) * s + k), wt - ((wi - 1) * s + k)];
+            // The encoder floors (h - k) / s, so the remainder is in [0, s): a valid padding.
+            debug_assert!(op.iter().all(|&o| (0..s.max(1)).contains(&o)));
+            let q = p / format!("deconv{l}");
+            let ws = q.var(
+                "weight",
+                &[cin, cout, k, k],
+                nn::init::DEFAULT_KAIMING_UNIFORM,
+            );
+            let bs = q.var("bias", &[cout], nn::Init::Const(0.0));
+            layers.push(ConvT {
+                ws,
+                bs,
+                stride: s,
+                output_padding: op,
+            });
+        }
+        Ok(Self {
+            fc,
+            start: [c_last, h_last, w_last],
+            layers,
+        })
+    }
+
+    /// Embeddings `[N, D]` → images `[N, 3, H, W]` in `(0, 1)`.
+    pub fn forward(&self, z: &Tensor) -> Tensor {
+        let n = z.size()[0];
+        let mut h = self
+            .fc
+            .forward(z)
+            .relu()
+            .view([n, self.start[0], self.start[1], self.start[2]]);
+        let last = self.layers.len() - 1;
+        for (i, l) in self.layers.iter().enumerate() {
+            h = h.conv_transpose2d(
+                &l.ws,
+                Some(&l.bs),
+                [l.stride, l.stride],
+                [0, 0],
+                l.output_padding,
+                1,
+                [1, 1],
+            );
+            h = if i == last { h.sigmoid() } else { h.relu() };
+        }
+        h
+    }
+}
+
+/// One learned equivariant map M_{i→j}: an MLP D → hidden → D, optionally residual.
+#[derive(Debug)]
+pub struct EquivariantMap {
+    l1: nn::Linear,
+    l2: nn::Linear,
+    residual: bool,
+}
+
+impl EquivariantMap {
+    pub fn new(p: &nn::Path, cfg: &ModelConfig) -> Self {
+        let d = cfg.embedding();
+        let h = cfg.map_hidden_dim();
+        Self {
+            l1: nn::linear(p / "l1", d, h, Default::default()),
+            l2: nn::linear(p / "l2", h, d, Default::default()),
+            residual: cfg.map_residual,
+        }
+    }
+    pub fn forward(&self, z: &Tensor) -> Tensor {
+        let y = self.l2.forward(&self.l1.forward(z).relu());
+        if self.residual {
+            z + y
+        } else {
+            y
+        }
+    }
+}
+
+/// Something that predicts the embedding of camera `to` from the embedding of camera `from`.
+pub trait EmbeddingMap {
+    /// `z: [N, D]` of camera `from` → `[N, D]` predicted for camera `to`.
+    fn map(&self, z: &Tensor, from: usize, to: usize) -> Tensor;
+}
+
+/// A fixed random linear map per ordered camera pair, `Z' = W Z` with `W ~ N(0, 1/D)` drawn from a
+/// seeded ChaCha stream (frozen; the no-equivariance baseline).
+#[derive(Debug)]
+pub struct RandomMap {
+    n_cams: usize,
+    /// `[n_cams * n_cams]`, `None` on the diagonal; each `[D, D]` (already transposed).
+    weights: Vec<Option<Tensor>>,
+}
+
+impl RandomMap {
+    pub fn new(n_cams: usize, dim: i64, seed: u64, device: Device) -> Self {
+        use rand_distr_normal as nd;
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let std = 1.0 / (dim as f64).sqrt();
+        let mut weights = Vec::with_capacity(n_cams * n_cams);
+        for i in 0..n_cams {
+            for j in 0..n_cams {
+                if i == j {
+                    weights.push(None);
+                    continue;
+                }
+                let v: Vec<f32> = (0..dim * dim)
+                    .map(|_| (nd::sample(&mut rng) * std) as f32)
+                    .collect();
+                weights.push(Some(Tensor::from_slice(&v).view([dim, dim]).to(device)));
+            }
+        }
+        Self { n_cams, weights }
+    }
+}
+
+impl EmbeddingMap for RandomMap {
+    fn map(&self, z: &Tensor, from: usize, to: usize) -> Tensor {
+        match &self.weights[from * self.n_cams + to] {
+            Some(w) => z.matmul(w),
+            None => z.shallow_clone(),
+        }
+    }
+}
+
+/// Standard normal sampling without pulling in `rand_distr` (Box–Muller on the ChaCha stream).
+mod rand_distr_normal {
+    use rand::Rng;
+    pub fn sample<R: Rng>(rng: &mut R) -> f64 {
+        let u1: f64 = rng.gen_range(f64::EPSILON..1.0);
+        let u2: f64 = rng.gen::<f64>();
+        (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+    }
+}
+
+/// `M_{i→j}(Z) = Z + (Δ_j − Δ_i)` where `Δ_k` is the training-set mean of `Z_k − Z_c` (so from the
+/// center camera it is exactly `Z + Δ_j`): a constant translation in embedding space.
+#[derive(Debug)]
+pub struct TranslationMap {
+    /// `[n_cams, D]`, row k = mean(Z_k − Z_center); the center's row is zero.
+    pub deltas: Tensor,
+}
+
+impl TranslationMap {
+    /// From embeddings `[N, n_cams, D]` of the training set.
+    pub fn fit(z: &Tensor, center: usize) -> Self {
+        let zc = z.select(1, center as i64).unsqueeze(1);
+        let deltas = (z - zc).mean_dim(0, false, Kind::Float);
+        Self { deltas }
+    }
+}
+
+impl EmbeddingMap for TranslationMap {
+    fn map(&self, z: &Tensor, from: usize, to: usize) -> Tensor {
+        let d = self.deltas.select(0, to as i64) - self.deltas.select(0, from as i64);
+        z + d.to_device(z.device())
+    }
+}
+
+/// The policy MLP π: D → 100 → 50 → 10 → n_actions (ReLU between, linear output).
+#[derive(Debug)]
+pub struct PolicyNet {
+    layers: Vec<nn::Linear>,
+}
+
+impl PolicyNet {
+    pub fn new(p: &nn::Path, in_dim: i64, hidden: &[i64], n_actions: i64) -> Self {
+        let mut layers = Vec::new();
+        let mut d = in_dim;
+        for (i, &h) in hidden.iter().chain(std::iter::once(&n_actions)).enumerate() {
+            layers.push(nn::linear(p / format!("fc{i}"), d, h, Default::default()));
+            d = h;
+        }
+        Self { layers }
+    }
+    pub fn forward(&self, z: &Tensor) -> Tensor {
+        let mut h = z.shallow_clone();
+        let last = self.layers.len() - 1;
+        for (i, l) in self.layers.iter().enumerate() {
+            h = l.forward(&h);
+            if i != last {
+                h = h.relu();
+            }
+        }
+        h
+    }
+    pub fn parameter_count(&self) -> i64 {
+        self.layers
+            .iter()
+            .map(|l| l.ws.numel() as i64 + l.bs.as_ref().map_or(0, |b| b.numel() as i64))
+            .sum()
+    }
+}
+
+/// Encoder, decoder and the maps of every ordered camera pair, in one [`nn::VarStore`] (variables
+/// `encoder.*`, `decoder.*`, `maps.m{i}_{j}.*`), trained jointly by representation learning.
+pub struct RepresentationModel {
+    pub vs: nn::VarStore,
+    pub cfg: ModelConfig,
+    pub n_cams: usize,
+    pub encoder: Encoder,
+    pub decoder: Decoder,
+    /// `n_cams * n_cams` entries, `None` on the diagonal.
+    maps: Vec<Option<EquivariantMap>>,
+}
+
+impl fmt::Debug for RepresentationModel {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("RepresentationModel")
+            .field("cfg", &self.cfg)
+            .field("n_cams", &self.n_cams)
+            .finish_non_exhaustive()
+    }
+}
+
+impl RepresentationModel {
+    /// A freshly initialised model. Initialisation draws from torch's global RNG: call
+    /// `tch::manual_seed` first for reproducible weights.
+    pub fn new(cfg: &ModelConfig, n_cams: usize, device: Device) -> Result<Self> {
+        if n_cams < 2 {
+            return Err(LearnerError::Config(format!(
+                "representation learning needs ≥ 2 cameras, got {n_cams}"
+            )));
+        }
+        let vs = nn::VarStore::new(device);
+        let root = vs.root();
+        let encoder = Encoder::new(&(&root / "encoder"), cfg)?;
+        let decoder = Decoder::new(&(&root / "decoder"), cfg)?;
+        let mut maps = Vec::new();
+        for i in 0..n_cams {
+            for j in 0..n_cams {
+                maps.push(
+                    (i != j).then(|| EquivariantMap::new(&(&root / "maps" / format!("m{i}_{j}")), cfg)),
+                );
+            }
+        }
+        Ok(Self {
+            vs,
+            cfg: cfg.clone(),
+            n_cams,
+            encoder,
+            decoder,
+            maps,
+        })
+    }
+
+    pub fn device(&self) -> Device {
+        self.vs.device()
+    }
+
+    /// The learned map M_{i→j} (`None` when `i == j` or out of range).
+    pub fn learned_map(&self, i: usize, j: usize) -> Option<&EquivariantMap> {
+        if i >= self.n_cams || j >= self.n_cams {
+            return None;
+        }
+        self.maps[i * self.n_cams + j].as_ref()
+    }
+
+    /// Ordered camera pairs `(i, j)`, `i ≠ j`, in a fixed order.
+    pub fn pairs(&self) -> Vec<(usize, usize)> {
+        (0..self.n_cams)
+            .flat_map(|i| (0..self.n_cams).filter(move |&j| j != i).map(move |j| (i, j)))
+            .collect()
+    }
+
+    /// Encodes `[N, 3, H, W]` images in `[0, 1]`.
+    pub fn encode(&self, x: &Tensor) -> Tensor {
+        self.encoder.forward(x)
+    }
+
+    /// Saves all weights (tch format).
+    pub fn save(&self, path: &std::path::Path) -> Result<()> {
+        Ok(self.vs.save(path)?)
+    }
+
+    /// Loads weights saved by [`Self::save`] into this model.
+    pub fn load(&mut self, path: &std::path::Path) -> Result<()> {
+        Ok(self.vs.load(path)?)
+    }
+
+    /// Number of scalar parameters.
+    pub fn parameter_count(&self) -> i64 {
+        self.vs
+            .trainable_variables()
+            .iter()
+            .map(|t| t.numel() as i64)
+            .sum()
+    }
+}
+
+impl EmbeddingMap for RepresentationModel {
+    fn map(&self, z: &Tensor, from: usize, to: usize) -> Tensor {
+        match self.learned_map(from, to) {
+            Some(m) => m.forward(z),
+            None => z.shallow_clone(),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn pilotnet_feature_sizes_and_flat_dim() {
+        let cfg = ModelConfig::pilotnet();
+        assert_eq!(
+            cfg.feature_sizes().unwrap(),
+            vec![(66, 200), (31, 98), (14, 47), (5, 22), (3, 20), (1, 18)]
+        );
+        assert_eq!(cfg.flat_dim().unwrap(), 1152);
+        assert_eq!(ModelConfig::quick().flat_dim().unwrap(), 816);
+        let tiny = ModelConfig {
+            image_height: Some(10),
+            ..ModelConfig::pilotnet()
+        };
+        assert!(tiny.validate().is_err());
+    }
+
+    /// The paper's 252,219 = PilotNet's five convolutions (131,348) + the FC head
+    /// 1152 → 100 → 50 → 10 → 1 (120,871), i.e. NVIDIA's network without our embedding layer.
+    #[test]
+    fn pilotnet_parameter_count_matches_paper() {
+        let _g = crate::fixture::torch_lock();
+        tch::set_num_threads(1);
+        let vs = nn::VarStore::new(Device::Cpu);
+        let cfg = ModelConfig::pilotnet();
+        let enc = Encoder::new(&(vs.root() / "e"), &cfg).unwrap();
+        let head = PolicyNet::new(&(vs.root() / "p"), cfg.flat_dim().unwrap(), &cfg.policy_hidden, 1);
+        assert_eq!(enc.conv_parameter_count(), 131_348);
+        assert_eq!(head.parameter_count(), 120_871);
+        assert_eq!(enc.conv_parameter_count() + head.parameter_count(), 252_219);
+    }
+
+    fn shapes_for(cfg: &ModelConfig, n_cams: usize, n_actions: i64) {
+        let m = RepresentationModel::new(cfg, n_cams, Device::Cpu).unwrap();
+        let (h, w) = (cfg.height(), cfg.width());
+        let x = Tensor::rand([2 * n_cams as i64, 3, h, w], (Kind::Float, Device::Cpu));
+        let z = m.encode(&x);
+        assert_eq!(z.size(), vec![2 * n_cams as i64, cfg.embedding()]);
+        let y = m.decoder.forward(&z);
+        assert_eq!(y.size(), vec![2 * n_cams as i64, 3, h, w]);
+        assert_eq!(m.pairs().len(), n_cams * (n_cams - 1));
+        for (i, j) in m.pairs() {
+            assert_eq!(m.map(&z, i, j).size(), z.size());
+        }
+        assert!(m.learned_map(0, 0).is_none());
+        let vs = nn::VarStore::new(Device::Cpu);
+        let p = PolicyNet::new(&vs.root(), cfg.embedding(), &cfg.policy_hidden, n_actions);
+        assert_eq!(p.forward(&z).size(), vec![2 * n_cams as i64, n_actions]);
+    }
+
+    #[test]
+    fn output_shapes_both_variants_and_families() {
+        let _g = crate::fixture::torch_lock();
+        tch::set_num_threads(2);
+        for cfg in [ModelConfig::pilotnet(), ModelConfig::quick()] {
+            shapes_for(&cfg, 3, 1);
+            shapes_for(&cfg, 5, 2);
+        }
+        // Odd sizes also decode exactly.
+        for (h, w) in [(33, 100), (70, 210), (66, 201)] {
+            let cfg = ModelConfig {
+                image_height: Some(h),
+                image_width: Some(w),
+                ..ModelConfig::quick()
+            };
+            shapes_for(&cfg, 3, 1);
+        }
+    }
+
+    #[test]
+    fn random_and_translation_maps() {
+        let _g = crate::fixture::torch_lock();
+        let r = RandomMap::new(3, 8, 7, Device::Cpu);
+        let r2 = RandomMap::new(3, 8, 7, Device::Cpu);
+        let z = Tensor::rand([4, 8], (Kind::Float, Device::Cpu));
+        assert!(r.map(&z, 1, 0).equal(&r2.map(&z, 1, 0)));
+        assert!(!r.map(&z, 1, 0).equal(&r.map(&z, 1, 2)));
+        // Z: [N=2, cams=3, D=2]
+        let zz = Tensor::from_slice(&[0f32, 0., 1., 1., 2., 2., 0., 0., 3., 3., 4., 4.])
+            .view([2, 3, 2]);
+        let t = TranslationMap::fit(&zz, 1);
+        let expect = Tensor::from_slice(&[-2f32, -2., 0., 0., 1., 1.]).view([3, 2]);
+        assert!(t.deltas.allclose(&expect, 1e-6, 1e-6, false));
+        let zc = Tensor::from_slice(&[5f32, 5.]).view([1, 2]);
+        let out = t.map(&zc, 1, 2);
+        assert!(out.allclose(&Tensor::from_slice(&[6f32, 6.]).view([1, 2]), 1e-6, 1e-6, false));
+    }
+}

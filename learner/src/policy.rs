@@ -1,0 +1,159 @@
+//! The deployable policy: the frozen encoder z_θ copied from a representation model plus the
+//! policy MLP π, with batched inference on raw RGB8 images (one center image per simulator).
+//!
+//! A saved policy is a directory with `policy.json` (model config, action count, setup name) and
+//! `weights.ot` (encoder and head).
+
+use crate::dataset::{resize_rgb8, write_atomic};
+use crate::error::{IoContext, LearnerError, Result};
+use crate::models::{images_to_tensor, Encoder, ModelConfig, PolicyNet, RepresentationModel};
+use crate::setups::Setup;
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+use tch::nn::VarStore;
+use tch::{Device, Kind};
+
+/// What `policy.json` holds.
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
+pub struct PolicyMeta {
+    pub model: ModelConfig,
+    pub n_actions: i64,
+    pub setup: String,
+}
+
+/// Encoder + policy head in one VarStore (`encoder.*` frozen, `policy.*` trainable).
+pub struct Policy {
+    pub vs: VarStore,
+    pub encoder: Encoder,
+    pub head: PolicyNet,
+    pub meta: PolicyMeta,
+}
+
+impl std::fmt::Debug for Policy {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Policy").field("meta", &self.meta).finish()
+    }
+}
+
+impl Policy {
+    /// A fresh (untrained) head on an encoder of the given config, on `device`.
+    pub fn new(model: &ModelConfig, n_actions: i64, setup: &str, device: Device) -> Result<Self> {
+        let vs = VarStore::new(device);
+        let encoder = Encoder::new(&(vs.root() / "encoder"), model)?;
+        let head = PolicyNet::new(
+            &(vs.root() / "policy"),
+            model.embedding(),
+            &model.policy_hidden,
+            n_actions,
+        );
+        for (name, t) in vs.variables() {
+            if name.starts_with("encoder.") {
+                let _ = t.set_requires_grad(false);
+            }
+        }
+        Ok(Self {
+            vs,
+            encoder,
+            head,
+            meta: PolicyMeta {
+                model: model.clone(),
+                n_actions,
+                setup: setup.to_string(),
+            },
+        })
+    }
+
+    /// A fresh head on a copy of `repr`'s encoder (frozen).
+    pub fn from_representation(
+        repr: &RepresentationModel,
+        n_actions: i64,
+        setup: &Setup,
+    ) -> Result<Self> {
+        let p = Self::new(&repr.cfg, n_actions, &setup.to_string(), repr.device())?;
+        let src = repr.vs.variables();
+        tch::no_grad(|| -> Result<()> {
+            for (name, mut dst) in p.vs.variables() {
+                if !name.starts_with("encoder.") {
+                    continue;
+                }
+                let s = src
+                    .get(&name)
+                    .ok_or_else(|| LearnerError::NotFound(format!("variable {name}")))?;
+                dst.f_copy_(s)?;
+            }
+            Ok(())
+        })?;
+        Ok(p)
+    }
+
+    pub fn device(&self) -> Device {
+        self.vs.device()
+    }
+    /// Expected `(height, width)` of input images.
+    pub fn image_size(&self) -> (usize, usize) {
+        (self.meta.model.height() as usize, self.meta.model.width() as usize)
+    }
+
+    /// Actions for a batch of RGB8 HWC images already at the model's size (one per simulator).
+    pub fn act(&self, images: &[&[u8]]) -> Result<Vec<Vec<f32>>> {
+        if images.is_empty() {
+            return Ok(Vec::new());
+        }
+        let (h, w) = self.image_size();
+        let mut buf = Vec::with_capacity(images.len() * h * w * 3);
+        for (k, im) in images.iter().enumerate() {
+            if im.len() != h * w * 3 {
+                return Err(LearnerError::Shape(format!(
+                    "image {k} has {} bytes, expected {w}x{h}x3",
+                    im.len()
+                )));
+            }
+            buf.extend_from_slice(im);
+        }
+        let x = images_to_tensor(&buf, images.len() as i64, h as i64, w as i64, self.device())?;
+        let out = tch::no_grad(|| self.head.forward(&self.encoder.forward(&x)))
+            .to_kind(Kind::Float)
+            .to_device(Device::Cpu)
+            .contiguous();
+        let flat: Vec<f32> = Vec::<f32>::try_from(out.view([-1]))?;
+        Ok(flat
+            .chunks(self.meta.n_actions as usize)
+            .map(<[f32]>::to_vec)
+            .collect())
+    }
+
+    /// Like [`Self::act`] for images of `width × height` (resized to the model's size first).
+    pub fn act_resized(
+        &self,
+        images: &[&[u8]],
+        width: usize,
+        height: usize,
+    ) -> Result<Vec<Vec<f32>>> {
+        let (h, w) = self.image_size();
+        if (height, width) == (h, w) {
+            return self.act(images);
+        }
+        let resized: Vec<Vec<u8>> = images
+            .iter()
+            .map(|im| resize_rgb8(im, width, height, w, h))
+            .collect::<Result<_>>()?;
+        let refs: Vec<&[u8]> = resized.iter().map(Vec::as_slice).collect();
+        self.act(&refs)
+    }
+
+    /// Saves to directory `dir` (created).
+    pub fn save(&self, dir: &Path) -> Result<()> {
+        std::fs::create_dir_all(dir).at(dir)?;
+        self.vs.save(dir.join("weights.ot"))?;
+        write_atomic(&dir.join("policy.json"), &serde_json::to_vec_pretty(&self.meta)?)
+    }
+
+    /// Loads a policy saved by [`Self::save`] onto `device`.
+    pub fn load(dir: &Path, device: Device) -> Result<Self> {
+        let mp = dir.join("policy.json");
+        let meta: PolicyMeta = serde_json::from_slice(&std::fs::read(&mp).at(&mp)?)?;
+        let mut p = Self::new(&meta.model, meta.n_actions, &meta.setup, device)?;
+        p.vs.load(dir.join("weights.ot"))?;
+        Ok(p)
+    }
+}

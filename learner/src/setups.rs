@@ -1,0 +1,405 @@
+//! Policy training data for every setup compared in the paper (DESIGN §1.4).
+//!
+//! All setups work on embeddings from the frozen encoder, computed **once per dataset** into an
+//! [`EmbeddingCache`] (every camera of every sample) and shared by all setups. Labels of camera
+//! `j` are always `expert_action + label_correction[j]` with the correction read from the
+//! sample's simulator `SimInfo` stored in the dataset (never a constant in the learner; the
+//! center camera's declared correction, normally 0, is applied too).
+//!
+//! - `center`: `Z_c`, expert action.
+//! - `equivariant`: `Z_c` plus `M_{c→j}(Z_c)` for every other camera `j` (learned maps),
+//!   corrected labels.
+//! - `all-cameras`: real `Z_j` of every camera, corrected labels (the upper bound).
+//! - `noise-σ`: `Z_c` plus `k` embeddings of the center image with zero-mean Gaussian pixel
+//!   noise of std σ added to the image in `[0, 1]` (clamped back to `[0, 1]`), labelled with the
+//!   expert action. `k` defaults to `n_cams − 1`, so the setup gets as many pairs as
+//!   `equivariant`. The noise is drawn **once per sample** (from `tch::manual_seed` of a seed
+//!   derived from `SetupConfig::seed` and σ) when the data are built, consistent with computing
+//!   embeddings once per dataset; it is deterministic for a given seed.
+//! - `random-map`: like equivariant with a fixed random linear map per camera pair.
+//! - `translation-map`: like equivariant with `M_{c→j}(Z) = Z + Δ_j`, `Δ_j` the mean of
+//!   `Z_j − Z_c` over the setup's samples (the policy training set).
+
+use crate::dataset::Dataset;
+use crate::error::{LearnerError, Result};
+use crate::models::{EmbeddingMap, RandomMap, RepresentationModel, TranslationMap};
+use serde::{Deserialize, Serialize};
+use std::fmt;
+use std::str::FromStr;
+use tch::{Device, Kind, Tensor};
+
+/// A policy-training setup.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Setup {
+    Center,
+    Equivariant,
+    AllCameras,
+    /// Gaussian pixel noise with this σ (images in [0, 1]).
+    Noise(f32),
+    RandomMap,
+    TranslationMap,
+}
+
+impl Setup {
+    /// The noise levels of the paper.
+    pub const NOISE_SIGMAS: [f32; 5] = [0.01, 0.05, 0.1, 0.2, 0.3];
+
+    /// Every setup of the paper's tables, in table order.
+    pub fn all() -> Vec<Setup> {
+        let mut v = vec![Setup::Center, Setup::Equivariant, Setup::AllCameras];
+        v.extend(Self::NOISE_SIGMAS.iter().map(|&s| Setup::Noise(s)));
+        v.extend([Setup::RandomMap, Setup::TranslationMap]);
+        v
+    }
+}
+
+impl fmt::Display for Setup {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Setup::Center => f.write_str("center"),
+            Setup::Equivariant => f.write_str("equivariant"),
+            Setup::AllCameras => f.write_str("all-cameras"),
+            Setup::Noise(s) => write!(f, "noise-{s}"),
+            Setup::RandomMap => f.write_str("random-map"),
+            Setup::TranslationMap => f.write_str("translation-map"),
+        }
+    }
+}
+
+impl FromStr for Setup {
+    type Err = LearnerError;
+    fn from_str(s: &str) -> Result<Self> {
+        match s.trim() {
+            "center" => Ok(Setup::Center),
+            "equivariant" => Ok(Setup::Equivariant),
+            "all-cameras" => Ok(Setup::AllCameras),
+            "random-map" => Ok(Setup::RandomMap),
+            "translation-map" => Ok(Setup::TranslationMap),
+            other => {
+                let sigma = other
+                    .strip_prefix("noise-")
+                    .and_then(|x| x.parse::<f32>().ok())
+                    .filter(|x| x.is_finite() && *x >= 0.0);
+                sigma.map(Setup::Noise).ok_or_else(|| {
+                    LearnerError::Config(format!(
+                        "unknown setup {other:?} (expected center, equivariant, all-cameras, \
+                         noise-<σ>, random-map or translation-map)"
+                    ))
+                })
+            }
+        }
+    }
+}
+
+impl Serialize for Setup {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> std::result::Result<S::Ok, S::Error> {
+        s.serialize_str(&self.to_string())
+    }
+}
+
+impl<'de> Deserialize<'de> for Setup {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> std::result::Result<Self, D::Error> {
+        let s = String::deserialize(d)?;
+        s.parse().map_err(serde::de::Error::custom)
+    }
+}
+
+/// Setup-specific data construction settings.
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct SetupConfig {
+    /// Noisy copies per sample for `noise-σ` (default: n_cams − 1).
+    pub noise_copies: Option<usize>,
+    /// Seed of the noise and of the random map (default 0).
+    pub seed: u64,
+    /// Name of the center camera (default `center`).
+    pub center_camera: String,
+    /// Batch size for encoding images (default 256).
+    pub encode_batch: usize,
+}
+
+impl Default for SetupConfig {
+    fn default() -> Self {
+        Self {
+            noise_copies: None,
+            seed: 0,
+            center_camera: "center".into(),
+            encode_batch: 256,
+        }
+    }
+}
+
+/// Embeddings of every camera of a set of samples: `z[k, cam, :]` is sample `indices[k]`.
+pub struct EmbeddingCache {
+    pub indices: Vec<usize>,
+    /// `[N, n_cams, D]` on the CPU.
+    pub z: Tensor,
+}
+
+impl fmt::Debug for EmbeddingCache {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("EmbeddingCache")
+            .field("n", &self.indices.len())
+            .field("shape", &self.z.size())
+            .finish()
+    }
+}
+
+impl EmbeddingCache {
+    /// Encodes every camera of `indices` with the frozen encoder (no gradient).
+    pub fn compute(
+        model: &RepresentationModel,
+        dataset: &Dataset,
+        indices: &[usize],
+        batch: usize,
+        quiet: bool,
+    ) -> Result<Self> {
+        if dataset.spec().n_cams() != model.n_cams {
+            return Err(LearnerError::Shape(format!(
+                "dataset has {} cameras, model {}",
+                dataset.spec().n_cams(),
+                model.n_cams
+            )));
+        }
+        let cams: Vec<usize> = (0..model.n_cams).collect();
+        let dev = model.device();
+        let n = model.n_cams as i64;
+        let pb = crate::training::progress(indices.len() as u64, quiet, "encoding".into());
+        let parts: Vec<Tensor> = tch::no_grad(|| {
+            indices
+                .chunks(batch.max(1))
+                .map(|b| {
+                    let x = dataset.batch_images(b, &cams, dev);
+                    let s = x.size();
+                    let z = model
+                        .encode(&x.view([s[0] * n, s[2], s[3], s[4]]))
+                        .view([s[0], n, -1])
+                        .to_device(Device::Cpu);
+                    pb.inc(b.len() as u64);
+                    z
+                })
+                .collect()
+        });
+        pb.finish_and_clear();
+        let z = if parts.is_empty() {
+            Tensor::zeros([0, n, model.cfg.embedding()], (Kind::Float, Device::Cpu))
+        } else {
+            Tensor::cat(&parts, 0)
+        };
+        Ok(Self {
+            indices: indices.to_vec(),
+            z,
+        })
+    }
+
+    pub fn len(&self) -> usize {
+        self.indices.len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.indices.is_empty()
+    }
+}
+
+/// Embedding–action pairs for policy learning.
+pub struct PolicyData {
+    /// `[R, D]` on the CPU.
+    pub z: Tensor,
+    /// `[R, n_actions]` on the CPU.
+    pub actions: Tensor,
+    /// Dataset sample index each row comes from.
+    pub sample: Vec<usize>,
+}
+
+impl fmt::Debug for PolicyData {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("PolicyData").field("rows", &self.len()).finish()
+    }
+}
+
+impl PolicyData {
+    pub fn len(&self) -> usize {
+        self.sample.len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.sample.is_empty()
+    }
+}
+
+fn corrected_labels(dataset: &Dataset, samples: &[usize], cam: usize) -> Result<Vec<f32>> {
+    let mut v = Vec::with_capacity(samples.len() * dataset.spec().n_actions as usize);
+    for &i in samples {
+        let corr = dataset.label_correction(i, cam)?;
+        v.extend(dataset.action(i).iter().zip(corr).map(|(a, c)| a + c));
+    }
+    Ok(v)
+}
+
+fn actions_tensor(v: Vec<f32>, rows: usize, n_actions: i64) -> Tensor {
+    Tensor::from_slice(&v).view([rows as i64, n_actions])
+}
+
+/// Builds the pairs of `setup` for `indices` (default: all samples of `cache`), which must all be
+/// in `cache`.
+pub fn build_policy_data(
+    setup: &Setup,
+    model: &RepresentationModel,
+    dataset: &Dataset,
+    cache: &EmbeddingCache,
+    indices: Option<&[usize]>,
+    cfg: &SetupConfig,
+) -> Result<PolicyData> {
+    let n_cams = dataset.spec().n_cams();
+    let na = dataset.spec().n_actions as i64;
+    let c = dataset.spec().camera_index(&cfg.center_camera).ok_or_else(|| {
+        LearnerError::NotFound(format!("camera {:?} in the dataset", cfg.center_camera))
+    })?;
+    // Rows of the cache to use.
+    let (rows, samples): (Vec<i64>, Vec<usize>) = match indices {
+        None => (
+            (0..cache.len() as i64).collect(),
+            cache.indices.clone(),
+        ),
+        Some(idx) => {
+            let pos: std::collections::HashMap<usize, usize> =
+                cache.indices.iter().enumerate().map(|(k, &i)| (i, k)).collect();
+            let mut r = Vec::with_capacity(idx.len());
+            for i in idx {
+                r.push(*pos.get(i).ok_or_else(|| {
+                    LearnerError::NotFound(format!("sample {i} in the embedding cache"))
+                })? as i64);
+            }
+            (r, idx.to_vec())
+        }
+    };
+    if samples.is_empty() {
+        return Err(LearnerError::Config("no samples for policy data".into()));
+    }
+    let z = cache.z.index_select(0, &Tensor::from_slice(&rows)); // [N, n_cams, D]
+    let zc = z.select(1, c as i64);
+    let n = samples.len();
+    let others: Vec<usize> = (0..n_cams).filter(|&j| j != c).collect();
+
+    let mut zs: Vec<Tensor> = vec![zc.shallow_clone()];
+    let mut acts: Vec<Tensor> = vec![actions_tensor(corrected_labels(dataset, &samples, c)?, n, na)];
+    let mut src: Vec<usize> = samples.clone();
+
+    let mapped = |map: &dyn EmbeddingMap, zs: &mut Vec<Tensor>, acts: &mut Vec<Tensor>, src: &mut Vec<usize>| -> Result<()> {
+        let dev = model.device();
+        for &j in &others {
+            let p = tch::no_grad(|| map.map(&zc.to_device(dev), c, j).to_device(Device::Cpu));
+            zs.push(p);
+            acts.push(actions_tensor(corrected_labels(dataset, &samples, j)?, n, na));
+            src.extend_from_slice(&samples);
+        }
+        Ok(())
+    };
+
+    match setup {
+        Setup::Center => {}
+        Setup::Equivariant => mapped(model, &mut zs, &mut acts, &mut src)?,
+        Setup::RandomMap => {
+            let r = RandomMap::new(n_cams, model.cfg.embedding(), cfg.seed ^ 0x5EED, model.device());
+            mapped(&r, &mut zs, &mut acts, &mut src)?
+        }
+        Setup::TranslationMap => {
+            let t = TranslationMap::fit(&z, c);
+            mapped(&t, &mut zs, &mut acts, &mut src)?
+        }
+        Setup::AllCameras => {
+            for &j in &others {
+                zs.push(z.select(1, j as i64));
+                acts.push(actions_tensor(corrected_labels(dataset, &samples, j)?, n, na));
+                src.extend_from_slice(&samples);
+            }
+        }
+        Setup::Noise(sigma) => {
+            let sigma = *sigma;
+            let copies = cfg.noise_copies.unwrap_or(n_cams - 1);
+            let dev = model.device();
+            tch::manual_seed((cfg.seed ^ (sigma.to_bits() as u64).wrapping_mul(0x9E37_79B9)) as i64);
+            let labels = actions_tensor(corrected_labels(dataset, &samples, c)?, n, na);
+            for _ in 0..copies {
+                let parts: Vec<Tensor> = tch::no_grad(|| {
+                    samples
+                        .chunks(cfg.encode_batch.max(1))
+                        .map(|b| {
+                            let x = dataset.batch_images(b, &[c], dev).squeeze_dim(1);
+                            let noisy = (&x + x.randn_like() * sigma as f64).clamp(0.0, 1.0);
+                            model.encode(&noisy).to_device(Device::Cpu)
+                        })
+                        .collect()
+                });
+                zs.push(Tensor::cat(&parts, 0));
+                acts.push(labels.shallow_clone());
+                src.extend_from_slice(&samples);
+            }
+        }
+    }
+    Ok(PolicyData {
+        z: Tensor::cat(&zs, 0),
+        actions: Tensor::cat(&acts, 0).to_kind(Kind::Float),
+        sample: src,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::fixture;
+
+    #[test]
+    fn setup_names_roundtrip() {
+        for s in Setup::all() {
+            assert_eq!(s.to_string().parse::<Setup>().unwrap(), s);
+        }
+        assert_eq!("noise-0.05".parse::<Setup>().unwrap(), Setup::Noise(0.05));
+        assert_eq!(Setup::Noise(0.3).to_string(), "noise-0.3");
+        assert!("noise-x".parse::<Setup>().is_err());
+        assert!("left".parse::<Setup>().is_err());
+        assert_eq!(Setup::all().len(), 10);
+        let j = serde_json::to_string(&Setup::AllCameras).unwrap();
+        assert_eq!(j, "\"all-cameras\"");
+        assert_eq!(serde_json::from_str::<Setup>(&j).unwrap(), Setup::AllCameras);
+    }
+
+    #[test]
+    fn every_setup_builds_with_corrected_labels() {
+        let _g = crate::fixture::torch_lock();
+        tch::set_num_threads(2);
+        let dir = tempfile::tempdir().unwrap();
+        let ds = fixture::dataset(dir.path(), 12, 3);
+        tch::manual_seed(0);
+        let m = RepresentationModel::new(&fixture::test_model_cfg(), 3, Device::Cpu).unwrap();
+        let all: Vec<usize> = (0..12).collect();
+        let cache = EmbeddingCache::compute(&m, &ds, &all, 5, true).unwrap();
+        assert_eq!(cache.z.size(), vec![12, 3, m.cfg.embedding()]);
+        let cfg = SetupConfig::default();
+        let sub: Vec<usize> = (2..8).collect();
+        for s in Setup::all() {
+            let d = build_policy_data(&s, &m, &ds, &cache, Some(&sub), &cfg).unwrap();
+            let rows = if s == Setup::Center { 6 } else { 18 };
+            assert_eq!(d.len(), rows, "{s}");
+            assert_eq!(d.z.size(), vec![rows as i64, m.cfg.embedding()]);
+            assert_eq!(d.actions.size(), vec![rows as i64, 1]);
+            // Row 0 is the center of sample 2: expert action (+0 correction).
+            let a2 = ds.action(2)[0] as f64;
+            assert!((d.actions.double_value(&[0, 0]) - a2).abs() < 1e-6);
+            if !matches!(s, Setup::Center | Setup::Noise(_)) {
+                // Rows 6..12 are camera 0 ("left", correction +0.05 in the fixture's SimInfo).
+                assert!((d.actions.double_value(&[6, 0]) - (a2 + 0.05)).abs() < 1e-6, "{s}");
+                assert!((d.actions.double_value(&[12, 0]) - (a2 - 0.05)).abs() < 1e-6, "{s}");
+            }
+            if let Setup::Noise(_) = s {
+                assert!((d.actions.double_value(&[6, 0]) - a2).abs() < 1e-6);
+            }
+        }
+        // all-cameras uses the real side embeddings.
+        let d = build_policy_data(&Setup::AllCameras, &m, &ds, &cache, Some(&sub), &cfg).unwrap();
+        assert!(d.z.get(6).equal(&cache.z.get(2).get(0)));
+        // Deterministic noise.
+        let n1 = build_policy_data(&Setup::Noise(0.1), &m, &ds, &cache, None, &cfg).unwrap();
+        let n2 = build_policy_data(&Setup::Noise(0.1), &m, &ds, &cache, None, &cfg).unwrap();
+        assert!(n1.z.equal(&n2.z));
+        assert!(!n1.z.get(12).equal(&n1.z.get(0)));
+    }
+}

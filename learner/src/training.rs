@@ -1,0 +1,623 @@
+//! Training loops: representation learning (encoder + decoder + all maps, jointly; paper §III-A–C)
+//! and policy learning on frozen-encoder embeddings (§III-D). Both use Adam (lr 1e-4, batch 64
+//! by default), a seeded shuffle, a validation split, indicatif progress bars, `tracing` logs of
+//! every loss term per epoch, and checkpoints with exact resume.
+//!
+//! Exact resume: the sample order of epoch `e` is a pure function of `(seed, e)` (a ChaCha8
+//! shuffle seeded with both), so the "RNG state" is the pair (epoch, batch within the epoch),
+//! saved in the checkpoint with the weights and the Adam moments. Resuming recomputes the order
+//! and skips the batches done; nothing else in a step is random, so the losses continue
+//! bit-identically (on the same device and thread count).
+
+use crate::checkpoint::{self, CheckpointState, EpochLog};
+use crate::dataset::Dataset;
+use crate::error::{LearnerError, Result};
+use crate::losses::{self, LossTerms, LossValues, LossWeights};
+use crate::models::{ModelConfig, RepresentationModel};
+use crate::optim::{Adam, AdamConfig};
+use crate::policy::Policy;
+use crate::setups::{self, EmbeddingCache, PolicyData, Setup, SetupConfig};
+use indicatif::{ProgressBar, ProgressStyle};
+use rand::seq::SliceRandom;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use std::io::IsTerminal;
+use std::path::Path;
+use std::time::Instant;
+use tch::nn::VarStore;
+use tch::{Kind, Tensor};
+
+/// Optimisation loop settings shared by both kinds of training.
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrainConfig {
+    /// Passes over the training split (default 10).
+    pub epochs: usize,
+    /// Samples per batch (default 64).
+    pub batch_size: usize,
+    /// Adam settings (default lr 1e-4, β 0.9/0.999, ε 1e-8).
+    pub adam: AdamConfig,
+    /// Fraction of samples held out for validation (default 0.1; 0 disables).
+    pub val_fraction: f64,
+    /// Seed for the shuffle, the split and the initial weights (default 0).
+    pub seed: u64,
+    /// Also checkpoint every this many steps (default 0: only at epoch ends and on stop).
+    pub checkpoint_every: u64,
+    /// Checkpoints kept (default 2).
+    pub keep_checkpoints: usize,
+    /// No progress bars (they are also hidden when stderr is not a terminal).
+    pub quiet: bool,
+    /// Stop (with a checkpoint) once this many steps are done in total.
+    pub max_steps: Option<u64>,
+    /// Stop (with a checkpoint) at the first batch boundary after this many seconds in total.
+    pub time_budget_s: Option<f64>,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            epochs: 10,
+            batch_size: 64,
+            adam: AdamConfig::default(),
+            val_fraction: 0.1,
+            seed: 0,
+            checkpoint_every: 0,
+            keep_checkpoints: 2,
+            quiet: false,
+            max_steps: None,
+            time_budget_s: None,
+        }
+    }
+}
+
+/// Representation learning: network, loss weights, loop.
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq, Default)]
+#[serde(default, deny_unknown_fields)]
+pub struct RepresentationTrainConfig {
+    pub model: ModelConfig,
+    pub loss: LossWeights,
+    pub train: TrainConfig,
+}
+
+/// Policy learning: loop and setup-specific data construction. The policy MLP's widths come from
+/// the representation's `ModelConfig::policy_hidden`.
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct PolicyTrainConfig {
+    pub train: TrainConfig,
+    pub setup: SetupConfig,
+}
+
+impl Default for PolicyTrainConfig {
+    fn default() -> Self {
+        Self {
+            train: TrainConfig {
+                epochs: 30,
+                ..TrainConfig::default()
+            },
+            setup: SetupConfig::default(),
+        }
+    }
+}
+
+/// What a training run did.
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
+pub struct TrainReport {
+    pub kind: String,
+    pub steps: u64,
+    /// All epochs finished (false when stopped by `max_steps` / `time_budget_s`).
+    pub completed: bool,
+    /// Step the run resumed from, if it resumed.
+    pub resumed_from_step: Option<u64>,
+    pub history: Vec<EpochLog>,
+    /// Total loss of every step, including those before a resume.
+    pub step_losses: Vec<f64>,
+    pub n_train: usize,
+    pub n_val: usize,
+    pub elapsed_s: f64,
+}
+
+impl TrainReport {
+    /// Last epoch's validation (or, without one, training) losses.
+    pub fn final_losses(&self) -> Option<LossValues> {
+        self.history.last().map(|e| e.val.unwrap_or(e.train))
+    }
+}
+
+fn splitmix(mut x: u64) -> u64 {
+    x = x.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    x = (x ^ (x >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    x = (x ^ (x >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    x ^ (x >> 31)
+}
+
+/// Splits `items` into (train, validation) by a seeded hash of each item: stable as a dataset
+/// grows (an item never changes side). Never leaves training empty.
+pub fn split_indices(items: &[usize], val_fraction: f64, seed: u64) -> (Vec<usize>, Vec<usize>) {
+    let thresh = (val_fraction.clamp(0.0, 1.0) * 1_000_000.0) as u64;
+    let (mut tr, mut va) = (Vec::new(), Vec::new());
+    for &i in items {
+        if splitmix(seed ^ splitmix(i as u64)) % 1_000_000 < thresh {
+            va.push(i);
+        } else {
+            tr.push(i);
+        }
+    }
+    if tr.is_empty() {
+        std::mem::swap(&mut tr, &mut va);
+    }
+    (tr, va)
+}
+
+fn epoch_order(train: &[usize], seed: u64, epoch: usize) -> Vec<usize> {
+    let mut v = train.to_vec();
+    let mut rng = ChaCha8Rng::seed_from_u64(splitmix(seed) ^ splitmix(epoch as u64 + 1));
+    v.shuffle(&mut rng);
+    v
+}
+
+pub(crate) fn progress(len: u64, quiet: bool, msg: String) -> ProgressBar {
+    if quiet || !std::io::stderr().is_terminal() {
+        return ProgressBar::hidden();
+    }
+    let pb = ProgressBar::new(len);
+    pb.set_style(
+        ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} {per_sec} eta {eta}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar())
+            .progress_chars("=> "),
+    );
+    pb.set_message(msg);
+    pb
+}
+
+/// The shared optimisation loop. `loss` maps a batch of items to its loss terms.
+struct LoopArgs<'a> {
+    kind: &'a str,
+    train: Vec<usize>,
+    val: Vec<usize>,
+    cfg: &'a TrainConfig,
+    ckpt_dir: Option<&'a Path>,
+    config_json: serde_json::Value,
+}
+
+fn run_loop(
+    vs: &mut VarStore,
+    args: LoopArgs<'_>,
+    loss: &dyn Fn(&[usize]) -> LossTerms,
+) -> Result<TrainReport> {
+    let cfg = args.cfg;
+    if cfg.batch_size == 0 {
+        return Err(LearnerError::Config("batch_size must be ≥ 1".into()));
+    }
+    if args.train.is_empty() {
+        return Err(LearnerError::Config(format!("{}: no training samples", args.kind)));
+    }
+    let mut adam = Adam::new(vs, cfg.adam);
+    let mut st = CheckpointState {
+        kind: args.kind.to_string(),
+        step: 0,
+        epoch: 0,
+        batch_in_epoch: 0,
+        seed: cfg.seed,
+        n_train: args.train.len(),
+        epoch_sum: LossValues::default(),
+        epoch_batches: 0,
+        history: Vec::new(),
+        step_losses: Vec::new(),
+        elapsed_s: 0.0,
+        config: args.config_json.clone(),
+    };
+    let mut resumed_from_step = None;
+    if let Some(dir) = args.ckpt_dir {
+        if let Some((path, saved)) = checkpoint::latest(dir)? {
+            if saved.kind != args.kind {
+                return Err(LearnerError::Config(format!(
+                    "checkpoint in {} is a {} checkpoint, not {}",
+                    dir.display(),
+                    saved.kind,
+                    args.kind
+                )));
+            }
+            checkpoint::restore(&path, vs, &mut adam)?;
+            if saved.n_train != args.train.len() || saved.seed != cfg.seed {
+                tracing::warn!(
+                    "resuming {} with a different training set or seed ({} → {} samples): the \
+                     sample order changes, resume is not exact",
+                    args.kind,
+                    saved.n_train,
+                    args.train.len()
+                );
+            }
+            tracing::info!(
+                "resuming {} from {} (step {}, epoch {}, batch {})",
+                args.kind,
+                path.display(),
+                saved.step,
+                saved.epoch,
+                saved.batch_in_epoch
+            );
+            resumed_from_step = Some(saved.step);
+            st = CheckpointState {
+                n_train: args.train.len(),
+                seed: cfg.seed,
+                config: args.config_json.clone(),
+                ..saved
+            };
+        }
+    }
+    let save = |st: &CheckpointState, adam: &Adam, vs: &VarStore| -> Result<()> {
+        if let Some(dir) = args.ckpt_dir {
+            checkpoint::save(dir, vs, adam, st, cfg.keep_checkpoints)?;
+        }
+        Ok(())
+    };
+    let bs = cfg.batch_size;
+    let n_batches = args.train.len().div_ceil(bs);
+    let started = Instant::now();
+    let elapsed0 = st.elapsed_s;
+    let mut completed = true;
+    'epochs: while st.epoch < cfg.epochs {
+        let order = epoch_order(&args.train, cfg.seed, st.epoch);
+        let t_epoch = Instant::now();
+        let pb = progress(
+            n_batches as u64,
+            cfg.quiet,
+            format!("{} epoch {}/{}", args.kind, st.epoch + 1, cfg.epochs),
+        );
+        pb.set_position(st.batch_in_epoch as u64);
+        while st.batch_in_epoch < n_batches {
+            st.elapsed_s = elapsed0 + started.elapsed().as_secs_f64();
+            let over_steps = cfg.max_steps.is_some_and(|m| st.step >= m);
+            let over_time = cfg.time_budget_s.is_some_and(|t| st.elapsed_s >= t);
+            if over_steps || over_time {
+                pb.finish_and_clear();
+                tracing::info!("{}: stopping at step {} (budget reached)", args.kind, st.step);
+                save(&st, &adam, vs)?;
+                completed = false;
+                break 'epochs;
+            }
+            let b = st.batch_in_epoch;
+            let idx = &order[b * bs..((b + 1) * bs).min(order.len())];
+            adam.zero_grad();
+            let terms = loss(idx);
+            terms.total.backward();
+            adam.step();
+            let v = terms.values();
+            if !v.total.is_finite() {
+                return Err(LearnerError::Config(format!(
+                    "{}: loss became non-finite at step {}",
+                    args.kind, st.step
+                )));
+            }
+            st.epoch_sum.add_scaled(&v, 1.0);
+            st.epoch_batches += 1;
+            st.step_losses.push(v.total);
+            st.step += 1;
+            st.batch_in_epoch += 1;
+            pb.inc(1);
+            if cfg.checkpoint_every > 0 && st.step % cfg.checkpoint_every == 0 {
+                st.elapsed_s = elapsed0 + started.elapsed().as_secs_f64();
+                save(&st, &adam, vs)?;
+            }
+        }
+        pb.finish_and_clear();
+        let mut train = LossValues::default();
+        train.add_scaled(&st.epoch_sum, 1.0 / st.epoch_batches.max(1) as f64);
+        let val = (!args.val.is_empty()).then(|| evaluate(&args.val, bs, loss));
+        tracing::info!(
+            "{} epoch {}/{}: train {train}{}",
+            args.kind,
+            st.epoch + 1,
+            cfg.epochs,
+            val.map(|v| format!("; val {v}")).unwrap_or_default()
+        );
+        st.history.push(EpochLog {
+            epoch: st.epoch,
+            train,
+            val,
+            seconds: t_epoch.elapsed().as_secs_f64(),
+        });
+        st.epoch += 1;
+        st.batch_in_epoch = 0;
+        st.epoch_sum = LossValues::default();
+        st.epoch_batches = 0;
+        st.elapsed_s = elapsed0 + started.elapsed().as_secs_f64();
+        save(&st, &adam, vs)?;
+    }
+    Ok(TrainReport {
+        kind: args.kind.to_string(),
+        steps: st.step,
+        completed,
+        resumed_from_step,
+        history: st.history,
+        step_losses: st.step_losses,
+        n_train: args.train.len(),
+        n_val: args.val.len(),
+        elapsed_s: st.elapsed_s,
+    })
+}
+
+/// Mean loss terms over `items` (no gradient), weighted by batch size.
+fn evaluate(items: &[usize], bs: usize, loss: &dyn Fn(&[usize]) -> LossTerms) -> LossValues {
+    tch::no_grad(|| {
+        let mut acc = LossValues::default();
+        for b in items.chunks(bs) {
+            acc.add_scaled(&loss(b).values(), b.len() as f64 / items.len() as f64);
+        }
+        acc
+    })
+}
+
+/// Trains a representation model on `indices` of `dataset` (all samples when `None`) and
+/// returns it. With `ckpt_dir`, checkpoints there and resumes from the newest checkpoint found.
+/// Initial weights are drawn after `tch::manual_seed(cfg.train.seed)`.
+pub fn train_representation(
+    cfg: &RepresentationTrainConfig,
+    dataset: &Dataset,
+    indices: Option<&[usize]>,
+    ckpt_dir: Option<&Path>,
+    device: tch::Device,
+) -> Result<(RepresentationModel, TrainReport)> {
+    let spec = dataset.spec();
+    if (spec.height as i64, spec.width as i64) != (cfg.model.height(), cfg.model.width()) {
+        return Err(LearnerError::Shape(format!(
+            "dataset images are {}x{}, model expects {}x{}",
+            spec.height,
+            spec.width,
+            cfg.model.height(),
+            cfg.model.width()
+        )));
+    }
+    tch::manual_seed(cfg.train.seed as i64);
+    let mut model = RepresentationModel::new(&cfg.model, spec.n_cams(), device)?;
+    let report = train_representation_model(&mut model, cfg, dataset, indices, ckpt_dir)?;
+    Ok((model, report))
+}
+
+/// Like [`train_representation`] on an existing model (e.g. to fine-tune).
+pub fn train_representation_model(
+    model: &mut RepresentationModel,
+    cfg: &RepresentationTrainConfig,
+    dataset: &Dataset,
+    indices: Option<&[usize]>,
+    ckpt_dir: Option<&Path>,
+) -> Result<TrainReport> {
+    let all: Vec<usize> = match indices {
+        Some(i) => i.to_vec(),
+        None => (0..dataset.len()).collect(),
+    };
+    let (train, val) = split_indices(&all, cfg.train.val_fraction, cfg.train.seed);
+    let cams: Vec<usize> = (0..model.n_cams).collect();
+    let device = model.device();
+    let weights = cfg.loss;
+    let mut vs = std::mem::replace(&mut model.vs, VarStore::new(device));
+    let m: &RepresentationModel = model;
+    let loss = |idx: &[usize]| {
+        let x = dataset.batch_images(idx, &cams, device);
+        losses::representation_losses(m, &x, &weights)
+    };
+    let args = LoopArgs {
+        kind: "representation",
+        train,
+        val,
+        cfg: &cfg.train,
+        ckpt_dir,
+        config_json: serde_json::to_value(cfg)?,
+    };
+    let r = run_loop(&mut vs, args, &loss);
+    model.vs = vs;
+    r
+}
+
+/// Trains the policy MLP on prepared embedding–action pairs (the encoder is not involved).
+/// `policy` already holds the frozen encoder; only its head is optimised.
+pub fn train_policy_head(
+    policy: &mut Policy,
+    data: &PolicyData,
+    cfg: &TrainConfig,
+    ckpt_dir: Option<&Path>,
+) -> Result<TrainReport> {
+    let device = policy.device();
+    let z = data.z.to_device(device);
+    let a = data.actions.to_device(device);
+    // Split by source sample so augmented copies of one sample stay on one side.
+    let samples: Vec<usize> = {
+        let mut s = data.sample.clone();
+        s.sort_unstable();
+        s.dedup();
+        s
+    };
+    let (_, val_s) = split_indices(&samples, cfg.val_fraction, cfg.seed);
+    let val_set: std::collections::HashSet<usize> = val_s.into_iter().collect();
+    let (mut train, mut val) = (Vec::new(), Vec::new());
+    for (row, s) in data.sample.iter().enumerate() {
+        if val_set.contains(s) {
+            val.push(row);
+        } else {
+            train.push(row);
+        }
+    }
+    if train.is_empty() {
+        std::mem::swap(&mut train, &mut val);
+    }
+    let mut vs = std::mem::replace(&mut policy.vs, VarStore::new(device));
+    let p: &Policy = policy;
+    let loss = |idx: &[usize]| {
+        let rows: Vec<i64> = idx.iter().map(|&i| i as i64).collect();
+        let rows = Tensor::from_slice(&rows).to_device(device);
+        let pred = p.head.forward(&z.index_select(0, &rows));
+        let total = losses::policy_loss(&pred, &a.index_select(0, &rows));
+        let zero = Tensor::zeros([], (Kind::Float, device));
+        LossTerms {
+            rc: zero.shallow_clone(),
+            eq: zero.shallow_clone(),
+            eq_rc: zero,
+            total,
+        }
+    };
+    let args = LoopArgs {
+        kind: "policy",
+        train,
+        val,
+        cfg,
+        ckpt_dir,
+        config_json: serde_json::to_value(cfg)?,
+    };
+    let r = run_loop(&mut vs, args, &loss);
+    policy.vs = vs;
+    r
+}
+
+/// Builds the training pairs of `setup` from `repr` on `indices` of `dataset` (all when `None`),
+/// trains a policy on them and returns it (encoder copied from `repr`, frozen).
+///
+/// `cache`: embeddings of every camera computed once per dataset with
+/// [`EmbeddingCache::compute`]; pass the same cache for every setup so nothing is re-encoded
+/// (computed here when `None`). Policy weights start from `tch::manual_seed(cfg.train.seed)`.
+pub fn train_policy(
+    setup: &Setup,
+    repr: &RepresentationModel,
+    dataset: &Dataset,
+    indices: Option<&[usize]>,
+    cache: Option<&EmbeddingCache>,
+    cfg: &PolicyTrainConfig,
+    ckpt_dir: Option<&Path>,
+) -> Result<(Policy, TrainReport)> {
+    let owned;
+    let cache = match cache {
+        Some(c) => c,
+        None => {
+            let all: Vec<usize> = match indices {
+                Some(i) => i.to_vec(),
+                None => (0..dataset.len()).collect(),
+            };
+            owned = EmbeddingCache::compute(repr, dataset, &all, 256, cfg.train.quiet)?;
+            &owned
+        }
+    };
+    let data = setups::build_policy_data(setup, repr, dataset, cache, indices, &cfg.setup)?;
+    tracing::info!("policy setup {setup}: {} training pairs", data.len());
+    tch::manual_seed(cfg.train.seed as i64);
+    let mut policy = Policy::from_representation(repr, dataset.spec().n_actions as i64, setup)?;
+    let report = train_policy_head(&mut policy, &data, &cfg.train, ckpt_dir)?;
+    Ok((policy, report))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::fixture;
+    use crate::models::EmbeddingMap;
+
+    #[test]
+    fn split_is_stable_and_disjoint() {
+        let items: Vec<usize> = (0..1000).collect();
+        let (t, v) = split_indices(&items, 0.1, 3);
+        assert_eq!(t.len() + v.len(), 1000);
+        assert!(v.len() > 50 && v.len() < 150, "{}", v.len());
+        let (t2, v2) = split_indices(&items[..500], 0.1, 3);
+        assert!(v2.iter().all(|i| v.contains(i)) && t2.iter().all(|i| t.contains(i)));
+        assert_eq!(split_indices(&[7], 1.0, 0).0, vec![7]);
+    }
+
+    fn repr_cfg(epochs: usize) -> RepresentationTrainConfig {
+        RepresentationTrainConfig {
+            model: fixture::test_model_cfg(),
+            loss: LossWeights::default(),
+            train: TrainConfig {
+                epochs,
+                batch_size: 16,
+                adam: AdamConfig {
+                    lr: 1e-3,
+                    ..Default::default()
+                },
+                quiet: true,
+                seed: 5,
+                ..Default::default()
+            },
+        }
+    }
+
+    #[test]
+    fn checkpoint_resume_is_bit_identical() {
+        let _g = crate::fixture::torch_lock();
+        tch::set_num_threads(1);
+        let dir = tempfile::tempdir().unwrap();
+        let ds = fixture::dataset(&dir.path().join("data"), 48, 1);
+        let cfg = repr_cfg(2);
+        // Reference: straight through.
+        let (_, full) = train_representation(&cfg, &ds, None, None, tch::Device::Cpu).unwrap();
+        assert!(full.completed);
+        // Interrupted mid-epoch 0 (after 2 of 3 batches; every-step checkpoints) ...
+        let ck = dir.path().join("ck");
+        let mut c1 = cfg.clone();
+        c1.train.max_steps = Some(2);
+        c1.train.checkpoint_every = 1;
+        let (_, part) = train_representation(&c1, &ds, None, Some(&ck), tch::Device::Cpu).unwrap();
+        assert!(!part.completed);
+        assert_eq!(part.steps, 2);
+        // ... then resumed by a fresh process with different initial weights.
+        let mut c2 = cfg.clone();
+        c2.train.seed = 5;
+        tch::manual_seed(999);
+        let mut m = RepresentationModel::new(&cfg.model, 3, tch::Device::Cpu).unwrap();
+        let rest = train_representation_model(&mut m, &c2, &ds, None, Some(&ck)).unwrap();
+        assert_eq!(rest.resumed_from_step, Some(2));
+        assert!(rest.completed);
+        assert_eq!(rest.step_losses, full.step_losses, "losses differ after resume");
+        assert_eq!(rest.history.len(), 2);
+        assert_eq!(
+            rest.history.last().unwrap().val,
+            full.history.last().unwrap().val
+        );
+    }
+
+    /// On shifted-crop scenes the equivariance loss falls, and on held-out samples the learned
+    /// map predicts side-camera embeddings better than the translation and random maps.
+    #[test]
+    fn equivariance_is_learned_and_beats_baseline_maps() {
+        let _g = crate::fixture::torch_lock();
+        tch::set_num_threads(2);
+        let dir = tempfile::tempdir().unwrap();
+        let ds = fixture::dataset(&dir.path().join("data"), 320, 2);
+        let cfg = repr_cfg(6);
+        let all: Vec<usize> = (0..256).collect();
+        let (model, rep) =
+            train_representation(&cfg, &ds, Some(&all), None, tch::Device::Cpu).unwrap();
+        let first = rep.history.first().unwrap().train;
+        let last = rep.history.last().unwrap().train;
+        eprintln!("first {first}\nlast  {last}");
+        assert!(last.eq < 0.5 * first.eq, "L_eq did not fall: {} → {}", first.eq, last.eq);
+        assert!(last.total < first.total);
+        assert!(last.rc < first.rc);
+
+        let train_cache = EmbeddingCache::compute(&model, &ds, &all, 64, true).unwrap();
+        let held: Vec<usize> = (256..320).collect();
+        let test_cache = EmbeddingCache::compute(&model, &ds, &held, 64, true).unwrap();
+        let c = ds.spec().camera_index("center").unwrap();
+        let trans = crate::models::TranslationMap::fit(&train_cache.z, c);
+        let d = cfg.model.embedding();
+        let random = crate::models::RandomMap::new(3, d, 1, tch::Device::Cpu);
+        let err = |m: &dyn EmbeddingMap| -> f64 {
+            tch::no_grad(|| {
+                let zc = test_cache.z.select(1, c as i64);
+                [0usize, 2]
+                    .iter()
+                    .map(|&j| {
+                        let zj = test_cache.z.select(1, j as i64);
+                        (m.map(&zc, c, j) - zj).square().mean(Kind::Float).double_value(&[])
+                    })
+                    .sum()
+            })
+        };
+        let (e_l, e_t, e_r) = (err(&model), err(&trans), err(&random));
+        let zc = test_cache.z.select(1, c as i64);
+        let var = zc.var_dim(0, false, false).mean(Kind::Float).double_value(&[]);
+        let ident = (test_cache.z.select(1, 0) - &zc).square().mean(Kind::Float).double_value(&[]);
+        eprintln!("var(Zc) per dim {var:.5}, identity-map MSE {ident:.5}");
+        eprintln!("held-out MSE: learned {e_l:.5}, translation {e_t:.5}, random {e_r:.5}");
+        assert!(e_l < e_t, "learned {e_l} not better than translation {e_t}");
+        assert!(e_l < e_r, "learned {e_l} not better than random {e_r}");
+    }
+}

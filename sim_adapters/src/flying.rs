@@ -1,0 +1,359 @@
+//! `FlyingSim`: a vehicle at constant forward speed steered by per-step yaw and altitude changes
+//! along a 3-D trail with gates, with five cameras and a trail-tracking expert.
+
+use crate::ground::{build_cameras, gaussian, track_curvature};
+use crate::render::{render_rig, Camera, Scene, VehiclePose};
+use crate::rig::{default_rig, validate_rig};
+use crate::scenery::{flying_scene, Theme};
+use crate::simulator::{EpisodeConfig, RigConfig, SimError, Simulator};
+use crate::track::{wrap_angle, Projection, Trail3};
+use bridge::wire::{ActionSpec, CameraInfo, Family, ImageEncoding, ImageSpec, Pose, VehicleState};
+use glam::{Vec2, Vec3};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+/// Default forward speed, m/s.
+pub const DEFAULT_SPEED: f32 = 10.0;
+/// Seconds per step.
+pub const DT: f32 = 0.1;
+/// Largest |δyaw| per step, radians (1 rad/s).
+pub const MAX_DYAW: f32 = 0.1;
+/// Largest |δz| per step, metres (10 m/s vertical).
+pub const MAX_DZ: f32 = 1.0;
+/// Vertical offset of the top and bottom cameras, metres.
+pub const VERTICAL_OFFSET: f32 = 0.5;
+/// Downward pitch of every camera, radians (5°).
+pub const CAMERA_PITCH: f32 = 0.087;
+pub const HFOV_DEG: f32 = 70.0;
+/// Distance to the reference beyond which the vehicle is off course, metres.
+pub const OFF_COURSE_DISTANCE: f32 = 2.5;
+
+const THEMES: [&str; 2] = ["park", "city"];
+
+/// Cameras of the flying rig, in wire order: left, center, right, top, bottom.
+pub fn flying_cameras(rig: &RigConfig) -> Vec<CameraInfo> {
+    let d = rig.camera_offset;
+    let v = VERTICAL_OFFSET;
+    [
+        ("left", [0.0, d, 0.0], [0.03, 0.0]),
+        ("center", [0.0, 0.0, 0.0], [0.0, 0.0]),
+        ("right", [0.0, -d, 0.0], [-0.03, 0.0]),
+        ("top", [0.0, 0.0, v], [0.0, 0.5]),
+        ("bottom", [0.0, 0.0, -v], [0.0, -0.5]),
+    ]
+    .iter()
+    .map(|&(name, position, corr)| CameraInfo {
+        name: name.into(),
+        pose: Pose { position, yaw: 0.0, pitch: CAMERA_PITCH, roll: 0.0 },
+        hfov_deg: HFOV_DEG,
+        label_correction: corr.to_vec(),
+    })
+    .collect()
+}
+
+/// The built-in flying simulator.
+pub struct FlyingSim {
+    rig: RigConfig,
+    infos: Vec<CameraInfo>,
+    cams: Vec<Camera>,
+    cfg: EpisodeConfig,
+    theme: Theme,
+    trail: Trail3,
+    scene: Scene,
+    pos: Vec3,
+    yaw: f32,
+    proj: Projection,
+    last_s: f32,
+    travelled: f32,
+    rng: ChaCha8Rng,
+    /// Standard deviation of the noise added to the expert's actions, as a fraction of each
+    /// action's range (0 = none).
+    pub expert_noise: f32,
+}
+
+impl FlyingSim {
+    /// A simulator on trail 0, theme park. An invalid `rig` falls back to [`default_rig`].
+    pub fn new(rig: RigConfig) -> Self {
+        let rig = if validate_rig(&rig).is_ok() { rig } else { default_rig(Family::Flying) };
+        let infos = flying_cameras(&rig);
+        let cams = build_cameras(&infos, &rig);
+        let cfg = EpisodeConfig { seed: 0, theme: "park".into(), speed: DEFAULT_SPEED, noise_seed: 0 };
+        let trail = Trail3::generate(cfg.seed);
+        let scene = flying_scene(&trail, Theme::Park, cfg.seed);
+        let proj = trail.path.project(trail.path.point_at(0.0));
+        let mut sim = FlyingSim {
+            rig,
+            infos,
+            cams,
+            cfg,
+            theme: Theme::Park,
+            trail,
+            scene,
+            pos: Vec3::ZERO,
+            yaw: 0.0,
+            proj,
+            last_s: 0.0,
+            travelled: 0.0,
+            rng: ChaCha8Rng::seed_from_u64(0),
+            expert_noise: 0.0,
+        };
+        sim.place_on_route(0.0, 0.0, 0.0);
+        sim
+    }
+
+    pub fn trail(&self) -> &Trail3 {
+        &self.trail
+    }
+
+    pub fn scene(&self) -> &Scene {
+        &self.scene
+    }
+
+    /// Rendering cameras (same order as [`Simulator::cameras`]).
+    pub fn render_cameras(&self) -> &[Camera] {
+        &self.cams
+    }
+
+    pub fn vehicle_pose(&self) -> VehiclePose {
+        VehiclePose { position: self.pos, yaw: self.yaw }
+    }
+
+    /// Put the vehicle at `progress` ∈ [0, 1] of the trail, `lateral` metres right of it and `up`
+    /// metres above it, heading along it; progress counting restarts from there.
+    pub fn place_on_route(&mut self, progress: f32, lateral: f32, up: f32) {
+        let p = &self.trail.path;
+        let s = progress.clamp(0.0, 1.0) * p.length();
+        let h = p.heading_at(s);
+        let xy = p.point_at(s) + Vec2::new(h.sin(), -h.cos()) * lateral;
+        self.pos = xy.extend(self.trail.z_at(s) + up);
+        self.yaw = h;
+        self.proj = p.project(xy);
+        self.last_s = self.proj.s;
+        self.travelled = progress.clamp(0.0, 1.0) * p.length();
+    }
+
+    /// Height above the reference altitude at the nearest trail point, metres.
+    pub fn vertical_error(&self) -> f32 {
+        self.pos.z - self.trail.z_at(self.proj.s)
+    }
+
+    /// 3-D distance to the reference trail (horizontal nearest point, vertical difference there).
+    pub fn distance_3d(&self) -> f32 {
+        self.proj.lateral.hypot(self.vertical_error())
+    }
+
+    /// The noiseless expert: ⟨δyaw clockwise +, δz downward +⟩.
+    pub fn expert_command(&self) -> [f32; 2] {
+        let p = &self.trail.path;
+        let v = self.cfg.speed;
+        let kref = p.curvature_at(self.proj.s + 0.5 * v * DT);
+        let kappa = track_curvature(v, self.proj.lateral, self.yaw - self.proj.heading, kref);
+        let dyaw_cw = (-kappa * v * DT).clamp(-MAX_DYAW, MAX_DYAW);
+        // Follow the profile one step ahead and close half the remaining altitude error per step.
+        let z_now = self.trail.z_at(self.proj.s);
+        let z_next = self.trail.z_at(self.proj.s + v * DT);
+        let dz_down = (0.5 * (self.pos.z - z_now) + (z_now - z_next)).clamp(-MAX_DZ, MAX_DZ);
+        [dyaw_cw, dz_down]
+    }
+}
+
+impl Simulator for FlyingSim {
+    fn family(&self) -> Family {
+        Family::Flying
+    }
+
+    fn name(&self) -> &'static str {
+        "builtin-flying"
+    }
+
+    fn themes(&self) -> Vec<String> {
+        THEMES.iter().map(|s| s.to_string()).collect()
+    }
+
+    fn cameras(&self) -> Vec<CameraInfo> {
+        self.infos.clone()
+    }
+
+    fn image_spec(&self) -> ImageSpec {
+        ImageSpec { width: self.rig.width, height: self.rig.height, encoding: ImageEncoding::Rgb8 }
+    }
+
+    fn actions(&self) -> Vec<ActionSpec> {
+        vec![
+            ActionSpec { name: "dyaw".into(), unit: "rad".into(), min: -MAX_DYAW, max: MAX_DYAW },
+            ActionSpec { name: "dz".into(), unit: "m".into(), min: -MAX_DZ, max: MAX_DZ },
+        ]
+    }
+
+    fn dt(&self) -> f32 {
+        DT
+    }
+
+    fn configure_rig(&mut self, rig: &RigConfig) -> Result<(), SimError> {
+        validate_rig(rig)?;
+        self.rig = rig.clone();
+        self.infos = flying_cameras(rig);
+        self.cams = build_cameras(&self.infos, rig);
+        Ok(())
+    }
+
+    fn reset(&mut self, cfg: &EpisodeConfig) -> Result<(), SimError> {
+        let theme = match Theme::parse(&cfg.theme) {
+            Some(t @ (Theme::Park | Theme::City)) => t,
+            _ => return Err(SimError::UnknownTheme(cfg.theme.clone(), self.themes())),
+        };
+        if !(cfg.speed.is_finite() && cfg.speed > 0.0 && cfg.speed <= 30.0) {
+            return Err(SimError::InvalidSetting {
+                name: "speed".into(),
+                reason: format!("{} m/s is not within (0, 30]", cfg.speed),
+            });
+        }
+        if cfg.seed != self.cfg.seed || theme != self.theme {
+            if cfg.seed != self.cfg.seed {
+                self.trail = Trail3::generate(cfg.seed);
+            }
+            self.scene = flying_scene(&self.trail, theme, cfg.seed);
+        }
+        self.theme = theme;
+        self.cfg = cfg.clone();
+        self.rng = ChaCha8Rng::seed_from_u64(cfg.noise_seed);
+        self.place_on_route(0.0, 0.0, 0.0);
+        Ok(())
+    }
+
+    fn step(&mut self, action: &[f32]) {
+        let get = |i: usize, lim: f32| {
+            action.get(i).copied().filter(|a| a.is_finite()).unwrap_or(0.0).clamp(-lim, lim)
+        };
+        let dyaw_cw = get(0, MAX_DYAW);
+        let dz_down = get(1, MAX_DZ);
+        self.yaw = wrap_angle(self.yaw - dyaw_cw);
+        let v = self.cfg.speed;
+        let xy = self.pos.truncate() + Vec2::new(self.yaw.cos(), self.yaw.sin()) * (v * DT);
+        // Never below the ground: a real vehicle would have crashed, this one skims it.
+        let z = (self.pos.z - dz_down).max(0.5);
+        self.pos = xy.extend(z);
+        let p = &self.trail.path;
+        self.proj = p.project_near(xy, self.proj.segment, 24);
+        self.travelled += p.ds(self.last_s, self.proj.s);
+        self.last_s = self.proj.s;
+    }
+
+    fn render(&self, out: &mut [Vec<u8>]) {
+        render_rig(&self.scene, &self.cams, &self.vehicle_pose(), out);
+    }
+
+    fn expert_action(&mut self) -> Vec<f32> {
+        let [mut a, mut b] = self.expert_command();
+        if self.expert_noise > 0.0 {
+            a = (a + self.expert_noise * MAX_DYAW * gaussian(&mut self.rng)).clamp(-MAX_DYAW, MAX_DYAW);
+            b = (b + self.expert_noise * MAX_DZ * gaussian(&mut self.rng)).clamp(-MAX_DZ, MAX_DZ);
+        }
+        vec![a, b]
+    }
+
+    fn state(&self) -> VehicleState {
+        VehicleState {
+            position: self.pos.to_array(),
+            yaw: self.yaw,
+            speed: self.cfg.speed,
+            cross_track_error: self.proj.lateral,
+            progress: (self.travelled / self.trail.path.length()).clamp(0.0, 1.0),
+            intervening: false,
+            interventions: 0,
+        }
+    }
+
+    fn off_course(&self) -> bool {
+        self.distance_3d() > OFF_COURSE_DISTANCE
+    }
+
+    fn finished(&self) -> bool {
+        self.travelled >= self.trail.path.length()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn cfg(seed: u64, theme: &str) -> EpisodeConfig {
+        EpisodeConfig { seed, theme: theme.into(), speed: DEFAULT_SPEED, noise_seed: 1 }
+    }
+
+    #[test]
+    fn expert_completes_trails() {
+        let mut sim = FlyingSim::new(default_rig(Family::Flying));
+        for seed in [1u64, 2, 3, 4] {
+            for theme in THEMES {
+                sim.reset(&cfg(seed, theme)).expect("valid config");
+                let (mut n, mut sum, mut off) = (0usize, 0.0f32, 0usize);
+                while !sim.finished() && n < 5000 {
+                    let a = sim.expert_action();
+                    sim.step(&a);
+                    n += 1;
+                    sum += sim.distance_3d();
+                    off += sim.off_course() as usize;
+                }
+                assert!(sim.finished(), "seed {seed}: not finished in {n} steps");
+                assert_eq!(off, 0, "seed {seed}");
+                let mean = sum / n as f32;
+                assert!(mean < 1.0, "seed {seed} {theme}: mean distance {mean}");
+            }
+        }
+    }
+
+    #[test]
+    fn expert_recovers_after_push_off() {
+        let mut sim = FlyingSim::new(default_rig(Family::Flying));
+        sim.reset(&cfg(6, "city")).expect("valid config");
+        let mut pushed = 0;
+        while !sim.off_course() && pushed < 50 {
+            sim.step(&[MAX_DYAW, -0.3]);
+            pushed += 1;
+        }
+        assert!(sim.off_course());
+        let mut back = false;
+        for _ in 0..60 {
+            let a = sim.expert_action();
+            sim.step(&a);
+            back |= sim.distance_3d() < 1.0;
+        }
+        assert!(back, "not back within 6 s: {}", sim.distance_3d());
+        assert!(!sim.off_course());
+    }
+
+    #[test]
+    fn signs_and_labels() {
+        let mut sim = FlyingSim::new(default_rig(Family::Flying));
+        sim.place_on_route(0.2, 1.0, 1.0);
+        assert!((sim.state().cross_track_error - 1.0).abs() < 0.02);
+        assert!((sim.distance_3d() - 2f32.sqrt()).abs() < 0.03);
+        let [dyaw, dz] = sim.expert_command();
+        // Right of and above the trail: turn left (counter-clockwise, δyaw < 0) and descend.
+        assert!(dyaw < 0.0 && dz > 0.0, "{dyaw} {dz}");
+        let names: Vec<_> = sim.cameras().into_iter().map(|c| (c.name, c.label_correction)).collect();
+        assert_eq!(names[0], ("left".to_string(), vec![0.03, 0.0]));
+        assert_eq!(names[3], ("top".to_string(), vec![0.0, 0.5]));
+        assert_eq!(names[4], ("bottom".to_string(), vec![0.0, -0.5]));
+    }
+
+    #[test]
+    fn rendering_is_deterministic() {
+        let run = || {
+            let mut sim = FlyingSim::new(default_rig(Family::Flying));
+            sim.reset(&cfg(3, "city")).expect("valid config");
+            for _ in 0..15 {
+                let a = sim.expert_action();
+                sim.step(&a);
+            }
+            let mut out = vec![Vec::new(); 5];
+            sim.render(&mut out);
+            out
+        };
+        let a = run();
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build().expect("pool");
+        assert_eq!(a, pool.install(run));
+        assert_ne!(a[3], a[4], "top and bottom cameras must differ");
+    }
+}

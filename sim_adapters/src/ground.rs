@@ -1,0 +1,420 @@
+//! `GroundSim`: a kinematic-bicycle car in the right lane of a procedural closed-loop road, with
+//! three forward cameras and a lane-centre tracking expert.
+
+use crate::render::{render_rig, Camera, Scene, VehiclePose};
+use crate::rig::{default_rig, validate_rig};
+use crate::scenery::{ground_scene, Theme};
+use crate::simulator::{EpisodeConfig, RigConfig, SimError, Simulator};
+use crate::track::{wrap_angle, Projection, RoadTrack, LANE_WIDTH};
+use bridge::wire::{ActionSpec, CameraInfo, Family, ImageEncoding, ImageSpec, Pose, VehicleState};
+use glam::Vec2;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+/// Default forward speed, m/s.
+pub const DEFAULT_SPEED: f32 = 8.0;
+/// Seconds per step.
+pub const DT: f32 = 0.1;
+/// Curvature at full steering (1/m): a 5 m turning radius, like a small car.
+pub const MAX_CURVATURE: f32 = 0.2;
+/// Camera height above the road, metres.
+pub const CAMERA_HEIGHT: f32 = 1.4;
+/// Downward pitch of every camera, radians (6°).
+pub const CAMERA_PITCH: f32 = 0.105;
+pub const HFOV_DEG: f32 = 65.0;
+/// Label correction of the left camera (the right one gets the opposite).
+pub const SIDE_CORRECTION: f32 = 0.05;
+
+const THEMES: [&str; 2] = ["rural", "urban"];
+
+/// Cameras of the ground rig, in wire order: left, center, right.
+pub fn ground_cameras(rig: &RigConfig) -> Vec<CameraInfo> {
+    [("left", rig.camera_offset, SIDE_CORRECTION), ("center", 0.0, 0.0), ("right", -rig.camera_offset, -SIDE_CORRECTION)]
+        .iter()
+        .map(|&(name, y, corr)| CameraInfo {
+            name: name.into(),
+            pose: Pose { position: [1.2, y, CAMERA_HEIGHT], yaw: 0.0, pitch: CAMERA_PITCH, roll: 0.0 },
+            hfov_deg: HFOV_DEG,
+            label_correction: vec![corr],
+        })
+        .collect()
+}
+
+pub(crate) fn build_cameras(infos: &[CameraInfo], rig: &RigConfig) -> Vec<Camera> {
+    infos.iter().map(|c| Camera::new(c.pose, c.hfov_deg, rig.width, rig.height)).collect()
+}
+
+/// Standard normal sample (Box–Muller), from our own seeded generator.
+pub(crate) fn gaussian(rng: &mut ChaCha8Rng) -> f32 {
+    let u1: f32 = rng.gen_range(f32::EPSILON..1.0);
+    let u2: f32 = rng.gen_range(0.0..1.0);
+    (-2.0 * u1.ln()).sqrt() * (std::f32::consts::TAU * u2).cos()
+}
+
+/// Heading-loop path tracker shared by both families: curvature command (1/m, + = left) that
+/// steers the heading error towards `atan(k_e·e)` on top of the path's own curvature. Linearised,
+/// the lateral error obeys e'' + 2ζω e' + ω² e = 0 with ω ≈ 0.9 rad/s, ζ ≈ 1.1 at any speed; the
+/// atan keeps the approach angle bounded when the vehicle is far off.
+pub(crate) fn track_curvature(speed: f32, lateral: f32, heading_error: f32, path_curvature: f32) -> f32 {
+    let v = speed.max(0.5);
+    let k_psi = 2.0 / v;
+    let omega = 0.9f32;
+    let k_e = omega * omega / (v * v * k_psi);
+    let desired = (k_e * lateral).atan();
+    path_curvature + k_psi * (desired - wrap_angle(heading_error))
+}
+
+/// The built-in ground simulator.
+pub struct GroundSim {
+    rig: RigConfig,
+    infos: Vec<CameraInfo>,
+    cams: Vec<Camera>,
+    cfg: EpisodeConfig,
+    theme: Theme,
+    track: RoadTrack,
+    scene: Scene,
+    pos: Vec2,
+    yaw: f32,
+    proj: Projection,
+    last_s: f32,
+    travelled: f32,
+    rng: ChaCha8Rng,
+    /// Standard deviation of the noise added to the expert's steering (0 = none).
+    pub expert_noise: f32,
+}
+
+impl GroundSim {
+    /// A simulator on route 0, theme rural. An invalid `rig` falls back to [`default_rig`].
+    pub fn new(rig: RigConfig) -> Self {
+        let rig = if validate_rig(&rig).is_ok() { rig } else { default_rig(Family::Ground) };
+        let infos = ground_cameras(&rig);
+        let cams = build_cameras(&infos, &rig);
+        let cfg = EpisodeConfig { seed: 0, theme: "rural".into(), speed: DEFAULT_SPEED, noise_seed: 0 };
+        let track = RoadTrack::generate(cfg.seed);
+        let scene = ground_scene(&track, Theme::Rural, cfg.seed);
+        let proj = track.reference.project(track.reference.point_at(0.0));
+        let mut sim = GroundSim {
+            rig,
+            infos,
+            cams,
+            cfg,
+            theme: Theme::Rural,
+            track,
+            scene,
+            pos: Vec2::ZERO,
+            yaw: 0.0,
+            proj,
+            last_s: 0.0,
+            travelled: 0.0,
+            rng: ChaCha8Rng::seed_from_u64(0),
+            expert_noise: 0.0,
+        };
+        sim.place_on_route(0.0, 0.0);
+        sim
+    }
+
+    pub fn track(&self) -> &RoadTrack {
+        &self.track
+    }
+
+    pub fn scene(&self) -> &Scene {
+        &self.scene
+    }
+
+    /// Rendering cameras (same order as [`Simulator::cameras`]).
+    pub fn render_cameras(&self) -> &[Camera] {
+        &self.cams
+    }
+
+    pub fn vehicle_pose(&self) -> VehiclePose {
+        VehiclePose { position: self.pos.extend(0.0), yaw: self.yaw }
+    }
+
+    /// Put the car at `progress` ∈ [0, 1] of the lap, `lateral` metres right of the lane centre,
+    /// heading along the lane; progress counting restarts from there.
+    pub fn place_on_route(&mut self, progress: f32, lateral: f32) {
+        let r = &self.track.reference;
+        let s = progress.clamp(0.0, 1.0) * r.length();
+        let h = r.heading_at(s);
+        self.pos = r.point_at(s) + Vec2::new(h.sin(), -h.cos()) * lateral;
+        self.yaw = h;
+        self.proj = r.project(self.pos);
+        self.last_s = self.proj.s;
+        self.travelled = progress.clamp(0.0, 1.0) * r.length();
+    }
+
+    fn update_projection(&mut self) {
+        let r = &self.track.reference;
+        self.proj = r.project_near(self.pos, self.proj.segment, 24);
+        self.travelled += r.ds(self.last_s, self.proj.s);
+        self.last_s = self.proj.s;
+    }
+
+    /// The noiseless expert: heading-loop tracking of the right-lane centre.
+    pub fn expert_steering(&self) -> f32 {
+        let r = &self.track.reference;
+        let v = self.cfg.speed;
+        // Feedforward half a step ahead: the command acts over the whole coming step.
+        let kref = r.curvature_at(self.proj.s + 0.5 * v * DT);
+        let kappa = track_curvature(v, self.proj.lateral, self.yaw - self.proj.heading, kref);
+        (-kappa / MAX_CURVATURE).clamp(-1.0, 1.0)
+    }
+}
+
+impl Simulator for GroundSim {
+    fn family(&self) -> Family {
+        Family::Ground
+    }
+
+    fn name(&self) -> &'static str {
+        "builtin-ground"
+    }
+
+    fn themes(&self) -> Vec<String> {
+        THEMES.iter().map(|s| s.to_string()).collect()
+    }
+
+    fn cameras(&self) -> Vec<CameraInfo> {
+        self.infos.clone()
+    }
+
+    fn image_spec(&self) -> ImageSpec {
+        ImageSpec { width: self.rig.width, height: self.rig.height, encoding: ImageEncoding::Rgb8 }
+    }
+
+    fn actions(&self) -> Vec<ActionSpec> {
+        vec![ActionSpec { name: "steering".into(), unit: "normalized".into(), min: -1.0, max: 1.0 }]
+    }
+
+    fn dt(&self) -> f32 {
+        DT
+    }
+
+    fn configure_rig(&mut self, rig: &RigConfig) -> Result<(), SimError> {
+        validate_rig(rig)?;
+        self.rig = rig.clone();
+        self.infos = ground_cameras(rig);
+        self.cams = build_cameras(&self.infos, rig);
+        Ok(())
+    }
+
+    fn reset(&mut self, cfg: &EpisodeConfig) -> Result<(), SimError> {
+        let theme = match Theme::parse(&cfg.theme) {
+            Some(t @ (Theme::Rural | Theme::Urban)) => t,
+            _ => return Err(SimError::UnknownTheme(cfg.theme.clone(), self.themes())),
+        };
+        if !(cfg.speed.is_finite() && cfg.speed > 0.0 && cfg.speed <= 30.0) {
+            return Err(SimError::InvalidSetting {
+                name: "speed".into(),
+                reason: format!("{} m/s is not within (0, 30]", cfg.speed),
+            });
+        }
+        if cfg.seed != self.cfg.seed || theme != self.theme {
+            if cfg.seed != self.cfg.seed {
+                self.track = RoadTrack::generate(cfg.seed);
+            }
+            self.scene = ground_scene(&self.track, theme, cfg.seed);
+        }
+        self.theme = theme;
+        self.cfg = cfg.clone();
+        self.rng = ChaCha8Rng::seed_from_u64(cfg.noise_seed);
+        self.place_on_route(0.0, 0.0);
+        Ok(())
+    }
+
+    fn step(&mut self, action: &[f32]) {
+        let steer = action.first().copied().filter(|a| a.is_finite()).unwrap_or(0.0).clamp(-1.0, 1.0);
+        let kappa = -steer * MAX_CURVATURE;
+        let v = self.cfg.speed;
+        // Midpoint heading: exact enough for arcs at this step length and keeps it explicit.
+        let dyaw = v * kappa * DT;
+        let mid = self.yaw + 0.5 * dyaw;
+        self.pos += Vec2::new(mid.cos(), mid.sin()) * (v * DT);
+        self.yaw = wrap_angle(self.yaw + dyaw);
+        self.update_projection();
+    }
+
+    fn render(&self, out: &mut [Vec<u8>]) {
+        render_rig(&self.scene, &self.cams, &self.vehicle_pose(), out);
+    }
+
+    fn expert_action(&mut self) -> Vec<f32> {
+        let mut s = self.expert_steering();
+        if self.expert_noise > 0.0 {
+            s = (s + self.expert_noise * gaussian(&mut self.rng)).clamp(-1.0, 1.0);
+        }
+        vec![s]
+    }
+
+    fn state(&self) -> VehicleState {
+        VehicleState {
+            position: [self.pos.x, self.pos.y, 0.0],
+            yaw: self.yaw,
+            speed: self.cfg.speed,
+            cross_track_error: self.proj.lateral,
+            progress: (self.travelled / self.track.reference.length()).clamp(0.0, 1.0),
+            intervening: false,
+            interventions: 0,
+        }
+    }
+
+    fn off_course(&self) -> bool {
+        self.proj.lateral.abs() > 0.5 * LANE_WIDTH
+    }
+
+    fn finished(&self) -> bool {
+        self.travelled >= self.track.reference.length()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn cfg(seed: u64, theme: &str) -> EpisodeConfig {
+        EpisodeConfig { seed, theme: theme.into(), speed: DEFAULT_SPEED, noise_seed: 1 }
+    }
+
+    #[test]
+    fn expert_completes_laps() {
+        let mut sim = GroundSim::new(default_rig(Family::Ground));
+        for seed in [1u64, 2, 3, 4] {
+            for theme in THEMES {
+                sim.reset(&cfg(seed, theme)).expect("valid config");
+                let (mut n, mut sum, mut off) = (0usize, 0.0f32, 0usize);
+                while !sim.finished() && n < 5000 {
+                    let a = sim.expert_action();
+                    sim.step(&a);
+                    n += 1;
+                    sum += sim.state().cross_track_error.abs();
+                    off += sim.off_course() as usize;
+                }
+                assert!(sim.finished(), "seed {seed}: lap not finished in {n} steps");
+                assert_eq!(off, 0, "seed {seed}");
+                let mean = sum / n as f32;
+                assert!(mean < 0.3, "seed {seed} {theme}: mean |cte| {mean}");
+            }
+        }
+    }
+
+    #[test]
+    fn expert_recovers_after_push_off() {
+        let mut sim = GroundSim::new(default_rig(Family::Ground));
+        sim.reset(&cfg(5, "rural")).expect("valid config");
+        for _ in 0..30 {
+            sim.step(&[0.0]);
+        }
+        let mut pushed = 0;
+        while !sim.off_course() && pushed < 50 {
+            sim.step(&[1.0]);
+            pushed += 1;
+        }
+        assert!(sim.off_course(), "steering right never left the lane");
+        let mut back = None;
+        for k in 0..60 {
+            let a = sim.expert_action();
+            sim.step(&a);
+            if back.is_none() && sim.state().cross_track_error.abs() < 0.5 {
+                back = Some(k);
+            }
+        }
+        assert!(back.is_some(), "not back in lane within 6 s: cte {}", sim.state().cross_track_error);
+        assert!(!sim.off_course());
+    }
+
+    #[test]
+    fn cross_track_sign_and_labels() {
+        let mut sim = GroundSim::new(default_rig(Family::Ground));
+        sim.place_on_route(0.3, 1.0);
+        assert!((sim.state().cross_track_error - 1.0).abs() < 0.02);
+        // Right of the lane: the expert steers left.
+        assert!(sim.expert_action()[0] < 0.0);
+        let cams = sim.cameras();
+        assert_eq!(cams.iter().map(|c| c.name.as_str()).collect::<Vec<_>>(), ["left", "center", "right"]);
+        assert_eq!(cams[0].label_correction, vec![0.05]);
+        assert_eq!(cams[2].label_correction, vec![-0.05]);
+        assert!(cams[0].pose.position[1] > 0.0);
+    }
+
+    #[test]
+    fn rendering_is_deterministic() {
+        let run = || {
+            let mut sim = GroundSim::new(default_rig(Family::Ground));
+            sim.reset(&cfg(7, "urban")).expect("valid config");
+            for k in 0..20 {
+                sim.step(&[0.1 * (k as f32).sin()]);
+            }
+            let mut out = vec![Vec::new(); 3];
+            sim.render(&mut out);
+            (out, sim.state())
+        };
+        let (a, sa) = run();
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build().expect("pool");
+        let (b, sb) = pool.install(run);
+        assert_eq!(sa, sb);
+        assert_eq!(a, b);
+        assert_eq!(a[0].len(), 66 * 200 * 3);
+        assert_ne!(a[0], a[1], "left and center cameras must differ");
+    }
+
+    /// Mean column of bright (marking) pixels of `row` within `lo..hi`.
+    fn marking_column(img: &[u8], row: usize, width: usize, lo: usize, hi: usize) -> f32 {
+        let mut sum = 0.0;
+        let mut n = 0.0;
+        for c in lo..hi.min(width) {
+            let i = (row * width + c) * 3;
+            if img[i] > 200 && img[i + 1] > 200 && img[i + 2] > 190 {
+                sum += c as f32;
+                n += 1.0;
+            }
+        }
+        if n > 0.0 {
+            sum / n
+        } else {
+            f32::NAN
+        }
+    }
+
+    #[test]
+    fn left_camera_sees_road_shifted_right() {
+        let mut sim = GroundSim::new(RigConfig { camera_offset: 0.5, width: 200, height: 66 });
+        sim.reset(&cfg(2, "rural")).expect("valid config");
+        // On a straight-ish stretch with the car in the lane, the nearest centre-line dash.
+        let mut best = (f32::MAX, 0.0);
+        for k in 0..200 {
+            let p = k as f32 / 200.0;
+            let kappa = sim.track.reference.curvature_at(p * sim.track.reference.length()).abs();
+            if kappa < best.0 {
+                best = (kappa, p);
+            }
+        }
+        let info = sim.cameras();
+        let mut out = vec![Vec::new(); 3];
+        // Try a few positions until a dash is under the bottom rows of the image.
+        for k in 0..12 {
+            sim.place_on_route(best.1 + k as f32 * 0.004, 0.0);
+            sim.render(&mut out);
+            // Project a point on the road axis 8 m ahead to pick the row.
+            let vp = sim.vehicle_pose();
+            let ahead = sim.track.centre.project(sim.pos + Vec2::new(vp.yaw.cos(), vp.yaw.sin()) * 8.0).point;
+            let (_, row) = sim.cams[1].project(&vp, ahead.extend(0.0)).expect("ahead");
+            let row = row as usize;
+            let w = 200;
+            let (pc, _) = sim.cams[1].project(&vp, ahead.extend(0.0)).expect("ahead");
+            // A window around the centre line that excludes both edge lines.
+            let (lo, hi) = ((pc as usize).saturating_sub(30), pc as usize + 30);
+            let l = marking_column(&out[0], row, w, lo, hi);
+            let c = marking_column(&out[1], row, w, lo, hi);
+            let r = marking_column(&out[2], row, w, lo, hi);
+            if l.is_finite() && c.is_finite() && r.is_finite() {
+                assert!(l > c + 1.0 && c > r + 1.0, "columns left {l}, center {c}, right {r}");
+                // And the projection agrees with the pixels.
+                let (pc, _) = sim.cams[0].project(&vp, ahead.extend(0.0)).expect("ahead");
+                assert!((pc - l).abs() < 15.0, "projected {pc} vs seen {l}");
+                assert_eq!(info.len(), 3);
+                return;
+            }
+        }
+        panic!("no centre-line dash found");
+    }
+}

@@ -1,0 +1,49 @@
+//! Default rigs of the built-in families and the factory that builds a built-in simulator.
+
+use crate::flying::FlyingSim;
+use crate::ground::GroundSim;
+use crate::simulator::{RigConfig, SimError, Simulator};
+use bridge::wire::Family;
+
+/// Default rig of a family: 66×200 images (PilotNet's input); side cameras 0.25 m (ground) or
+/// 0.5 m (flying, matching its ±0.5 m vertical offsets) from the centre.
+pub fn default_rig(family: Family) -> RigConfig {
+    RigConfig {
+        camera_offset: match family {
+            Family::Ground => 0.25,
+            Family::Flying => 0.5,
+        },
+        width: 200,
+        height: 66,
+    }
+}
+
+impl RigConfig {
+    /// Same as [`default_rig`].
+    pub fn default_for(family: Family) -> RigConfig {
+        default_rig(family)
+    }
+}
+
+/// Check a rig before rebuilding cameras from it.
+pub(crate) fn validate_rig(rig: &RigConfig) -> Result<(), SimError> {
+    let bad = |name: &str, reason: String| SimError::InvalidSetting { name: name.into(), reason };
+    if !(rig.camera_offset.is_finite() && (0.0..=3.0).contains(&rig.camera_offset)) {
+        return Err(bad("camera_offset", format!("{} is not within [0, 3] m", rig.camera_offset)));
+    }
+    if !(8..=4096).contains(&rig.width) {
+        return Err(bad("width", format!("{} is not within [8, 4096]", rig.width)));
+    }
+    if !(8..=4096).contains(&rig.height) {
+        return Err(bad("height", format!("{} is not within [8, 4096]", rig.height)));
+    }
+    Ok(())
+}
+
+/// A built-in simulator of `family` with `rig` (an invalid rig falls back to the default one).
+pub fn builtin(family: Family, rig: RigConfig) -> Box<dyn Simulator> {
+    match family {
+        Family::Ground => Box::new(GroundSim::new(rig)),
+        Family::Flying => Box::new(FlyingSim::new(rig)),
+    }
+}

@@ -1,0 +1,66 @@
+//! The `Simulator` trait: everything the adapter loop needs from a simulator, and nothing of Zenoh.
+
+use bridge::wire::{ActionSpec, CameraInfo, Family, ImageSpec, VehicleState};
+
+/// Why a simulator refused a request.
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum SimError {
+    #[error("unknown theme {0:?} (expected one of {1:?})")]
+    UnknownTheme(String, Vec<String>),
+    #[error("invalid setting {name}: {reason}")]
+    InvalidSetting { name: String, reason: String },
+}
+
+/// Settings of one episode, already validated against the simulator's ranges by the caller
+/// where it can (speed > 0), and by the simulator for what only it knows (themes).
+#[derive(Clone, Debug, PartialEq)]
+pub struct EpisodeConfig {
+    /// Route seed: the same seed gives the same road or trail.
+    pub seed: u64,
+    pub theme: String,
+    /// Forward speed, m/s.
+    pub speed: f32,
+    /// Seed for the expert's optional noise.
+    pub noise_seed: u64,
+}
+
+/// Rig and image settings a simulator can be rebuilt with (live parameters apply at the next
+/// reset).
+#[derive(Clone, Debug, PartialEq)]
+pub struct RigConfig {
+    /// Lateral offset of the side cameras, metres.
+    pub camera_offset: f32,
+    pub width: u32,
+    pub height: u32,
+}
+
+/// A simulator served by the adapter loop. Implementations are deterministic for a given
+/// `EpisodeConfig` and action sequence.
+pub trait Simulator: Send {
+    fn family(&self) -> Family;
+    /// Implementation name for `SimInfo.simulator`, e.g. `builtin-ground`.
+    fn name(&self) -> &'static str;
+    fn themes(&self) -> Vec<String>;
+    fn cameras(&self) -> Vec<CameraInfo>;
+    fn image_spec(&self) -> ImageSpec;
+    fn actions(&self) -> Vec<ActionSpec>;
+    /// Simulated seconds per step.
+    fn dt(&self) -> f32;
+    /// Change rig or image size; takes effect for the next rendered frame.
+    fn configure_rig(&mut self, rig: &RigConfig) -> Result<(), SimError>;
+    /// Start a new episode on the route given by `cfg.seed`, at the route's start.
+    fn reset(&mut self, cfg: &EpisodeConfig) -> Result<(), SimError>;
+    /// Advance one `dt` applying `action` (already clamped to the action ranges).
+    fn step(&mut self, action: &[f32]);
+    /// Render every camera as raw RGB8 into `out` (one buffer per camera, resized as needed).
+    fn render(&self, out: &mut [Vec<u8>]);
+    /// The expert's action for the current state.
+    fn expert_action(&mut self) -> Vec<f32>;
+    /// Current state with signed cross-track error and route progress.
+    fn state(&self) -> VehicleState;
+    /// Whether the vehicle is off course right now (ground: out of its lane; flying: more than
+    /// 2.5 m from the reference). The adapter loop turns this into interventions.
+    fn off_course(&self) -> bool;
+    /// Whether the route is complete.
+    fn finished(&self) -> bool;
+}
