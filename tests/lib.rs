@@ -1,1 +1,96 @@
-//! e2e helpers
+//! Helpers for the end-to-end tests: the `equibridge` binary, child processes that are killed
+//! when dropped, free ports and unique prefixes so tests can run in parallel.
+
+use std::path::PathBuf;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+/// The `equibridge` binary: `$EQUIBRIDGE_BIN`, else the workspace's release build.
+pub fn bin() -> PathBuf {
+    if let Ok(p) = std::env::var("EQUIBRIDGE_BIN") {
+        return PathBuf::from(p);
+    }
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..");
+    let p = root.join("target/release/equibridge");
+    assert!(p.exists(), "{} is missing: run `cargo build --release -p equibridge` (scripts/test does)", p.display());
+    p
+}
+
+/// The repository root.
+pub fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+/// A prefix of its own for each test, so parallel tests never see each other's nodes.
+pub fn prefix(test: &str) -> String {
+    let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.subsec_nanos()).unwrap_or(0);
+    format!("e2e-{test}-{}-{nanos}/v1", std::process::id())
+}
+
+pub fn free_port() -> u16 {
+    bridge::session::free_tcp_port().expect("a free port")
+}
+
+/// A child process killed (SIGKILL) and reaped on drop.
+pub struct Proc {
+    pub child: Child,
+    pub name: String,
+}
+
+impl Proc {
+    /// Starts `equibridge ARGS`, logging to `log` (or inheriting stderr).
+    pub fn start(name: &str, args: &[String], log: Option<&std::path::Path>) -> Proc {
+        let mut cmd = Command::new(bin());
+        cmd.args(args).stdin(Stdio::null());
+        match log {
+            Some(p) => {
+                let f = std::fs::File::create(p).expect("log file");
+                cmd.stdout(f.try_clone().expect("log file")).stderr(f);
+            }
+            None => {
+                cmd.stdout(Stdio::null());
+            }
+        }
+        let child = cmd.spawn().unwrap_or_else(|e| panic!("starting {name}: {e}"));
+        Proc { child, name: name.to_string() }
+    }
+
+    /// Really kills the process (SIGKILL), as a crash would.
+    pub fn kill(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+
+    /// Waits for the process to exit within `timeout`; returns its success.
+    pub fn wait(&mut self, timeout: Duration) -> Option<bool> {
+        let t0 = Instant::now();
+        while t0.elapsed() < timeout {
+            if let Ok(Some(st)) = self.child.try_wait() {
+                return Some(st.success());
+            }
+            std::thread::sleep(Duration::from_millis(100));
+        }
+        None
+    }
+}
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        self.kill();
+    }
+}
+
+/// Zenoh flags for a node of a test network: one node listens on `port`, others connect.
+pub fn zenoh_flags(prefix: &str, listen: Option<u16>, connect: &[u16]) -> Vec<String> {
+    bridge::ZenohArgs::loopback(prefix, listen, connect).to_args()
+}
+
+/// Starts `equibridge sim` serving `count` simulators of `family` with small images.
+pub fn start_sims(family: &str, id: &str, count: usize, flags: &[String], log: Option<&std::path::Path>) -> Proc {
+    let mut args: Vec<String> = ["sim", "--family", family, "--id", id, "--count", &count.to_string(), "--width", "96", "--height", "32"]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+    args.extend_from_slice(flags);
+    Proc::start(&format!("sim {id}"), &args, log)
+}

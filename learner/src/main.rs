@@ -10,7 +10,11 @@ use clap::{Parser, Subcommand};
 use std::time::Duration;
 
 #[derive(Parser)]
-#[command(name = "equibridge", version, about = "Equivariant imitation learning across simulators over Zenoh")]
+#[command(
+    name = "equibridge",
+    version,
+    about = "Equivariant imitation learning across simulators over Zenoh"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -28,6 +32,11 @@ enum Command {
     Bench {
         #[command(subcommand)]
         what: BenchCommand,
+    },
+    /// Inspect a dataset directory.
+    Dataset {
+        #[command(subcommand)]
+        op: DatasetCommand,
     },
     /// Read or change live parameters of any node.
     Params {
@@ -68,6 +77,12 @@ enum BenchCommand {
 }
 
 #[derive(Subcommand)]
+enum DatasetCommand {
+    /// Sample count, chunks, cameras and simulators of a dataset (torn chunks are reported).
+    Info { dir: std::path::PathBuf },
+}
+
+#[derive(Subcommand)]
 enum ParamsCommand {
     /// Print parameters: `NODE/NAME`, `NODE` (all of a node), `*/NAME`, or `*`.
     Get {
@@ -90,15 +105,21 @@ enum ParamsCommand {
 }
 
 fn init_tracing() {
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info,zenoh=warn,zenoh_transport=warn"));
-    tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| {
+        tracing_subscriber::EnvFilter::new("info,zenoh=warn,zenoh_transport=warn")
+    });
+    tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .init();
 }
 
 fn main() -> Result<()> {
     init_tracing();
     let cli = Cli::parse();
-    let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()?;
     rt.block_on(async move {
         match cli.command {
             Command::Run(args) => {
@@ -109,14 +130,40 @@ fn main() -> Result<()> {
             Command::Sim(args) => cli_sim::run(args).await,
             Command::Bench { what } => bench(what).await,
             Command::Params { op } => params_cmd(op).await,
+            Command::Dataset {
+                op: DatasetCommand::Info { dir },
+            } => {
+                let d = learner::Dataset::open(&dir)
+                    .with_context(|| format!("opening {}", dir.display()))?;
+                let spec = d.spec();
+                println!("samples: {}", d.len());
+                println!("chunks: {}", d.chunk_count());
+                println!(
+                    "cameras: {:?} at {}x{}",
+                    spec.camera_names, spec.width, spec.height
+                );
+                println!(
+                    "simulators: {:?}",
+                    d.sims().map(|s| s.sim_id.as_str()).collect::<Vec<_>>()
+                );
+                Ok(())
+            }
         }
     })
 }
 
 async fn bench(what: BenchCommand) -> Result<()> {
     match what {
-        BenchCommand::Bridge { messages, round_trips, shm } => {
-            let mut cfg = bridge::bench::BenchConfig { messages, round_trips, ..Default::default() };
+        BenchCommand::Bridge {
+            messages,
+            round_trips,
+            shm,
+        } => {
+            let mut cfg = bridge::bench::BenchConfig {
+                messages,
+                round_trips,
+                ..Default::default()
+            };
             println!("{}", bridge::bench::run(&cfg).await?);
             if shm {
                 cfg.shared_memory = true;
@@ -124,10 +171,15 @@ async fn bench(what: BenchCommand) -> Result<()> {
             }
         }
         BenchCommand::Render { seconds } => {
-            let report = tokio::task::spawn_blocking(move || sim_adapters::bench_render(seconds)).await?;
+            let report =
+                tokio::task::spawn_blocking(move || sim_adapters::bench_render(seconds)).await?;
             println!("{report}");
         }
-        BenchCommand::Train { device, cameras, repr_steps } => {
+        BenchCommand::Train {
+            device,
+            cameras,
+            repr_steps,
+        } => {
             let device = learner::parse_device(&device)?;
             let opts = learner::benchmarks::BenchOptions {
                 device,
@@ -136,7 +188,9 @@ async fn bench(what: BenchCommand) -> Result<()> {
                 repr_steps,
                 ..Default::default()
             };
-            let report = tokio::task::spawn_blocking(move || learner::benchmarks::run_benchmarks(&opts)).await??;
+            let report =
+                tokio::task::spawn_blocking(move || learner::benchmarks::run_benchmarks(&opts))
+                    .await??;
             println!("{report}");
         }
     }
@@ -145,25 +199,44 @@ async fn bench(what: BenchCommand) -> Result<()> {
 
 async fn params_cmd(op: ParamsCommand) -> Result<()> {
     match op {
-        ParamsCommand::Get { selector, timeout_ms, zenoh } => {
+        ParamsCommand::Get {
+            selector,
+            timeout_ms,
+            zenoh,
+        } => {
             let ks = zenoh.key_space()?;
             let session = zenoh.open().await?;
             let sel = ks.param_selector(&selector)?;
             let replies = params::get(&session, &sel, Duration::from_millis(timeout_ms)).await?;
             for r in replies {
-                println!("{}/{} = {}    # {:?}, {}", r.node, r.name, r.value, r.kind, r.description);
+                println!(
+                    "{}/{} = {}    # {:?}, {}",
+                    r.node, r.name, r.value, r.kind, r.description
+                );
             }
         }
-        ParamsCommand::Set { target, value, timeout_ms, zenoh } => {
+        ParamsCommand::Set {
+            target,
+            value,
+            timeout_ms,
+            zenoh,
+        } => {
             let ks = zenoh.key_space()?;
             let Some((node, name)) = target.split_once('/') else {
                 bail!("expected NODE/NAME, got {target:?}");
             };
             let node = bridge::NodeId::new(node)?;
             let session = zenoh.open().await?;
-            let r = params::set(&session, &ks, &node, name, params::parse_value(&value), Duration::from_millis(timeout_ms))
-                .await
-                .with_context(|| format!("setting {target}"))?;
+            let r = params::set(
+                &session,
+                &ks,
+                &node,
+                name,
+                params::parse_value(&value),
+                Duration::from_millis(timeout_ms),
+            )
+            .await
+            .with_context(|| format!("setting {target}"))?;
             println!("{}/{} = {}", r.node, r.name, r.value);
         }
     }

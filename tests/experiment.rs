@@ -1,0 +1,181 @@
+//! The whole experiment with every node in its own process over real Zenoh: a learner and
+//! simulator processes; a simulator killed mid-episode; a parameter set during the run; a
+//! learner killed and restarted on its run directory.
+
+use bridge::codec::{self, Limits};
+use bridge::{KeySpace, SimKey, ZenohArgs};
+use equibridge_e2e::*;
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+const SETUPS: [&str; 6] = ["center", "equivariant", "all-cameras", "noise-0.1", "random-map", "translation-map"];
+
+fn tiny_config(dir: &Path, collect_steps: u32) -> std::path::PathBuf {
+    let cfg = format!(
+        r#"
+name = "tiny"
+families = ["ground"]
+seeds = [0]
+share_representation = true
+setups = ["center", "equivariant", "all-cameras", "noise-0.1", "random-map", "translation-map"]
+device = "cpu"
+threads = 1
+[model]
+variant = "quick"
+[representation.train]
+epochs = 1
+quiet = true
+[policy]
+epochs = 3
+quiet = true
+[collect]
+routes = [1, 2]
+steps = {collect_steps}
+[dagger]
+iterations = 1
+routes = [3]
+steps = 40
+[eval]
+routes = [101]
+steps = 40
+[sims]
+per_family = 2
+discovery_timeout_s = 20.0
+"#
+    );
+    let p = dir.join("tiny.toml");
+    std::fs::write(&p, cfg).unwrap();
+    p
+}
+
+fn learner_args(config: &Path, run_dir: &Path, flags: &[String]) -> Vec<String> {
+    let mut a: Vec<String> = vec!["learn".into(), "--config".into(), config.display().to_string(), "--run-dir".into(), run_dir.display().to_string()];
+    a.extend_from_slice(flags);
+    a
+}
+
+fn results(run_dir: &Path) -> serde_json::Value {
+    let text = std::fs::read_to_string(run_dir.join("results.json")).expect("results.json written");
+    serde_json::from_str(&text).unwrap()
+}
+
+fn assert_every_setup(r: &serde_json::Value) {
+    let rows = r["rows"].as_array().unwrap();
+    for s in SETUPS.iter().chain(["equivariant-in-dist"].iter()) {
+        for it in 0..=1 {
+            assert!(
+                rows.iter().any(|row| row["setup"] == *s && row["iteration"] == it && row["family"] == "ground"),
+                "no row for {s} at iteration {it}"
+            );
+        }
+    }
+}
+
+/// Waits until `f` holds, polling.
+fn wait_until(what: &str, timeout: Duration, mut f: impl FnMut() -> bool) {
+    let t0 = Instant::now();
+    while !f() {
+        assert!(t0.elapsed() < timeout, "timed out waiting for {what}");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+#[test]
+fn run_over_processes_survives_a_killed_simulator_and_records_a_param_set() {
+    let tmp = tempfile::tempdir().unwrap();
+    let prefix = prefix("run");
+    let port = free_port();
+    let config = tiny_config(tmp.path(), 150);
+    let run_dir = tmp.path().join("run");
+    let log = tmp.path().join("learner.log");
+    let mut learner = Proc::start("learner", &learner_args(&config, &run_dir, &zenoh_flags(&prefix, Some(port), &[])), Some(&log));
+    let flags = zenoh_flags(&prefix, None, &[port]);
+    let mut victim = start_sims("ground", "victim", 1, &flags, None);
+    let _survivor = start_sims("ground", "survivor", 1, &flags, None);
+
+    // Kill the victim process once it is provably mid-episode.
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    rt.block_on(async {
+        let s = ZenohArgs::loopback(&prefix, None, &[port]).open().await.unwrap();
+        let ks = KeySpace::new(&prefix).unwrap();
+        let id = bridge::NodeId::new("victim").unwrap();
+        let mut frames = bridge::pubsub::subscribe_bounded(&s, ks.sim(&id, SimKey::Frames), 1024).await.unwrap();
+        loop {
+            let r = tokio::time::timeout(Duration::from_secs(60), frames.rx.recv()).await.expect("victim frames").unwrap();
+            let bytes = r.bytes();
+            let b = codec::decode_frame_bundle(&bytes, Some("victim"), None, &Limits::default()).unwrap();
+            if b.step >= 10 && !b.done {
+                victim.kill();
+                break;
+            }
+        }
+        // A live parameter set over Zenoh by a real `equibridge params set` process.
+        let mut args = vec!["params".to_string(), "set".into(), "learner/lr".into(), "0.002".into()];
+        args.extend(zenoh_flags(&prefix, None, &[port]));
+        let out = std::process::Command::new(bin()).args(&args).output().unwrap();
+        assert!(out.status.success(), "params set failed: {}", String::from_utf8_lossy(&out.stderr));
+        assert!(String::from_utf8_lossy(&out.stdout).contains("learner/lr = 0.002"));
+    });
+
+    assert_eq!(learner.wait(Duration::from_secs(400)), Some(true), "learner failed:\n{}", std::fs::read_to_string(&log).unwrap_or_default());
+    let r = results(&run_dir);
+    assert_every_setup(&r);
+    let changes = r["param_changes"].as_array().unwrap();
+    assert!(changes.iter().any(|c| c["name"] == "lr" && c["value"] == "0.002"), "{changes:?}");
+    let report = std::fs::read_to_string(run_dir.join("report.md")).unwrap();
+    assert!(report.contains("| lr | 0.002 |"), "{report}");
+    let log = std::fs::read_to_string(&log).unwrap();
+    assert!(log.contains("episode lost with its simulator"), "the kill did not hit an episode:\n{log}");
+    for png in ["cte_ground.png", "trajectory_ground.png", "reconstructions_ground.png"] {
+        assert!(run_dir.join(png).exists(), "{png} missing");
+    }
+}
+
+#[test]
+fn learner_killed_mid_run_resumes_with_its_dataset_intact() {
+    let tmp = tempfile::tempdir().unwrap();
+    let prefix = prefix("resume");
+    let port = free_port();
+    let config = tiny_config(tmp.path(), 60);
+    let run_dir = tmp.path().join("run");
+    let _sims = start_sims("ground", "r", 2, &zenoh_flags(&prefix, Some(port), &[]), None);
+    let flags = zenoh_flags(&prefix, None, &[port]);
+    let log1 = tmp.path().join("learner1.log");
+    let mut first = Proc::start("learner", &learner_args(&config, &run_dir, &flags), Some(&log1));
+    // Kill it once some evaluation rows are durable but the run is not finished.
+    wait_until("the first evaluation row", Duration::from_secs(300), || {
+        std::fs::read_to_string(run_dir.join("state.json")).map(|s| s.contains("\"iteration\"")).unwrap_or(false)
+    });
+    first.kill();
+    assert!(!run_dir.join("results.json").exists(), "the run finished before the kill");
+    let state: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(run_dir.join("state.json")).unwrap()).unwrap();
+    let rows_before = state["rows"].as_object().unwrap().len();
+    let collected_before = state["collected"].as_array().unwrap().len();
+
+    let log2 = tmp.path().join("learner2.log");
+    let mut second = Proc::start("learner", &learner_args(&config, &run_dir, &flags), Some(&log2));
+    assert_eq!(second.wait(Duration::from_secs(400)), Some(true), "resumed learner failed:\n{}", std::fs::read_to_string(&log2).unwrap_or_default());
+    let log2 = std::fs::read_to_string(&log2).unwrap();
+    assert!(log2.contains("resuming run"), "{log2}");
+    assert!(!log2.contains("collecting expert demonstrations"), "collection ran again:\n{log2}");
+    let r = results(&run_dir);
+    assert_every_setup(&r);
+    assert!(r["rows"].as_array().unwrap().len() > rows_before);
+    assert_eq!(collected_before, 4, "both themes' two routes were collected before the kill");
+    // The expert datasets hold exactly the collected episodes: 2 routes × 61 bundles each.
+    let r = r["config"]["collect"]["steps"].as_u64().unwrap() + 1;
+    for theme in ["urban", "rural"] {
+        let d = run_dir.join("data").join(format!("ground-{theme}"));
+        assert!(d.exists());
+        let n = count_samples(&d);
+        assert_eq!(n, 2 * r as usize, "{theme} dataset has {n} samples");
+    }
+}
+
+/// Samples in a dataset directory, through the learner's own loader.
+fn count_samples(dir: &Path) -> usize {
+    let out = std::process::Command::new(bin()).args(["dataset", "info", &dir.display().to_string()]).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let text = String::from_utf8_lossy(&out.stdout);
+    text.lines().find_map(|l| l.strip_prefix("samples: ")).and_then(|n| n.trim().parse().ok()).unwrap_or_else(|| panic!("no sample count in {text}"))
+}
