@@ -38,7 +38,10 @@ pub struct RunArgs {
 
 pub async fn run(args: RunArgs, external: bool) -> Result<()> {
     let cfg = ExperimentConfig::load(args.config.as_deref(), &args.set)?;
-    let dir = args.run_dir.clone().unwrap_or_else(|| PathBuf::from(&cfg.runs_dir).join(&cfg.name));
+    let dir = args
+        .run_dir
+        .clone()
+        .unwrap_or_else(|| PathBuf::from(&cfg.runs_dir).join(&cfg.name));
     if cfg.threads > 0 {
         tch::set_num_threads(cfg.threads);
     }
@@ -62,7 +65,12 @@ pub async fn run(args: RunArgs, external: bool) -> Result<()> {
                 };
                 let mut ac = AdapterConfig::new(id, cli_sim::default_speed(family), rig.clone());
                 ac.action_deadline = Duration::from_millis(cfg.sims.deadline_ms);
-                let adapter = Adapter::new(session.clone(), ks.clone(), sim_adapters::builtin(family, rig), ac)?;
+                let adapter = Adapter::new(
+                    session.clone(),
+                    ks.clone(),
+                    sim_adapters::builtin(family, rig),
+                    ac,
+                )?;
                 let mut stop = stop_tx.subscribe();
                 sims.push(tokio::spawn(adapter.run(async move {
                     let _ = stop.recv().await;
@@ -75,19 +83,36 @@ pub async fn run(args: RunArgs, external: bool) -> Result<()> {
     let node = NodeId::new(args.id.clone())?;
     let _param_server = bridge::params::serve(&session, &ks, &node, params.clone()).await?;
     let _token = bridge::discovery::announce(&session, &ks, bridge::Role::Learner, &node).await?;
-    let mut exp = Experiment::new(cfg.clone(), dir.clone(), session.clone(), ks, device, params)?;
+    let mut exp = Experiment::new(
+        cfg.clone(),
+        dir.clone(),
+        session.clone(),
+        ks,
+        device,
+        params,
+    )?;
     for &family in &cfg.families {
-        exp.run_family(family).await.with_context(|| format!("{family} experiment"))?;
+        exp.run_family(family)
+            .await
+            .with_context(|| format!("{family} experiment"))?;
     }
     let results = exp.finish()?;
 
     let notes = vec![format!(
         "Wall time {:.0} s on {} ({}), {} simulators: {}.",
         t0.elapsed().as_secs_f64(),
-        if device == tch::Device::Cpu { "CPU".to_string() } else { format!("{device:?}") },
+        if device == tch::Device::Cpu {
+            "CPU".to_string()
+        } else {
+            format!("{device:?}")
+        },
         format!("{} torch threads", tch::get_num_threads()),
         if external { "external" } else { "embedded" },
-        if external { "discovered on the bridge".to_string() } else { format!("{} per family", cfg.sims.per_family) }
+        if external {
+            "discovered on the bridge".to_string()
+        } else {
+            format!("{} per family", cfg.sims.per_family)
+        }
     )];
     let md = report::write_report(&dir, &results, &notes)?;
     for &family in &cfg.families {
@@ -102,16 +127,24 @@ pub async fn run(args: RunArgs, external: bool) -> Result<()> {
         let _ = s.await;
     }
     println!("{md}");
-    println!("Run directory: {}  (results.json, report.md, *.png, config.toml, data/, models/)", dir.display());
+    println!(
+        "Run directory: {}  (results.json, report.md, *.png, config.toml, data/, models/)",
+        dir.display()
+    );
     Ok(())
 }
 
-fn reconstructions(dir: &std::path::Path, cfg: &ExperimentConfig, family: Family, device: tch::Device) -> Result<()> {
+fn reconstructions(
+    dir: &std::path::Path,
+    cfg: &ExperimentConfig,
+    family: Family,
+    device: tch::Device,
+) -> Result<()> {
     let th = cfg.themes.of(family);
     let data = Dataset::open(dir.join("data").join(format!("{family}-{}", th.policy)))?;
     let name = format!("{family}-{}-s{}", th.representation, cfg.seeds[0]);
     let mut model = RepresentationModel::new(&cfg.model, data.spec().n_cams(), device)?;
-    model.load(&dir.join("models").join(format!("rep-{name}.pt")))?;
+    model.load(&dir.join("models").join(format!("rep-{name}.ot")))?;
     report::plot_reconstructions(dir, family, &model, &data, 4)?;
     Ok(())
 }

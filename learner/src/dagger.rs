@@ -59,20 +59,90 @@ fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
 pub fn learner_params(cfg: &ExperimentConfig) -> Result<ParamStore> {
     let p = ParamStore::new();
     let e = |e: bridge::params::ParamError| LearnerError::Config(e.to_string());
-    p.register_float("lr", cfg.policy.adam.lr, 1e-8, 1.0, "policy learning rate (next policy training)").map_err(e)?;
-    p.register_float("representation.lr", cfg.representation.train.adam.lr, 1e-8, 1.0, "representation learning rate (next representation training)").map_err(e)?;
-    p.register_float("lambda1", cfg.representation.loss.rc, 0.0, 1e4, "weight of L_rc").map_err(e)?;
-    p.register_float("lambda2", cfg.representation.loss.eq, 0.0, 1e4, "weight of L_eq").map_err(e)?;
-    p.register_float("lambda3", cfg.representation.loss.eq_rc, 0.0, 1e4, "weight of L_eq-rc").map_err(e)?;
-    p.register_int("batch_size", cfg.policy.batch_size as i64, 1, 65536, "policy batch size").map_err(e)?;
-    p.register_float("dagger_beta", cfg.dagger.beta as f64, 0.0, 1.0, "DAgger beta (next DAgger iteration)").map_err(e)?;
-    p.register_int("epochs", cfg.policy.epochs as i64, 1, 100_000, "policy epochs").map_err(e)?;
-    p.register_int("representation.epochs", cfg.representation.train.epochs as i64, 1, 100_000, "representation epochs").map_err(e)?;
+    p.register_float(
+        "lr",
+        cfg.policy.adam.lr,
+        1e-8,
+        1.0,
+        "policy learning rate (next policy training)",
+    )
+    .map_err(e)?;
+    p.register_float(
+        "representation.lr",
+        cfg.representation.train.adam.lr,
+        1e-8,
+        1.0,
+        "representation learning rate (next representation training)",
+    )
+    .map_err(e)?;
+    p.register_float(
+        "lambda1",
+        cfg.representation.loss.rc,
+        0.0,
+        1e4,
+        "weight of L_rc",
+    )
+    .map_err(e)?;
+    p.register_float(
+        "lambda2",
+        cfg.representation.loss.eq,
+        0.0,
+        1e4,
+        "weight of L_eq",
+    )
+    .map_err(e)?;
+    p.register_float(
+        "lambda3",
+        cfg.representation.loss.eq_rc,
+        0.0,
+        1e4,
+        "weight of L_eq-rc",
+    )
+    .map_err(e)?;
+    p.register_int(
+        "batch_size",
+        cfg.policy.batch_size as i64,
+        1,
+        65536,
+        "policy batch size",
+    )
+    .map_err(e)?;
+    p.register_float(
+        "dagger_beta",
+        cfg.dagger.beta as f64,
+        0.0,
+        1.0,
+        "DAgger beta (next DAgger iteration)",
+    )
+    .map_err(e)?;
+    p.register_int(
+        "epochs",
+        cfg.policy.epochs as i64,
+        1,
+        100_000,
+        "policy epochs",
+    )
+    .map_err(e)?;
+    p.register_int(
+        "representation.epochs",
+        cfg.representation.train.epochs as i64,
+        1,
+        100_000,
+        "representation epochs",
+    )
+    .map_err(e)?;
     Ok(p)
 }
 
 impl Experiment {
-    pub fn new(cfg: ExperimentConfig, dir: PathBuf, session: Session, ks: KeySpace, device: tch::Device, params: ParamStore) -> Result<Self> {
+    pub fn new(
+        cfg: ExperimentConfig,
+        dir: PathBuf,
+        session: Session,
+        ks: KeySpace,
+        device: tch::Device,
+        params: ParamStore,
+    ) -> Result<Self> {
         std::fs::create_dir_all(&dir).at(&dir)?;
         let state_path = dir.join("state.json");
         let state: State = match std::fs::read(&state_path) {
@@ -84,11 +154,24 @@ impl Experiment {
         }
         write_atomic(&dir.join("config.toml"), cfg.to_toml().as_bytes())?;
         let changes = params.subscribe();
-        Ok(Experiment { cfg, dir, session, ks, device, params, changes, state, started: Instant::now() })
+        Ok(Experiment {
+            cfg,
+            dir,
+            session,
+            ks,
+            device,
+            params,
+            changes,
+            state,
+            started: Instant::now(),
+        })
     }
 
     fn save_state(&self) -> Result<()> {
-        write_atomic(&self.dir.join("state.json"), &serde_json::to_vec_pretty(&self.state)?)
+        write_atomic(
+            &self.dir.join("state.json"),
+            &serde_json::to_vec_pretty(&self.state)?,
+        )
     }
 
     /// Applies live parameter changes at a safe point, recording each.
@@ -96,20 +179,39 @@ impl Experiment {
         let mut any = false;
         while let Ok(c) = self.changes.try_recv() {
             tracing::info!(name = c.name, value = %c.value, at, "applying live parameter");
-            self.state.param_changes.push(ParamChangeRecord { name: c.name, value: c.value.to_string(), applied_at: at.to_string(), elapsed_s: self.started.elapsed().as_secs_f64() });
+            self.state.param_changes.push(ParamChangeRecord {
+                name: c.name,
+                value: c.value.to_string(),
+                applied_at: at.to_string(),
+                elapsed_s: self.started.elapsed().as_secs_f64(),
+            });
             any = true;
         }
         let p = &self.params;
         let c = &mut self.cfg;
         c.policy.adam.lr = p.get_f64("lr").unwrap_or(c.policy.adam.lr);
-        c.representation.train.adam.lr = p.get_f64("representation.lr").unwrap_or(c.representation.train.adam.lr);
+        c.representation.train.adam.lr = p
+            .get_f64("representation.lr")
+            .unwrap_or(c.representation.train.adam.lr);
         c.representation.loss.rc = p.get_f64("lambda1").unwrap_or(c.representation.loss.rc);
         c.representation.loss.eq = p.get_f64("lambda2").unwrap_or(c.representation.loss.eq);
         c.representation.loss.eq_rc = p.get_f64("lambda3").unwrap_or(c.representation.loss.eq_rc);
-        c.policy.batch_size = p.get_i64("batch_size").map(|v| v as usize).unwrap_or(c.policy.batch_size);
-        c.dagger.beta = p.get_f64("dagger_beta").map(|v| v as f32).unwrap_or(c.dagger.beta);
-        c.policy.epochs = p.get_i64("epochs").map(|v| v as usize).unwrap_or(c.policy.epochs);
-        c.representation.train.epochs = p.get_i64("representation.epochs").map(|v| v as usize).unwrap_or(c.representation.train.epochs);
+        c.policy.batch_size = p
+            .get_i64("batch_size")
+            .map(|v| v as usize)
+            .unwrap_or(c.policy.batch_size);
+        c.dagger.beta = p
+            .get_f64("dagger_beta")
+            .map(|v| v as f32)
+            .unwrap_or(c.dagger.beta);
+        c.policy.epochs = p
+            .get_i64("epochs")
+            .map(|v| v as usize)
+            .unwrap_or(c.policy.epochs);
+        c.representation.train.epochs = p
+            .get_i64("representation.epochs")
+            .map(|v| v as usize)
+            .unwrap_or(c.representation.train.epochs);
         if any {
             self.save_state()?;
         }
@@ -122,8 +224,17 @@ impl Experiment {
 
     /// Runs episodes, appending every bundle to `dataset` (when given) and committing after
     /// each job so a job is only marked done once its samples are durable.
-    async fn run_jobs(&mut self, pool: &mut SimPool, jobs: Vec<EpisodeJob>, policy: Option<&mut Policy>, dataset: Option<(&mut Dataset, u32)>) -> Result<Vec<EpisodeOutcome>> {
-        let (h, w) = (self.cfg.model.height() as u32, self.cfg.model.width() as u32);
+    async fn run_jobs(
+        &mut self,
+        pool: &mut SimPool,
+        jobs: Vec<EpisodeJob>,
+        policy: Option<&mut Policy>,
+        dataset: Option<(&mut Dataset, u32)>,
+    ) -> Result<Vec<EpisodeOutcome>> {
+        let (h, w) = (
+            self.cfg.model.height() as u32,
+            self.cfg.model.width() as u32,
+        );
         let mut ds = dataset;
         let mut sink = |b: &FrameBundle<'_>, info: &SimInfo, job: &EpisodeJob| -> Result<()> {
             if let Some((d, iteration)) = ds.as_mut() {
@@ -148,13 +259,26 @@ impl Experiment {
     }
 
     fn open_dataset(&self, name: &str, info: &SimInfo) -> Result<Dataset> {
-        let spec = DatasetSpec::from_sim_info(info, self.cfg.model.height() as u32, self.cfg.model.width() as u32);
+        let spec = DatasetSpec::from_sim_info(
+            info,
+            self.cfg.model.height() as u32,
+            self.cfg.model.width() as u32,
+        );
         Dataset::open_or_create(self.dataset_dir(name), &spec)
     }
 
     /// Expert demonstrations of one family in one theme.
-    async fn collect(&mut self, pool: &mut SimPool, family: Family, theme: &str) -> Result<Dataset> {
-        let info = pool.sim_infos().into_iter().next().ok_or_else(|| LearnerError::Other("no simulator".into()))?;
+    async fn collect(
+        &mut self,
+        pool: &mut SimPool,
+        family: Family,
+        theme: &str,
+    ) -> Result<Dataset> {
+        let info = pool
+            .sim_infos()
+            .into_iter()
+            .next()
+            .ok_or_else(|| LearnerError::Other("no simulator".into()))?;
         let name = format!("{family}-{theme}");
         let mut ds = self.open_dataset(&name, &info)?;
         let jobs: Vec<EpisodeJob> = self
@@ -162,7 +286,13 @@ impl Experiment {
             .collect
             .routes
             .iter()
-            .map(|&seed| EpisodeJob { key: format!("collect/{name}/route-{seed}"), seed, theme: theme.to_string(), driver: DriverMode::Expert, max_steps: self.cfg.collect.steps })
+            .map(|&seed| EpisodeJob {
+                key: format!("collect/{name}/route-{seed}"),
+                seed,
+                theme: theme.to_string(),
+                driver: DriverMode::Expert,
+                max_steps: self.cfg.collect.steps,
+            })
             .filter(|j| !self.state.collected.contains(&j.key))
             .collect();
         if !jobs.is_empty() {
@@ -178,30 +308,51 @@ impl Experiment {
     }
 
     /// Trains (or loads) the representation of `family` on `data`.
-    fn representation(&mut self, family: Family, theme: &str, seed: u64, data: &Dataset) -> Result<RepresentationModel> {
+    fn representation(
+        &mut self,
+        family: Family,
+        theme: &str,
+        seed: u64,
+        data: &Dataset,
+    ) -> Result<RepresentationModel> {
         self.apply_params(&format!("representation {family}/{theme}/seed {seed}"))?;
         let name = format!("{family}-{theme}-s{seed}");
-        let path = self.dir.join("models").join(format!("rep-{name}.pt"));
-        let mut model = RepresentationModel::new(&self.cfg.model, data.spec().n_cams(), self.device)?;
+        let path = self.dir.join("models").join(format!("rep-{name}.ot"));
+        let mut model =
+            RepresentationModel::new(&self.cfg.model, data.spec().n_cams(), self.device)?;
         if path.exists() {
             model.load(&path)?;
             return Ok(model);
         }
-        let mut rc = RepresentationTrainConfig { model: self.cfg.model.clone(), loss: self.cfg.representation.loss, train: self.cfg.representation.train.clone() };
+        let mut rc = RepresentationTrainConfig {
+            model: self.cfg.model.clone(),
+            loss: self.cfg.representation.loss,
+            train: self.cfg.representation.train.clone(),
+        };
         rc.train.seed = seed;
         let ckpt = self.dir.join("checkpoints").join(format!("rep-{name}"));
         tracing::info!(family = %family, theme, seed, samples = data.len(), "training representation");
-        let (model, report) = training::train_representation(&rc, data, None, Some(&ckpt), self.device)?;
+        let (model, report) =
+            training::train_representation(&rc, data, None, Some(&ckpt), self.device)?;
         if let Some(l) = report.final_losses() {
             tracing::info!(family = %family, theme, rc = l.rc, eq = l.eq, eq_rc = l.eq_rc, "representation trained");
         }
         std::fs::create_dir_all(path.parent().unwrap_or(&self.dir)).at(&self.dir)?;
         model.save(&path)?;
-        write_atomic(&self.dir.join("models").join(format!("rep-{name}.json")), &serde_json::to_vec_pretty(&report.history)?)?;
+        write_atomic(
+            &self.dir.join("models").join(format!("rep-{name}.json")),
+            &serde_json::to_vec_pretty(&report.history)?,
+        )?;
         Ok(model)
     }
 
-    fn train_on(&self, setup: &Setup, repr: &RepresentationModel, parts: &[(&Dataset, &EmbeddingCache)], seed: u64) -> Result<Policy> {
+    fn train_on(
+        &self,
+        setup: &Setup,
+        repr: &RepresentationModel,
+        parts: &[(&Dataset, &EmbeddingCache)],
+        seed: u64,
+    ) -> Result<Policy> {
         let mut pc = PolicyTrainConfig::default();
         pc.train = self.cfg.policy.clone();
         pc.train.seed = seed;
@@ -217,7 +368,11 @@ impl Experiment {
             sample.extend(d.sample.iter().map(|s| s + offset));
             offset += ds.len();
         }
-        let data = PolicyData { z: Tensor::cat(&zs, 0), actions: Tensor::cat(&acts, 0), sample };
+        let data = PolicyData {
+            z: Tensor::cat(&zs, 0),
+            actions: Tensor::cat(&acts, 0),
+            sample,
+        };
         tch::manual_seed(seed as i64);
         let n_actions = parts[0].0.spec().n_actions as i64;
         let mut policy = Policy::from_representation(repr, n_actions, setup)?;
@@ -225,13 +380,25 @@ impl Experiment {
         Ok(policy)
     }
 
-    async fn evaluate(&mut self, pool: &mut SimPool, policy: &mut Policy, key: &str, theme: &str) -> Result<Vec<EpisodeOutcome>> {
+    async fn evaluate(
+        &mut self,
+        pool: &mut SimPool,
+        policy: &mut Policy,
+        key: &str,
+        theme: &str,
+    ) -> Result<Vec<EpisodeOutcome>> {
         let jobs = self
             .cfg
             .eval
             .routes
             .iter()
-            .map(|&seed| EpisodeJob { key: format!("{key}/eval-{seed}"), seed, theme: theme.to_string(), driver: DriverMode::Policy, max_steps: self.cfg.eval.steps })
+            .map(|&seed| EpisodeJob {
+                key: format!("{key}/eval-{seed}"),
+                seed,
+                theme: theme.to_string(),
+                driver: DriverMode::Policy,
+                max_steps: self.cfg.eval.steps,
+            })
             .collect();
         let mut out = self.run_jobs(pool, jobs, Some(policy), None).await?;
         out.sort_by_key(|o| o.seed);
@@ -242,17 +409,36 @@ impl Experiment {
     pub async fn run_family(&mut self, family: Family) -> Result<()> {
         let mut pool = SimPool::new(&self.session, &self.ks, family, PoolConfig::default()).await?;
         let want = self.cfg.sims.per_family.max(1);
-        let n = pool.wait_for(want, Duration::from_secs_f64(self.cfg.sims.discovery_timeout_s)).await?;
+        let n = pool
+            .wait_for(
+                want,
+                Duration::from_secs_f64(self.cfg.sims.discovery_timeout_s),
+            )
+            .await?;
         if n == 0 {
-            return Err(LearnerError::Other(format!("no {family} simulator found on the bridge")));
+            return Err(LearnerError::Other(format!(
+                "no {family} simulator found on the bridge"
+            )));
         }
         tracing::info!(family = %family, simulators = n, "simulators discovered");
         let themes = self.cfg.themes.of(family).clone();
         let policy_data = self.collect(&mut pool, family, &themes.policy).await?;
-        let rep_data = if themes.representation != themes.policy { Some(self.collect(&mut pool, family, &themes.representation).await?) } else { None };
+        let rep_data = if themes.representation != themes.policy {
+            Some(
+                self.collect(&mut pool, family, &themes.representation)
+                    .await?,
+            )
+        } else {
+            None
+        };
 
         let setups: Vec<(String, Setup, bool)> = {
-            let mut v: Vec<(String, Setup, bool)> = self.cfg.setups.iter().map(|s| Ok((s.clone(), s.parse::<Setup>()?, false))).collect::<Result<_>>()?;
+            let mut v: Vec<(String, Setup, bool)> = self
+                .cfg
+                .setups
+                .iter()
+                .map(|s| Ok((s.clone(), s.parse::<Setup>()?, false)))
+                .collect::<Result<_>>()?;
             if self.cfg.in_distribution_row && rep_data.is_some() {
                 v.push(("equivariant-in-dist".into(), Setup::Equivariant, true));
             }
@@ -260,17 +446,35 @@ impl Experiment {
         };
         let seeds = self.cfg.seeds.clone();
         for &seed in &seeds {
-            let rep_seed = if self.cfg.share_representation { seeds[0] } else { seed };
+            let rep_seed = if self.cfg.share_representation {
+                seeds[0]
+            } else {
+                seed
+            };
             let ood = match &rep_data {
                 Some(d) => self.representation(family, &themes.representation, rep_seed, d)?,
                 None => self.representation(family, &themes.policy, rep_seed, &policy_data)?,
             };
-            let indist = if setups.iter().any(|s| s.2) { Some(self.representation(family, &themes.policy, rep_seed, &policy_data)?) } else { None };
+            let indist = if setups.iter().any(|s| s.2) {
+                Some(self.representation(family, &themes.policy, rep_seed, &policy_data)?)
+            } else {
+                None
+            };
             let all: Vec<usize> = (0..policy_data.len()).collect();
             let cache_ood = EmbeddingCache::compute(&ood, &policy_data, &all, 256, true)?;
-            let cache_in = match &indist { Some(m) => Some(EmbeddingCache::compute(m, &policy_data, &all, 256, true)?), None => None };
+            let cache_in = match &indist {
+                Some(m) => Some(EmbeddingCache::compute(m, &policy_data, &all, 256, true)?),
+                None => None,
+            };
             for (name, setup, in_dist) in &setups {
-                let (repr, cache0) = if *in_dist { (indist.as_ref().unwrap_or(&ood), cache_in.as_ref().unwrap_or(&cache_ood)) } else { (&ood, &cache_ood) };
+                let (repr, cache0) = if *in_dist {
+                    (
+                        indist.as_ref().unwrap_or(&ood),
+                        cache_in.as_ref().unwrap_or(&cache_ood),
+                    )
+                } else {
+                    (&ood, &cache_ood)
+                };
                 let unit = format!("{family}/{name}/s{seed}");
                 let iterations = self.cfg.dagger.iterations;
                 let last_key = format!("{unit}/it{iterations}");
@@ -286,12 +490,38 @@ impl Experiment {
                         let collect_key = format!("{unit}/dagger{it}");
                         if !self.state.dagger_done.contains(&collect_key) {
                             self.apply_params(&format!("DAgger iteration {it} of {unit}"))?;
-                            let mut prev = self.train_policy_for(setup, repr, &policy_data, cache0, dagger_ds.as_ref(), seed, it - 1)?;
-                            let info = pool.sim_infos().into_iter().next().ok_or_else(|| LearnerError::Other(format!("no {family} simulator left")))?;
-                            let mut ds = match dagger_ds.take() { Some(d) => d, None => self.open_dataset(&dagger_name, &info)? };
+                            let mut prev = self.train_policy_for(
+                                setup,
+                                repr,
+                                &policy_data,
+                                cache0,
+                                dagger_ds.as_ref(),
+                                seed,
+                                it - 1,
+                            )?;
+                            let info = pool.sim_infos().into_iter().next().ok_or_else(|| {
+                                LearnerError::Other(format!("no {family} simulator left"))
+                            })?;
+                            let mut ds = match dagger_ds.take() {
+                                Some(d) => d,
+                                None => self.open_dataset(&dagger_name, &info)?,
+                            };
                             let beta = self.cfg.dagger.beta.powi(it as i32);
-                            let jobs = self.cfg.dagger.routes.iter().map(|&s| EpisodeJob { key: format!("{collect_key}/route-{s}"), seed: s, theme: themes.policy.clone(), driver: DriverMode::Mixed { beta }, max_steps: self.cfg.dagger.steps }).collect();
-                            self.run_jobs(&mut pool, jobs, Some(&mut prev), Some((&mut ds, it))).await?;
+                            let jobs = self
+                                .cfg
+                                .dagger
+                                .routes
+                                .iter()
+                                .map(|&s| EpisodeJob {
+                                    key: format!("{collect_key}/route-{s}"),
+                                    seed: s,
+                                    theme: themes.policy.clone(),
+                                    driver: DriverMode::Mixed { beta },
+                                    max_steps: self.cfg.dagger.steps,
+                                })
+                                .collect();
+                            self.run_jobs(&mut pool, jobs, Some(&mut prev), Some((&mut ds, it)))
+                                .await?;
                             self.state.dagger_done.push(collect_key);
                             self.save_state()?;
                             dagger_ds = Some(ds);
@@ -304,9 +534,19 @@ impl Experiment {
                     }
                     self.apply_params(&format!("policy training {key}"))?;
                     let t0 = Instant::now();
-                    let mut policy = self.train_policy_for(setup, repr, &policy_data, cache0, dagger_ds.as_ref(), seed, it)?;
+                    let mut policy = self.train_policy_for(
+                        setup,
+                        repr,
+                        &policy_data,
+                        cache0,
+                        dagger_ds.as_ref(),
+                        seed,
+                        it,
+                    )?;
                     let train_s = t0.elapsed().as_secs_f64();
-                    let outcomes = self.evaluate(&mut pool, &mut policy, &key, &themes.policy).await?;
+                    let outcomes = self
+                        .evaluate(&mut pool, &mut policy, &key, &themes.policy)
+                        .await?;
                     let row = EvalRow::from_outcomes(family, name, seed, it, &outcomes, train_s);
                     tracing::info!(family = %family, setup = name, seed, iteration = it, cte = row.mean_cte_m, interventions = row.interventions, autonomy = row.autonomy_pct, "evaluated");
                     self.state.rows.insert(key, row);
@@ -321,10 +561,21 @@ impl Experiment {
     }
 
     #[allow(clippy::too_many_arguments)]
-    fn train_policy_for(&self, setup: &Setup, repr: &RepresentationModel, base: &Dataset, cache0: &EmbeddingCache, dagger: Option<&Dataset>, seed: u64, upto: u32) -> Result<Policy> {
+    fn train_policy_for(
+        &self,
+        setup: &Setup,
+        repr: &RepresentationModel,
+        base: &Dataset,
+        cache0: &EmbeddingCache,
+        dagger: Option<&Dataset>,
+        seed: u64,
+        upto: u32,
+    ) -> Result<Policy> {
         let mut parts_owned = Vec::new();
         if let Some(d) = dagger {
-            let idx: Vec<usize> = (0..d.len()).filter(|&i| d.meta(i).dagger_iteration <= upto).collect();
+            let idx: Vec<usize> = (0..d.len())
+                .filter(|&i| d.meta(i).dagger_iteration <= upto)
+                .collect();
             if !idx.is_empty() && upto > 0 {
                 parts_owned.push(EmbeddingCache::compute(repr, d, &idx, 256, true)?);
             }
@@ -333,7 +584,12 @@ impl Experiment {
         if let (Some(d), Some(c)) = (dagger, parts_owned.first()) {
             parts.push((d, c));
         }
-        self.train_on(setup, repr, &parts, seed.wrapping_mul(1000).wrapping_add(upto as u64))
+        self.train_on(
+            setup,
+            repr,
+            &parts,
+            seed.wrapping_mul(1000).wrapping_add(upto as u64),
+        )
     }
 
     /// Everything recorded so far.
