@@ -253,28 +253,19 @@ mod tests {
 }
 
 #[cfg(test)]
-mod probe {
+mod full {
     use super::*;
+
+    /// Full figures (PilotNet and quick, batch 64, 2 threads): `cargo test --release -p
+    /// equibridge --lib bench_full_report -- --ignored --nocapture`.
     #[test]
     #[ignore]
-    fn probe_parts() {
-        tch::set_num_threads(2);
-        let cfg = ModelConfig::quick();
-        let m = RepresentationModel::new(&cfg, 3, Device::Cpu).unwrap();
-        let x = Tensor::rand([192, 3, 32, 96], (Kind::Float, Device::Cpu));
-        for _ in 0..2 {
-            let t = Instant::now();
-            let z = m.encode(&x);
-            let t1 = t.elapsed();
-            z.sum(Kind::Float).backward();
-            let t2 = t.elapsed();
-            let z = m.encode(&x).detach();
-            let t = Instant::now();
-            let y = m.decoder.forward(&z);
-            let t3 = t.elapsed();
-            y.sum(Kind::Float).backward();
-            let t4 = t.elapsed();
-            eprintln!("enc fwd {t1:?} fwd+bwd {t2:?}; dec fwd {t3:?} fwd+bwd {t4:?}");
-        }
+    fn bench_full_report() {
+        let _g = crate::fixture::torch_lock();
+        let o = BenchOptions {
+            threads: Some(2),
+            ..Default::default()
+        };
+        eprintln!("{}", run_benchmarks(&o).unwrap());
     }
 }

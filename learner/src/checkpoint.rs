@@ -53,8 +53,9 @@ pub struct CheckpointState {
     pub epoch_sum: LossValues,
     pub epoch_batches: usize,
     pub history: Vec<EpochLog>,
-    /// Total loss of every step so far (for exact-resume checks and plots).
-    pub step_losses: Vec<f64>,
+    /// Total loss of every step so far, as the f32 the loss tensor held (f32 survives the JSON
+    /// round trip exactly, so resumed histories compare bit for bit).
+    pub step_losses: Vec<f32>,
     /// Wall-clock seconds spent training so far.
     pub elapsed_s: f64,
     /// The training configuration, for the record.
@@ -141,7 +142,10 @@ pub fn latest(dir: &Path) -> Result<Option<(PathBuf, CheckpointState)>> {
         if let Ok(s) = read_state(&p) {
             return Ok(Some((p, s)));
         }
-        tracing::warn!("LATEST points to an unreadable checkpoint; scanning {}", dir.display());
+        tracing::warn!(
+            "LATEST points to an unreadable checkpoint; scanning {}",
+            dir.display()
+        );
     }
     let mut all = complete_checkpoints(dir)?;
     all.sort();

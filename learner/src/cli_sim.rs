@@ -105,8 +105,10 @@ pub async fn run(args: SimArgs) -> Result<()> {
                 Family::Flying => "park".into(),
             });
             let r = rig(s.family, None, s.width, s.height);
-            sim_adapters::write_rig_snapshot(&s.out, s.family, &theme, s.seed, s.progress, &r, s.scale)
-                .with_context(|| format!("writing {}", s.out.display()))?;
+            sim_adapters::write_rig_snapshot(
+                &s.out, s.family, &theme, s.seed, s.progress, &r, s.scale,
+            )
+            .with_context(|| format!("writing {}", s.out.display()))?;
             println!("{}", s.out.display());
             Ok(())
         }
@@ -118,11 +120,18 @@ pub async fn run(args: SimArgs) -> Result<()> {
 pub async fn serve(args: ServeArgs) -> Result<()> {
     let ks = args.zenoh.key_space()?;
     let session = args.zenoh.open().await?;
-    let base = args.id.clone().unwrap_or_else(|| format!("{}-{}", args.family, std::process::id()));
+    let base = args
+        .id
+        .clone()
+        .unwrap_or_else(|| format!("{}-{}", args.family, std::process::id()));
     let mut tasks = Vec::new();
     let (stop_tx, _) = tokio::sync::broadcast::channel::<()>(1);
     for i in 0..args.count.max(1) {
-        let id = if args.count > 1 { format!("{base}-{i}") } else { base.clone() };
+        let id = if args.count > 1 {
+            format!("{base}-{i}")
+        } else {
+            base.clone()
+        };
         let id = NodeId::new(id)?;
         let mut cfg = AdapterConfig::new(
             id,
@@ -144,7 +153,10 @@ pub async fn serve(args: ServeArgs) -> Result<()> {
     for t in tasks {
         t.await??;
     }
-    session.close().await.map_err(|e| anyhow::anyhow!("closing session: {e}"))?;
+    session
+        .close()
+        .await
+        .map_err(|e| anyhow::anyhow!("closing session: {e}"))?;
     Ok(())
 }
 

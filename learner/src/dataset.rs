@@ -294,7 +294,9 @@ impl Dataset {
             return Ok(ds);
         }
         if spec.n_cams() == 0 || spec.height == 0 || spec.width == 0 {
-            return Err(LearnerError::Config("dataset needs cameras and a size".into()));
+            return Err(LearnerError::Config(
+                "dataset needs cameras and a size".into(),
+            ));
         }
         fs::create_dir_all(dir.join(CHUNK_DIR)).at(dir)?;
         write_atomic(&dir.join(SIMS_FILE), b"[]")?;
@@ -306,8 +308,7 @@ impl Dataset {
     pub fn open(dir: impl AsRef<Path>) -> Result<Self> {
         let dir = dir.as_ref().to_path_buf();
         let spec_path = dir.join(SPEC_FILE);
-        let spec: DatasetSpec =
-            serde_json::from_slice(&fs::read(&spec_path).at(&spec_path)?)?;
+        let spec: DatasetSpec = serde_json::from_slice(&fs::read(&spec_path).at(&spec_path)?)?;
         let sims_path = dir.join(SIMS_FILE);
         let sims: Vec<SimInfo> = match fs::read(&sims_path) {
             Ok(b) => serde_json::from_slice(&b)?,
@@ -370,7 +371,10 @@ impl Dataset {
         // mapping cannot change under us while it is alive.
         let map = unsafe { Mmap::map(&file) }.at(path)?;
         if map.len() < HEADER_LEN {
-            return Err(corrupt(format!("{} bytes, shorter than the header", map.len())));
+            return Err(corrupt(format!(
+                "{} bytes, shorter than the header",
+                map.len()
+            )));
         }
         if &map[..8] != MAGIC {
             return Err(corrupt("bad magic".into()));
@@ -383,7 +387,12 @@ impl Dataset {
             return Err(corrupt(format!("unknown chunk format {format}")));
         }
         let n = u32_at(&map, 12) as usize;
-        let shape = [u32_at(&map, 16), u32_at(&map, 20), u32_at(&map, 24), u32_at(&map, 28)];
+        let shape = [
+            u32_at(&map, 16),
+            u32_at(&map, 20),
+            u32_at(&map, 24),
+            u32_at(&map, 28),
+        ];
         let want = [
             self.spec.n_cams() as u32,
             self.spec.height,
@@ -408,7 +417,10 @@ impl Dataset {
         let metas: Vec<SampleMeta> = serde_json::from_slice(&map[rec_end..])
             .map_err(|e| corrupt(format!("metadata: {e}")))?;
         if metas.len() != n {
-            return Err(corrupt(format!("{} metadata entries for {n} samples", metas.len())));
+            return Err(corrupt(format!(
+                "{} metadata entries for {n} samples",
+                metas.len()
+            )));
         }
         #[cfg(unix)]
         {
@@ -453,7 +465,14 @@ impl Dataset {
     /// Must be called before appending samples of that simulator.
     pub fn register_sim(&mut self, info: &SimInfo) -> Result<()> {
         let names: Vec<&str> = info.cameras.iter().map(|c| c.name.as_str()).collect();
-        if names != self.spec.camera_names.iter().map(String::as_str).collect::<Vec<_>>() {
+        if names
+            != self
+                .spec
+                .camera_names
+                .iter()
+                .map(String::as_str)
+                .collect::<Vec<_>>()
+        {
             return Err(LearnerError::Config(format!(
                 "sim {} cameras {names:?} do not match dataset cameras {:?}",
                 info.sim_id, self.spec.camera_names
@@ -474,7 +493,10 @@ impl Dataset {
             return Ok(());
         }
         if self.sims.contains_key(&info.sim_id) {
-            tracing::warn!("sim {} re-registered with a different description", info.sim_id);
+            tracing::warn!(
+                "sim {} re-registered with a different description",
+                info.sim_id
+            );
         }
         self.sims.insert(info.sim_id.clone(), info.clone());
         let all: Vec<&SimInfo> = self.sims.values().collect();
@@ -716,7 +738,9 @@ pub(crate) mod tests {
 
     fn sample(k: u8) -> Sample {
         Sample {
-            images: (0..3 * 4 * 6 * 3).map(|x| (x as u8).wrapping_add(k)).collect(),
+            images: (0..3 * 4 * 6 * 3)
+                .map(|x| (x as u8).wrapping_add(k))
+                .collect(),
             expert_action: vec![k as f32 / 10.0],
             meta: meta("s0", k as u64),
         }
@@ -727,8 +751,12 @@ pub(crate) mod tests {
         let dir = tempfile::tempdir().unwrap();
         let mut ds = Dataset::open_or_create(dir.path(), &spec()).unwrap();
         assert!(ds.append(sample(0)).is_err(), "unregistered sim");
-        ds.register_sim(&sim_info("s0", &["left", "center", "right"], &[0.05, 0.0, -0.05]))
-            .unwrap();
+        ds.register_sim(&sim_info(
+            "s0",
+            &["left", "center", "right"],
+            &[0.05, 0.0, -0.05],
+        ))
+        .unwrap();
         for k in 0..3 {
             ds.append(sample(k)).unwrap();
         }
@@ -789,8 +817,12 @@ pub(crate) mod tests {
         tch::set_num_threads(1);
         let dir = tempfile::tempdir().unwrap();
         let mut ds = Dataset::open_or_create(dir.path(), &spec()).unwrap();
-        ds.register_sim(&sim_info("s0", &["left", "center", "right"], &[0.05, 0.0, -0.05]))
-            .unwrap();
+        ds.register_sim(&sim_info(
+            "s0",
+            &["left", "center", "right"],
+            &[0.05, 0.0, -0.05],
+        ))
+        .unwrap();
         for k in 0..4 {
             ds.append(sample(k)).unwrap();
         }
@@ -815,7 +847,10 @@ pub(crate) mod tests {
         let up = resize_rgb8(&src, 4, 2, 8, 4).unwrap();
         assert_eq!(up.len(), 8 * 4 * 3);
         let flat = vec![77u8; 200 * 66 * 3];
-        assert!(resize_rgb8(&flat, 200, 66, 96, 32).unwrap().iter().all(|&v| v == 77));
+        assert!(resize_rgb8(&flat, 200, 66, 96, 32)
+            .unwrap()
+            .iter()
+            .all(|&v| v == 77));
         assert!(resize_rgb8(&src, 5, 2, 4, 2).is_err());
     }
 }

@@ -32,9 +32,10 @@ impl FromStr for DeviceChoice {
             "cuda" | "gpu" => Ok(Self::Cuda(0)),
             "auto" => Ok(Self::Auto),
             other => match other.strip_prefix("cuda:") {
-                Some(n) => n.parse().map(Self::Cuda).map_err(|_| {
-                    LearnerError::Device(format!("bad CUDA ordinal in {other:?}"))
-                }),
+                Some(n) => n
+                    .parse()
+                    .map(Self::Cuda)
+                    .map_err(|_| LearnerError::Device(format!("bad CUDA ordinal in {other:?}"))),
                 None => Err(LearnerError::Device(format!(
                     "unknown device {other:?} (expected cpu, cuda, cuda:N or auto)"
                 ))),
@@ -137,8 +138,14 @@ mod tests {
     #[test]
     fn parse_choices() {
         assert_eq!("cpu".parse::<DeviceChoice>().unwrap(), DeviceChoice::Cpu);
-        assert_eq!("CUDA".parse::<DeviceChoice>().unwrap(), DeviceChoice::Cuda(0));
-        assert_eq!("cuda:1".parse::<DeviceChoice>().unwrap(), DeviceChoice::Cuda(1));
+        assert_eq!(
+            "CUDA".parse::<DeviceChoice>().unwrap(),
+            DeviceChoice::Cuda(0)
+        );
+        assert_eq!(
+            "cuda:1".parse::<DeviceChoice>().unwrap(),
+            DeviceChoice::Cuda(1)
+        );
         assert_eq!("auto".parse::<DeviceChoice>().unwrap(), DeviceChoice::Auto);
         assert!("tpu".parse::<DeviceChoice>().is_err());
         assert!("cuda:x".parse::<DeviceChoice>().is_err());

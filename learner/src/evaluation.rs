@@ -24,7 +24,14 @@ pub struct EvalRow {
 }
 
 impl EvalRow {
-    pub fn from_outcomes(family: Family, setup: &str, seed: u64, iteration: u32, eps: &[EpisodeOutcome], train_s: f64) -> Self {
+    pub fn from_outcomes(
+        family: Family,
+        setup: &str,
+        seed: u64,
+        iteration: u32,
+        eps: &[EpisodeOutcome],
+        train_s: f64,
+    ) -> Self {
         let n = eps.len().max(1) as f64;
         let interventions: u32 = eps.iter().map(|e| e.interventions).sum();
         let elapsed: f64 = eps.iter().map(|e| e.sim_time_s).sum::<f64>().max(1e-9);
@@ -75,8 +82,9 @@ pub fn mean_ci(xs: &[f64]) -> (f64, f64) {
     let var = xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1) as f64;
     // Two-sided 97.5% quantiles of Student's t for 1..=30 degrees of freedom.
     const T: [f64; 30] = [
-        12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145, 2.131, 2.120, 2.110, 2.101,
-        2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048, 2.045, 2.042,
+        12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160,
+        2.145, 2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056,
+        2.052, 2.048, 2.045, 2.042,
     ];
     let t = T.get(n - 2).copied().unwrap_or(1.96);
     (mean, t * (var / n as f64).sqrt())
@@ -103,12 +111,22 @@ pub fn aggregate(results: &Results, family: Family) -> Vec<Aggregate> {
     }
     let mut out = Vec::new();
     for s in setups {
-        let mut its: Vec<u32> = results.rows.iter().filter(|r| r.family == family && r.setup == s).map(|r| r.iteration).collect();
+        let mut its: Vec<u32> = results
+            .rows
+            .iter()
+            .filter(|r| r.family == family && r.setup == s)
+            .map(|r| r.iteration)
+            .collect();
         its.sort_unstable();
         its.dedup();
         for it in its {
-            let rows: Vec<&EvalRow> = results.rows.iter().filter(|r| r.family == family && r.setup == s && r.iteration == it).collect();
-            let f = |g: fn(&EvalRow) -> f64| mean_ci(&rows.iter().map(|r| g(r)).collect::<Vec<_>>());
+            let rows: Vec<&EvalRow> = results
+                .rows
+                .iter()
+                .filter(|r| r.family == family && r.setup == s && r.iteration == it)
+                .collect();
+            let f =
+                |g: fn(&EvalRow) -> f64| mean_ci(&rows.iter().map(|r| g(r)).collect::<Vec<_>>());
             out.push(Aggregate {
                 setup: s.clone(),
                 iteration: it,

@@ -28,8 +28,14 @@ pub struct ThemesConfig {
 impl Default for ThemesConfig {
     fn default() -> Self {
         ThemesConfig {
-            ground: FamilyThemes { representation: "rural".into(), policy: "urban".into() },
-            flying: FamilyThemes { representation: "park".into(), policy: "city".into() },
+            ground: FamilyThemes {
+                representation: "rural".into(),
+                policy: "urban".into(),
+            },
+            flying: FamilyThemes {
+                representation: "park".into(),
+                policy: "city".into(),
+            },
         }
     }
 }
@@ -54,7 +60,10 @@ pub struct RoutesConfig {
 
 impl Default for RoutesConfig {
     fn default() -> Self {
-        RoutesConfig { routes: vec![1, 2, 3, 4], steps: 400 }
+        RoutesConfig {
+            routes: vec![1, 2, 3, 4],
+            steps: 400,
+        }
     }
 }
 
@@ -71,7 +80,12 @@ pub struct DaggerConfig {
 
 impl Default for DaggerConfig {
     fn default() -> Self {
-        DaggerConfig { iterations: 2, beta: 0.5, routes: vec![1, 2], steps: 400 }
+        DaggerConfig {
+            iterations: 2,
+            beta: 0.5,
+            routes: vec![1, 2],
+            steps: 400,
+        }
     }
 }
 
@@ -84,7 +98,10 @@ pub struct RepresentationSection {
 
 impl Default for RepresentationSection {
     fn default() -> Self {
-        RepresentationSection { train: TrainConfig::default(), loss: LossWeights::default() }
+        RepresentationSection {
+            train: TrainConfig::default(),
+            loss: LossWeights::default(),
+        }
     }
 }
 
@@ -103,7 +120,12 @@ pub struct SimsConfig {
 
 impl Default for SimsConfig {
     fn default() -> Self {
-        SimsConfig { per_family: 2, camera_offset: None, deadline_ms: 5000, discovery_timeout_s: 30.0 }
+        SimsConfig {
+            per_family: 2,
+            camera_offset: None,
+            deadline_ms: 5000,
+            discovery_timeout_s: 30.0,
+        }
     }
 }
 
@@ -146,16 +168,26 @@ impl Default for ExperimentConfig {
             families: vec![Family::Ground, Family::Flying],
             seeds: vec![0, 1, 2],
             share_representation: false,
-            setups: ["center", "equivariant", "all-cameras", "noise-0.05", "random-map", "translation-map"]
-                .iter()
-                .map(|s| s.to_string())
-                .collect(),
+            setups: [
+                "center",
+                "equivariant",
+                "all-cameras",
+                "noise-0.05",
+                "random-map",
+                "translation-map",
+            ]
+            .iter()
+            .map(|s| s.to_string())
+            .collect(),
             in_distribution_row: true,
             model: ModelConfig::default(),
             representation: RepresentationSection::default(),
             policy: TrainConfig::default(),
             collect: RoutesConfig::default(),
-            eval: RoutesConfig { routes: vec![101, 102], steps: 400 },
+            eval: RoutesConfig {
+                routes: vec![101, 102],
+                steps: 400,
+            },
             dagger: DaggerConfig::default(),
             themes: ThemesConfig::default(),
             sims: SimsConfig::default(),
@@ -174,14 +206,19 @@ fn set_path(root: &mut toml::Value, path: &str, value: &str) -> Result<()> {
     let mut cur = root;
     let parts: Vec<&str> = path.split('.').collect();
     for (i, p) in parts.iter().enumerate() {
-        let table = cur
-            .as_table_mut()
-            .ok_or_else(|| LearnerError::Config(format!("--set {path}: {} is not a table", parts[..i].join("."))))?;
+        let table = cur.as_table_mut().ok_or_else(|| {
+            LearnerError::Config(format!(
+                "--set {path}: {} is not a table",
+                parts[..i].join(".")
+            ))
+        })?;
         if i + 1 == parts.len() {
             table.insert(p.to_string(), parsed);
             return Ok(());
         }
-        cur = table.entry(p.to_string()).or_insert_with(|| toml::Value::Table(toml::Table::new()));
+        cur = table
+            .entry(p.to_string())
+            .or_insert_with(|| toml::Value::Table(toml::Table::new()));
     }
     Err(LearnerError::Config(format!("--set {path}: empty key")))
 }
@@ -213,16 +250,28 @@ impl ExperimentConfig {
 
     pub fn validate(&self) -> Result<()> {
         if self.families.is_empty() || self.seeds.is_empty() || self.setups.is_empty() {
-            return Err(LearnerError::Config("families, seeds and setups must not be empty".into()));
+            return Err(LearnerError::Config(
+                "families, seeds and setups must not be empty".into(),
+            ));
         }
         for s in &self.setups {
-            s.parse::<crate::setups::Setup>().map_err(|e| LearnerError::Config(format!("setup {s:?}: {e}")))?;
+            s.parse::<crate::setups::Setup>()
+                .map_err(|e| LearnerError::Config(format!("setup {s:?}: {e}")))?;
         }
         if self.collect.routes.is_empty() || self.eval.routes.is_empty() {
-            return Err(LearnerError::Config("collect.routes and eval.routes must not be empty".into()));
+            return Err(LearnerError::Config(
+                "collect.routes and eval.routes must not be empty".into(),
+            ));
         }
-        if let Some(r) = self.eval.routes.iter().find(|r| self.collect.routes.contains(r) || self.dagger.routes.contains(r)) {
-            return Err(LearnerError::Config(format!("eval route {r} is also a training route: held-out routes must be unseen")));
+        if let Some(r) = self
+            .eval
+            .routes
+            .iter()
+            .find(|r| self.collect.routes.contains(r) || self.dagger.routes.contains(r))
+        {
+            return Err(LearnerError::Config(format!(
+                "eval route {r} is also a training route: held-out routes must be unseen"
+            )));
         }
         if !(0.0..=1.0).contains(&self.dagger.beta) {
             return Err(LearnerError::Config("dagger.beta must be in [0, 1]".into()));
@@ -242,7 +291,16 @@ mod tests {
 
     #[test]
     fn overrides_apply_and_are_validated() {
-        let c = ExperimentConfig::load(None, &["dagger.iterations=1".into(), "name=x".into(), "seeds=[4, 5]".into(), "policy.adam.lr=0.001".into()]).unwrap();
+        let c = ExperimentConfig::load(
+            None,
+            &[
+                "dagger.iterations=1".into(),
+                "name=x".into(),
+                "seeds=[4, 5]".into(),
+                "policy.adam.lr=0.001".into(),
+            ],
+        )
+        .unwrap();
         assert_eq!(c.dagger.iterations, 1);
         assert_eq!(c.name, "x");
         assert_eq!(c.seeds, vec![4, 5]);

@@ -31,7 +31,11 @@ pub fn scene(rng: &mut ChaCha8Rng) -> (Vec<u8>, f32) {
     let mut img = vec![0u8; ww * H * 3];
     let horizon = rng.gen_range(10..16);
     let sky = [rng.gen_range(120..200u8), rng.gen_range(150..220), 230];
-    let ground = [rng.gen_range(40..90u8), rng.gen_range(100..160), rng.gen_range(30..70)];
+    let ground = [
+        rng.gen_range(40..90u8),
+        rng.gen_range(100..160),
+        rng.gen_range(30..70),
+    ];
     for y in 0..H {
         for x in 0..ww {
             let c = if y < horizon { sky } else { ground };
@@ -76,8 +80,12 @@ pub fn dataset(dir: &Path, n: usize, seed: u64) -> Dataset {
         family: Some("ground".into()),
     };
     let mut ds = Dataset::open_or_create(dir, &spec).expect("create fixture dataset");
-    ds.register_sim(&sim_info("fx", &["left", "center", "right"], &[0.05, 0.0, -0.05]))
-        .expect("register");
+    ds.register_sim(&sim_info(
+        "fx",
+        &["left", "center", "right"],
+        &[0.05, 0.0, -0.05],
+    ))
+    .expect("register");
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     for k in 0..n {
         let (images, a) = scene(&mut rng);

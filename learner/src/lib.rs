@@ -15,20 +15,20 @@
 //! - [`benchmarks`]: training and inference throughput on synthetic data.
 
 pub mod benchmarks;
-pub mod dagger;
-pub mod evaluation;
-pub mod experiment;
-pub mod report;
-pub mod simpool;
 pub mod checkpoint;
+pub mod dagger;
 pub mod dataset;
 pub mod device;
 pub mod error;
+pub mod evaluation;
+pub mod experiment;
 pub mod losses;
 pub mod models;
 pub mod optim;
 pub mod policy;
+pub mod report;
 pub mod setups;
+pub mod simpool;
 pub mod training;
 
 #[cfg(test)]
@@ -42,6 +42,5 @@ pub use models::{ModelConfig, RepresentationModel, Variant};
 pub use policy::Policy;
 pub use setups::{Setup, SetupConfig};
 pub use training::{
-    train_policy, train_representation, PolicyTrainConfig, RepresentationTrainConfig,
-    TrainConfig,
+    train_policy, train_representation, PolicyTrainConfig, RepresentationTrainConfig, TrainConfig,
 };

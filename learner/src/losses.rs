@@ -148,14 +148,19 @@ pub(crate) fn representation_losses_terms(
         let mapped: Vec<Tensor> = pairs
             .iter()
             .map(|&(i, j)| {
-                let m = model.learned_map(i, j).expect("pairs() yields i != j in range");
+                let m = model
+                    .learned_map(i, j)
+                    .expect("pairs() yields i != j in range");
                 m.forward(&zc.select(1, i as i64))
             })
             .collect();
         if terms.eq {
-            for (&(_, j), zp) in pairs.iter().zip(&mapped) {
-                eq = eq + zp.mse_loss(&zc.select(1, j as i64), Reduction::Mean);
-            }
+            let per_pair: Vec<Tensor> = pairs
+                .iter()
+                .zip(&mapped)
+                .map(|(&(_, j), zp)| zp.mse_loss(&zc.select(1, j as i64), Reduction::Mean))
+                .collect();
+            eq = Tensor::stack(&per_pair, 0).sum(Kind::Float);
         }
         if terms.eq_rc {
             // Decode all mapped embeddings in one call: [P*B, D] → [P, B, 3, H, W].
@@ -244,7 +249,10 @@ mod tests {
         for i in 0..3 {
             let xi = x.select(1, i);
             let zi = m.encode(&xi);
-            rc += (m.decoder.forward(&zi) - &xi).square().mean(Kind::Float).double_value(&[]);
+            rc += (m.decoder.forward(&zi) - &xi)
+                .square()
+                .mean(Kind::Float)
+                .double_value(&[]);
             for j in 0..3 {
                 if i == j {
                     continue;
@@ -253,7 +261,10 @@ mod tests {
                 let zj = m.encode(&xj);
                 let zp = m.learned_map(i as usize, j as usize).unwrap().forward(&zi);
                 eq += (&zj - &zp).square().mean(Kind::Float).double_value(&[]);
-                eq_rc += (m.decoder.forward(&zp) - &xj).square().mean(Kind::Float).double_value(&[]);
+                eq_rc += (m.decoder.forward(&zp) - &xj)
+                    .square()
+                    .mean(Kind::Float)
+                    .double_value(&[]);
             }
         }
         let v = t.values();
@@ -269,6 +280,16 @@ mod tests {
         tch::set_num_threads(2);
         tch::manual_seed(2);
         let m = RepresentationModel::new(&small_cfg(), 3, Device::Cpu).unwrap();
+        // Residual maps start as the identity (zero output layer), which blocks gradient to
+        // their first layer; give them generic weights, as after some training.
+        tch::no_grad(|| {
+            for (name, mut t) in m.vs.variables() {
+                if name.contains(".l2.") {
+                    let r = t.randn_like() * 0.1;
+                    t.copy_(&r);
+                }
+            }
+        });
         let x = batch(&m, 2);
         let w = LossWeights::default();
         let all: Vec<String> = {
@@ -283,11 +304,23 @@ mod tests {
                 .collect()
         };
         let t = |terms| representation_losses_terms(&m, &x, &w, terms).total;
-        let rc = t(Terms { rc: true, eq: false, eq_rc: false });
+        let rc = t(Terms {
+            rc: true,
+            eq: false,
+            eq_rc: false,
+        });
         assert_eq!(reached(&m.vs, &rc), only(&["encoder.", "decoder."]));
-        let eq = t(Terms { rc: false, eq: true, eq_rc: false });
+        let eq = t(Terms {
+            rc: false,
+            eq: true,
+            eq_rc: false,
+        });
         assert_eq!(reached(&m.vs, &eq), only(&["encoder.", "maps."]));
-        let eq_rc = t(Terms { rc: false, eq: false, eq_rc: true });
+        let eq_rc = t(Terms {
+            rc: false,
+            eq: false,
+            eq_rc: true,
+        });
         assert_eq!(reached(&m.vs, &eq_rc), all);
         let total = representation_losses(&m, &x, &w).total;
         assert_eq!(reached(&m.vs, &total), all);

@@ -6,8 +6,8 @@
 //! [`images_to_tensor`]). The encoder then applies PilotNet's *fixed* normalization layer
 //! `x ↦ 2x − 1` (to `[−1, 1]`, no parameters, so it adds nothing to the parameter count), its
 //! convolutions (ReLU after each), flattens, and a linear embedding layer to `R^D` (no
-//! activation), followed by a parameter-free layer norm over D (`normalize_embedding`, default
-//! on; it keeps L_eq from being minimised by collapsing the embedding scale). The decoder is the mirror image:
+//! activation; optionally a parameter-free layer norm over D, `normalize_embedding`, off by
+//! default). The decoder is the mirror image:
 //! linear `D → C·h·w` + ReLU, transposed convolutions whose output paddings are computed from the
 //! encoder's feature sizes so that the output is exactly `H × W` for any admissible input size,
 //! and a sigmoid, giving images in `[0, 1]` again.
@@ -103,10 +103,9 @@ pub struct ModelConfig {
     pub map_residual: bool,
     /// Hidden widths of the policy MLP (paper: 100, 50, 10).
     pub policy_hidden: Vec<i64>,
-    /// Normalise each embedding (layer norm over D, no parameters). Default true: without it
-    /// the λ2-weighted L_eq is most cheaply reduced by shrinking every embedding towards a
-    /// constant (observed: per-dimension variance 1e-5 after 100 steps), which the paper's
-    /// reconstruction terms only slowly undo.
+    /// Normalise each embedding (layer norm over D, no parameters). Default false (the paper
+    /// has no such layer); it fixes the scale of each embedding, but not a collapse of all
+    /// embeddings towards one vector.
     pub normalize_embedding: bool,
 }
 
@@ -120,7 +119,7 @@ impl Default for ModelConfig {
             map_hidden: None,
             map_residual: true,
             policy_hidden: vec![100, 50, 10],
-            normalize_embedding: true,
+            normalize_embedding: false,
         }
     }
 }
@@ -142,7 +141,8 @@ impl ModelConfig {
             .unwrap_or(self.variant.default_image_size().0)
     }
     pub fn width(&self) -> i64 {
-        self.image_width.unwrap_or(self.variant.default_image_size().1)
+        self.image_width
+            .unwrap_or(self.variant.default_image_size().1)
     }
     pub fn embedding(&self) -> i64 {
         self.embedding_dim
@@ -178,10 +178,14 @@ impl ModelConfig {
     pub fn validate(&self) -> Result<()> {
         self.feature_sizes()?;
         if self.embedding() < 1 || self.map_hidden_dim() < 1 {
-            return Err(LearnerError::Config("embedding and map sizes must be ≥ 1".into()));
+            return Err(LearnerError::Config(
+                "embedding and map sizes must be ≥ 1".into(),
+            ));
         }
         if self.policy_hidden.iter().any(|&h| h < 1) {
-            return Err(LearnerError::Config("policy hidden widths must be ≥ 1".into()));
+            return Err(LearnerError::Config(
+                "policy hidden widths must be ≥ 1".into(),
+            ));
         }
         Ok(())
     }
@@ -344,11 +348,11 @@ impl Decoder {
     /// Embeddings `[N, D]` → images `[N, 3, H, W]` in `(0, 1)`.
     pub fn forward(&self, z: &Tensor) -> Tensor {
         let n = z.size()[0];
-        let mut h = self
-            .fc
-            .forward(z)
-            .relu()
-            .view([n, self.start[0], self.start[1], self.start[2]]);
+        let mut h =
+            self.fc
+                .forward(z)
+                .relu()
+                .view([n, self.start[0], self.start[1], self.start[2]]);
         let last = self.layers.len() - 1;
         for (i, l) in self.layers.iter().enumerate() {
             h = h.conv_transpose2d(
@@ -378,9 +382,20 @@ impl EquivariantMap {
     pub fn new(p: &nn::Path, cfg: &ModelConfig) -> Self {
         let d = cfg.embedding();
         let h = cfg.map_hidden_dim();
+        // A residual map starts as the identity (output layer zero-initialised): nearby
+        // viewpoints have similar embeddings, and the map need only learn the difference.
+        let out_init = if cfg.map_residual {
+            nn::LinearConfig {
+                ws_init: nn::Init::Const(0.0),
+                bs_init: Some(nn::Init::Const(0.0)),
+                bias: true,
+            }
+        } else {
+            Default::default()
+        };
         Self {
             l1: nn::linear(p / "l1", d, h, Default::default()),
-            l2: nn::linear(p / "l2", h, d, Default::default()),
+            l2: nn::linear(p / "l2", h, d, out_init),
             residual: cfg.map_residual,
         }
     }
@@ -547,7 +562,8 @@ impl RepresentationModel {
         for i in 0..n_cams {
             for j in 0..n_cams {
                 maps.push(
-                    (i != j).then(|| EquivariantMap::new(&(&root / "maps" / format!("m{i}_{j}")), cfg)),
+                    (i != j)
+                        .then(|| EquivariantMap::new(&(&root / "maps" / format!("m{i}_{j}")), cfg)),
                 );
             }
         }
@@ -576,7 +592,11 @@ impl RepresentationModel {
     /// Ordered camera pairs `(i, j)`, `i ≠ j`, in a fixed order.
     pub fn pairs(&self) -> Vec<(usize, usize)> {
         (0..self.n_cams)
-            .flat_map(|i| (0..self.n_cams).filter(move |&j| j != i).map(move |j| (i, j)))
+            .flat_map(|i| {
+                (0..self.n_cams)
+                    .filter(move |&j| j != i)
+                    .map(move |j| (i, j))
+            })
             .collect()
     }
 
@@ -643,7 +663,12 @@ mod tests {
         let vs = nn::VarStore::new(Device::Cpu);
         let cfg = ModelConfig::pilotnet();
         let enc = Encoder::new(&(vs.root() / "e"), &cfg).unwrap();
-        let head = PolicyNet::new(&(vs.root() / "p"), cfg.flat_dim().unwrap(), &cfg.policy_hidden, 1);
+        let head = PolicyNet::new(
+            &(vs.root() / "p"),
+            cfg.flat_dim().unwrap(),
+            &cfg.policy_hidden,
+            1,
+        );
         assert_eq!(enc.conv_parameter_count(), 131_348);
         assert_eq!(head.parameter_count(), 120_871);
         assert_eq!(enc.conv_parameter_count() + head.parameter_count(), 252_219);
@@ -695,13 +720,18 @@ mod tests {
         assert!(r.map(&z, 1, 0).equal(&r2.map(&z, 1, 0)));
         assert!(!r.map(&z, 1, 0).equal(&r.map(&z, 1, 2)));
         // Z: [N=2, cams=3, D=2]
-        let zz = Tensor::from_slice(&[0f32, 0., 1., 1., 2., 2., 0., 0., 3., 3., 4., 4.])
-            .view([2, 3, 2]);
+        let zz =
+            Tensor::from_slice(&[0f32, 0., 1., 1., 2., 2., 0., 0., 3., 3., 4., 4.]).view([2, 3, 2]);
         let t = TranslationMap::fit(&zz, 1);
         let expect = Tensor::from_slice(&[-2f32, -2., 0., 0., 1., 1.]).view([3, 2]);
         assert!(t.deltas.allclose(&expect, 1e-6, 1e-6, false));
         let zc = Tensor::from_slice(&[5f32, 5.]).view([1, 2]);
         let out = t.map(&zc, 1, 2);
-        assert!(out.allclose(&Tensor::from_slice(&[6f32, 6.]).view([1, 2]), 1e-6, 1e-6, false));
+        assert!(out.allclose(
+            &Tensor::from_slice(&[6f32, 6.]).view([1, 2]),
+            1e-6,
+            1e-6,
+            false
+        ));
     }
 }

@@ -113,10 +113,7 @@ impl Adam {
             named.push((format!("m.{name}"), m.shallow_clone()));
             named.push((format!("v.{name}"), v.shallow_clone()));
         }
-        named.push((
-            "step".to_string(),
-            Tensor::from_slice(&[self.step as i64]),
-        ));
+        named.push(("step".to_string(), Tensor::from_slice(&[self.step as i64])));
         Ok(Tensor::save_multi(&named, path)?)
     }
 

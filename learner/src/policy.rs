@@ -91,7 +91,10 @@ impl Policy {
     }
     /// Expected `(height, width)` of input images.
     pub fn image_size(&self) -> (usize, usize) {
-        (self.meta.model.height() as usize, self.meta.model.width() as usize)
+        (
+            self.meta.model.height() as usize,
+            self.meta.model.width() as usize,
+        )
     }
 
     /// Actions for a batch of RGB8 HWC images already at the model's size (one per simulator).
@@ -145,7 +148,10 @@ impl Policy {
     pub fn save(&self, dir: &Path) -> Result<()> {
         std::fs::create_dir_all(dir).at(dir)?;
         self.vs.save(dir.join("weights.ot"))?;
-        write_atomic(&dir.join("policy.json"), &serde_json::to_vec_pretty(&self.meta)?)
+        write_atomic(
+            &dir.join("policy.json"),
+            &serde_json::to_vec_pretty(&self.meta)?,
+        )
     }
 
     /// Loads a policy saved by [`Self::save`] onto `device`.

@@ -24,7 +24,11 @@ fn pm((m, h): (f64, f64), digits: usize) -> String {
 
 /// Writes `results.json` and `report.md`; returns the markdown.
 pub fn write_report(dir: &Path, results: &Results, notes: &[String]) -> Result<String> {
-    std::fs::write(dir.join("results.json"), serde_json::to_vec_pretty(results)?).at(dir.join("results.json"))?;
+    std::fs::write(
+        dir.join("results.json"),
+        serde_json::to_vec_pretty(results)?,
+    )
+    .at(dir.join("results.json"))?;
     let c = &results.config;
     let mut md = String::new();
     let _ = writeln!(md, "# equibridge run `{}`\n", results.name);
@@ -63,7 +67,14 @@ pub fn write_report(dir: &Path, results: &Results, notes: &[String]) -> Result<S
         );
         let _ = writeln!(md, "### DAgger iteration 0\n\n| setup | interventions | autonomy (%) | cross-track error (m) |\n|---|---|---|---|");
         for a in agg.iter().filter(|a| a.iteration == 0) {
-            let _ = writeln!(md, "| {} | {} | {} | {} |", a.setup, pm(a.interventions, 1), pm(a.autonomy, 1), pm(a.cte, 2));
+            let _ = writeln!(
+                md,
+                "| {} | {} | {} | {} |",
+                a.setup,
+                pm(a.interventions, 1),
+                pm(a.autonomy, 1),
+                pm(a.cte, 2)
+            );
         }
         let its: Vec<u32> = {
             let mut v: Vec<u32> = agg.iter().map(|a| a.iteration).collect();
@@ -71,7 +82,10 @@ pub fn write_report(dir: &Path, results: &Results, notes: &[String]) -> Result<S
             v.dedup();
             v
         };
-        let _ = write!(md, "\n### Cross-track error (m) over DAgger iterations\n\n| setup |");
+        let _ = write!(
+            md,
+            "\n### Cross-track error (m) over DAgger iterations\n\n| setup |"
+        );
         for i in &its {
             let _ = write!(md, " it {i} |");
         }
@@ -85,7 +99,11 @@ pub fn write_report(dir: &Path, results: &Results, notes: &[String]) -> Result<S
         for s in setups {
             let _ = write!(md, "| {s} |");
             for i in &its {
-                let cell = agg.iter().find(|a| a.setup == s && a.iteration == *i).map(|a| format!("{} ({:.0} int.)", pm(a.cte, 2), a.interventions.0)).unwrap_or_default();
+                let cell = agg
+                    .iter()
+                    .find(|a| a.setup == s && a.iteration == *i)
+                    .map(|a| format!("{} ({:.0} int.)", pm(a.cte, 2), a.interventions.0))
+                    .unwrap_or_default();
                 let _ = write!(md, " {cell} |");
             }
             let _ = writeln!(md);
@@ -95,7 +113,11 @@ pub fn write_report(dir: &Path, results: &Results, notes: &[String]) -> Result<S
     if !results.param_changes.is_empty() {
         let _ = writeln!(md, "## Live parameter changes\n\n| parameter | value | applied at | t (s) |\n|---|---|---|---|");
         for p in &results.param_changes {
-            let _ = writeln!(md, "| {} | {} | {} | {:.1} |", p.name, p.value, p.applied_at, p.elapsed_s);
+            let _ = writeln!(
+                md,
+                "| {} | {} | {} | {:.1} |",
+                p.name, p.value, p.applied_at, p.elapsed_s
+            );
         }
     }
     std::fs::write(dir.join("report.md"), &md).at(dir.join("report.md"))?;
@@ -114,26 +136,48 @@ pub fn plot_cte(dir: &Path, results: &Results, family: Family) -> Result<()> {
     let max_it = agg.iter().map(|a| a.iteration).max().unwrap_or(0).max(1);
     let max_cte = agg.iter().map(|a| a.cte.0 + a.cte.1).fold(0.1, f64::max) * 1.1;
     let mut chart = ChartBuilder::on(&root)
-        .caption(format!("{family}: cross-track error vs DAgger iteration"), ("sans-serif", 22))
+        .caption(
+            format!("{family}: cross-track error vs DAgger iteration"),
+            ("sans-serif", 22),
+        )
         .margin(12)
         .x_label_area_size(36)
         .y_label_area_size(52)
         .build_cartesian_2d(-0.2f64..max_it as f64 + 0.2, 0f64..max_cte)
         .map_err(plot_err)?;
-    chart.configure_mesh().x_desc("DAgger iteration").y_desc("cross-track error (m)").x_labels(max_it as usize + 1).draw().map_err(plot_err)?;
+    chart
+        .configure_mesh()
+        .x_desc("DAgger iteration")
+        .y_desc("cross-track error (m)")
+        .x_labels(max_it as usize + 1)
+        .draw()
+        .map_err(plot_err)?;
     let mut setups: Vec<&str> = agg.iter().map(|a| a.setup.as_str()).collect();
     setups.dedup();
     for (k, s) in setups.iter().enumerate() {
         let color = Palette99::pick(k).to_rgba();
-        let pts: Vec<(f64, f64)> = agg.iter().filter(|a| a.setup == *s).map(|a| (a.iteration as f64, a.cte.0)).collect();
+        let pts: Vec<(f64, f64)> = agg
+            .iter()
+            .filter(|a| a.setup == *s)
+            .map(|a| (a.iteration as f64, a.cte.0))
+            .collect();
         chart
             .draw_series(LineSeries::new(pts.clone(), color.stroke_width(2)))
             .map_err(plot_err)?
             .label(s.to_string())
-            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], color.stroke_width(2)));
-        chart.draw_series(pts.iter().map(|p| Circle::new(*p, 4, color.filled()))).map_err(plot_err)?;
+            .legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 18, y)], color.stroke_width(2))
+            });
+        chart
+            .draw_series(pts.iter().map(|p| Circle::new(*p, 4, color.filled())))
+            .map_err(plot_err)?;
     }
-    chart.configure_series_labels().border_style(BLACK).background_style(WHITE.mix(0.8)).draw().map_err(plot_err)?;
+    chart
+        .configure_series_labels()
+        .border_style(BLACK)
+        .background_style(WHITE.mix(0.8))
+        .draw()
+        .map_err(plot_err)?;
     root.present().map_err(plot_err)?;
     Ok(())
 }
@@ -143,11 +187,27 @@ pub fn plot_cte(dir: &Path, results: &Results, family: Family) -> Result<()> {
 pub fn plot_trajectories(dir: &Path, results: &Results, family: Family) -> Result<()> {
     let seed = results.config.seeds[0];
     let wanted = ["center", "equivariant", "all-cameras"];
-    let rows: Vec<_> = results.rows.iter().filter(|r| r.family == family && r.iteration == 0 && r.seed == seed && wanted.contains(&r.setup.as_str())).collect();
-    let Some(first) = rows.first().and_then(|r| r.episodes.first()) else { return Ok(()) };
+    let rows: Vec<_> = results
+        .rows
+        .iter()
+        .filter(|r| {
+            r.family == family
+                && r.iteration == 0
+                && r.seed == seed
+                && wanted.contains(&r.setup.as_str())
+        })
+        .collect();
+    let Some(first) = rows.first().and_then(|r| r.episodes.first()) else {
+        return Ok(());
+    };
     let (mut x0, mut x1, mut y0, mut y1) = (f32::MAX, f32::MIN, f32::MAX, f32::MIN);
     for r in &rows {
-        for p in r.episodes.first().map(|e| e.trajectory.as_slice()).unwrap_or(&[]) {
+        for p in r
+            .episodes
+            .first()
+            .map(|e| e.trajectory.as_slice())
+            .unwrap_or(&[])
+        {
             x0 = x0.min(p.x.min(p.ref_x));
             x1 = x1.max(p.x.max(p.ref_x));
             y0 = y0.min(p.y.min(p.ref_y));
@@ -159,41 +219,93 @@ pub fn plot_trajectories(dir: &Path, results: &Results, family: Family) -> Resul
     let root = BitMapBackend::new(&path, (800, 700)).into_drawing_area();
     root.fill(&WHITE).map_err(plot_err)?;
     let mut chart = ChartBuilder::on(&root)
-        .caption(format!("{family}: held-out route {} (seed {seed}, iteration 0)", first.seed), ("sans-serif", 20))
+        .caption(
+            format!(
+                "{family}: held-out route {} (seed {seed}, iteration 0)",
+                first.seed
+            ),
+            ("sans-serif", 20),
+        )
         .margin(12)
         .x_label_area_size(32)
         .y_label_area_size(44)
-        .build_cartesian_2d((x0 - pad) as f64..(x1 + pad) as f64, (y0 - pad) as f64..(y1 + pad) as f64)
+        .build_cartesian_2d(
+            (x0 - pad) as f64..(x1 + pad) as f64,
+            (y0 - pad) as f64..(y1 + pad) as f64,
+        )
         .map_err(plot_err)?;
-    chart.configure_mesh().x_desc("x (m)").y_desc("y (m)").draw().map_err(plot_err)?;
-    let reference: Vec<(f64, f64)> = first.trajectory.iter().map(|p| (p.ref_x as f64, p.ref_y as f64)).collect();
+    chart
+        .configure_mesh()
+        .x_desc("x (m)")
+        .y_desc("y (m)")
+        .draw()
+        .map_err(plot_err)?;
+    let reference: Vec<(f64, f64)> = first
+        .trajectory
+        .iter()
+        .map(|p| (p.ref_x as f64, p.ref_y as f64))
+        .collect();
     chart
         .draw_series(LineSeries::new(reference, BLACK.stroke_width(3)))
         .map_err(plot_err)?
         .label("reference")
         .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], BLACK.stroke_width(3)));
     for (k, r) in rows.iter().enumerate() {
-        let Some(ep) = r.episodes.first() else { continue };
+        let Some(ep) = r.episodes.first() else {
+            continue;
+        };
         let color = Palette99::pick(k + 1).to_rgba();
-        let pts: Vec<(f64, f64)> = ep.trajectory.iter().map(|p| (p.x as f64, p.y as f64)).collect();
+        let pts: Vec<(f64, f64)> = ep
+            .trajectory
+            .iter()
+            .map(|p| (p.x as f64, p.y as f64))
+            .collect();
         chart
             .draw_series(LineSeries::new(pts, color.stroke_width(2)))
             .map_err(plot_err)?
             .label(format!("{} ({} interventions)", r.setup, ep.interventions))
-            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], color.stroke_width(2)));
+            .legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 18, y)], color.stroke_width(2))
+            });
         // Mark where each takeover began.
-        let starts: Vec<(f64, f64)> = ep.trajectory.windows(2).filter(|w| w[1].intervening && !w[0].intervening).map(|w| (w[1].x as f64, w[1].y as f64)).collect();
-        chart.draw_series(starts.into_iter().map(|p| Cross::new(p, 7, color.stroke_width(3)))).map_err(plot_err)?;
+        let starts: Vec<(f64, f64)> = ep
+            .trajectory
+            .windows(2)
+            .filter(|w| w[1].intervening && !w[0].intervening)
+            .map(|w| (w[1].x as f64, w[1].y as f64))
+            .collect();
+        chart
+            .draw_series(
+                starts
+                    .into_iter()
+                    .map(|p| Cross::new(p, 7, color.stroke_width(3))),
+            )
+            .map_err(plot_err)?;
     }
-    chart.configure_series_labels().border_style(BLACK).background_style(WHITE.mix(0.8)).draw().map_err(plot_err)?;
+    chart
+        .configure_series_labels()
+        .border_style(BLACK)
+        .background_style(WHITE.mix(0.8))
+        .draw()
+        .map_err(plot_err)?;
     root.present().map_err(plot_err)?;
     Ok(())
 }
 
 /// Real side-camera images beside those decoded from M_{c→side}(Z_c), for a few samples.
-pub fn plot_reconstructions(dir: &Path, family: Family, model: &RepresentationModel, data: &Dataset, samples: usize) -> Result<()> {
+pub fn plot_reconstructions(
+    dir: &Path,
+    family: Family,
+    model: &RepresentationModel,
+    data: &Dataset,
+    samples: usize,
+) -> Result<()> {
     let spec = data.spec();
-    let (Some(c), Some(l), Some(r)) = (spec.camera_index("center"), spec.camera_index("left"), spec.camera_index("right")) else {
+    let (Some(c), Some(l), Some(r)) = (
+        spec.camera_index("center"),
+        spec.camera_index("left"),
+        spec.camera_index("right"),
+    ) else {
         return Ok(());
     };
     let (h, w) = (spec.height as usize, spec.width as usize);
@@ -204,13 +316,20 @@ pub fn plot_reconstructions(dir: &Path, family: Family, model: &RepresentationMo
     let idx: Vec<usize> = (0..n).map(|k| k * data.len() / n).collect();
     let decode = |side: usize| -> Result<Vec<u8>> {
         let x = data.batch_images(&idx, &[c], model.device());
-        let map = model.learned_map(c, side).ok_or_else(|| LearnerError::NotFound("learned map".into()))?;
+        let map = model
+            .learned_map(c, side)
+            .ok_or_else(|| LearnerError::NotFound("learned map".into()))?;
         let out = tch::no_grad(|| {
             let z = model.encode(&x.select(1, 0));
             model.decoder.forward(&map.forward(&z))
         });
         // [N, 3, H, W] in [0, 1] → [N, H, W, 3] bytes.
-        let bytes = (out.clamp(0.0, 1.0) * 255.0).round().to_kind(tch::Kind::Uint8).permute([0, 2, 3, 1]).contiguous().to_device(tch::Device::Cpu);
+        let bytes = (out.clamp(0.0, 1.0) * 255.0)
+            .round()
+            .to_kind(tch::Kind::Uint8)
+            .permute([0, 2, 3, 1])
+            .contiguous()
+            .to_device(tch::Device::Cpu);
         let mut v = vec![0u8; n * h * w * 3];
         let len = v.len();
         bytes.copy_data_u8(&mut v, len);
@@ -220,19 +339,34 @@ pub fn plot_reconstructions(dir: &Path, family: Family, model: &RepresentationMo
     let pred_r = decode(r)?;
     // Columns: real left | predicted left | real center | predicted right | real right.
     let gap = 4;
-    let mut img = image::RgbImage::from_pixel((5 * w + 4 * gap) as u32, (n * h + (n - 1) * gap) as u32, image::Rgb([255, 255, 255]));
+    let mut img = image::RgbImage::from_pixel(
+        (5 * w + 4 * gap) as u32,
+        (n * h + (n - 1) * gap) as u32,
+        image::Rgb([255, 255, 255]),
+    );
     for (k, &i) in idx.iter().enumerate() {
-        let cols: [&[u8]; 5] = [data.image(i, l), &pred_l[k * h * w * 3..(k + 1) * h * w * 3], data.image(i, c), &pred_r[k * h * w * 3..(k + 1) * h * w * 3], data.image(i, r)];
+        let cols: [&[u8]; 5] = [
+            data.image(i, l),
+            &pred_l[k * h * w * 3..(k + 1) * h * w * 3],
+            data.image(i, c),
+            &pred_r[k * h * w * 3..(k + 1) * h * w * 3],
+            data.image(i, r),
+        ];
         for (col, src) in cols.iter().enumerate() {
             for y in 0..h {
                 for x in 0..w {
                     let p = (y * w + x) * 3;
-                    img.put_pixel((col * (w + gap) + x) as u32, (k * (h + gap) + y) as u32, image::Rgb([src[p], src[p + 1], src[p + 2]]));
+                    img.put_pixel(
+                        (col * (w + gap) + x) as u32,
+                        (k * (h + gap) + y) as u32,
+                        image::Rgb([src[p], src[p + 1], src[p + 2]]),
+                    );
                 }
             }
         }
     }
     let path = dir.join(format!("reconstructions_{family}.png"));
-    img.save(&path).map_err(|e| LearnerError::Image(e.to_string()))?;
+    img.save(&path)
+        .map_err(|e| LearnerError::Image(e.to_string()))?;
     Ok(())
 }

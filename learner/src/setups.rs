@@ -212,7 +212,9 @@ pub struct PolicyData {
 
 impl fmt::Debug for PolicyData {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.debug_struct("PolicyData").field("rows", &self.len()).finish()
+        f.debug_struct("PolicyData")
+            .field("rows", &self.len())
+            .finish()
     }
 }
 
@@ -250,18 +252,22 @@ pub fn build_policy_data(
 ) -> Result<PolicyData> {
     let n_cams = dataset.spec().n_cams();
     let na = dataset.spec().n_actions as i64;
-    let c = dataset.spec().camera_index(&cfg.center_camera).ok_or_else(|| {
-        LearnerError::NotFound(format!("camera {:?} in the dataset", cfg.center_camera))
-    })?;
+    let c = dataset
+        .spec()
+        .camera_index(&cfg.center_camera)
+        .ok_or_else(|| {
+            LearnerError::NotFound(format!("camera {:?} in the dataset", cfg.center_camera))
+        })?;
     // Rows of the cache to use.
     let (rows, samples): (Vec<i64>, Vec<usize>) = match indices {
-        None => (
-            (0..cache.len() as i64).collect(),
-            cache.indices.clone(),
-        ),
+        None => ((0..cache.len() as i64).collect(), cache.indices.clone()),
         Some(idx) => {
-            let pos: std::collections::HashMap<usize, usize> =
-                cache.indices.iter().enumerate().map(|(k, &i)| (i, k)).collect();
+            let pos: std::collections::HashMap<usize, usize> = cache
+                .indices
+                .iter()
+                .enumerate()
+                .map(|(k, &i)| (i, k))
+                .collect();
             let mut r = Vec::with_capacity(idx.len());
             for i in idx {
                 r.push(*pos.get(i).ok_or_else(|| {
@@ -280,15 +286,27 @@ pub fn build_policy_data(
     let others: Vec<usize> = (0..n_cams).filter(|&j| j != c).collect();
 
     let mut zs: Vec<Tensor> = vec![zc.shallow_clone()];
-    let mut acts: Vec<Tensor> = vec![actions_tensor(corrected_labels(dataset, &samples, c)?, n, na)];
+    let mut acts: Vec<Tensor> = vec![actions_tensor(
+        corrected_labels(dataset, &samples, c)?,
+        n,
+        na,
+    )];
     let mut src: Vec<usize> = samples.clone();
 
-    let mapped = |map: &dyn EmbeddingMap, zs: &mut Vec<Tensor>, acts: &mut Vec<Tensor>, src: &mut Vec<usize>| -> Result<()> {
+    let mapped = |map: &dyn EmbeddingMap,
+                  zs: &mut Vec<Tensor>,
+                  acts: &mut Vec<Tensor>,
+                  src: &mut Vec<usize>|
+     -> Result<()> {
         let dev = model.device();
         for &j in &others {
             let p = tch::no_grad(|| map.map(&zc.to_device(dev), c, j).to_device(Device::Cpu));
             zs.push(p);
-            acts.push(actions_tensor(corrected_labels(dataset, &samples, j)?, n, na));
+            acts.push(actions_tensor(
+                corrected_labels(dataset, &samples, j)?,
+                n,
+                na,
+            ));
             src.extend_from_slice(&samples);
         }
         Ok(())
@@ -298,7 +316,12 @@ pub fn build_policy_data(
         Setup::Center => {}
         Setup::Equivariant => mapped(model, &mut zs, &mut acts, &mut src)?,
         Setup::RandomMap => {
-            let r = RandomMap::new(n_cams, model.cfg.embedding(), cfg.seed ^ 0x5EED, model.device());
+            let r = RandomMap::new(
+                n_cams,
+                model.cfg.embedding(),
+                cfg.seed ^ 0x5EED,
+                model.device(),
+            );
             mapped(&r, &mut zs, &mut acts, &mut src)?
         }
         Setup::TranslationMap => {
@@ -308,7 +331,11 @@ pub fn build_policy_data(
         Setup::AllCameras => {
             for &j in &others {
                 zs.push(z.select(1, j as i64));
-                acts.push(actions_tensor(corrected_labels(dataset, &samples, j)?, n, na));
+                acts.push(actions_tensor(
+                    corrected_labels(dataset, &samples, j)?,
+                    n,
+                    na,
+                ));
                 src.extend_from_slice(&samples);
             }
         }
@@ -316,7 +343,9 @@ pub fn build_policy_data(
             let sigma = *sigma;
             let copies = cfg.noise_copies.unwrap_or(n_cams - 1);
             let dev = model.device();
-            tch::manual_seed((cfg.seed ^ (sigma.to_bits() as u64).wrapping_mul(0x9E37_79B9)) as i64);
+            tch::manual_seed(
+                (cfg.seed ^ (sigma.to_bits() as u64).wrapping_mul(0x9E37_79B9)) as i64,
+            );
             let labels = actions_tensor(corrected_labels(dataset, &samples, c)?, n, na);
             for _ in 0..copies {
                 let parts: Vec<Tensor> = tch::no_grad(|| {
@@ -359,7 +388,10 @@ mod tests {
         assert_eq!(Setup::all().len(), 10);
         let j = serde_json::to_string(&Setup::AllCameras).unwrap();
         assert_eq!(j, "\"all-cameras\"");
-        assert_eq!(serde_json::from_str::<Setup>(&j).unwrap(), Setup::AllCameras);
+        assert_eq!(
+            serde_json::from_str::<Setup>(&j).unwrap(),
+            Setup::AllCameras
+        );
     }
 
     #[test]
@@ -386,8 +418,14 @@ mod tests {
             assert!((d.actions.double_value(&[0, 0]) - a2).abs() < 1e-6);
             if !matches!(s, Setup::Center | Setup::Noise(_)) {
                 // Rows 6..12 are camera 0 ("left", correction +0.05 in the fixture's SimInfo).
-                assert!((d.actions.double_value(&[6, 0]) - (a2 + 0.05)).abs() < 1e-6, "{s}");
-                assert!((d.actions.double_value(&[12, 0]) - (a2 - 0.05)).abs() < 1e-6, "{s}");
+                assert!(
+                    (d.actions.double_value(&[6, 0]) - (a2 + 0.05)).abs() < 1e-6,
+                    "{s}"
+                );
+                assert!(
+                    (d.actions.double_value(&[12, 0]) - (a2 - 0.05)).abs() < 1e-6,
+                    "{s}"
+                );
             }
             if let Setup::Noise(_) = s {
                 assert!((d.actions.double_value(&[6, 0]) - a2).abs() < 1e-6);

@@ -125,7 +125,12 @@ pub struct SimPool {
 }
 
 impl SimPool {
-    pub async fn new(session: &Session, ks: &KeySpace, family: Family, cfg: PoolConfig) -> Result<Self> {
+    pub async fn new(
+        session: &Session,
+        ks: &KeySpace,
+        family: Family,
+        cfg: PoolConfig,
+    ) -> Result<Self> {
         // Lockstep bounds the frames in flight to one per simulator; the queue leaves room for
         // hundreds of simulators before anything is dropped (and counted).
         let frames = pubsub::subscribe_bounded(session, ks.all_sims(SimKey::Frames), 1024).await?;
@@ -155,7 +160,12 @@ impl SimPool {
         self.sims.is_empty()
     }
 
-    async fn on_event(&mut self, ev: DiscoveryEvent, active: &mut BTreeMap<String, Active>, queue: &mut VecDeque<EpisodeJob>) -> Result<()> {
+    async fn on_event(
+        &mut self,
+        ev: DiscoveryEvent,
+        active: &mut BTreeMap<String, Active>,
+        queue: &mut VecDeque<EpisodeJob>,
+    ) -> Result<()> {
         match ev {
             DiscoveryEvent::Joined(info) => {
                 if info.family != self.family {
@@ -166,10 +176,22 @@ impl SimPool {
                     tracing::warn!(sim = %id, "simulator has no camera named center; ignoring it");
                     return Ok(());
                 };
-                let actions = pubsub::publisher(&self.session, self.ks.sim(&id, SimKey::Action), Stream::Actions).await?;
+                let actions = pubsub::publisher(
+                    &self.session,
+                    self.ks.sim(&id, SimKey::Action),
+                    Stream::Actions,
+                )
+                .await?;
                 pubsub::wait_matching(&actions, Duration::from_secs(3)).await;
                 tracing::info!(sim = %id, simulator = info.simulator, "simulator joined");
-                self.sims.insert(info.sim_id.clone(), SimHandle { info: *info, actions, center });
+                self.sims.insert(
+                    info.sim_id.clone(),
+                    SimHandle {
+                        info: *info,
+                        actions,
+                        center,
+                    },
+                );
             }
             DiscoveryEvent::Left(id) => {
                 if self.sims.remove(id.as_str()).is_some() {
@@ -211,7 +233,13 @@ impl SimPool {
                 noise_seed: Some(job.seed.wrapping_mul(7919).wrapping_add(17)),
             }),
         };
-        let bytes = query_one(&self.session, &self.ks.sim(&id, SimKey::Control), Some(codec::encode(&req)), self.cfg.control_timeout).await?;
+        let bytes = query_one(
+            &self.session,
+            &self.ks.sim(&id, SimKey::Control),
+            Some(codec::encode(&req)),
+            self.cfg.control_timeout,
+        )
+        .await?;
         let reply: ControlReply = codec::decode_plain(&bytes, &Limits::default())?;
         Ok(reply.episode)
     }
@@ -230,12 +258,28 @@ impl SimPool {
         let limits = Limits::default();
         loop {
             // Give every idle simulator a job.
-            let idle: Vec<String> = self.sims.keys().filter(|k| !active.contains_key(*k)).cloned().collect();
+            let idle: Vec<String> = self
+                .sims
+                .keys()
+                .filter(|k| !active.contains_key(*k))
+                .cloned()
+                .collect();
             for sim in idle {
                 let Some(job) = queue.pop_front() else { break };
                 match self.start(&sim, &job).await {
                     Ok(episode) => {
-                        active.insert(sim, Active { job, episode, cte_sum: 0.0, cte_n: 0, fallback: 0, traj: Vec::new(), last_step: None });
+                        active.insert(
+                            sim,
+                            Active {
+                                job,
+                                episode,
+                                cte_sum: 0.0,
+                                cte_n: 0,
+                                fallback: 0,
+                                traj: Vec::new(),
+                                last_step: None,
+                            },
+                        );
                     }
                     Err(e) => {
                         tracing::warn!(sim, job = job.key, "reset failed: {e}");
@@ -249,7 +293,11 @@ impl SimPool {
             if active.is_empty() && queue.is_empty() {
                 break;
             }
-            let wait = if active.is_empty() { self.cfg.join_timeout } else { self.cfg.stall_timeout };
+            let wait = if active.is_empty() {
+                self.cfg.join_timeout
+            } else {
+                self.cfg.stall_timeout
+            };
             let mut received = Vec::new();
             tokio::select! {
                 ev = self.events.recv() => match ev {
@@ -292,11 +340,18 @@ impl SimPool {
                     self.rejects.unknown_key(&r.key);
                     continue;
                 };
-                let (Some(handle), Some(act)) = (self.sims.get(from.as_str()), active.get_mut(from.as_str())) else {
+                let (Some(handle), Some(act)) =
+                    (self.sims.get(from.as_str()), active.get_mut(from.as_str()))
+                else {
                     continue;
                 };
                 let bytes = r.bytes();
-                let b = match codec::decode_frame_bundle(&bytes, Some(from.as_str()), Some(handle.info.cameras.len()), &limits) {
+                let b = match codec::decode_frame_bundle(
+                    &bytes,
+                    Some(from.as_str()),
+                    Some(handle.info.cameras.len()),
+                    &limits,
+                ) {
                     Ok(b) => b,
                     Err(e) => {
                         self.rejects.record(&r.key, &e);
@@ -328,7 +383,9 @@ impl SimPool {
                     });
                 }
                 if b.done {
-                    let Some(a) = active.remove(from.as_str()) else { continue };
+                    let Some(a) = active.remove(from.as_str()) else {
+                        continue;
+                    };
                     let takeover = handle.info.episode.takeover_s as f64;
                     let elapsed = b.sim_time.max(1e-9);
                     outcomes.push(EpisodeOutcome {
@@ -338,8 +395,13 @@ impl SimPool {
                         steps: b.step,
                         sim_time_s: b.sim_time,
                         interventions: s.interventions,
-                        mean_cte_m: if a.cte_n > 0 { a.cte_sum / a.cte_n as f64 } else { 0.0 },
-                        autonomy_pct: ((1.0 - s.interventions as f64 * takeover / elapsed) * 100.0).max(0.0),
+                        mean_cte_m: if a.cte_n > 0 {
+                            a.cte_sum / a.cte_n as f64
+                        } else {
+                            0.0
+                        },
+                        autonomy_pct: ((1.0 - s.interventions as f64 * takeover / elapsed) * 100.0)
+                            .max(0.0),
                         fallback_steps: a.fallback,
                         trajectory: a.traj,
                     });
@@ -358,12 +420,21 @@ impl SimPool {
             // One batched inference per image size (simulators may render different sizes).
             let mut values: Vec<Vec<f32>> = vec![Vec::new(); pending.len()];
             if let Some(actor) = actor.as_deref_mut() {
-                let mut sizes: Vec<(usize, usize)> = pending.iter().filter(|p| p.image.is_some()).map(|p| p.size).collect();
+                let mut sizes: Vec<(usize, usize)> = pending
+                    .iter()
+                    .filter(|p| p.image.is_some())
+                    .map(|p| p.size)
+                    .collect();
                 sizes.sort_unstable();
                 sizes.dedup();
                 for size in sizes {
-                    let idx: Vec<usize> = (0..pending.len()).filter(|&i| pending[i].image.is_some() && pending[i].size == size).collect();
-                    let imgs: Vec<&[u8]> = idx.iter().filter_map(|&i| pending[i].image.as_deref()).collect();
+                    let idx: Vec<usize> = (0..pending.len())
+                        .filter(|&i| pending[i].image.is_some() && pending[i].size == size)
+                        .collect();
+                    let imgs: Vec<&[u8]> = idx
+                        .iter()
+                        .filter_map(|&i| pending[i].image.as_deref())
+                        .collect();
                     let out = tokio::task::block_in_place(|| actor.act(&imgs, size.0, size.1))?;
                     for (k, i) in idx.into_iter().enumerate() {
                         values[i] = out[k].clone();
@@ -371,8 +442,16 @@ impl SimPool {
                 }
             }
             for (p, v) in pending.iter().zip(values) {
-                let Some(handle) = self.sims.get(&p.sim) else { continue };
-                let a = Action { version: SCHEMA_VERSION, sim_id: p.sim.clone(), episode: p.episode, step: p.step, values: v };
+                let Some(handle) = self.sims.get(&p.sim) else {
+                    continue;
+                };
+                let a = Action {
+                    version: SCHEMA_VERSION,
+                    sim_id: p.sim.clone(),
+                    episode: p.episode,
+                    step: p.step,
+                    values: v,
+                };
                 if let Err(e) = handle.actions.put(codec::encode(&a)).await {
                     tracing::warn!(sim = p.sim, "action publish failed: {e}");
                 }

@@ -8,6 +8,13 @@ use crate::simulator::{EpisodeConfig, Simulator};
 use bridge::wire::Family;
 use std::time::{Duration, Instant};
 
+/// CPU time of the calling thread, nanoseconds, where Linux exposes it: lets single-thread
+/// figures be measured per CPU-second on a machine that is busy with other work.
+pub fn thread_cpu_ns() -> Option<u64> {
+    let s = std::fs::read_to_string("/proc/thread-self/schedstat").ok()?;
+    s.split_whitespace().next()?.parse().ok()
+}
+
 /// One family and theme.
 #[derive(Clone, Debug, PartialEq)]
 pub struct BenchRow {
@@ -31,14 +38,28 @@ pub struct BenchReport {
 
 impl std::fmt::Display for BenchReport {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        writeln!(f, "render benchmark (camera frames/s; {} threads in the pool)", self.threads)?;
-        writeln!(f, "| family | theme | size | cameras | 1 thread | {} threads |", self.threads)?;
+        writeln!(
+            f,
+            "render benchmark (camera frames/s; {} threads in the pool)",
+            self.threads
+        )?;
+        writeln!(
+            f,
+            "| family | theme | size | cameras | 1 thread | {} threads |",
+            self.threads
+        )?;
         writeln!(f, "|---|---|---|---|---:|---:|")?;
         for r in &self.rows {
             writeln!(
                 f,
                 "| {} | {} | {}×{} | {} | {:.0} | {:.0} |",
-                r.family, r.theme, r.height, r.width, r.cameras, r.fps_one_thread, r.fps_all_threads
+                r.family,
+                r.theme,
+                r.height,
+                r.width,
+                r.cameras,
+                r.fps_one_thread,
+                r.fps_all_threads
             )?;
         }
         Ok(())
@@ -68,7 +89,12 @@ fn measure(sim: &mut dyn Simulator, budget: Duration) -> f64 {
 /// `seconds_per_case` rendering per case and thread setting.
 pub fn bench_render(seconds_per_case: f32) -> BenchReport {
     let budget = Duration::from_secs_f32(seconds_per_case.max(0.05));
-    let cases = [(Family::Ground, "rural"), (Family::Ground, "urban"), (Family::Flying, "park"), (Family::Flying, "city")];
+    let cases = [
+        (Family::Ground, "rural"),
+        (Family::Ground, "urban"),
+        (Family::Flying, "park"),
+        (Family::Flying, "city"),
+    ];
     let single = rayon::ThreadPoolBuilder::new().num_threads(1).build().ok();
     let rows = cases
         .iter()
@@ -83,7 +109,12 @@ pub fn bench_render(seconds_per_case: f32) -> BenchReport {
                     Family::Ground => Box::new(GroundSim::new(rig.clone())),
                     Family::Flying => Box::new(FlyingSim::new(rig.clone())),
                 };
-                let cfg = EpisodeConfig { seed: 1, theme: theme.into(), speed, noise_seed: 1 };
+                let cfg = EpisodeConfig {
+                    seed: 1,
+                    theme: theme.into(),
+                    speed,
+                    noise_seed: 1,
+                };
                 // The theme comes from the simulator's own list, so reset cannot refuse it.
                 let _ = sim.reset(&cfg);
                 sim
@@ -106,7 +137,10 @@ pub fn bench_render(seconds_per_case: f32) -> BenchReport {
             }
         })
         .collect();
-    BenchReport { threads: rayon::current_num_threads(), rows }
+    BenchReport {
+        threads: rayon::current_num_threads(),
+        rows,
+    }
 }
 
 #[cfg(test)]
@@ -117,7 +151,10 @@ mod tests {
     fn bench_reports_every_case() {
         let r = bench_render(0.05);
         assert_eq!(r.rows.len(), 4);
-        assert!(r.rows.iter().all(|row| row.fps_one_thread > 0.0 && row.fps_all_threads > 0.0));
+        assert!(r
+            .rows
+            .iter()
+            .all(|row| row.fps_one_thread > 0.0 && row.fps_all_threads > 0.0));
         assert!(r.to_string().contains("| flying | city |"));
     }
 
@@ -143,34 +180,57 @@ mod workload {
         let family: Family = family.parse().expect("family");
         let mut sim = crate::builtin(family, default_rig(family));
         let speed = if family == Family::Ground { 8.0 } else { 10.0 };
-        sim.reset(&EpisodeConfig { seed: 1, theme: theme.into(), speed, noise_seed: 1 }).expect("theme");
+        sim.reset(&EpisodeConfig {
+            seed: 1,
+            theme: theme.into(),
+            speed,
+            noise_seed: 1,
+        })
+        .expect("theme");
         let mut out = vec![Vec::new(); sim.cameras().len()];
-        let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build().expect("pool");
-        let t = Instant::now();
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(1)
+            .build()
+            .expect("pool");
         let frames = 300;
-        pool.install(|| {
+        let cpu = pool.install(|| {
+            let c0 = thread_cpu_ns().unwrap_or(0);
             for _ in 0..frames {
                 let a = sim.expert_action();
                 sim.step(&a);
                 sim.render(&mut out);
             }
+            thread_cpu_ns().unwrap_or(0) - c0
         });
-        let fps = (frames * out.len()) as f64 / t.elapsed().as_secs_f64();
-        println!("{case}: {fps:.0} camera frames/s (1 thread)");
+        let fps = (frames * out.len()) as f64 / (cpu as f64 * 1e-9);
+        println!("{case}: {fps:.0} camera frames per CPU-second");
         if family == Family::Ground {
             let g = crate::GroundSim::new(default_rig(family));
             let sc = g.scene();
-            let empty = crate::render::Scene::new(sc.style, sc.raster.clone(), vec![], vec![], sc.atmosphere.clone(), 8.0);
-            let t = Instant::now();
-            pool.install(|| {
+            let empty = crate::render::Scene::new(
+                sc.style,
+                sc.raster.clone(),
+                vec![],
+                vec![],
+                sc.atmosphere.clone(),
+                8.0,
+            );
+            let cpu = pool.install(|| {
+                let c0 = thread_cpu_ns().unwrap_or(0);
                 for _ in 0..frames {
-                    crate::render::render_rig(&empty, g.render_cameras(), &g.vehicle_pose(), &mut out);
+                    crate::render::render_rig(
+                        &empty,
+                        g.render_cameras(),
+                        &g.vehicle_pose(),
+                        &mut out,
+                    );
                 }
+                thread_cpu_ns().unwrap_or(0) - c0
             });
-            println!("no prims: {:.0}", (frames * out.len()) as f64 / t.elapsed().as_secs_f64());
+            println!(
+                "no prims: {:.0}",
+                (frames * out.len()) as f64 / (cpu as f64 * 1e-9)
+            );
         }
-        let v = pool.install(|| crate::render::STATS.with(|s| s.get()));
-        let r = v[3] as f64;
-        println!("cells/ray {:.1} items-in-cells/ray {:.1} tested/ray {:.1}", v[0] as f64 / r, v[1] as f64 / r, v[2] as f64 / r);
     }
 }

@@ -44,7 +44,12 @@ pub fn flying_cameras(rig: &RigConfig) -> Vec<CameraInfo> {
     .iter()
     .map(|&(name, position, corr)| CameraInfo {
         name: name.into(),
-        pose: Pose { position, yaw: 0.0, pitch: CAMERA_PITCH, roll: 0.0 },
+        pose: Pose {
+            position,
+            yaw: 0.0,
+            pitch: CAMERA_PITCH,
+            roll: 0.0,
+        },
         hfov_deg: HFOV_DEG,
         label_correction: corr.to_vec(),
     })
@@ -74,10 +79,19 @@ pub struct FlyingSim {
 impl FlyingSim {
     /// A simulator on trail 0, theme park. An invalid `rig` falls back to [`default_rig`].
     pub fn new(rig: RigConfig) -> Self {
-        let rig = if validate_rig(&rig).is_ok() { rig } else { default_rig(Family::Flying) };
+        let rig = if validate_rig(&rig).is_ok() {
+            rig
+        } else {
+            default_rig(Family::Flying)
+        };
         let infos = flying_cameras(&rig);
         let cams = build_cameras(&infos, &rig);
-        let cfg = EpisodeConfig { seed: 0, theme: "park".into(), speed: DEFAULT_SPEED, noise_seed: 0 };
+        let cfg = EpisodeConfig {
+            seed: 0,
+            theme: "park".into(),
+            speed: DEFAULT_SPEED,
+            noise_seed: 0,
+        };
         let trail = Trail3::generate(cfg.seed);
         let scene = flying_scene(&trail, Theme::Park, cfg.seed);
         let proj = trail.path.project(trail.path.point_at(0.0));
@@ -115,7 +129,10 @@ impl FlyingSim {
     }
 
     pub fn vehicle_pose(&self) -> VehiclePose {
-        VehiclePose { position: self.pos, yaw: self.yaw }
+        VehiclePose {
+            position: self.pos,
+            yaw: self.yaw,
+        }
     }
 
     /// Put the vehicle at `progress` ∈ [0, 1] of the trail, `lateral` metres right of it and `up`
@@ -175,13 +192,27 @@ impl Simulator for FlyingSim {
     }
 
     fn image_spec(&self) -> ImageSpec {
-        ImageSpec { width: self.rig.width, height: self.rig.height, encoding: ImageEncoding::Rgb8 }
+        ImageSpec {
+            width: self.rig.width,
+            height: self.rig.height,
+            encoding: ImageEncoding::Rgb8,
+        }
     }
 
     fn actions(&self) -> Vec<ActionSpec> {
         vec![
-            ActionSpec { name: "dyaw".into(), unit: "rad".into(), min: -MAX_DYAW, max: MAX_DYAW },
-            ActionSpec { name: "dz".into(), unit: "m".into(), min: -MAX_DZ, max: MAX_DZ },
+            ActionSpec {
+                name: "dyaw".into(),
+                unit: "rad".into(),
+                min: -MAX_DYAW,
+                max: MAX_DYAW,
+            },
+            ActionSpec {
+                name: "dz".into(),
+                unit: "m".into(),
+                min: -MAX_DZ,
+                max: MAX_DZ,
+            },
         ]
     }
 
@@ -223,7 +254,12 @@ impl Simulator for FlyingSim {
 
     fn step(&mut self, action: &[f32]) {
         let get = |i: usize, lim: f32| {
-            action.get(i).copied().filter(|a| a.is_finite()).unwrap_or(0.0).clamp(-lim, lim)
+            action
+                .get(i)
+                .copied()
+                .filter(|a| a.is_finite())
+                .unwrap_or(0.0)
+                .clamp(-lim, lim)
         };
         let dyaw_cw = get(0, MAX_DYAW);
         let dz_down = get(1, MAX_DZ);
@@ -246,7 +282,8 @@ impl Simulator for FlyingSim {
     fn expert_action(&mut self) -> Vec<f32> {
         let [mut a, mut b] = self.expert_command();
         if self.expert_noise > 0.0 {
-            a = (a + self.expert_noise * MAX_DYAW * gaussian(&mut self.rng)).clamp(-MAX_DYAW, MAX_DYAW);
+            a = (a + self.expert_noise * MAX_DYAW * gaussian(&mut self.rng))
+                .clamp(-MAX_DYAW, MAX_DYAW);
             b = (b + self.expert_noise * MAX_DZ * gaussian(&mut self.rng)).clamp(-MAX_DZ, MAX_DZ);
         }
         vec![a, b]
@@ -278,7 +315,12 @@ mod tests {
     use super::*;
 
     fn cfg(seed: u64, theme: &str) -> EpisodeConfig {
-        EpisodeConfig { seed, theme: theme.into(), speed: DEFAULT_SPEED, noise_seed: 1 }
+        EpisodeConfig {
+            seed,
+            theme: theme.into(),
+            speed: DEFAULT_SPEED,
+            noise_seed: seed.wrapping_mul(7919).wrapping_add(17),
+        }
     }
 
     #[test]
@@ -299,6 +341,31 @@ mod tests {
                 assert_eq!(off, 0, "seed {seed}");
                 let mean = sum / n as f32;
                 assert!(mean < 1.0, "seed {seed} {theme}: mean distance {mean}");
+            }
+        }
+    }
+
+    #[test]
+    fn small_rigs_render_whole_episodes_on_every_theme() {
+        // The rig the quick preset uses; rendering must never stall on any route.
+        let rig = RigConfig { camera_offset: 0.5, width: 96, height: 32 };
+        let mut out = vec![Vec::new(); 5];
+        for seed in 1u64..=3 {
+            // A fresh simulator per route, as a newly started process has.
+            let mut sim = FlyingSim::new(rig.clone());
+            for theme in ["park", "city", "park"] {
+                sim.configure_rig(&rig).expect("valid rig");
+                sim.reset(&cfg(seed, theme)).expect("valid config");
+                // The adapter loop's order: expert action, render, step.
+                let mut a = sim.expert_action();
+                for step in 0..250 {
+                    {
+                        sim.render(&mut out);
+                        assert!(out.iter().all(|o| o.len() == 96 * 32 * 3));
+                    }
+                    sim.step(&a);
+                    a = sim.expert_action();
+                }
             }
         }
     }
@@ -332,7 +399,11 @@ mod tests {
         let [dyaw, dz] = sim.expert_command();
         // Right of and above the trail: turn left (counter-clockwise, δyaw < 0) and descend.
         assert!(dyaw < 0.0 && dz > 0.0, "{dyaw} {dz}");
-        let names: Vec<_> = sim.cameras().into_iter().map(|c| (c.name, c.label_correction)).collect();
+        let names: Vec<_> = sim
+            .cameras()
+            .into_iter()
+            .map(|c| (c.name, c.label_correction))
+            .collect();
         assert_eq!(names[0], ("left".to_string(), vec![0.03, 0.0]));
         assert_eq!(names[3], ("top".to_string(), vec![0.0, 0.5]));
         assert_eq!(names[4], ("bottom".to_string(), vec![0.0, -0.5]));
@@ -352,7 +423,10 @@ mod tests {
             out
         };
         let a = run();
-        let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build().expect("pool");
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(1)
+            .build()
+            .expect("pool");
         assert_eq!(a, pool.install(run));
         assert_ne!(a[3], a[4], "top and bottom cameras must differ");
     }

@@ -29,19 +29,31 @@ const THEMES: [&str; 2] = ["rural", "urban"];
 
 /// Cameras of the ground rig, in wire order: left, center, right.
 pub fn ground_cameras(rig: &RigConfig) -> Vec<CameraInfo> {
-    [("left", rig.camera_offset, SIDE_CORRECTION), ("center", 0.0, 0.0), ("right", -rig.camera_offset, -SIDE_CORRECTION)]
-        .iter()
-        .map(|&(name, y, corr)| CameraInfo {
-            name: name.into(),
-            pose: Pose { position: [1.2, y, CAMERA_HEIGHT], yaw: 0.0, pitch: CAMERA_PITCH, roll: 0.0 },
-            hfov_deg: HFOV_DEG,
-            label_correction: vec![corr],
-        })
-        .collect()
+    [
+        ("left", rig.camera_offset, SIDE_CORRECTION),
+        ("center", 0.0, 0.0),
+        ("right", -rig.camera_offset, -SIDE_CORRECTION),
+    ]
+    .iter()
+    .map(|&(name, y, corr)| CameraInfo {
+        name: name.into(),
+        pose: Pose {
+            position: [1.2, y, CAMERA_HEIGHT],
+            yaw: 0.0,
+            pitch: CAMERA_PITCH,
+            roll: 0.0,
+        },
+        hfov_deg: HFOV_DEG,
+        label_correction: vec![corr],
+    })
+    .collect()
 }
 
 pub(crate) fn build_cameras(infos: &[CameraInfo], rig: &RigConfig) -> Vec<Camera> {
-    infos.iter().map(|c| Camera::new(c.pose, c.hfov_deg, rig.width, rig.height)).collect()
+    infos
+        .iter()
+        .map(|c| Camera::new(c.pose, c.hfov_deg, rig.width, rig.height))
+        .collect()
 }
 
 /// Standard normal sample (Box–Muller), from our own seeded generator.
@@ -55,7 +67,12 @@ pub(crate) fn gaussian(rng: &mut ChaCha8Rng) -> f32 {
 /// steers the heading error towards `atan(k_e·e)` on top of the path's own curvature. Linearised,
 /// the lateral error obeys e'' + 2ζω e' + ω² e = 0 with ω ≈ 0.9 rad/s, ζ ≈ 1.1 at any speed; the
 /// atan keeps the approach angle bounded when the vehicle is far off.
-pub(crate) fn track_curvature(speed: f32, lateral: f32, heading_error: f32, path_curvature: f32) -> f32 {
+pub(crate) fn track_curvature(
+    speed: f32,
+    lateral: f32,
+    heading_error: f32,
+    path_curvature: f32,
+) -> f32 {
     let v = speed.max(0.5);
     let k_psi = 2.0 / v;
     let omega = 0.9f32;
@@ -86,10 +103,19 @@ pub struct GroundSim {
 impl GroundSim {
     /// A simulator on route 0, theme rural. An invalid `rig` falls back to [`default_rig`].
     pub fn new(rig: RigConfig) -> Self {
-        let rig = if validate_rig(&rig).is_ok() { rig } else { default_rig(Family::Ground) };
+        let rig = if validate_rig(&rig).is_ok() {
+            rig
+        } else {
+            default_rig(Family::Ground)
+        };
         let infos = ground_cameras(&rig);
         let cams = build_cameras(&infos, &rig);
-        let cfg = EpisodeConfig { seed: 0, theme: "rural".into(), speed: DEFAULT_SPEED, noise_seed: 0 };
+        let cfg = EpisodeConfig {
+            seed: 0,
+            theme: "rural".into(),
+            speed: DEFAULT_SPEED,
+            noise_seed: 0,
+        };
         let track = RoadTrack::generate(cfg.seed);
         let scene = ground_scene(&track, Theme::Rural, cfg.seed);
         let proj = track.reference.project(track.reference.point_at(0.0));
@@ -127,7 +153,10 @@ impl GroundSim {
     }
 
     pub fn vehicle_pose(&self) -> VehiclePose {
-        VehiclePose { position: self.pos.extend(0.0), yaw: self.yaw }
+        VehiclePose {
+            position: self.pos.extend(0.0),
+            yaw: self.yaw,
+        }
     }
 
     /// Put the car at `progress` ∈ [0, 1] of the lap, `lateral` metres right of the lane centre,
@@ -179,11 +208,20 @@ impl Simulator for GroundSim {
     }
 
     fn image_spec(&self) -> ImageSpec {
-        ImageSpec { width: self.rig.width, height: self.rig.height, encoding: ImageEncoding::Rgb8 }
+        ImageSpec {
+            width: self.rig.width,
+            height: self.rig.height,
+            encoding: ImageEncoding::Rgb8,
+        }
     }
 
     fn actions(&self) -> Vec<ActionSpec> {
-        vec![ActionSpec { name: "steering".into(), unit: "normalized".into(), min: -1.0, max: 1.0 }]
+        vec![ActionSpec {
+            name: "steering".into(),
+            unit: "normalized".into(),
+            min: -1.0,
+            max: 1.0,
+        }]
     }
 
     fn dt(&self) -> f32 {
@@ -223,7 +261,12 @@ impl Simulator for GroundSim {
     }
 
     fn step(&mut self, action: &[f32]) {
-        let steer = action.first().copied().filter(|a| a.is_finite()).unwrap_or(0.0).clamp(-1.0, 1.0);
+        let steer = action
+            .first()
+            .copied()
+            .filter(|a| a.is_finite())
+            .unwrap_or(0.0)
+            .clamp(-1.0, 1.0);
         let kappa = -steer * MAX_CURVATURE;
         let v = self.cfg.speed;
         // Midpoint heading: exact enough for arcs at this step length and keeps it explicit.
@@ -272,7 +315,12 @@ mod tests {
     use super::*;
 
     fn cfg(seed: u64, theme: &str) -> EpisodeConfig {
-        EpisodeConfig { seed, theme: theme.into(), speed: DEFAULT_SPEED, noise_seed: 1 }
+        EpisodeConfig {
+            seed,
+            theme: theme.into(),
+            speed: DEFAULT_SPEED,
+            noise_seed: 1,
+        }
     }
 
     #[test]
@@ -318,7 +366,11 @@ mod tests {
                 back = Some(k);
             }
         }
-        assert!(back.is_some(), "not back in lane within 6 s: cte {}", sim.state().cross_track_error);
+        assert!(
+            back.is_some(),
+            "not back in lane within 6 s: cte {}",
+            sim.state().cross_track_error
+        );
         assert!(!sim.off_course());
     }
 
@@ -330,7 +382,10 @@ mod tests {
         // Right of the lane: the expert steers left.
         assert!(sim.expert_action()[0] < 0.0);
         let cams = sim.cameras();
-        assert_eq!(cams.iter().map(|c| c.name.as_str()).collect::<Vec<_>>(), ["left", "center", "right"]);
+        assert_eq!(
+            cams.iter().map(|c| c.name.as_str()).collect::<Vec<_>>(),
+            ["left", "center", "right"]
+        );
         assert_eq!(cams[0].label_correction, vec![0.05]);
         assert_eq!(cams[2].label_correction, vec![-0.05]);
         assert!(cams[0].pose.position[1] > 0.0);
@@ -349,7 +404,10 @@ mod tests {
             (out, sim.state())
         };
         let (a, sa) = run();
-        let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build().expect("pool");
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(1)
+            .build()
+            .expect("pool");
         let (b, sb) = pool.install(run);
         assert_eq!(sa, sb);
         assert_eq!(a, b);
@@ -377,13 +435,21 @@ mod tests {
 
     #[test]
     fn left_camera_sees_road_shifted_right() {
-        let mut sim = GroundSim::new(RigConfig { camera_offset: 0.5, width: 200, height: 66 });
+        let mut sim = GroundSim::new(RigConfig {
+            camera_offset: 0.5,
+            width: 200,
+            height: 66,
+        });
         sim.reset(&cfg(2, "rural")).expect("valid config");
         // On a straight-ish stretch with the car in the lane, the nearest centre-line dash.
         let mut best = (f32::MAX, 0.0);
         for k in 0..200 {
             let p = k as f32 / 200.0;
-            let kappa = sim.track.reference.curvature_at(p * sim.track.reference.length()).abs();
+            let kappa = sim
+                .track
+                .reference
+                .curvature_at(p * sim.track.reference.length())
+                .abs();
             if kappa < best.0 {
                 best = (kappa, p);
             }
@@ -396,7 +462,11 @@ mod tests {
             sim.render(&mut out);
             // Project a point on the road axis 8 m ahead to pick the row.
             let vp = sim.vehicle_pose();
-            let ahead = sim.track.centre.project(sim.pos + Vec2::new(vp.yaw.cos(), vp.yaw.sin()) * 8.0).point;
+            let ahead = sim
+                .track
+                .centre
+                .project(sim.pos + Vec2::new(vp.yaw.cos(), vp.yaw.sin()) * 8.0)
+                .point;
             let (_, row) = sim.cams[1].project(&vp, ahead.extend(0.0)).expect("ahead");
             let row = row as usize;
             let w = 200;
@@ -407,7 +477,10 @@ mod tests {
             let c = marking_column(&out[1], row, w, lo, hi);
             let r = marking_column(&out[2], row, w, lo, hi);
             if l.is_finite() && c.is_finite() && r.is_finite() {
-                assert!(l > c + 1.0 && c > r + 1.0, "columns left {l}, center {c}, right {r}");
+                assert!(
+                    l > c + 1.0 && c > r + 1.0,
+                    "columns left {l}, center {c}, right {r}"
+                );
                 // And the projection agrees with the pixels.
                 let (pc, _) = sim.cams[0].project(&vp, ahead.extend(0.0)).expect("ahead");
                 assert!((pc - l).abs() < 15.0, "projected {pc} vs seen {l}");

@@ -15,7 +15,6 @@ use glam::{Vec2, Vec3};
 use rayon::prelude::*;
 use std::f32::consts::{FRAC_PI_2, PI, TAU};
 
-thread_local! { pub static STATS: std::cell::Cell<[u64; 4]> = const { std::cell::Cell::new([0; 4]) }; }
 /// Lateral offset reported for points outside the road raster's band.
 pub const FAR_OFFSET: f32 = 1.0e4;
 const EPS: f32 = 1e-3;
@@ -80,7 +79,15 @@ impl RoadRaster {
             }
             s_acc += len;
         }
-        RoadRaster { x0: lo.x, y0: lo.y, inv_res: 1.0 / res, nx, ny, data, length: path.length() }
+        RoadRaster {
+            x0: lo.x,
+            y0: lo.y,
+            inv_res: 1.0 / res,
+            nx,
+            ny,
+            data,
+            length: path.length(),
+        }
     }
 
     /// (signed lateral offset, arclength) at a ground point; the offset is [`FAR_OFFSET`] (or
@@ -101,7 +108,8 @@ impl RoadRaster {
         let b = self.data[i + 1];
         let c = self.data[i + self.nx];
         let d = self.data[i + self.nx + 1];
-        let off = (a[0] * (1.0 - tx) + b[0] * tx) * (1.0 - ty) + (c[0] * (1.0 - tx) + d[0] * tx) * ty;
+        let off =
+            (a[0] * (1.0 - tx) + b[0] * tx) * (1.0 - ty) + (c[0] * (1.0 - tx) + d[0] * tx) * ty;
         // Arclength jumps by the loop length where the loop closes: interpolate differences.
         let half = 0.5 * self.length;
         let rel = |v: f32| {
@@ -114,7 +122,8 @@ impl RoadRaster {
                 dd
             }
         };
-        let s = a[1] + (rel(b[1]) * tx) * (1.0 - ty) + (rel(c[1]) * (1.0 - tx) + rel(d[1]) * tx) * ty;
+        let s =
+            a[1] + (rel(b[1]) * tx) * (1.0 - ty) + (rel(c[1]) * (1.0 - tx) + rel(d[1]) * tx) * ty;
         (off, s)
     }
 }
@@ -133,12 +142,30 @@ pub enum Material {
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum Shape {
     /// Box rotated by `yaw` about the vertical axis through `centre`; `half` in its own frame.
-    Box { centre: Vec3, half: Vec3, cos: f32, sin: f32 },
+    Box {
+        centre: Vec3,
+        half: Vec3,
+        cos: f32,
+        sin: f32,
+    },
     /// Vertical cylinder from z0 to z1.
-    Cylinder { centre: Vec2, radius: f32, z0: f32, z1: f32 },
-    Sphere { centre: Vec3, radius: f32 },
+    Cylinder {
+        centre: Vec2,
+        radius: f32,
+        z0: f32,
+        z1: f32,
+    },
+    Sphere {
+        centre: Vec3,
+        radius: f32,
+    },
     /// Vertical cone, base radius at z0, apex at z1.
-    Cone { centre: Vec2, radius: f32, z0: f32, z1: f32 },
+    Cone {
+        centre: Vec2,
+        radius: f32,
+        z0: f32,
+        z1: f32,
+    },
 }
 
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -151,33 +178,80 @@ pub struct Prim {
 impl Prim {
     pub fn boxed(centre: Vec3, half: Vec3, yaw: f32, colour: Vec3, material: Material) -> Self {
         let (sin, cos) = yaw.sin_cos();
-        Prim { shape: Shape::Box { centre, half, cos, sin }, colour, material }
+        Prim {
+            shape: Shape::Box {
+                centre,
+                half,
+                cos,
+                sin,
+            },
+            colour,
+            material,
+        }
     }
 
     pub fn cylinder(centre: Vec2, radius: f32, z0: f32, z1: f32, colour: Vec3) -> Self {
-        Prim { shape: Shape::Cylinder { centre, radius, z0, z1 }, colour, material: Material::Plain }
+        Prim {
+            shape: Shape::Cylinder {
+                centre,
+                radius,
+                z0,
+                z1,
+            },
+            colour,
+            material: Material::Plain,
+        }
     }
 
     pub fn sphere(centre: Vec3, radius: f32, colour: Vec3) -> Self {
-        Prim { shape: Shape::Sphere { centre, radius }, colour, material: Material::Foliage }
+        Prim {
+            shape: Shape::Sphere { centre, radius },
+            colour,
+            material: Material::Foliage,
+        }
     }
 
     pub fn cone(centre: Vec2, radius: f32, z0: f32, z1: f32, colour: Vec3) -> Self {
-        Prim { shape: Shape::Cone { centre, radius, z0, z1 }, colour, material: Material::Foliage }
+        Prim {
+            shape: Shape::Cone {
+                centre,
+                radius,
+                z0,
+                z1,
+            },
+            colour,
+            material: Material::Foliage,
+        }
     }
 
     /// Horizontal bounds and top.
     fn bounds(&self) -> (Vec2, Vec2, f32) {
         match self.shape {
-            Shape::Box { centre, half, cos, sin } => {
+            Shape::Box {
+                centre,
+                half,
+                cos,
+                sin,
+            } => {
                 let ex = (half.x * cos).abs() + (half.y * sin).abs();
                 let ey = (half.x * sin).abs() + (half.y * cos).abs();
                 let e = Vec2::new(ex, ey);
-                (centre.truncate() - e, centre.truncate() + e, centre.z + half.z)
+                (
+                    centre.truncate() - e,
+                    centre.truncate() + e,
+                    centre.z + half.z,
+                )
             }
-            Shape::Cylinder { centre, radius, z1, .. } | Shape::Cone { centre, radius, z1, .. } => {
-                (centre - Vec2::splat(radius), centre + Vec2::splat(radius), z1)
+            Shape::Cylinder {
+                centre, radius, z1, ..
             }
+            | Shape::Cone {
+                centre, radius, z1, ..
+            } => (
+                centre - Vec2::splat(radius),
+                centre + Vec2::splat(radius),
+                z1,
+            ),
             Shape::Sphere { centre, radius } => (
                 centre.truncate() - Vec2::splat(radius),
                 centre.truncate() + Vec2::splat(radius),
@@ -190,7 +264,12 @@ impl Prim {
     #[inline]
     fn intersect(&self, o: Vec3, d: Vec3, t_max: f32) -> Option<(f32, Vec3)> {
         match self.shape {
-            Shape::Box { centre, half, cos, sin } => {
+            Shape::Box {
+                centre,
+                half,
+                cos,
+                sin,
+            } => {
                 let p = o - centre;
                 let lo = Vec3::new(cos * p.x + sin * p.y, -sin * p.x + cos * p.y, p.z);
                 let ld = Vec3::new(cos * d.x + sin * d.y, -sin * d.x + cos * d.y, d.z);
@@ -211,9 +290,17 @@ impl Prim {
                 } else {
                     Vec3::new(0.0, 0.0, -ld.z.signum())
                 };
-                Some((t_near, Vec3::new(cos * ln.x - sin * ln.y, sin * ln.x + cos * ln.y, ln.z)))
+                Some((
+                    t_near,
+                    Vec3::new(cos * ln.x - sin * ln.y, sin * ln.x + cos * ln.y, ln.z),
+                ))
             }
-            Shape::Cylinder { centre, radius, z0, z1 } => {
+            Shape::Cylinder {
+                centre,
+                radius,
+                z0,
+                z1,
+            } => {
                 let p = o.truncate() - centre;
                 let dd = d.truncate();
                 let a = dd.length_squared();
@@ -257,7 +344,12 @@ impl Prim {
                     None
                 }
             }
-            Shape::Cone { centre, radius, z0, z1 } => {
+            Shape::Cone {
+                centre,
+                radius,
+                z0,
+                z1,
+            } => {
                 let h = z1 - z0;
                 let k2 = (radius / h) * (radius / h);
                 let p = o.truncate() - centre;
@@ -301,6 +393,10 @@ impl Prim {
     }
 }
 
+/// Heights that split the primitives into "reachable" levels for empty-space skipping: a ray
+/// above `SKIP_LEVELS[l]` can ignore every cell whose contents end below it (level 0 = empty).
+const SKIP_LEVELS: [f32; 4] = [0.0, 4.0, 9.0, 14.0];
+
 /// Uniform 2-D grid of primitive indices (compressed rows).
 #[derive(Clone, Debug, Default)]
 struct Grid {
@@ -315,9 +411,14 @@ struct Grid {
     items: Vec<u32>,
     /// Highest point of anything in each cell: a ray passing above it skips the cell's tests.
     top: Vec<f32>,
-    /// Chebyshev distance (in cells) from each cell to the nearest non-empty one, capped: a ray
-    /// in an empty cell can jump `skip - 1` cells horizontally without missing anything.
-    skip: Vec<u8>,
+    /// Per level, Chebyshev distance (in cells, capped) from each cell to the nearest cell with
+    /// something taller than the level: a ray above the level can jump `skip - 1` cells
+    /// horizontally without missing anything. Lets rays cross fields, forests and low streets
+    /// in a few steps.
+    skip: [Vec<u8>; 4],
+    /// Bounding circle and top of each primitive (cx, cy, r, ztop), tested before the exact
+    /// intersection because most candidates are misses.
+    bound: Vec<[f32; 4]>,
 }
 
 impl Grid {
@@ -343,7 +444,7 @@ impl Grid {
         };
         let ncell = (nx * ny) as usize;
         let mut count = vec![0u32; ncell + 1];
-        let mut top = vec![0.0f32; ncell];
+        let mut top = vec![f32::MIN; ncell];
         for (a, b, z) in &bounds {
             let (i0, i1, j0, j1) = cell_range(*a, *b);
             for j in j0..=j1 {
@@ -354,7 +455,12 @@ impl Grid {
                 }
             }
         }
-        let skip = chebyshev_skip(&count, nx as usize, ny as usize);
+        let skip = SKIP_LEVELS.map(|level| {
+            let occupied: Vec<bool> = (0..ncell)
+                .map(|c| count[c + 1] > 0 && top[c] > level)
+                .collect();
+            chebyshev_skip(&occupied, nx as usize, ny as usize)
+        });
         for c in 1..=ncell {
             count[c] += count[c - 1];
         }
@@ -371,7 +477,27 @@ impl Grid {
                 }
             }
         }
-        Grid { x0: lo.x, y0: lo.y, cs, inv_cs: 1.0 / cs, nx, ny, zmax, start, items, top, skip }
+        let bound = bounds
+            .iter()
+            .map(|(a, b, z)| {
+                let c = (*a + *b) * 0.5;
+                [c.x, c.y, (*b - *a).length() * 0.5, *z]
+            })
+            .collect();
+        Grid {
+            x0: lo.x,
+            y0: lo.y,
+            cs,
+            inv_cs: 1.0 / cs,
+            nx,
+            ny,
+            zmax,
+            start,
+            items,
+            top,
+            skip,
+            bound,
+        }
     }
 
     /// Nearest primitive hit before `t_max`: (t, normal, primitive index).
@@ -384,17 +510,20 @@ impl Grid {
         let y1 = self.y0 + self.ny as f32 * self.cs;
         let mut t0 = 0.0f32;
         let mut t1 = t_max;
-        for (oo, dd, a, b) in [(o.x, d.x, self.x0, x1), (o.y, d.y, self.y0, y1)] {
-            if dd.abs() < 1e-12 {
-                if oo < a || oo > b {
-                    return None;
+        // Cameras are nearly always inside the grid: the slabs are only needed from outside.
+        if !(o.x >= self.x0 && o.x <= x1 && o.y >= self.y0 && o.y <= y1) {
+            for (oo, dd, a, b) in [(o.x, d.x, self.x0, x1), (o.y, d.y, self.y0, y1)] {
+                if dd.abs() < 1e-12 {
+                    if oo < a || oo > b {
+                        return None;
+                    }
+                } else {
+                    let inv = 1.0 / dd;
+                    let ta = (a - oo) * inv;
+                    let tb = (b - oo) * inv;
+                    t0 = t0.max(ta.min(tb));
+                    t1 = t1.min(ta.max(tb));
                 }
-            } else {
-                let inv = 1.0 / dd;
-                let ta = (a - oo) * inv;
-                let tb = (b - oo) * inv;
-                t0 = t0.max(ta.min(tb));
-                t1 = t1.min(ta.max(tb));
             }
         }
         if d.z > 0.0 {
@@ -411,41 +540,72 @@ impl Grid {
         let p = o + d * t0;
         let mut ix = (((p.x - self.x0) * self.inv_cs) as i32).clamp(0, self.nx - 1);
         let mut iy = (((p.y - self.y0) * self.inv_cs) as i32).clamp(0, self.ny - 1);
-        let (step_x, tdx, mut next_x) = axis_setup(o.x, d.x, self.x0, self.cs, ix);
-        let (step_y, tdy, mut next_y) = axis_setup(o.y, d.y, self.y0, self.cs, iy);
-        let inv_h = 1.0 / (d.x * d.x + d.y * d.y).sqrt().max(1e-9);
+        let inv_dx = if d.x != 0.0 { 1.0 / d.x } else { f32::INFINITY };
+        let inv_dy = if d.y != 0.0 { 1.0 / d.y } else { f32::INFINITY };
+        let (step_x, tdx) = (if d.x > 0.0 { 1 } else { -1 }, self.cs * inv_dx.abs());
+        let (step_y, tdy) = (if d.y > 0.0 { 1 } else { -1 }, self.cs * inv_dy.abs());
+        let next_x_of = |ix: i32| self.boundary(o.x, d.x, inv_dx, self.x0, ix);
+        let next_y_of = |iy: i32| self.boundary(o.y, d.y, inv_dy, self.y0, iy);
+        let mut next_x = next_x_of(ix);
+        let mut next_y = next_y_of(iy);
+        let len2 = d.x * d.x + d.y * d.y;
+        let lh = len2.sqrt();
         let mut best = t1;
         let mut t_in = t0;
         let mut hit: Option<(Vec3, u32)> = None;
+        // The last few primitives tested: big buildings span many cells.
+        let mut mailbox = [u32::MAX; 4];
+        let mut mb = 0usize;
         loop {
             let c = (iy * self.nx + ix) as usize;
-            let (a, b) = (self.start[c] as usize, self.start[c + 1] as usize);
             let exit = next_x.min(next_y);
-            STATS.with(|st| { let mut v = st.get(); v[0] += 1; v[1] += (b - a) as u64; st.set(v) });
-            if a == b {
-                let k = self.skip[c];
-                if k >= 3 {
-                    let t = t_in + ((k - 1) as f32 - 0.01) * self.cs * inv_h;
+            let z_in = o.z + d.z * t_in;
+            let level = SKIP_LEVELS.iter().rposition(|&l| z_in > l).unwrap_or(0);
+            let k = self.skip[level][c];
+            if k >= 2 && lh > 1e-6 {
+                let mut t = t_in + ((k - 1) as f32 - 0.01) * self.cs / lh;
+                if d.z < 0.0 && level > 0 {
+                    t = t.min((SKIP_LEVELS[level] - o.z) / d.z);
+                }
+                if t > exit {
                     if t >= best {
                         break;
                     }
                     let p = o + d * t;
-                    ix = (((p.x - self.x0) * self.inv_cs) as i32).clamp(0, self.nx - 1);
-                    iy = (((p.y - self.y0) * self.inv_cs) as i32).clamp(0, self.ny - 1);
-                    next_x = axis_setup(o.x, d.x, self.x0, self.cs, ix).2;
-                    next_y = axis_setup(o.y, d.y, self.y0, self.cs, iy).2;
+                    ix = ((p.x - self.x0) * self.inv_cs).floor() as i32;
+                    iy = ((p.y - self.y0) * self.inv_cs).floor() as i32;
+                    if ix < 0 || iy < 0 || ix >= self.nx || iy >= self.ny {
+                        break; // jumped out of the grid: nothing left to hit
+                    }
+                    next_x = next_x_of(ix);
+                    next_y = next_y_of(iy);
                     t_in = t;
                     continue;
                 }
+            }
+            let (a, b) = (self.start[c] as usize, self.start[c + 1] as usize);
+            let z_low = if d.z > 0.0 {
+                z_in
             } else {
-                let z_low = o.z + d.z * if d.z > 0.0 { t_in } else { exit.min(best) };
-                if z_low <= self.top[c] {
-                    STATS.with(|st| { let mut v = st.get(); v[2] += (b - a) as u64; st.set(v) });
-                    for &k in &self.items[a..b] {
-                        if let Some((t, n)) = prims[k as usize].intersect(o, d, best) {
-                            best = t;
-                            hit = Some((n, k));
-                        }
+                o.z + d.z * exit.min(best)
+            };
+            if a != b && z_low <= self.top[c] {
+                for &k in &self.items[a..b] {
+                    let [cx, cy, r, ztop] = self.bound[k as usize];
+                    let wx = cx - o.x;
+                    let wy = cy - o.y;
+                    let tca = wx * d.x + wy * d.y;
+                    // Scaled by |d_xy|² to avoid divisions: misses the circle, or enters it
+                    // beyond the best hit so far, or passes over the top here.
+                    let miss = (wx * wx + wy * wy) * len2 - tca * tca > r * r * len2;
+                    if miss || tca - r * lh > best * len2 || z_low > ztop || mailbox.contains(&k) {
+                        continue;
+                    }
+                    mailbox[mb & 3] = k;
+                    mb += 1;
+                    if let Some((t, n)) = prims[k as usize].intersect(o, d, best) {
+                        best = t;
+                        hit = Some((n, k));
                     }
                 }
             }
@@ -469,17 +629,26 @@ impl Grid {
         }
         hit.map(|(n, k)| (best, n, k))
     }
-}
 
-/// Chebyshev distance transform of cell occupancy (`count` is the exclusive prefix layout:
-/// cell c holds `count[c + 1]` items before the prefix sum), capped at 255.
-fn chebyshev_skip(count: &[u32], nx: usize, ny: usize) -> Vec<u8> {
-    let mut dist = vec![u16::MAX; nx * ny];
-    for (c, d) in dist.iter_mut().enumerate() {
-        if count[c + 1] > 0 {
-            *d = 0;
+    /// Ray parameter of the next cell boundary along one axis from cell `i`.
+    #[inline]
+    fn boundary(&self, o: f32, d: f32, inv_d: f32, x0: f32, i: i32) -> f32 {
+        if d > 0.0 {
+            (x0 + (i + 1) as f32 * self.cs - o) * inv_d
+        } else if d < 0.0 {
+            (x0 + i as f32 * self.cs - o) * inv_d
+        } else {
+            f32::INFINITY
         }
     }
+}
+
+/// Chebyshev distance transform of cell occupancy, capped at 255.
+fn chebyshev_skip(occupied: &[bool], nx: usize, ny: usize) -> Vec<u8> {
+    let mut dist: Vec<u16> = occupied
+        .iter()
+        .map(|&o| if o { 0 } else { u16::MAX })
+        .collect();
     // Two chamfer passes with unit cost to all 8 neighbours give the exact Chebyshev distance.
     for j in 0..ny {
         for i in 0..nx {
@@ -488,11 +657,8 @@ fn chebyshev_skip(count: &[u32], nx: usize, ny: usize) -> Vec<u8> {
                 v = v.min(dist[j * nx + i - 1].saturating_add(1));
             }
             if j > 0 {
-                for di in [-1i64, 0, 1] {
-                    let ii = i as i64 + di;
-                    if ii >= 0 && (ii as usize) < nx {
-                        v = v.min(dist[(j - 1) * nx + ii as usize].saturating_add(1));
-                    }
+                for ii in i.saturating_sub(1)..(i + 2).min(nx) {
+                    v = v.min(dist[(j - 1) * nx + ii].saturating_add(1));
                 }
             }
             dist[j * nx + i] = v;
@@ -505,28 +671,14 @@ fn chebyshev_skip(count: &[u32], nx: usize, ny: usize) -> Vec<u8> {
                 v = v.min(dist[j * nx + i + 1].saturating_add(1));
             }
             if j + 1 < ny {
-                for di in [-1i64, 0, 1] {
-                    let ii = i as i64 + di;
-                    if ii >= 0 && (ii as usize) < nx {
-                        v = v.min(dist[(j + 1) * nx + ii as usize].saturating_add(1));
-                    }
+                for ii in i.saturating_sub(1)..(i + 2).min(nx) {
+                    v = v.min(dist[(j + 1) * nx + ii].saturating_add(1));
                 }
             }
             dist[j * nx + i] = v;
         }
     }
     dist.into_iter().map(|d| d.min(255) as u8).collect()
-}
-
-#[inline]
-fn axis_setup(o: f32, d: f32, x0: f32, cs: f32, i: i32) -> (i32, f32, f32) {
-    if d > 0.0 {
-        (1, cs / d, (x0 + (i + 1) as f32 * cs - o) / d)
-    } else if d < 0.0 {
-        (-1, -cs / d, (x0 + i as f32 * cs - o) / d)
-    } else {
-        (0, f32::INFINITY, f32::INFINITY)
-    }
 }
 
 /// How the ground plane is painted.
@@ -644,7 +796,15 @@ impl Scene {
     ) -> Self {
         let grid = Grid::build(&prims, cell_size);
         let inv_fog = 1.0 / atmosphere.fog_far;
-        Scene { style, raster, prims, ponds, atmosphere, grid, inv_fog }
+        Scene {
+            style,
+            raster,
+            prims,
+            ponds,
+            atmosphere,
+            grid,
+            inv_fog,
+        }
     }
 
     #[inline]
@@ -667,7 +827,8 @@ impl Scene {
         let grass = |shade: f32| {
             Vec3::new(0.30 + 0.06 * patch, 0.48 + 0.07 * patch, 0.18) * (1.0 + 0.18 * fine + shade)
         };
-        let asphalt = |base: f32| Vec3::splat(base * (1.0 + 0.12 * fine)) * Vec3::new(1.0, 1.0, 1.06);
+        let asphalt =
+            |base: f32| Vec3::splat(base * (1.0 + 0.12 * fine)) * Vec3::new(1.0, 1.0, 1.06);
         let lanes = |half: f32, base: f32| {
             let centre_dash = ad < 0.08 && fract(s * (1.0 / 9.0)) < 0.34;
             let edge = ad > half - 0.35 && ad < half - 0.2;
@@ -751,11 +912,20 @@ impl Scene {
         let base = match prim.material {
             Material::Plain => prim.colour,
             Material::Foliage => {
-                let h = hash2(ifloor(p.x * 1.5), ifloor(p.y * 1.5), ifloor(p.z * 1.5) as u32);
+                let h = hash2(
+                    ifloor(p.x * 1.5),
+                    ifloor(p.y * 1.5),
+                    ifloor(p.z * 1.5) as u32,
+                );
                 prim.colour * (0.82 + 0.36 * h)
             }
             Material::Building => match prim.shape {
-                Shape::Box { centre, half, cos, sin } if n.z.abs() < 0.5 => {
+                Shape::Box {
+                    centre,
+                    half,
+                    cos,
+                    sin,
+                } if n.z.abs() < 0.5 => {
                     let q = p - centre;
                     let along = if (n.x * cos + n.y * sin).abs() > 0.5 {
                         -sin * q.x + cos * q.y
@@ -792,10 +962,15 @@ impl Scene {
     /// Colour seen along the unit ray `o + t·d`.
     #[inline]
     pub fn trace(&self, o: Vec3, d: Vec3) -> Vec3 {
-        STATS.with(|st| { let mut v = st.get(); v[3] += 1; st.set(v) });
         let far = self.atmosphere.fog_far;
-        let t_ground = if d.z < -1e-6 { -o.z / d.z } else { f32::INFINITY };
-        let t_lim = t_ground.min(far);
+        let t_ground = if d.z < -1e-6 {
+            -o.z / d.z
+        } else {
+            f32::INFINITY
+        };
+        // Objects beyond 85% of the fog distance are over 94% fog: not tracing them there saves
+        // a sixth of the grid walk and is invisible in 8-bit colour next to the fogged ground.
+        let t_lim = t_ground.min(0.85 * far);
         if let Some((t, n, k)) = self.grid.trace(&self.prims, o, d, t_lim) {
             let p = o + d * t;
             self.fog(self.shade_prim(k, p, n), t)
@@ -863,7 +1038,15 @@ impl Camera {
                 dirs.push(rotate_pose(&pose, Vec3::new(1.0, -u, v).normalize()));
             }
         }
-        Camera { pose, hfov_deg, width, height, dirs, tan_h, tan_v }
+        Camera {
+            pose,
+            hfov_deg,
+            width,
+            height,
+            dirs,
+            tan_h,
+            tan_v,
+        }
     }
 
     fn origin(&self, vp: &VehiclePose) -> Vec3 {
@@ -919,12 +1102,16 @@ pub fn render_rig(scene: &Scene, cams: &[Camera], vp: &VehiclePose, out: &mut [V
             buf.resize(len, 0);
         }
     }
-    out.par_iter_mut().zip(cams.par_iter()).for_each(|(buf, cam)| {
-        let row_bytes = cam.width as usize * 3;
-        buf.par_chunks_mut(row_bytes * ROWS_PER_TASK).enumerate().for_each(|(k, chunk)| {
-            cam.render_rows(scene, vp, k * ROWS_PER_TASK, chunk);
+    out.par_iter_mut()
+        .zip(cams.par_iter())
+        .for_each(|(buf, cam)| {
+            let row_bytes = cam.width as usize * 3;
+            buf.par_chunks_mut(row_bytes * ROWS_PER_TASK)
+                .enumerate()
+                .for_each(|(k, chunk)| {
+                    cam.render_rows(scene, vp, k * ROWS_PER_TASK, chunk);
+                });
         });
-    });
 }
 
 #[cfg(test)]
@@ -951,9 +1138,17 @@ mod tests {
 
     #[test]
     fn projection_matches_ray_directions() {
-        let pose = Pose { position: [1.0, 0.25, 1.4], yaw: 0.1, pitch: 0.1, roll: 0.0 };
+        let pose = Pose {
+            position: [1.0, 0.25, 1.4],
+            yaw: 0.1,
+            pitch: 0.1,
+            roll: 0.0,
+        };
         let cam = Camera::new(pose, 65.0, 200, 66);
-        let vp = VehiclePose { position: Vec3::new(10.0, -5.0, 0.0), yaw: 0.7 };
+        let vp = VehiclePose {
+            position: Vec3::new(10.0, -5.0, 0.0),
+            yaw: 0.7,
+        };
         let o = cam.origin(&vp);
         let (s, c) = vp.yaw.sin_cos();
         for &(r, col) in &[(0usize, 0usize), (33, 100), (65, 199), (10, 150)] {
@@ -964,9 +1159,22 @@ mod tests {
             assert!((pr - (r as f32 + 0.5)).abs() < 1e-3, "{pr} vs {r}");
         }
         // A point straight ahead of an unpitched camera lands in the image centre.
-        let cam0 = Camera::new(Pose { position: [0.0, 0.0, 2.0], ..Pose::default() }, 60.0, 200, 66);
-        let vp0 = VehiclePose { position: Vec3::ZERO, yaw: 0.0 };
-        let (pc, pr) = cam0.project(&vp0, Vec3::new(20.0, 0.0, 2.0)).expect("in front");
+        let cam0 = Camera::new(
+            Pose {
+                position: [0.0, 0.0, 2.0],
+                ..Pose::default()
+            },
+            60.0,
+            200,
+            66,
+        );
+        let vp0 = VehiclePose {
+            position: Vec3::ZERO,
+            yaw: 0.0,
+        };
+        let (pc, pr) = cam0
+            .project(&vp0, Vec3::new(20.0, 0.0, 2.0))
+            .expect("in front");
         assert!((pc - 100.0).abs() < 1e-3 && (pr - 33.0).abs() < 1e-3);
         // 30° left (half the hfov) is the left image border.
         let p = Vec3::new(20.0, 20.0 * (30f32).to_radians().tan(), 2.0);
@@ -978,9 +1186,27 @@ mod tests {
     fn a_box_renders_where_it_projects() {
         let centre = Vec3::new(30.0, -4.0, 3.0);
         let red = Vec3::new(0.9, 0.0, 0.0);
-        let scene = plain_scene(vec![Prim::boxed(centre, Vec3::splat(0.6), 0.3, red, Material::Plain)]);
-        let cam = Camera::new(Pose { position: [0.0, 0.0, 1.5], pitch: -0.02, ..Pose::default() }, 60.0, 200, 66);
-        let vp = VehiclePose { position: Vec3::ZERO, yaw: 0.0 };
+        let scene = plain_scene(vec![Prim::boxed(
+            centre,
+            Vec3::splat(0.6),
+            0.3,
+            red,
+            Material::Plain,
+        )]);
+        let cam = Camera::new(
+            Pose {
+                position: [0.0, 0.0, 1.5],
+                pitch: -0.02,
+                ..Pose::default()
+            },
+            60.0,
+            200,
+            66,
+        );
+        let vp = VehiclePose {
+            position: Vec3::ZERO,
+            yaw: 0.0,
+        };
         let mut out = vec![Vec::new()];
         render_rig(&scene, std::slice::from_ref(&cam), &vp, &mut out);
         let (c, r) = cam.project(&vp, centre).expect("in front");
@@ -996,17 +1222,52 @@ mod tests {
             let x = (i % 8) as f32 * 9.0 - 30.0;
             let y = (i / 8) as f32 * 11.0 - 20.0;
             prims.push(match i % 4 {
-                0 => Prim::boxed(Vec3::new(x, y, 3.0), Vec3::new(2.0, 3.0, 3.0), 0.4, Vec3::ONE, Material::Building),
+                0 => Prim::boxed(
+                    Vec3::new(x, y, 3.0),
+                    Vec3::new(2.0, 3.0, 3.0),
+                    0.4,
+                    Vec3::ONE,
+                    Material::Building,
+                ),
                 1 => Prim::cylinder(Vec2::new(x, y), 0.5, 0.0, 6.0, Vec3::ONE),
                 2 => Prim::sphere(Vec3::new(x, y, 4.0), 2.0, Vec3::ONE),
                 _ => Prim::cone(Vec2::new(x, y), 2.0, 1.0, 8.0, Vec3::ONE),
             });
         }
+        // Sparse low objects far out, so empty-space and above-the-treetops jumps happen.
+        for i in 0..30 {
+            let p = Vec2::new(60.0 + (i % 6) as f32 * 23.0, -60.0 + (i / 6) as f32 * 31.0);
+            prims.push(Prim::cylinder(
+                p,
+                0.6,
+                0.0,
+                2.0 + (i % 5) as f32 * 3.0,
+                Vec3::ONE,
+            ));
+        }
+        prims.push(Prim::boxed(
+            Vec3::new(120.0, 40.0, 15.0),
+            Vec3::new(4.0, 4.0, 15.0),
+            0.0,
+            Vec3::ONE,
+            Material::Building,
+        ));
         let scene = plain_scene(prims.clone());
-        let o = Vec3::new(-45.0, -35.0, 2.0);
-        for k in 0..500 {
-            let a = k as f32 * 0.0031;
-            let d = Vec3::new(a.cos(), a.sin() + 0.2, -0.02 + 0.0001 * k as f32).normalize();
+        for k in 0..2000 {
+            let (o, d) = if k < 1000 {
+                let a = k as f32 * 0.0031;
+                (
+                    Vec3::new(-45.0, -35.0, 2.0),
+                    Vec3::new(a.cos(), a.sin() + 0.2, -0.02 + 0.0001 * k as f32),
+                )
+            } else {
+                let a = (k - 1000) as f32 * 0.0017 - 0.9;
+                (
+                    Vec3::new(-40.0, 0.0, 22.0),
+                    Vec3::new(a.cos(), a.sin(), -0.03 - 0.00012 * (k - 1000) as f32),
+                )
+            };
+            let d = d.normalize();
             let grid = scene.grid.trace(&scene.prims, o, d, 200.0).map(|h| h.0);
             let brute = prims
                 .iter()

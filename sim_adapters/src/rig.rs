@@ -27,15 +27,27 @@ impl RigConfig {
 
 /// Check a rig before rebuilding cameras from it.
 pub(crate) fn validate_rig(rig: &RigConfig) -> Result<(), SimError> {
-    let bad = |name: &str, reason: String| SimError::InvalidSetting { name: name.into(), reason };
+    let bad = |name: &str, reason: String| SimError::InvalidSetting {
+        name: name.into(),
+        reason,
+    };
     if !(rig.camera_offset.is_finite() && (0.0..=3.0).contains(&rig.camera_offset)) {
-        return Err(bad("camera_offset", format!("{} is not within [0, 3] m", rig.camera_offset)));
+        return Err(bad(
+            "camera_offset",
+            format!("{} is not within [0, 3] m", rig.camera_offset),
+        ));
     }
     if !(8..=4096).contains(&rig.width) {
-        return Err(bad("width", format!("{} is not within [8, 4096]", rig.width)));
+        return Err(bad(
+            "width",
+            format!("{} is not within [8, 4096]", rig.width),
+        ));
     }
     if !(8..=4096).contains(&rig.height) {
-        return Err(bad("height", format!("{} is not within [8, 4096]", rig.height)));
+        return Err(bad(
+            "height",
+            format!("{} is not within [8, 4096]", rig.height),
+        ));
     }
     Ok(())
 }

@@ -46,12 +46,22 @@ const RASTER_BAND: f32 = 16.0;
 fn hill_table(rng: &mut ChaCha8Rng) -> Vec<f32> {
     let waves: Vec<(f32, f32, f32)> = [2.0f32, 3.0, 5.0, 8.0, 13.0, 21.0]
         .iter()
-        .map(|&k| (k, rng.gen_range(0.4..1.0) * 0.03 / k.sqrt(), rng.gen_range(0.0..TAU)))
+        .map(|&k| {
+            (
+                k,
+                rng.gen_range(0.4..1.0) * 0.03 / k.sqrt(),
+                rng.gen_range(0.0..TAU),
+            )
+        })
         .collect();
     (0..HILL_BINS)
         .map(|i| {
             let az = -std::f32::consts::PI + TAU * (i as f32 + 0.5) / HILL_BINS as f32;
-            let e = 0.035 + waves.iter().map(|&(k, a, p)| a * (k * az + p).sin()).sum::<f32>();
+            let e = 0.035
+                + waves
+                    .iter()
+                    .map(|&(k, a, p)| a * (k * az + p).sin())
+                    .sum::<f32>();
             e.max(0.006)
         })
         .collect()
@@ -80,7 +90,13 @@ fn push_tree(prims: &mut Vec<Prim>, rng: &mut ChaCha8Rng, p: Vec2, scale: f32) {
     if rng.gen_bool(0.6) {
         let trunk_h = rng.gen_range(2.0..3.5) * scale;
         let r = rng.gen_range(1.8..3.0) * scale;
-        prims.push(Prim::cylinder(p, 0.25 * scale, 0.0, trunk_h + 0.5 * r, bark));
+        prims.push(Prim::cylinder(
+            p,
+            0.25 * scale,
+            0.0,
+            trunk_h + 0.5 * r,
+            bark,
+        ));
         let leaf = jitter(rng, Vec3::new(0.20, 0.42, 0.14), 0.2);
         prims.push(Prim::sphere(p.extend(trunk_h + 0.7 * r), r, leaf));
     } else {
@@ -144,12 +160,18 @@ fn building_rows(
                 let c = p + left * (setback + 0.5 * depth);
                 let height = rng.gen_range(heights.0..heights.1) * (1.0 + 0.4 * row as f32);
                 let along = Vec2::new(h.cos(), h.sin());
-                let ok = [(-1.0f32, -1.0f32), (-1.0, 1.0), (1.0, -1.0), (1.0, 1.0), (0.0, 0.0)]
-                    .iter()
-                    .all(|&(a, b)| {
-                        let q = c + along * (a * 0.5 * width) + left * (b * 0.5 * depth);
-                        offset_at(raster, q) > front - 0.5
-                    });
+                let ok = [
+                    (-1.0f32, -1.0f32),
+                    (-1.0, 1.0),
+                    (1.0, -1.0),
+                    (1.0, 1.0),
+                    (0.0, 0.0),
+                ]
+                .iter()
+                .all(|&(a, b)| {
+                    let q = c + along * (a * 0.5 * width) + left * (b * 0.5 * depth);
+                    offset_at(raster, q) > front - 0.5
+                });
                 if ok {
                     let base = palette[rng.gen_range(0..palette.len())];
                     let colour = jitter(rng, base, 0.08);
@@ -180,7 +202,13 @@ fn street_lights(prims: &mut Vec<Prim>, path: &Path2, offset: f32, spacing: f32,
             let base = p + left * offset;
             prims.push(Prim::cylinder(base, 0.12, 0.0, height, grey));
             let arm = base - left * 0.9;
-            prims.push(Prim::boxed(arm.extend(height - 0.1), Vec3::new(0.08, 0.9, 0.08), h, grey, Material::Plain));
+            prims.push(Prim::boxed(
+                arm.extend(height - 0.1),
+                Vec3::new(0.08, 0.9, 0.08),
+                h,
+                grey,
+                Material::Plain,
+            ));
         }
     }
 }
@@ -203,7 +231,16 @@ pub fn ground_scene(track: &RoadTrack, theme: Theme, seed: u64) -> Scene {
     match theme {
         Theme::Urban => {
             let front = ROAD_HALF_WIDTH + 3.0;
-            building_rows(&mut prims, &mut rng, &raster, path, front + 0.5, (6.0, 24.0), 2, &BUILDING_PALETTE);
+            building_rows(
+                &mut prims,
+                &mut rng,
+                &raster,
+                path,
+                front + 0.5,
+                (6.0, 24.0),
+                2,
+                &BUILDING_PALETTE,
+            );
             street_lights(&mut prims, path, ROAD_HALF_WIDTH + 0.6, 30.0, 6.5);
             // Trees in pits on the sidewalk, between the lights.
             let n = (path.length() / 30.0) as usize;
@@ -212,9 +249,16 @@ pub fn ground_scene(track: &RoadTrack, theme: Theme, seed: u64) -> Scene {
                     let s = i as f32 * 30.0 + 15.0;
                     let side = if rng.gen_bool(0.5) { 1.0 } else { -1.0 };
                     let h = path.heading_at(s);
-                    let p = path.point_at(s) + Vec2::new(-h.sin(), h.cos()) * side * (ROAD_HALF_WIDTH + 2.0);
+                    let p = path.point_at(s)
+                        + Vec2::new(-h.sin(), h.cos()) * side * (ROAD_HALF_WIDTH + 2.0);
                     let leaf = jitter(&mut rng, Vec3::new(0.22, 0.42, 0.16), 0.15);
-                    prims.push(Prim::cylinder(p, 0.18, 0.0, 3.0, Vec3::new(0.33, 0.24, 0.16)));
+                    prims.push(Prim::cylinder(
+                        p,
+                        0.18,
+                        0.0,
+                        3.0,
+                        Vec3::new(0.33, 0.24, 0.16),
+                    ));
                     prims.push(Prim::sphere(p.extend(4.2), 1.7, leaf));
                 }
             }
@@ -226,10 +270,25 @@ pub fn ground_scene(track: &RoadTrack, theme: Theme, seed: u64) -> Scene {
                 hills: None,
                 hill_colour: Vec3::ZERO,
             };
-            Scene::new(GroundStyle::Urban, Some(raster), prims, Vec::new(), atmosphere, 8.0)
+            Scene::new(
+                GroundStyle::Urban,
+                Some(raster),
+                prims,
+                Vec::new(),
+                atmosphere,
+                8.0,
+            )
         }
         _ => {
-            scatter_trees(&mut prims, &mut rng, &raster, path, 160.0, ROAD_HALF_WIDTH + 4.5, &[]);
+            scatter_trees(
+                &mut prims,
+                &mut rng,
+                &raster,
+                path,
+                160.0,
+                ROAD_HALF_WIDTH + 4.5,
+                &[],
+            );
             // Post-and-rail fences along some stretches: strong lateral cues near the road.
             let post = Vec3::new(0.45, 0.36, 0.26);
             let l = path.length();
@@ -248,7 +307,13 @@ pub fn ground_scene(track: &RoadTrack, theme: Theme, seed: u64) -> Scene {
                         prims.push(Prim::cylinder(p, 0.08, 0.0, 1.1, post));
                         let mid = path.point_at(q + 2.0) + left * (ROAD_HALF_WIDTH + 2.5);
                         let hm = path.heading_at(q + 2.0);
-                        prims.push(Prim::boxed(mid.extend(0.85), Vec3::new(2.0, 0.04, 0.06), hm, post, Material::Plain));
+                        prims.push(Prim::boxed(
+                            mid.extend(0.85),
+                            Vec3::new(2.0, 0.04, 0.06),
+                            hm,
+                            post,
+                            Material::Plain,
+                        ));
                         q += 4.0;
                     }
                 }
@@ -262,7 +327,14 @@ pub fn ground_scene(track: &RoadTrack, theme: Theme, seed: u64) -> Scene {
                 hills: Some(hill_table(&mut rng)),
                 hill_colour: Vec3::new(0.30, 0.42, 0.30),
             };
-            Scene::new(GroundStyle::Rural, Some(raster), prims, Vec::new(), atmosphere, 8.0)
+            Scene::new(
+                GroundStyle::Rural,
+                Some(raster),
+                prims,
+                Vec::new(),
+                atmosphere,
+                8.0,
+            )
         }
     }
 }
@@ -279,11 +351,29 @@ fn push_gates(prims: &mut Vec<Prim>, trail: &Trail3) {
         let base = g.centre.truncate();
         let z = g.centre.z;
         // Bars: local x along the trail, y across it.
-        prims.push(Prim::boxed((base).extend(z + w + bar), Vec3::new(bar, w + 2.0 * bar, bar), g.heading, frame, Material::Plain));
-        prims.push(Prim::boxed((base).extend(z - w - bar), Vec3::new(bar, w + 2.0 * bar, bar), g.heading, frame, Material::Plain));
+        prims.push(Prim::boxed(
+            (base).extend(z + w + bar),
+            Vec3::new(bar, w + 2.0 * bar, bar),
+            g.heading,
+            frame,
+            Material::Plain,
+        ));
+        prims.push(Prim::boxed(
+            (base).extend(z - w - bar),
+            Vec3::new(bar, w + 2.0 * bar, bar),
+            g.heading,
+            frame,
+            Material::Plain,
+        ));
         for side in [-1.0f32, 1.0] {
             let p = base + left * side * (w + bar);
-            prims.push(Prim::boxed(p.extend(z), Vec3::new(bar, bar, w), g.heading, frame, Material::Plain));
+            prims.push(Prim::boxed(
+                p.extend(z),
+                Vec3::new(bar, bar, w),
+                g.heading,
+                frame,
+                Material::Plain,
+            ));
             prims.push(Prim::cylinder(p, 0.12, 0.0, z - w - 2.0 * bar, post));
         }
     }
@@ -298,17 +388,33 @@ pub fn flying_scene(trail: &Trail3, theme: Theme, seed: u64) -> Scene {
     push_gates(&mut prims, trail);
     match theme {
         Theme::City => {
-            building_rows(&mut prims, &mut rng, &raster, path, 10.0, (18.0, 45.0), 2, &BUILDING_PALETTE);
+            building_rows(
+                &mut prims,
+                &mut rng,
+                &raster,
+                path,
+                10.0,
+                (18.0, 45.0),
+                2,
+                &BUILDING_PALETTE,
+            );
             street_lights(&mut prims, path, 6.6, 35.0, 7.0);
             let atmosphere = Atmosphere {
                 zenith: Vec3::new(0.40, 0.54, 0.76),
                 horizon: Vec3::new(0.80, 0.80, 0.80),
-                fog_far: 240.0,
+                fog_far: 200.0,
                 sun: Vec3::new(0.5, 0.35, 0.8).normalize(),
                 hills: None,
                 hill_colour: Vec3::ZERO,
             };
-            Scene::new(GroundStyle::City, Some(raster), prims, Vec::new(), atmosphere, 10.0)
+            Scene::new(
+                GroundStyle::City,
+                Some(raster),
+                prims,
+                Vec::new(),
+                atmosphere,
+                10.0,
+            )
         }
         _ => {
             let (lo, hi) = bbox(path, 40.0);
@@ -319,7 +425,11 @@ pub fn flying_scene(trail: &Trail3, theme: Theme, seed: u64) -> Scene {
                 }
                 let r = rng.gen_range(8.0..20.0);
                 let c = Vec2::new(rng.gen_range(lo.x..hi.x), rng.gen_range(lo.y..hi.y));
-                if offset_at(&raster, c) > r + 6.0 && ponds.iter().all(|(q, rq): &(Vec2, f32)| q.distance(c) > r + rq + 5.0) {
+                if offset_at(&raster, c) > r + 6.0
+                    && ponds
+                        .iter()
+                        .all(|(q, rq): &(Vec2, f32)| q.distance(c) > r + rq + 5.0)
+                {
                     // The raster only sees 16 m: also keep ponds off the trail beyond its band.
                     let pr = path.project(c);
                     if pr.lateral.abs() > r + 6.0 {
@@ -327,16 +437,23 @@ pub fn flying_scene(trail: &Trail3, theme: Theme, seed: u64) -> Scene {
                     }
                 }
             }
-            scatter_trees(&mut prims, &mut rng, &raster, path, 220.0, 8.0, &ponds);
+            scatter_trees(&mut prims, &mut rng, &raster, path, 300.0, 8.0, &ponds);
             let atmosphere = Atmosphere {
                 zenith: Vec3::new(0.28, 0.48, 0.86),
                 horizon: Vec3::new(0.74, 0.82, 0.90),
-                fog_far: 240.0,
+                fog_far: 200.0,
                 sun: Vec3::new(0.4, 0.3, 0.85).normalize(),
                 hills: Some(hill_table(&mut rng)),
                 hill_colour: Vec3::new(0.28, 0.40, 0.30),
             };
-            Scene::new(GroundStyle::Park, Some(raster), prims, ponds, atmosphere, 10.0)
+            Scene::new(
+                GroundStyle::Park,
+                Some(raster),
+                prims,
+                ponds,
+                atmosphere,
+                10.0,
+            )
         }
     }
 }

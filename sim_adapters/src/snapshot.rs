@@ -30,7 +30,13 @@ fn glyph(c: char) -> [u8; 7] {
 }
 
 /// Compose camera images (RGB8, `w`×`h`) side by side, scaled by `scale`, with a label strip.
-pub fn compose_rig(images: &[Vec<u8>], names: &[String], w: u32, h: u32, scale: u32) -> image::RgbImage {
+pub fn compose_rig(
+    images: &[Vec<u8>],
+    names: &[String],
+    w: u32,
+    h: u32,
+    scale: u32,
+) -> image::RgbImage {
     let scale = scale.max(1);
     let gap = 4 * scale;
     let strip = 11 * scale;
@@ -54,7 +60,11 @@ pub fn compose_rig(images: &[Vec<u8>], names: &[String], w: u32, h: u32, scale: 
                 if bits & (0x10 >> col) != 0 {
                     for dy in 0..scale {
                         for dx in 0..scale {
-                            img.put_pixel(gx + col * scale + dx, 2 * scale + row as u32 * scale + dy, image::Rgb([230, 230, 230]));
+                            img.put_pixel(
+                                gx + col * scale + dx,
+                                2 * scale + row as u32 * scale + dy,
+                                image::Rgb([230, 230, 230]),
+                            );
                         }
                     }
                 }
@@ -79,7 +89,12 @@ pub fn write_rig_snapshot(
         Family::Ground => crate::ground::DEFAULT_SPEED,
         Family::Flying => crate::flying::DEFAULT_SPEED,
     };
-    let cfg = EpisodeConfig { seed, theme: theme.into(), speed, noise_seed: seed };
+    let cfg = EpisodeConfig {
+        seed,
+        theme: theme.into(),
+        speed,
+        noise_seed: seed,
+    };
     let mut sim: Box<dyn Simulator> = match family {
         Family::Ground => {
             let mut s = GroundSim::new(rig.clone());
@@ -121,7 +136,16 @@ mod tests {
             (Family::Flying, "city", 1, 0.05),
         ] {
             let file = docs.join(format!("{family}-{theme}.png"));
-            write_rig_snapshot(&file, family, theme, seed, progress, &default_rig(family), 2).expect("snapshot");
+            write_rig_snapshot(
+                &file,
+                family,
+                theme,
+                seed,
+                progress,
+                &default_rig(family),
+                2,
+            )
+            .expect("snapshot");
         }
     }
 

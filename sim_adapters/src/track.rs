@@ -81,7 +81,13 @@ impl Path2 {
         let curvature = (0..n)
             .map(|i| (0..5).map(|k| raw[(i + n + k - 2) % n]).sum::<f32>() / 5.0)
             .collect();
-        Path2 { pts, cum, seg_heading, curvature, length: acc }
+        Path2 {
+            pts,
+            cum,
+            seg_heading,
+            curvature,
+            length: acc,
+        }
     }
 
     pub fn length(&self) -> f32 {
@@ -162,7 +168,13 @@ impl Path2 {
         }
         (
             dist * dist,
-            Projection { segment: i, s, lateral, point: q, heading: self.seg_heading[i] },
+            Projection {
+                segment: i,
+                s,
+                lateral,
+                point: q,
+                heading: self.seg_heading[i],
+            },
         )
     }
 
@@ -352,7 +364,11 @@ impl RoadTrack {
         };
         let centre = Path2::new(star_loop(&mut rng, &spec));
         let reference = centre.offset(0.5 * LANE_WIDTH);
-        RoadTrack { centre, reference, lane_width: LANE_WIDTH }
+        RoadTrack {
+            centre,
+            reference,
+            lane_width: LANE_WIDTH,
+        }
     }
 }
 
@@ -400,7 +416,13 @@ impl Trail3 {
         let mid = rng.gen_range(13.0..19.0);
         // Whole numbers of periods keep the profile continuous where the loop closes.
         let waves: Vec<(f32, f32, f32)> = (1..=3)
-            .map(|k| (k as f32, rng.gen_range(1.0..4.5) / k as f32, rng.gen_range(0.0..TAU)))
+            .map(|k| {
+                (
+                    k as f32,
+                    rng.gen_range(1.0..4.5) / k as f32,
+                    rng.gen_range(0.0..TAU),
+                )
+            })
             .collect();
         let alt = (0..path.len())
             .map(|i| {
@@ -413,13 +435,21 @@ impl Trail3 {
                 z.clamp(Self::MIN_ALT, Self::MAX_ALT)
             })
             .collect();
-        let mut trail = Trail3 { path, alt, gates: Vec::new() };
+        let mut trail = Trail3 {
+            path,
+            alt,
+            gates: Vec::new(),
+        };
         let n_gates = (l / 45.0).floor().max(1.0) as usize;
         trail.gates = (0..n_gates)
             .map(|g| {
                 let s = (g as f32 + 0.5) * l / n_gates as f32;
                 let p = trail.path.point_at(s);
-                Gate { centre: p.extend(trail.z_at(s)), heading: trail.path.heading_at(s), s }
+                Gate {
+                    centre: p.extend(trail.z_at(s)),
+                    heading: trail.path.heading_at(s),
+                    s,
+                }
             })
             .collect();
         trail
@@ -449,7 +479,11 @@ mod tests {
             for i in (0..t.reference.len()).step_by(37) {
                 let p = t.reference.points()[i];
                 let pr = t.centre.project(p);
-                assert!((pr.lateral - 1.75).abs() < 0.05, "seed {seed}: {}", pr.lateral);
+                assert!(
+                    (pr.lateral - 1.75).abs() < 0.05,
+                    "seed {seed}: {}",
+                    pr.lateral
+                );
             }
         }
     }
