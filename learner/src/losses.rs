@@ -158,7 +158,20 @@ pub(crate) fn representation_losses_terms(
             let per_pair: Vec<Tensor> = pairs
                 .iter()
                 .zip(&mapped)
-                .map(|(&(_, j), zp)| zp.mse_loss(&zc.select(1, j as i64), Reduction::Mean))
+                .map(|(&(_, j), zp)| {
+                    let target = zc.select(1, j as i64);
+                    // Scale-free: the per-element MSE relative to the spread of the target
+                    // embeddings over the batch. Without it L_eq, weighted ×10, is minimised by
+                    // shrinking or collapsing every embedding towards one point, which L_rc
+                    // alone does not prevent (the decoder rescales); with it, shrinking gains
+                    // nothing and collapsing costs, and 1.0 means "no better than predicting the
+                    // batch mean", so the terms have about the same scale as the paper asks.
+                    let spread = (&target - target.mean_dim(0, true, Kind::Float))
+                        .square()
+                        .mean(Kind::Float)
+                        .clamp_min(1e-6);
+                    zp.mse_loss(&target, Reduction::Mean) / spread
+                })
                 .collect();
             eq = Tensor::stack(&per_pair, 0).sum(Kind::Float);
         }
@@ -260,7 +273,8 @@ mod tests {
                 let xj = x.select(1, j);
                 let zj = m.encode(&xj);
                 let zp = m.learned_map(i as usize, j as usize).unwrap().forward(&zi);
-                eq += (&zj - &zp).square().mean(Kind::Float).double_value(&[]);
+                let spread = (&zj - zj.mean_dim(0, true, Kind::Float)).square().mean(Kind::Float).double_value(&[]).max(1e-6);
+                eq += (&zj - &zp).square().mean(Kind::Float).double_value(&[]) / spread;
                 eq_rc += (m.decoder.forward(&zp) - &xj)
                     .square()
                     .mean(Kind::Float)

@@ -629,11 +629,11 @@ mod tests {
     }
 
     /// On shifted-crop scenes the losses fall and, on held-out samples, the learned map predicts
-    /// side-camera embeddings better than the random map.
+    /// side-camera embeddings better than both baselines: the random map and the translation map.
     #[test]
-    fn equivariance_loss_falls_and_learned_map_beats_random() {
+    fn equivariance_loss_falls_and_learned_map_beats_baselines() {
         let _g = crate::fixture::torch_lock();
-        let (first, last, e_l, _, e_r) = train_and_compare(6);
+        let (first, last, e_l, e_t, e_r) = train_and_compare(12);
         assert!(
             last.eq < 0.5 * first.eq,
             "L_eq did not fall: {} → {}",
@@ -643,16 +643,6 @@ mod tests {
         assert!(last.total < first.total);
         assert!(last.rc < first.rc);
         assert!(e_l < e_r, "learned {e_l} not better than random {e_r}");
-    }
-
-    /// KNOWN OPEN ISSUE (ignored): with the paper's λ = (1, 10, 1) and short training the
-    /// embeddings collapse towards one vector (per-dimension variance ~1e-6), so the translation
-    /// map ties with the learned map. Run with `--ignored` when working on it.
-    #[test]
-    #[ignore]
-    fn learned_map_beats_translation_map() {
-        let _g = crate::fixture::torch_lock();
-        let (_, _, e_l, e_t, _) = train_and_compare(25);
         assert!(e_l < e_t, "learned {e_l} not better than translation {e_t}");
     }
 }
