@@ -8,7 +8,14 @@ use equibridge_e2e::*;
 use std::path::Path;
 use std::time::{Duration, Instant};
 
-const SETUPS: [&str; 6] = ["center", "equivariant", "all-cameras", "noise-0.1", "random-map", "translation-map"];
+const SETUPS: [&str; 6] = [
+    "center",
+    "equivariant",
+    "all-cameras",
+    "noise-0.1",
+    "random-map",
+    "translation-map",
+];
 
 fn tiny_config(dir: &Path, collect_steps: u32) -> std::path::PathBuf {
     let cfg = format!(
@@ -49,7 +56,13 @@ discovery_timeout_s = 20.0
 }
 
 fn learner_args(config: &Path, run_dir: &Path, flags: &[String]) -> Vec<String> {
-    let mut a: Vec<String> = vec!["learn".into(), "--config".into(), config.display().to_string(), "--run-dir".into(), run_dir.display().to_string()];
+    let mut a: Vec<String> = vec![
+        "learn".into(),
+        "--config".into(),
+        config.display().to_string(),
+        "--run-dir".into(),
+        run_dir.display().to_string(),
+    ];
     a.extend_from_slice(flags);
     a
 }
@@ -64,7 +77,9 @@ fn assert_every_setup(r: &serde_json::Value) {
     for s in SETUPS.iter().chain(["equivariant-in-dist"].iter()) {
         for it in 0..=1 {
             assert!(
-                rows.iter().any(|row| row["setup"] == *s && row["iteration"] == it && row["family"] == "ground"),
+                rows.iter().any(|row| row["setup"] == *s
+                    && row["iteration"] == it
+                    && row["family"] == "ground"),
                 "no row for {s} at iteration {it}"
             );
         }
@@ -88,7 +103,11 @@ fn run_over_processes_survives_a_killed_simulator_and_records_a_param_set() {
     let config = tiny_config(tmp.path(), 150);
     let run_dir = tmp.path().join("run");
     let log = tmp.path().join("learner.log");
-    let mut learner = Proc::start("learner", &learner_args(&config, &run_dir, &zenoh_flags(&prefix, Some(port), &[])), Some(&log));
+    let mut learner = Proc::start(
+        "learner",
+        &learner_args(&config, &run_dir, &zenoh_flags(&prefix, Some(port), &[])),
+        Some(&log),
+    );
     let flags = zenoh_flags(&prefix, None, &[port]);
     let mut victim = start_sims("ground", "victim", 1, &flags, None);
     let _survivor = start_sims("ground", "survivor", 1, &flags, None);
@@ -96,37 +115,75 @@ fn run_over_processes_survives_a_killed_simulator_and_records_a_param_set() {
     // Kill the victim process once it is provably mid-episode.
     let rt = tokio::runtime::Runtime::new().unwrap();
     rt.block_on(async {
-        let s = ZenohArgs::loopback(&prefix, None, &[port]).open().await.unwrap();
+        let s = ZenohArgs::loopback(&prefix, None, &[port])
+            .open()
+            .await
+            .unwrap();
         let ks = KeySpace::new(&prefix).unwrap();
         let id = bridge::NodeId::new("victim").unwrap();
-        let mut frames = bridge::pubsub::subscribe_bounded(&s, ks.sim(&id, SimKey::Frames), 1024).await.unwrap();
+        let mut frames = bridge::pubsub::subscribe_bounded(&s, ks.sim(&id, SimKey::Frames), 1024)
+            .await
+            .unwrap();
         loop {
-            let r = tokio::time::timeout(Duration::from_secs(60), frames.rx.recv()).await.expect("victim frames").unwrap();
+            let r = tokio::time::timeout(Duration::from_secs(60), frames.rx.recv())
+                .await
+                .expect("victim frames")
+                .unwrap();
             let bytes = r.bytes();
-            let b = codec::decode_frame_bundle(&bytes, Some("victim"), None, &Limits::default()).unwrap();
+            let b = codec::decode_frame_bundle(&bytes, Some("victim"), None, &Limits::default())
+                .unwrap();
             if b.step >= 10 && !b.done {
                 victim.kill();
                 break;
             }
         }
         // A live parameter set over Zenoh by a real `equibridge params set` process.
-        let mut args = vec!["params".to_string(), "set".into(), "learner/lr".into(), "0.002".into()];
+        let mut args = vec![
+            "params".to_string(),
+            "set".into(),
+            "learner/lr".into(),
+            "0.002".into(),
+        ];
         args.extend(zenoh_flags(&prefix, None, &[port]));
-        let out = std::process::Command::new(bin()).args(&args).output().unwrap();
-        assert!(out.status.success(), "params set failed: {}", String::from_utf8_lossy(&out.stderr));
+        let out = std::process::Command::new(bin())
+            .args(&args)
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "params set failed: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
         assert!(String::from_utf8_lossy(&out.stdout).contains("learner/lr = 0.002"));
     });
 
-    assert_eq!(learner.wait(Duration::from_secs(400)), Some(true), "learner failed:\n{}", std::fs::read_to_string(&log).unwrap_or_default());
+    assert_eq!(
+        learner.wait(Duration::from_secs(400)),
+        Some(true),
+        "learner failed:\n{}",
+        std::fs::read_to_string(&log).unwrap_or_default()
+    );
     let r = results(&run_dir);
     assert_every_setup(&r);
     let changes = r["param_changes"].as_array().unwrap();
-    assert!(changes.iter().any(|c| c["name"] == "lr" && c["value"] == "0.002"), "{changes:?}");
+    assert!(
+        changes
+            .iter()
+            .any(|c| c["name"] == "lr" && c["value"] == "0.002"),
+        "{changes:?}"
+    );
     let report = std::fs::read_to_string(run_dir.join("report.md")).unwrap();
     assert!(report.contains("| lr | 0.002 |"), "{report}");
     let log = std::fs::read_to_string(&log).unwrap();
-    assert!(log.contains("episode lost with its simulator"), "the kill did not hit an episode:\n{log}");
-    for png in ["cte_ground.png", "trajectory_ground.png", "reconstructions_ground.png"] {
+    assert!(
+        log.contains("episode lost with its simulator"),
+        "the kill did not hit an episode:\n{log}"
+    );
+    for png in [
+        "cte_ground.png",
+        "trajectory_ground.png",
+        "reconstructions_ground.png",
+    ] {
         assert!(run_dir.join(png).exists(), "{png} missing");
     }
 }
@@ -138,30 +195,62 @@ fn learner_killed_mid_run_resumes_with_its_dataset_intact() {
     let port = free_port();
     let config = tiny_config(tmp.path(), 60);
     let run_dir = tmp.path().join("run");
-    let _sims = start_sims("ground", "r", 2, &zenoh_flags(&prefix, Some(port), &[]), None);
+    let _sims = start_sims(
+        "ground",
+        "r",
+        2,
+        &zenoh_flags(&prefix, Some(port), &[]),
+        None,
+    );
     let flags = zenoh_flags(&prefix, None, &[port]);
     let log1 = tmp.path().join("learner1.log");
-    let mut first = Proc::start("learner", &learner_args(&config, &run_dir, &flags), Some(&log1));
+    let mut first = Proc::start(
+        "learner",
+        &learner_args(&config, &run_dir, &flags),
+        Some(&log1),
+    );
     // Kill it once some evaluation rows are durable but the run is not finished.
     wait_until("the first evaluation row", Duration::from_secs(300), || {
-        std::fs::read_to_string(run_dir.join("state.json")).map(|s| s.contains("\"iteration\"")).unwrap_or(false)
+        std::fs::read_to_string(run_dir.join("state.json"))
+            .map(|s| s.contains("\"iteration\""))
+            .unwrap_or(false)
     });
     first.kill();
-    assert!(!run_dir.join("results.json").exists(), "the run finished before the kill");
-    let state: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(run_dir.join("state.json")).unwrap()).unwrap();
+    assert!(
+        !run_dir.join("results.json").exists(),
+        "the run finished before the kill"
+    );
+    let state: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run_dir.join("state.json")).unwrap())
+            .unwrap();
     let rows_before = state["rows"].as_object().unwrap().len();
     let collected_before = state["collected"].as_array().unwrap().len();
 
     let log2 = tmp.path().join("learner2.log");
-    let mut second = Proc::start("learner", &learner_args(&config, &run_dir, &flags), Some(&log2));
-    assert_eq!(second.wait(Duration::from_secs(400)), Some(true), "resumed learner failed:\n{}", std::fs::read_to_string(&log2).unwrap_or_default());
+    let mut second = Proc::start(
+        "learner",
+        &learner_args(&config, &run_dir, &flags),
+        Some(&log2),
+    );
+    assert_eq!(
+        second.wait(Duration::from_secs(400)),
+        Some(true),
+        "resumed learner failed:\n{}",
+        std::fs::read_to_string(&log2).unwrap_or_default()
+    );
     let log2 = std::fs::read_to_string(&log2).unwrap();
     assert!(log2.contains("resuming run"), "{log2}");
-    assert!(!log2.contains("collecting expert demonstrations"), "collection ran again:\n{log2}");
+    assert!(
+        !log2.contains("collecting expert demonstrations"),
+        "collection ran again:\n{log2}"
+    );
     let r = results(&run_dir);
     assert_every_setup(&r);
     assert!(r["rows"].as_array().unwrap().len() > rows_before);
-    assert_eq!(collected_before, 4, "both themes' two routes were collected before the kill");
+    assert_eq!(
+        collected_before, 4,
+        "both themes' two routes were collected before the kill"
+    );
     // The expert datasets hold exactly the collected episodes: 2 routes × 61 bundles each.
     let r = r["config"]["collect"]["steps"].as_u64().unwrap() + 1;
     for theme in ["urban", "rural"] {
@@ -174,8 +263,18 @@ fn learner_killed_mid_run_resumes_with_its_dataset_intact() {
 
 /// Samples in a dataset directory, through the learner's own loader.
 fn count_samples(dir: &Path) -> usize {
-    let out = std::process::Command::new(bin()).args(["dataset", "info", &dir.display().to_string()]).output().unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let out = std::process::Command::new(bin())
+        .args(["dataset", "info", &dir.display().to_string()])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let text = String::from_utf8_lossy(&out.stdout);
-    text.lines().find_map(|l| l.strip_prefix("samples: ")).and_then(|n| n.trim().parse().ok()).unwrap_or_else(|| panic!("no sample count in {text}"))
+    text.lines()
+        .find_map(|l| l.strip_prefix("samples: "))
+        .and_then(|n| n.trim().parse().ok())
+        .unwrap_or_else(|| panic!("no sample count in {text}"))
 }

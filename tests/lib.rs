@@ -12,7 +12,11 @@ pub fn bin() -> PathBuf {
     }
     let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..");
     let p = root.join("target/release/equibridge");
-    assert!(p.exists(), "{} is missing: run `cargo build --release -p equibridge` (scripts/test does)", p.display());
+    assert!(
+        p.exists(),
+        "{} is missing: run `cargo build --release -p equibridge` (scripts/test does)",
+        p.display()
+    );
     p
 }
 
@@ -23,7 +27,10 @@ pub fn root() -> PathBuf {
 
 /// A prefix of its own for each test, so parallel tests never see each other's nodes.
 pub fn prefix(test: &str) -> String {
-    let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.subsec_nanos()).unwrap_or(0);
+    let nanos = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.subsec_nanos())
+        .unwrap_or(0);
     format!("e2e-{test}-{}-{nanos}/v1", std::process::id())
 }
 
@@ -51,8 +58,13 @@ impl Proc {
                 cmd.stdout(Stdio::null());
             }
         }
-        let child = cmd.spawn().unwrap_or_else(|e| panic!("starting {name}: {e}"));
-        Proc { child, name: name.to_string() }
+        let child = cmd
+            .spawn()
+            .unwrap_or_else(|e| panic!("starting {name}: {e}"));
+        Proc {
+            child,
+            name: name.to_string(),
+        }
     }
 
     /// Really kills the process (SIGKILL), as a crash would.
@@ -86,11 +98,29 @@ pub fn zenoh_flags(prefix: &str, listen: Option<u16>, connect: &[u16]) -> Vec<St
 }
 
 /// Starts `equibridge sim` serving `count` simulators of `family` with small images.
-pub fn start_sims(family: &str, id: &str, count: usize, flags: &[String], log: Option<&std::path::Path>) -> Proc {
-    let mut args: Vec<String> = ["sim", "--family", family, "--id", id, "--count", &count.to_string(), "--width", "96", "--height", "32"]
-        .iter()
-        .map(|s| s.to_string())
-        .collect();
+pub fn start_sims(
+    family: &str,
+    id: &str,
+    count: usize,
+    flags: &[String],
+    log: Option<&std::path::Path>,
+) -> Proc {
+    let mut args: Vec<String> = [
+        "sim",
+        "--family",
+        family,
+        "--id",
+        id,
+        "--count",
+        &count.to_string(),
+        "--width",
+        "96",
+        "--height",
+        "32",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect();
     args.extend_from_slice(flags);
     Proc::start(&format!("sim {id}"), &args, log)
 }

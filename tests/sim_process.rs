@@ -11,7 +11,14 @@ use std::time::Duration;
 
 async fn fetch_info(s: &zenoh::Session, ks: &KeySpace, id: &NodeId) -> SimInfo {
     for _ in 0..100 {
-        if let Ok(b) = query_one(s, &ks.sim(id, SimKey::Info), None, Duration::from_millis(500)).await {
+        if let Ok(b) = query_one(
+            s,
+            &ks.sim(id, SimKey::Info),
+            None,
+            Duration::from_millis(500),
+        )
+        .await
+        {
             return codec::decode_sim_info(&b, Some(id.as_str()), &Limits::default()).unwrap();
         }
         tokio::time::sleep(Duration::from_millis(100)).await;
@@ -19,14 +26,31 @@ async fn fetch_info(s: &zenoh::Session, ks: &KeySpace, id: &NodeId) -> SimInfo {
     panic!("simulator {id} never answered its info query");
 }
 
-async fn control(s: &zenoh::Session, ks: &KeySpace, id: &NodeId, cmd: ControlCommand) -> Result<ControlReply, BridgeError> {
-    let req = ControlRequest { version: SCHEMA_VERSION, command: cmd };
-    let b = query_one(s, &ks.sim(id, SimKey::Control), Some(codec::encode(&req)), Duration::from_secs(5)).await?;
+async fn control(
+    s: &zenoh::Session,
+    ks: &KeySpace,
+    id: &NodeId,
+    cmd: ControlCommand,
+) -> Result<ControlReply, BridgeError> {
+    let req = ControlRequest {
+        version: SCHEMA_VERSION,
+        command: cmd,
+    };
+    let b = query_one(
+        s,
+        &ks.sim(id, SimKey::Control),
+        Some(codec::encode(&req)),
+        Duration::from_secs(5),
+    )
+    .await?;
     Ok(codec::decode_plain(&b, &Limits::default())?)
 }
 
 async fn next_frame(sub: &mut pubsub::BoundedSubscriber) -> Vec<u8> {
-    let r = tokio::time::timeout(Duration::from_secs(10), sub.rx.recv()).await.expect("a frame within 10 s").expect("subscription open");
+    let r = tokio::time::timeout(Duration::from_secs(10), sub.rx.recv())
+        .await
+        .expect("a frame within 10 s")
+        .expect("subscription open");
     r.bytes().into_owned()
 }
 
@@ -37,7 +61,10 @@ async fn ground_sim_over_zenoh() {
     let mut flags = zenoh_flags(&prefix, Some(port), &[]);
     flags.extend(["--deadline-ms".into(), "300".into()]);
     let mut sim = start_sims("ground", "g0", 1, &flags, None);
-    let s = ZenohArgs::loopback(&prefix, None, &[port]).open().await.unwrap();
+    let s = ZenohArgs::loopback(&prefix, None, &[port])
+        .open()
+        .await
+        .unwrap();
     let ks = KeySpace::new(&prefix).unwrap();
     let id = NodeId::new("g0").unwrap();
     let info = fetch_info(&s, &ks, &id).await;
@@ -49,8 +76,18 @@ async fn ground_sim_over_zenoh() {
     assert_eq!((info.image.width, info.image.height), (96, 32));
 
     // Bad control arguments: each a clear error, and the simulator goes on.
-    let bad = |theme: Option<&str>, speed: Option<f32>| ControlCommand::Reset(ResetRequest { seed: 1, theme: theme.map(Into::into), speed, ..Default::default() });
-    for (cmd, needle) in [(bad(Some("moon"), None), "theme"), (bad(None, Some(-1.0)), "speed")] {
+    let bad = |theme: Option<&str>, speed: Option<f32>| {
+        ControlCommand::Reset(ResetRequest {
+            seed: 1,
+            theme: theme.map(Into::into),
+            speed,
+            ..Default::default()
+        })
+    };
+    for (cmd, needle) in [
+        (bad(Some("moon"), None), "theme"),
+        (bad(None, Some(-1.0)), "speed"),
+    ] {
         match control(&s, &ks, &id, cmd).await {
             Err(BridgeError::Remote { code, message, .. }) => {
                 assert_eq!(code, "bad_request");
@@ -59,8 +96,18 @@ async fn ground_sim_over_zenoh() {
             other => panic!("expected a bad_request, got {other:?}"),
         }
     }
-    let text_seed = serde_cbor::to_vec(&serde_json::json!({"version": 1, "command": {"reset": {"seed": "seven"}}})).unwrap();
-    match query_one(&s, &ks.sim(&id, SimKey::Control), Some(text_seed), Duration::from_secs(5)).await {
+    let text_seed = serde_cbor::to_vec(
+        &serde_json::json!({"version": 1, "command": {"reset": {"seed": "seven"}}}),
+    )
+    .unwrap();
+    match query_one(
+        &s,
+        &ks.sim(&id, SimKey::Control),
+        Some(text_seed),
+        Duration::from_secs(5),
+    )
+    .await
+    {
         Err(BridgeError::Remote { code, message, .. }) => {
             assert_eq!(code, "bad_request");
             assert!(message.contains("invalid type"), "{message}");
@@ -68,19 +115,42 @@ async fn ground_sim_over_zenoh() {
         other => panic!("expected a bad_request, got {other:?}"),
     }
 
-    let mut frames = pubsub::subscribe_bounded(&s, ks.sim(&id, SimKey::Frames), 16).await.unwrap();
-    let actions = pubsub::publisher(&s, ks.sim(&id, SimKey::Action), Stream::Actions).await.unwrap();
-    assert!(pubsub::wait_matching(&actions, Duration::from_secs(5)).await);
-    let ep = control(&s, &ks, &id, ControlCommand::Reset(ResetRequest { seed: 3, theme: Some("urban".into()), driver: Some(DriverMode::Policy), max_steps: Some(50), ..Default::default() }))
+    let mut frames = pubsub::subscribe_bounded(&s, ks.sim(&id, SimKey::Frames), 16)
         .await
-        .unwrap()
-        .episode;
+        .unwrap();
+    let actions = pubsub::publisher(&s, ks.sim(&id, SimKey::Action), Stream::Actions)
+        .await
+        .unwrap();
+    assert!(pubsub::wait_matching(&actions, Duration::from_secs(5)).await);
+    let ep = control(
+        &s,
+        &ks,
+        &id,
+        ControlCommand::Reset(ResetRequest {
+            seed: 3,
+            theme: Some("urban".into()),
+            driver: Some(DriverMode::Policy),
+            max_steps: Some(50),
+            ..Default::default()
+        }),
+    )
+    .await
+    .unwrap()
+    .episode;
     let lim = Limits::default();
     let f0 = next_frame(&mut frames).await;
     let b0 = codec::decode_frame_bundle(&f0, Some("g0"), Some(3), &lim).unwrap();
     assert_eq!((b0.episode, b0.step), (ep, 0));
     assert!(b0.images.iter().all(|i| i.len() == 96 * 32 * 3));
-    let act = |step: u64, values: Vec<f32>| codec::encode(&Action { version: SCHEMA_VERSION, sim_id: "g0".into(), episode: ep, step, values });
+    let act = |step: u64, values: Vec<f32>| {
+        codec::encode(&Action {
+            version: SCHEMA_VERSION,
+            sim_id: "g0".into(),
+            episode: ep,
+            step,
+            values,
+        })
+    };
 
     // A policy action is applied (clamped to the declared range).
     actions.put(act(0, vec![2.0])).await.unwrap();
@@ -99,8 +169,20 @@ async fn ground_sim_over_zenoh() {
     for bytes in [
         b"\xff\xfe not cbor".to_vec(),
         act(2, vec![f32::NAN]),
-        codec::encode(&Action { version: 9, sim_id: "g0".into(), episode: ep, step: 2, values: vec![0.1] }),
-        codec::encode(&Action { version: SCHEMA_VERSION, sim_id: "other".into(), episode: ep, step: 2, values: vec![0.1] }),
+        codec::encode(&Action {
+            version: 9,
+            sim_id: "g0".into(),
+            episode: ep,
+            step: 2,
+            values: vec![0.1],
+        }),
+        codec::encode(&Action {
+            version: SCHEMA_VERSION,
+            sim_id: "other".into(),
+            episode: ep,
+            step: 2,
+            values: vec![0.1],
+        }),
         act(2, vec![0.1, 0.2, 0.3]),
     ] {
         actions.put(bytes).await.unwrap();
@@ -111,10 +193,19 @@ async fn ground_sim_over_zenoh() {
     assert_eq!((b3.step, b3.driver), (3, Driver::Policy));
     assert_eq!(b3.applied_action, vec![-0.25]);
     assert_eq!(fetch_info(&s, &ks, &id).await.sim_id, "g0");
-    assert!(sim.child.try_wait().unwrap().is_none(), "the simulator process died");
+    assert!(
+        sim.child.try_wait().unwrap().is_none(),
+        "the simulator process died"
+    );
 
     // Its rejects are visible? Through the log only; stop the episode cleanly.
-    assert_eq!(control(&s, &ks, &id, ControlCommand::Stop).await.unwrap().episode, ep);
+    assert_eq!(
+        control(&s, &ks, &id, ControlCommand::Stop)
+            .await
+            .unwrap()
+            .episode,
+        ep
+    );
     sim.kill();
 }
 
@@ -122,20 +213,43 @@ async fn ground_sim_over_zenoh() {
 async fn flying_expert_episode_runs_to_done() {
     let prefix = prefix("flyproc");
     let port = free_port();
-    let mut sim = start_sims("flying", "f0", 1, &zenoh_flags(&prefix, Some(port), &[]), None);
-    let s = ZenohArgs::loopback(&prefix, None, &[port]).open().await.unwrap();
+    let mut sim = start_sims(
+        "flying",
+        "f0",
+        1,
+        &zenoh_flags(&prefix, Some(port), &[]),
+        None,
+    );
+    let s = ZenohArgs::loopback(&prefix, None, &[port])
+        .open()
+        .await
+        .unwrap();
     let ks = KeySpace::new(&prefix).unwrap();
     let id = NodeId::new("f0").unwrap();
     let info = fetch_info(&s, &ks, &id).await;
     assert_eq!(info.cameras.len(), 5);
     assert_eq!(info.actions.len(), 2);
-    let mut frames = pubsub::subscribe_bounded(&s, ks.sim(&id, SimKey::Frames), 16).await.unwrap();
-    let actions = pubsub::publisher(&s, ks.sim(&id, SimKey::Action), Stream::Actions).await.unwrap();
-    assert!(pubsub::wait_matching(&actions, Duration::from_secs(5)).await);
-    let ep = control(&s, &ks, &id, ControlCommand::Reset(ResetRequest { seed: 2, theme: Some("city".into()), max_steps: Some(30), ..Default::default() }))
+    let mut frames = pubsub::subscribe_bounded(&s, ks.sim(&id, SimKey::Frames), 16)
         .await
-        .unwrap()
-        .episode;
+        .unwrap();
+    let actions = pubsub::publisher(&s, ks.sim(&id, SimKey::Action), Stream::Actions)
+        .await
+        .unwrap();
+    assert!(pubsub::wait_matching(&actions, Duration::from_secs(5)).await);
+    let ep = control(
+        &s,
+        &ks,
+        &id,
+        ControlCommand::Reset(ResetRequest {
+            seed: 2,
+            theme: Some("city".into()),
+            max_steps: Some(30),
+            ..Default::default()
+        }),
+    )
+    .await
+    .unwrap()
+    .episode;
     let mut steps = 0;
     loop {
         let f = next_frame(&mut frames).await;
@@ -148,7 +262,16 @@ async fn flying_expert_episode_runs_to_done() {
             break;
         }
         // An empty action acknowledges the step: the expert drives, nothing is lost.
-        actions.put(codec::encode(&Action { version: SCHEMA_VERSION, sim_id: "f0".into(), episode: ep, step: b.step, values: vec![] })).await.unwrap();
+        actions
+            .put(codec::encode(&Action {
+                version: SCHEMA_VERSION,
+                sim_id: "f0".into(),
+                episode: ep,
+                step: b.step,
+                values: vec![],
+            }))
+            .await
+            .unwrap();
     }
     assert_eq!(steps, 30);
     sim.kill();

@@ -77,7 +77,11 @@ impl BenchReport {
 
 impl std::fmt::Display for BenchReport {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        writeln!(f, "bridge benchmark, two sessions on loopback, transport: {}", self.transport)?;
+        writeln!(
+            f,
+            "bridge benchmark, two sessions on loopback, transport: {}",
+            self.transport
+        )?;
         writeln!(f, "| run | payload B | received | msgs/s | MB/s |")?;
         writeln!(f, "|---|---|---|---|---|")?;
         for t in [&self.raw, &self.raw_contiguous, &self.bundle] {
@@ -161,7 +165,10 @@ async fn throughput(
     let secs = end.duration_since(t0).as_secs_f64().max(1e-9);
     let received = got.load(Ordering::Relaxed);
     if bad.load(Ordering::Relaxed) > 0 {
-        return Err(BridgeError::Config(format!("{name}: {} payloads failed to decode", bad.load(Ordering::Relaxed))));
+        return Err(BridgeError::Config(format!(
+            "{name}: {} payloads failed to decode",
+            bad.load(Ordering::Relaxed)
+        )));
     }
     Ok(Throughput {
         name,
@@ -195,31 +202,63 @@ pub async fn run(cfg: &BenchConfig) -> Result<BenchReport, BridgeError> {
     let ks = KeySpace::new(&prefix)?;
     let (a, b) = open_pair(&prefix, cfg.shared_memory).await?;
     let id = NodeId::new("bench")?;
-    let spec = ImageSpec { width: cfg.width, height: cfg.height, encoding: ImageEncoding::Rgb8 };
+    let spec = ImageSpec {
+        width: cfg.width,
+        height: cfg.height,
+        encoding: ImageEncoding::Rgb8,
+    };
     let images: Vec<Vec<u8>> = (0..cfg.cameras)
-        .map(|c| (0..spec.rgb8_len()).map(|i| (i * 7 + c * 13) as u8).collect())
+        .map(|c| {
+            (0..spec.rgb8_len())
+                .map(|i| (i * 7 + c * 13) as u8)
+                .collect()
+        })
         .collect();
     let raw_len: usize = images.iter().map(|i| i.len()).sum();
     let raw_payload: Vec<u8> = images.concat();
     let n = cfg.messages;
 
-    let raw = throughput("(a) raw put, opaque payload", &a, &b, &format!("{prefix}/raw"), n,
-        |s| s.payload().len() > 0, |_| raw_payload.clone()).await?;
-    let raw_contiguous = throughput("(a') raw put, subscriber copies contiguous", &a, &b, &format!("{prefix}/rawc"), n,
-        move |s| s.payload().to_bytes().len() == raw_len, |_| raw_payload.clone()).await?;
+    let raw = throughput(
+        "(a) raw put, opaque payload",
+        &a,
+        &b,
+        &format!("{prefix}/raw"),
+        n,
+        |s| !s.payload().is_empty(),
+        |_| raw_payload.clone(),
+    )
+    .await?;
+    let raw_contiguous = throughput(
+        "(a') raw put, subscriber copies contiguous",
+        &a,
+        &b,
+        &format!("{prefix}/rawc"),
+        n,
+        move |s| s.payload().to_bytes().len() == raw_len,
+        |_| raw_payload.clone(),
+    )
+    .await?;
     let n_cams = cfg.cameras;
     let frames_key = ks.sim(&id, SimKey::Frames);
-    let bundle_run = throughput("(b) FrameBundle encode, publish, decode", &a, &b, &frames_key, n,
+    let bundle_run = throughput(
+        "(b) FrameBundle encode, publish, decode",
+        &a,
+        &b,
+        &frames_key,
+        n,
         move |s| {
             let bytes = s.payload().to_bytes();
-            codec::decode_frame_bundle(&bytes, Some("bench"), Some(n_cams), &Limits::default()).is_ok()
+            codec::decode_frame_bundle(&bytes, Some("bench"), Some(n_cams), &Limits::default())
+                .is_ok()
         },
         |i| {
             let fb = bundle(&images, spec, i);
             let mut buf = Vec::with_capacity(codec::frame_capacity_hint(&fb));
             codec::encode_into(&fb, &mut buf);
             buf
-        }).await?;
+        },
+    )
+    .await?;
 
     // Round trip: a bundle goes out, the other side decodes it and answers with an action.
     let action_key = ks.sim(&id, SimKey::Action);
@@ -228,8 +267,16 @@ pub async fn run(cfg: &BenchConfig) -> Result<BenchReport, BridgeError> {
     let responder = tokio::spawn(async move {
         while let Some(r) = frames_in.rx.recv().await {
             let bytes = r.bytes();
-            if let Ok(fb) = codec::decode_frame_bundle(&bytes, Some("bench"), None, &Limits::default()) {
-                let a = Action { version: SCHEMA_VERSION, sim_id: "bench".into(), episode: fb.episode, step: fb.step, values: vec![0.0] };
+            if let Ok(fb) =
+                codec::decode_frame_bundle(&bytes, Some("bench"), None, &Limits::default())
+            {
+                let a = Action {
+                    version: SCHEMA_VERSION,
+                    sim_id: "bench".into(),
+                    episode: fb.episode,
+                    step: fb.step,
+                    values: vec![0.0],
+                };
                 if responder_pub.put(codec::encode(&a)).await.is_err() {
                     break;
                 }
@@ -244,16 +291,29 @@ pub async fn run(cfg: &BenchConfig) -> Result<BenchReport, BridgeError> {
     for step in 0..(cfg.round_trips.max(1) as u64 + 50) {
         let fb = bundle(&images, spec, step);
         let t0 = Instant::now();
-        frames_pub.put(codec::encode(&fb)).await.map_err(BridgeError::zenoh)?;
+        frames_pub
+            .put(codec::encode(&fb))
+            .await
+            .map_err(BridgeError::zenoh)?;
         loop {
             match tokio::time::timeout(Duration::from_secs(2), actions.rx.recv()).await {
                 Ok(Some(r)) => {
-                    let act = codec::decode_action(&r.bytes(), Some("bench"), Some(1), &Limits::default())?;
+                    let act = codec::decode_action(
+                        &r.bytes(),
+                        Some("bench"),
+                        Some(1),
+                        &Limits::default(),
+                    )?;
                     if act.step == step {
                         break;
                     }
                 }
-                _ => return Err(BridgeError::Timeout { key: "bench round trip".into(), timeout_ms: 2000 }),
+                _ => {
+                    return Err(BridgeError::Timeout {
+                        key: "bench round trip".into(),
+                        timeout_ms: 2000,
+                    })
+                }
             }
         }
         if step >= 50 {
@@ -264,7 +324,11 @@ pub async fn run(cfg: &BenchConfig) -> Result<BenchReport, BridgeError> {
     rtts.sort_by(f64::total_cmp);
     let pct = |p: f64| rtts[((rtts.len() as f64 - 1.0) * p).round() as usize];
     let report = BenchReport {
-        transport: if cfg.shared_memory { "shared memory" } else { "TCP" },
+        transport: if cfg.shared_memory {
+            "shared memory"
+        } else {
+            "TCP"
+        },
         raw,
         raw_contiguous,
         bundle: bundle_run,

@@ -267,7 +267,10 @@ pub fn decode_sim_info(
         }
         check_finite(&c.label_correction, "label_correction")?;
         check_finite(&c.pose.position, "camera pose")?;
-        check_finite(&[c.pose.yaw, c.pose.pitch, c.pose.roll, c.hfov_deg], "camera pose")?;
+        check_finite(
+            &[c.pose.yaw, c.pose.pitch, c.pose.roll, c.hfov_deg],
+            "camera pose",
+        )?;
     }
     for a in &info.actions {
         check_finite(&[a.min, a.max], "action range")?;
@@ -507,7 +510,9 @@ mod tests {
         ))
         .unwrap();
         assert_eq!(
-            decode_action(&partial, None, None, &lim).unwrap_err().kind(),
+            decode_action(&partial, None, None, &lim)
+                .unwrap_err()
+                .kind(),
             RejectKind::Malformed
         );
     }
@@ -523,7 +528,9 @@ mod tests {
         let mut bad = info.clone();
         bad.cameras[0].label_correction = vec![];
         assert_eq!(
-            decode_sim_info(&encode(&bad), None, &lim).unwrap_err().kind(),
+            decode_sim_info(&encode(&bad), None, &lim)
+                .unwrap_err()
+                .kind(),
             RejectKind::BadShape
         );
     }

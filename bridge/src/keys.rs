@@ -151,9 +151,8 @@ impl KeySpace {
     pub fn new(prefix: &str) -> Result<Self, KeyError> {
         let p = prefix.trim_end_matches('/');
         let ok = !p.is_empty()
-            && p.split('/').all(|c| {
-                !c.is_empty() && !c.contains(['*', '$', '?', '#']) && c.is_ascii()
-            });
+            && p.split('/')
+                .all(|c| !c.is_empty() && !c.contains(['*', '$', '?', '#']) && c.is_ascii());
         if ok {
             Ok(KeySpace {
                 prefix: p.to_string(),
@@ -224,10 +223,9 @@ impl KeySpace {
                 };
                 Some(ParsedKey::Sim(NodeId::new(*id).ok()?, k))
             }
-            ["alive", role, id] => Some(ParsedKey::Alive(
-                role.parse().ok()?,
-                NodeId::new(*id).ok()?,
-            )),
+            ["alive", role, id] => {
+                Some(ParsedKey::Alive(role.parse().ok()?, NodeId::new(*id).ok()?))
+            }
             ["params", node, name] => {
                 check_param_name(name).ok()?;
                 Some(ParsedKey::Param(NodeId::new(*node).ok()?, name.to_string()))
@@ -258,7 +256,12 @@ mod tests {
     fn keys_round_trip() {
         let ks = KeySpace::new("lab/x/v1/").unwrap();
         let id = NodeId::new("g1").unwrap();
-        for k in [SimKey::Info, SimKey::Frames, SimKey::Action, SimKey::Control] {
+        for k in [
+            SimKey::Info,
+            SimKey::Frames,
+            SimKey::Action,
+            SimKey::Control,
+        ] {
             assert_eq!(
                 ks.parse(&ks.sim(&id, k)),
                 Some(ParsedKey::Sim(id.clone(), k))
@@ -292,7 +295,10 @@ mod tests {
             ks.param_selector("g1").unwrap(),
             "equibridge/v1/params/g1/*"
         );
-        assert_eq!(ks.param_selector("*/lr").unwrap(), "equibridge/v1/params/*/lr");
+        assert_eq!(
+            ks.param_selector("*/lr").unwrap(),
+            "equibridge/v1/params/*/lr"
+        );
         assert!(ks.param_selector("bad id/lr").is_err());
         assert!(ks.param(&NodeId::new("n").unwrap(), "a/b").is_err());
     }

@@ -216,7 +216,12 @@ impl ParamStore {
         )
     }
 
-    pub fn register_bool(&self, name: &str, value: bool, description: &str) -> Result<(), ParamError> {
+    pub fn register_bool(
+        &self,
+        name: &str,
+        value: bool,
+        description: &str,
+    ) -> Result<(), ParamError> {
         self.register(name, ParamKind::Bool, ParamValue::Bool(value), description)
     }
 
@@ -241,7 +246,9 @@ impl ParamStore {
     pub fn set(&self, name: &str, value: ParamValue) -> Result<ParamValue, ParamError> {
         let stored = {
             let mut m = self.lock();
-            let e = m.get_mut(name).ok_or_else(|| ParamError::Unknown(name.into()))?;
+            let e = m
+                .get_mut(name)
+                .ok_or_else(|| ParamError::Unknown(name.into()))?;
             e.value = validate(name, &e.kind, value)?;
             e.value.clone()
         };
@@ -339,12 +346,21 @@ pub async fn serve(
     Ok(ParamServer { task })
 }
 
-async fn handle_query(ks: &KeySpace, node: &NodeId, store: &ParamStore, query: &zenoh::query::Query) {
+async fn handle_query(
+    ks: &KeySpace,
+    node: &NodeId,
+    store: &ParamStore,
+    query: &zenoh::query::Query,
+) {
     let mut matching = Vec::new();
     for name in store.names() {
         // Names were validated at registration, so their keys are valid key expressions.
-        let Ok(key) = ks.param(node, &name) else { continue };
-        let Ok(ke) = KeyExpr::try_from(key.clone()) else { continue };
+        let Ok(key) = ks.param(node, &name) else {
+            continue;
+        };
+        let Ok(ke) = KeyExpr::try_from(key.clone()) else {
+            continue;
+        };
         if ke.intersects(query.key_expr()) {
             matching.push((name, key));
         }
@@ -412,9 +428,10 @@ pub async fn get(
     let mut out = Vec::new();
     for r in query_all(session, selector, None, timeout).await? {
         match r {
-            ReplyPayload::Ok { payload, .. } => {
-                out.push(codec::decode_plain::<ParamReply>(&payload, &Limits::default())?)
-            }
+            ReplyPayload::Ok { payload, .. } => out.push(codec::decode_plain::<ParamReply>(
+                &payload,
+                &Limits::default(),
+            )?),
             ReplyPayload::Err(e) => return Err(e),
         }
     }
@@ -437,7 +454,10 @@ pub async fn set(
         value: Some(value),
     };
     let bytes = crate::query::query_one(session, &key, Some(codec::encode(&req)), timeout).await?;
-    Ok(codec::decode_plain::<ParamReply>(&bytes, &Limits::default())?)
+    Ok(codec::decode_plain::<ParamReply>(
+        &bytes,
+        &Limits::default(),
+    )?)
 }
 
 /// Parses user text into a value of the parameter's kind (`0.5`, `3`, `true`, `rural`).
@@ -460,22 +480,54 @@ mod tests {
     #[test]
     fn validation() {
         let s = ParamStore::new();
-        s.register_float("lr", 1e-4, 0.0, 1.0, "learning rate").unwrap();
+        s.register_float("lr", 1e-4, 0.0, 1.0, "learning rate")
+            .unwrap();
         s.register_int("batch", 64, 1, 4096, "batch size").unwrap();
-        s.register_str("theme", "rural", &["rural", "urban"], "theme").unwrap();
+        s.register_str("theme", "rural", &["rural", "urban"], "theme")
+            .unwrap();
         s.register_bool("on", true, "switch").unwrap();
-        assert_eq!(s.set("lr", ParamValue::Int(1)).unwrap(), ParamValue::Float(1.0));
-        assert!(matches!(s.set("lr", ParamValue::Float(2.0)), Err(ParamError::OutOfRange { .. })));
-        assert!(matches!(s.set("lr", ParamValue::Float(f64::NAN)), Err(ParamError::OutOfRange { .. })));
-        assert!(matches!(s.set("batch", ParamValue::Float(3.5)), Err(ParamError::Type { .. })));
-        assert!(matches!(s.set("theme", ParamValue::Str("moon".into())), Err(ParamError::NotAChoice { .. })));
-        assert!(matches!(s.set("nope", ParamValue::Bool(true)), Err(ParamError::Unknown(_))));
-        assert!(matches!(s.register_bool("on", false, ""), Err(ParamError::Duplicate(_))));
-        assert!(matches!(s.register_bool("a/b", false, ""), Err(ParamError::BadName(_))));
+        assert_eq!(
+            s.set("lr", ParamValue::Int(1)).unwrap(),
+            ParamValue::Float(1.0)
+        );
+        assert!(matches!(
+            s.set("lr", ParamValue::Float(2.0)),
+            Err(ParamError::OutOfRange { .. })
+        ));
+        assert!(matches!(
+            s.set("lr", ParamValue::Float(f64::NAN)),
+            Err(ParamError::OutOfRange { .. })
+        ));
+        assert!(matches!(
+            s.set("batch", ParamValue::Float(3.5)),
+            Err(ParamError::Type { .. })
+        ));
+        assert!(matches!(
+            s.set("theme", ParamValue::Str("moon".into())),
+            Err(ParamError::NotAChoice { .. })
+        ));
+        assert!(matches!(
+            s.set("nope", ParamValue::Bool(true)),
+            Err(ParamError::Unknown(_))
+        ));
+        assert!(matches!(
+            s.register_bool("on", false, ""),
+            Err(ParamError::Duplicate(_))
+        ));
+        assert!(matches!(
+            s.register_bool("a/b", false, ""),
+            Err(ParamError::BadName(_))
+        ));
         assert!(s.register_float("x", 5.0, 0.0, 1.0, "").is_err());
         let mut rx = s.subscribe();
         s.set("batch", ParamValue::Int(32)).unwrap();
-        assert_eq!(rx.try_recv().unwrap(), ParamChange { name: "batch".into(), value: ParamValue::Int(32) });
+        assert_eq!(
+            rx.try_recv().unwrap(),
+            ParamChange {
+                name: "batch".into(),
+                value: ParamValue::Int(32)
+            }
+        );
         assert_eq!(s.get_i64("batch"), Some(32));
     }
 

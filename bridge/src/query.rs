@@ -5,8 +5,8 @@ use crate::codec::{self, Limits};
 use crate::error::BridgeError;
 use crate::wire::{ErrorReply, SCHEMA_VERSION};
 use std::time::Duration;
-use zenoh::query::{ConsolidationMode, Query, QueryTarget};
 use zenoh::qos::{CongestionControl, Priority};
+use zenoh::query::{ConsolidationMode, Query, QueryTarget};
 use zenoh::Session;
 
 /// One reply of a query: the key it came from, and its payload or the remote error.

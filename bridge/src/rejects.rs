@@ -39,7 +39,12 @@ impl Rejects {
         };
         if last[k].is_none_or(|t| now.duration_since(t) >= self.log_every) {
             last[k] = Some(now);
-            tracing::warn!(key, kind = err.kind().as_str(), total = n, "rejected message: {err}");
+            tracing::warn!(
+                key,
+                kind = err.kind().as_str(),
+                total = n,
+                "rejected message: {err}"
+            );
         }
     }
 

@@ -92,9 +92,8 @@ impl ZenohArgs {
     pub fn to_config(&self) -> Result<Config, BridgeError> {
         let cfg_err = |e: zenoh::Error| BridgeError::Config(e.to_string());
         let mut config = match &self.config {
-            Some(path) => Config::from_file(path).map_err(|e| {
-                BridgeError::Config(format!("{}: {e}", path.display()))
-            })?,
+            Some(path) => Config::from_file(path)
+                .map_err(|e| BridgeError::Config(format!("{}: {e}", path.display())))?,
             None => Config::default(),
         };
         if let Some(mode) = &self.mode {
@@ -118,9 +117,9 @@ impl ZenohArgs {
                 .map_err(cfg_err)?;
         }
         for kv in &self.cfg {
-            let (k, v) = kv.split_once(':').ok_or_else(|| {
-                BridgeError::Config(format!("--cfg {kv:?}: expected KEY:VALUE"))
-            })?;
+            let (k, v) = kv
+                .split_once(':')
+                .ok_or_else(|| BridgeError::Config(format!("--cfg {kv:?}: expected KEY:VALUE")))?;
             config
                 .insert_json5(k, v)
                 .map_err(|e| BridgeError::Config(format!("--cfg {kv:?}: {e}")))?;
@@ -152,7 +151,10 @@ impl ZenohArgs {
         let rendezvous = format!("tcp/127.0.0.1:{RENDEZVOUS_PORT}");
         let mut first = config.clone();
         first
-            .insert_json5("listen/endpoints", &json_list(std::slice::from_ref(&rendezvous)))
+            .insert_json5(
+                "listen/endpoints",
+                &json_list(std::slice::from_ref(&rendezvous)),
+            )
             .map_err(|e| BridgeError::Config(e.to_string()))?;
         match zenoh::open(first).await {
             Ok(s) => Ok(s),
@@ -161,7 +163,9 @@ impl ZenohArgs {
                 let mut later = config;
                 later
                     .insert_json5("listen/endpoints", r#"["tcp/127.0.0.1:0"]"#)
-                    .and_then(|_| later.insert_json5("connect/endpoints", &json_list(&[rendezvous])))
+                    .and_then(|_| {
+                        later.insert_json5("connect/endpoints", &json_list(&[rendezvous]))
+                    })
                     .map_err(|e| BridgeError::Config(e.to_string()))?;
                 zenoh::open(later).await.map_err(BridgeError::zenoh)
             }
@@ -198,10 +202,19 @@ mod tests {
         ]);
         let c = cli.z.to_config().unwrap();
         assert_eq!(c.get_json("mode").unwrap(), "\"client\"");
-        assert!(c.get_json("connect/endpoints").unwrap().contains("127.0.0.1:9000"));
-        assert!(c.get_json("listen/endpoints").unwrap().contains("127.0.0.1:9001"));
+        assert!(c
+            .get_json("connect/endpoints")
+            .unwrap()
+            .contains("127.0.0.1:9000"));
+        assert!(c
+            .get_json("listen/endpoints")
+            .unwrap()
+            .contains("127.0.0.1:9001"));
         assert_eq!(c.get_json("scouting/multicast/enabled").unwrap(), "false");
-        assert_eq!(c.get_json("transport/shared_memory/enabled").unwrap(), "false");
+        assert_eq!(
+            c.get_json("transport/shared_memory/enabled").unwrap(),
+            "false"
+        );
         assert_eq!(cli.z.key_space().unwrap().prefix(), "lab/v1");
         // The flags survive a trip through to_args, so child processes join the same network.
         let again = Cli::parse_from(std::iter::once("x".to_string()).chain(cli.z.to_args()));
@@ -219,12 +232,18 @@ mod tests {
             config: Some("/nonexistent.json5".into()),
             ..Default::default()
         };
-        assert!(z.to_config().unwrap_err().to_string().contains("nonexistent"));
+        assert!(z
+            .to_config()
+            .unwrap_err()
+            .to_string()
+            .contains("nonexistent"));
     }
 }
 
 /// A TCP port on 127.0.0.1 that was free a moment ago, for tests and local tools that start
 /// several nodes.
 pub fn free_tcp_port() -> std::io::Result<u16> {
-    Ok(std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port())
+    Ok(std::net::TcpListener::bind("127.0.0.1:0")?
+        .local_addr()?
+        .port())
 }

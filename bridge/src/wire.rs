@@ -42,7 +42,9 @@ impl std::str::FromStr for Family {
         match s {
             "ground" => Ok(Family::Ground),
             "flying" => Ok(Family::Flying),
-            other => Err(format!("unknown family {other:?} (expected ground or flying)")),
+            other => Err(format!(
+                "unknown family {other:?} (expected ground or flying)"
+            )),
         }
     }
 }
@@ -214,7 +216,9 @@ pub enum DriverMode {
     Expert,
     Policy,
     /// Each step the expert's action is applied with probability `beta`, else the policy's.
-    Mixed { beta: f32 },
+    Mixed {
+        beta: f32,
+    },
 }
 
 /// Arguments of a reset: everything optional falls back to the simulator's current setting.

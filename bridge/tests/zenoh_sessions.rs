@@ -15,8 +15,14 @@ use zenoh::Session;
 
 async fn pair(prefix: &str) -> (Session, Session, KeySpace) {
     let port = free_tcp_port().unwrap();
-    let a = ZenohArgs::loopback(prefix, Some(port), &[]).open().await.unwrap();
-    let b = ZenohArgs::loopback(prefix, None, &[port]).open().await.unwrap();
+    let a = ZenohArgs::loopback(prefix, Some(port), &[])
+        .open()
+        .await
+        .unwrap();
+    let b = ZenohArgs::loopback(prefix, None, &[port])
+        .open()
+        .await
+        .unwrap();
     (a, b, KeySpace::new(prefix).unwrap())
 }
 
@@ -52,7 +58,11 @@ async fn frames_and_actions_cross_sessions() {
             episode: 1,
             step,
             sim_time: step as f64 * 0.1,
-            image: ImageSpec { width: 200, height: 66, encoding: ImageEncoding::Rgb8 },
+            image: ImageSpec {
+                width: 200,
+                height: 66,
+                encoding: ImageEncoding::Rgb8,
+            },
             images: imgs.iter().map(|v| serde_bytes::Bytes::new(v)).collect(),
             expert_action: vec![0.1],
             applied_action: vec![],
@@ -61,41 +71,80 @@ async fn frames_and_actions_cross_sessions() {
             done: false,
         };
         fpub.put(codec::encode(&b)).await.unwrap();
-        let r = tokio::time::timeout(Duration::from_secs(5), frames.rx.recv()).await.unwrap().unwrap();
+        let r = tokio::time::timeout(Duration::from_secs(5), frames.rx.recv())
+            .await
+            .unwrap()
+            .unwrap();
         let bytes = r.bytes();
         let Some(bridge::keys::ParsedKey::Sim(from, SimKey::Frames)) = ks.parse(&r.key) else {
             panic!("unexpected key {}", r.key)
         };
-        let got = codec::decode_frame_bundle(&bytes, Some(from.as_str()), Some(3), &Limits::default()).unwrap();
+        let got =
+            codec::decode_frame_bundle(&bytes, Some(from.as_str()), Some(3), &Limits::default())
+                .unwrap();
         assert_eq!(got.step, step);
         assert_eq!(got.images[2][0], 2);
-        let a = Action { version: SCHEMA_VERSION, sim_id: "g0".into(), episode: 1, step, values: vec![-0.5] };
+        let a = Action {
+            version: SCHEMA_VERSION,
+            sim_id: "g0".into(),
+            episode: 1,
+            step,
+            values: vec![-0.5],
+        };
         apub.put(codec::encode(&a)).await.unwrap();
-        let r = tokio::time::timeout(Duration::from_secs(5), actions.rx.recv()).await.unwrap().unwrap();
-        assert_eq!(codec::decode_action(&r.bytes(), Some("g0"), Some(1), &Limits::default()).unwrap(), a);
+        let r = tokio::time::timeout(Duration::from_secs(5), actions.rx.recv())
+            .await
+            .unwrap()
+            .unwrap();
+        assert_eq!(
+            codec::decode_action(&r.bytes(), Some("g0"), Some(1), &Limits::default()).unwrap(),
+            a
+        );
     }
 
     // Bad bytes really sent over Zenoh are rejected and counted; the receiver goes on.
-    let mut nan = Action { version: SCHEMA_VERSION, sim_id: "g0".into(), episode: 1, step: 11, values: vec![f32::NAN] };
+    let mut nan = Action {
+        version: SCHEMA_VERSION,
+        sim_id: "g0".into(),
+        episode: 1,
+        step: 11,
+        values: vec![f32::NAN],
+    };
     let bad_payloads = vec![
         b"\x00\x01garbage".to_vec(),
-        codec::encode(&Action { version: 7, ..nan.clone() }),
+        codec::encode(&Action {
+            version: 7,
+            ..nan.clone()
+        }),
         codec::encode(&nan),
-        codec::encode(&Action { sim_id: "g9".into(), ..nan.clone() }),
+        codec::encode(&Action {
+            sim_id: "g9".into(),
+            ..nan.clone()
+        }),
     ];
     for p in bad_payloads {
         apub.put(p).await.unwrap();
-        let r = tokio::time::timeout(Duration::from_secs(5), actions.rx.recv()).await.unwrap().unwrap();
-        let err = codec::decode_action(&r.bytes(), Some("g0"), Some(1), &Limits::default()).unwrap_err();
+        let r = tokio::time::timeout(Duration::from_secs(5), actions.rx.recv())
+            .await
+            .unwrap()
+            .unwrap();
+        let err =
+            codec::decode_action(&r.bytes(), Some("g0"), Some(1), &Limits::default()).unwrap_err();
         rejects.record(&r.key, &err);
     }
     assert_eq!(rejects.count(RejectKind::Malformed), 1);
     assert_eq!(rejects.count(RejectKind::UnknownVersion), 1);
     assert_eq!(rejects.count(RejectKind::NonFinite), 1);
-    assert_eq!(rejects.count(RejectKind::NonFinite) + rejects.count(RejectKind::IdMismatch), 2);
+    assert_eq!(
+        rejects.count(RejectKind::NonFinite) + rejects.count(RejectKind::IdMismatch),
+        2
+    );
     nan.values = vec![0.0];
     apub.put(codec::encode(&nan)).await.unwrap();
-    let r = tokio::time::timeout(Duration::from_secs(5), actions.rx.recv()).await.unwrap().unwrap();
+    let r = tokio::time::timeout(Duration::from_secs(5), actions.rx.recv())
+        .await
+        .unwrap()
+        .unwrap();
     assert!(codec::decode_action(&r.bytes(), Some("g0"), Some(1), &Limits::default()).is_ok());
 }
 
@@ -114,12 +163,22 @@ async fn query_deadline_passes_with_timeout_error() {
     });
     tokio::time::sleep(Duration::from_millis(300)).await;
     let t0 = std::time::Instant::now();
-    let err = query::query_one(&b, &key, None, Duration::from_millis(300)).await.unwrap_err();
+    let err = query::query_one(&b, &key, None, Duration::from_millis(300))
+        .await
+        .unwrap_err();
     assert!(matches!(err, BridgeError::Timeout { .. }), "{err}");
     assert!(t0.elapsed() >= Duration::from_millis(250));
     // Nobody serving a key is a different, immediate error.
-    let err = query::query_one(&b, &ks.sim(&id, SimKey::Info), None, Duration::from_secs(2)).await.unwrap_err();
-    assert!(matches!(err, BridgeError::NoReply { .. } | BridgeError::Timeout { .. }), "{err}");
+    let err = query::query_one(&b, &ks.sim(&id, SimKey::Info), None, Duration::from_secs(2))
+        .await
+        .unwrap_err();
+    assert!(
+        matches!(
+            err,
+            BridgeError::NoReply { .. } | BridgeError::Timeout { .. }
+        ),
+        "{err}"
+    );
     holder.abort();
 }
 
@@ -128,24 +187,41 @@ async fn parameters_get_set_and_invalid_set() {
     let (owner, user, ks) = pair(&unique_prefix("params")).await;
     let node = NodeId::new("learner").unwrap();
     let store = ParamStore::new();
-    store.register_float("lr", 1e-4, 0.0, 1.0, "learning rate").unwrap();
-    store.register_int("batch_size", 64, 1, 4096, "batch").unwrap();
-    store.register_str("theme", "rural", &["rural", "urban"], "theme").unwrap();
+    store
+        .register_float("lr", 1e-4, 0.0, 1.0, "learning rate")
+        .unwrap();
+    store
+        .register_int("batch_size", 64, 1, 4096, "batch")
+        .unwrap();
+    store
+        .register_str("theme", "rural", &["rural", "urban"], "theme")
+        .unwrap();
     let mut changes = store.subscribe();
-    let _server = params::serve(&owner, &ks, &node, store.clone()).await.unwrap();
+    let _server = params::serve(&owner, &ks, &node, store.clone())
+        .await
+        .unwrap();
     tokio::time::sleep(Duration::from_millis(300)).await;
     let t = Duration::from_secs(3);
 
-    let all = params::get(&user, &ks.param_selector("learner").unwrap(), t).await.unwrap();
+    let all = params::get(&user, &ks.param_selector("learner").unwrap(), t)
+        .await
+        .unwrap();
     let names: Vec<_> = all.iter().map(|r| r.name.as_str()).collect();
     assert_eq!(names, ["batch_size", "lr", "theme"]);
-    let lr = params::get(&user, &ks.param_selector("*/lr").unwrap(), t).await.unwrap();
+    let lr = params::get(&user, &ks.param_selector("*/lr").unwrap(), t)
+        .await
+        .unwrap();
     assert_eq!(lr[0].value, ParamValue::Float(1e-4));
 
-    let r = params::set(&user, &ks, &node, "lr", ParamValue::Float(3e-4), t).await.unwrap();
+    let r = params::set(&user, &ks, &node, "lr", ParamValue::Float(3e-4), t)
+        .await
+        .unwrap();
     assert_eq!(r.value, ParamValue::Float(3e-4));
     assert_eq!(store.get_f64("lr"), Some(3e-4));
-    let c = tokio::time::timeout(t, changes.recv()).await.unwrap().unwrap();
+    let c = tokio::time::timeout(t, changes.recv())
+        .await
+        .unwrap()
+        .unwrap();
     assert_eq!(c.name, "lr");
 
     for (name, value, code) in [
@@ -155,7 +231,9 @@ async fn parameters_get_set_and_invalid_set() {
         ("nope", ParamValue::Int(1), "unknown_param"),
     ] {
         match params::set(&user, &ks, &node, name, value, t).await {
-            Err(BridgeError::Remote { code: c, message, .. }) => {
+            Err(BridgeError::Remote {
+                code: c, message, ..
+            }) => {
                 assert_eq!(c, code, "{name}: {message}");
                 assert!(message.contains(name), "{message}");
             }
@@ -165,8 +243,13 @@ async fn parameters_get_set_and_invalid_set() {
     assert_eq!(store.get_f64("lr"), Some(3e-4));
     // Malformed request bytes get a bad_request error, and the server goes on.
     let key = ks.param(&node, "lr").unwrap();
-    let err = query::query_one(&user, &key, Some(b"\xffjunk".to_vec()), t).await.unwrap_err();
-    assert!(matches!(err, BridgeError::Remote { ref code, .. } if code == "bad_request"), "{err}");
+    let err = query::query_one(&user, &key, Some(b"\xffjunk".to_vec()), t)
+        .await
+        .unwrap_err();
+    assert!(
+        matches!(err, BridgeError::Remote { ref code, .. } if code == "bad_request"),
+        "{err}"
+    );
     assert_eq!(params::get(&user, &key, t).await.unwrap().len(), 1);
 }
 
@@ -174,13 +257,24 @@ async fn parameters_get_set_and_invalid_set() {
 async fn liveliness_join_and_leave() {
     let port = free_tcp_port().unwrap();
     let prefix = unique_prefix("alive");
-    let learner = ZenohArgs::loopback(&prefix, Some(port), &[]).open().await.unwrap();
+    let learner = ZenohArgs::loopback(&prefix, Some(port), &[])
+        .open()
+        .await
+        .unwrap();
     let ks = KeySpace::new(&prefix).unwrap();
-    let mut events = discovery::watch_sims(&learner, &ks, Duration::from_secs(2)).await.unwrap();
+    let mut events = discovery::watch_sims(&learner, &ks, Duration::from_secs(2))
+        .await
+        .unwrap();
 
-    let sim = ZenohArgs::loopback(&prefix, None, &[port]).open().await.unwrap();
+    let sim = ZenohArgs::loopback(&prefix, None, &[port])
+        .open()
+        .await
+        .unwrap();
     let id = NodeId::new("g7").unwrap();
-    let info_q = sim.declare_queryable(ks.sim(&id, SimKey::Info)).await.unwrap();
+    let info_q = sim
+        .declare_queryable(ks.sim(&id, SimKey::Info))
+        .await
+        .unwrap();
     let ks2 = ks.clone();
     tokio::spawn(async move {
         while let Ok(q) = info_q.recv_async().await {
@@ -189,21 +283,57 @@ async fn liveliness_join_and_leave() {
                 sim_id: "g7".into(),
                 family: Family::Ground,
                 simulator: "test".into(),
-                cameras: vec![CameraInfo { name: "center".into(), pose: Pose::default(), hfov_deg: 60.0, label_correction: vec![0.0] }],
-                image: ImageSpec { width: 4, height: 2, encoding: ImageEncoding::Rgb8 },
-                actions: vec![ActionSpec { name: "steering".into(), unit: "normalized".into(), min: -1.0, max: 1.0 }],
-                episode: EpisodeInfo { dt: 0.1, max_steps: 10, lockstep: true, action_deadline_ms: 100, takeover_s: 6.0, themes: vec![] },
+                cameras: vec![CameraInfo {
+                    name: "center".into(),
+                    pose: Pose::default(),
+                    hfov_deg: 60.0,
+                    label_correction: vec![0.0],
+                }],
+                image: ImageSpec {
+                    width: 4,
+                    height: 2,
+                    encoding: ImageEncoding::Rgb8,
+                },
+                actions: vec![ActionSpec {
+                    name: "steering".into(),
+                    unit: "normalized".into(),
+                    min: -1.0,
+                    max: 1.0,
+                }],
+                episode: EpisodeInfo {
+                    dt: 0.1,
+                    max_steps: 10,
+                    lockstep: true,
+                    action_deadline_ms: 100,
+                    takeover_s: 6.0,
+                    themes: vec![],
+                },
             };
-            query::reply_ok(&q, &ks2.sim(&NodeId::new("g7").unwrap(), SimKey::Info), codec::encode(&info)).await;
+            query::reply_ok(
+                &q,
+                &ks2.sim(&NodeId::new("g7").unwrap(), SimKey::Info),
+                codec::encode(&info),
+            )
+            .await;
         }
     });
-    let _token = discovery::announce(&sim, &ks, Role::Sim, &id).await.unwrap();
-    match tokio::time::timeout(Duration::from_secs(10), events.recv()).await.unwrap().unwrap() {
+    let _token = discovery::announce(&sim, &ks, Role::Sim, &id)
+        .await
+        .unwrap();
+    match tokio::time::timeout(Duration::from_secs(10), events.recv())
+        .await
+        .unwrap()
+        .unwrap()
+    {
         DiscoveryEvent::Joined(info) => assert_eq!(info.sim_id, "g7"),
         e => panic!("expected a join, got {e:?}"),
     }
     sim.close().await.unwrap();
-    match tokio::time::timeout(Duration::from_secs(10), events.recv()).await.unwrap().unwrap() {
+    match tokio::time::timeout(Duration::from_secs(10), events.recv())
+        .await
+        .unwrap()
+        .unwrap()
+    {
         DiscoveryEvent::Left(left) => assert_eq!(left, id),
         e => panic!("expected a leave, got {e:?}"),
     }

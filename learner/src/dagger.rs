@@ -251,7 +251,15 @@ impl Experiment {
             Ok(())
         };
         let actor = policy.map(|p| p as &mut dyn crate::simpool::Actor);
-        let out = pool.run_jobs(jobs, actor, &mut sink).await?;
+        // Inference on a handful of small images gains nothing from more threads, and idle
+        // OpenMP threads spinning would take the cores the simulators render on.
+        let training_threads = tch::get_num_threads();
+        if self.cfg.rollout_threads > 0 {
+            tch::set_num_threads(self.cfg.rollout_threads);
+        }
+        let out = pool.run_jobs(jobs, actor, &mut sink).await;
+        tch::set_num_threads(training_threads);
+        let out = out?;
         if let Some((d, _)) = ds {
             d.commit()?;
         }
@@ -353,8 +361,10 @@ impl Experiment {
         parts: &[(&Dataset, &EmbeddingCache)],
         seed: u64,
     ) -> Result<Policy> {
-        let mut pc = PolicyTrainConfig::default();
-        pc.train = self.cfg.policy.clone();
+        let mut pc = PolicyTrainConfig {
+            train: self.cfg.policy.clone(),
+            ..Default::default()
+        };
         pc.train.seed = seed;
         pc.setup.seed = seed;
         let mut zs = Vec::new();
@@ -483,6 +493,7 @@ impl Experiment {
                 }
                 let dagger_name = format!("{family}-dagger-{name}-s{seed}").replace('.', "_");
                 let mut dagger_ds: Option<Dataset> = None;
+                let mut last_policy: Option<Policy> = None;
                 for it in 0..=iterations {
                     let key = format!("{unit}/it{it}");
                     // DAgger data of this iteration, gathered with the previous iteration's policy.
@@ -490,15 +501,20 @@ impl Experiment {
                         let collect_key = format!("{unit}/dagger{it}");
                         if !self.state.dagger_done.contains(&collect_key) {
                             self.apply_params(&format!("DAgger iteration {it} of {unit}"))?;
-                            let mut prev = self.train_policy_for(
-                                setup,
-                                repr,
-                                &policy_data,
-                                cache0,
-                                dagger_ds.as_ref(),
-                                seed,
-                                it - 1,
-                            )?;
+                            // The previous iteration's policy drives; after a resume it is
+                            // retrained, deterministically, from the same data.
+                            let mut prev = match last_policy.take() {
+                                Some(p) => p,
+                                None => self.train_policy_for(
+                                    setup,
+                                    repr,
+                                    &policy_data,
+                                    cache0,
+                                    dagger_ds.as_ref(),
+                                    seed,
+                                    it - 1,
+                                )?,
+                            };
                             let info = pool.sim_infos().into_iter().next().ok_or_else(|| {
                                 LearnerError::Other(format!("no {family} simulator left"))
                             })?;
@@ -551,6 +567,7 @@ impl Experiment {
                     tracing::info!(family = %family, setup = name, seed, iteration = it, cte = row.mean_cte_m, interventions = row.interventions, autonomy = row.autonomy_pct, "evaluated");
                     self.state.rows.insert(key, row);
                     self.save_state()?;
+                    last_policy = Some(policy);
                 }
             }
         }

@@ -89,20 +89,11 @@ impl Default for DaggerConfig {
     }
 }
 
-#[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq, Default)]
 #[serde(default, deny_unknown_fields)]
 pub struct RepresentationSection {
     pub train: TrainConfig,
     pub loss: LossWeights,
-}
-
-impl Default for RepresentationSection {
-    fn default() -> Self {
-        RepresentationSection {
-            train: TrainConfig::default(),
-            loss: LossWeights::default(),
-        }
-    }
 }
 
 /// How the embedded simulators are started (ignored with `--external`).
@@ -156,8 +147,10 @@ pub struct ExperimentConfig {
     pub sims: SimsConfig,
     /// cpu, cuda or auto.
     pub device: String,
-    /// torch intra-op threads (0: libtorch's default).
+    /// torch intra-op threads for training (0: libtorch's default).
     pub threads: i32,
+    /// torch intra-op threads while simulators run (0: same as training).
+    pub rollout_threads: i32,
 }
 
 impl Default for ExperimentConfig {
@@ -193,6 +186,7 @@ impl Default for ExperimentConfig {
             sims: SimsConfig::default(),
             device: "auto".into(),
             threads: 0,
+            rollout_threads: 1,
         }
     }
 }

@@ -273,7 +273,11 @@ mod tests {
                 let xj = x.select(1, j);
                 let zj = m.encode(&xj);
                 let zp = m.learned_map(i as usize, j as usize).unwrap().forward(&zi);
-                let spread = (&zj - zj.mean_dim(0, true, Kind::Float)).square().mean(Kind::Float).double_value(&[]).max(1e-6);
+                let spread = (&zj - zj.mean_dim(0, true, Kind::Float))
+                    .square()
+                    .mean(Kind::Float)
+                    .double_value(&[])
+                    .max(1e-6);
                 eq += (&zj - &zp).square().mean(Kind::Float).double_value(&[]) / spread;
                 eq_rc += (m.decoder.forward(&zp) - &xj)
                     .square()

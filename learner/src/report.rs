@@ -59,11 +59,18 @@ pub fn write_report(dir: &Path, results: &Results, notes: &[String]) -> Result<S
             continue;
         }
         let th = c.themes.of(*family);
+        let in_dist = if c.in_distribution_row {
+            format!(
+                "; `equivariant-in-dist` uses maps trained in `{}`",
+                th.policy
+            )
+        } else {
+            String::new()
+        };
         let _ = writeln!(
             md,
-            "## {family}\n\nRepresentation and maps trained in `{}` (out of distribution), policies trained and tested in `{}`; \
-             `equivariant-in-dist` uses maps trained in `{}`.\n",
-            th.representation, th.policy, th.policy
+            "## {family}\n\nRepresentation and maps trained in `{}` (out of distribution), policies trained and tested in `{}`{in_dist}.\n",
+            th.representation, th.policy
         );
         let _ = writeln!(md, "### DAgger iteration 0\n\n| setup | interventions | autonomy (%) | cross-track error (m) |\n|---|---|---|---|");
         for a in agg.iter().filter(|a| a.iteration == 0) {

@@ -97,6 +97,8 @@ pub struct PoolConfig {
     pub join_timeout: Duration,
     /// Trajectory points kept per episode (every k-th step).
     pub trajectory_stride: u64,
+    /// How long a policy step waits for the other simulators' frames to batch inference.
+    pub batch_window: Duration,
 }
 
 impl Default for PoolConfig {
@@ -106,6 +108,7 @@ impl Default for PoolConfig {
             stall_timeout: Duration::from_secs(20),
             join_timeout: Duration::from_secs(60),
             trajectory_stride: 1,
+            batch_window: Duration::from_millis(3),
         }
     }
 }
@@ -256,6 +259,8 @@ impl SimPool {
         let mut active: BTreeMap<String, Active> = BTreeMap::new();
         let mut outcomes = Vec::new();
         let limits = Limits::default();
+        let started = std::time::Instant::now();
+        let (mut frames_seen, mut infer_s, mut batches) = (0u64, 0f64, 0u64);
         loop {
             // Give every idle simulator a job.
             let idle: Vec<String> = self
@@ -326,6 +331,17 @@ impl SimPool {
             while let Ok(r) = self.frames.rx.try_recv() {
                 received.push(r);
             }
+            // Lockstep simulators answer our actions at about the same time: wait a moment for
+            // the others, so one inference serves them all instead of one call per frame.
+            if actor.is_some() && received.len() < active.len() {
+                let until = tokio::time::Instant::now() + self.cfg.batch_window;
+                while received.len() < active.len() {
+                    match tokio::time::timeout_at(until, self.frames.rx.recv()).await {
+                        Ok(Some(r)) => received.push(r),
+                        _ => break,
+                    }
+                }
+            }
 
             struct Pending {
                 sim: String,
@@ -335,6 +351,7 @@ impl SimPool {
                 size: (usize, usize),
             }
             let mut pending: Vec<Pending> = Vec::new();
+            frames_seen += received.len() as u64;
             for r in &received {
                 let Some(ParsedKey::Sim(from, SimKey::Frames)) = self.ks.parse(&r.key) else {
                     self.rejects.unknown_key(&r.key);
@@ -435,7 +452,10 @@ impl SimPool {
                         .iter()
                         .filter_map(|&i| pending[i].image.as_deref())
                         .collect();
+                    let t = std::time::Instant::now();
                     let out = tokio::task::block_in_place(|| actor.act(&imgs, size.0, size.1))?;
+                    infer_s += t.elapsed().as_secs_f64();
+                    batches += 1;
                     for (k, i) in idx.into_iter().enumerate() {
                         values[i] = out[k].clone();
                     }
@@ -457,6 +477,15 @@ impl SimPool {
                 }
             }
         }
+        let secs = started.elapsed().as_secs_f64();
+        tracing::debug!(
+            episodes = outcomes.len(),
+            frames = frames_seen,
+            frames_per_s = frames_seen as f64 / secs.max(1e-9),
+            inference_s = infer_s,
+            batches,
+            "episodes done in {secs:.1} s"
+        );
         let dropped = self.frames.dropped();
         if dropped > 0 {
             tracing::warn!(dropped, "frames dropped because the learner fell behind");

@@ -99,7 +99,7 @@ struct Running {
 /// What a control query did to the episode.
 enum Control {
     Nothing,
-    Started(Running),
+    Started(Box<Running>),
     Stopped,
 }
 
@@ -120,16 +120,67 @@ fn param_f(params: &ParamStore, name: &str, default: f64) -> f64 {
 }
 
 impl Adapter {
-    pub fn new(session: Session, ks: KeySpace, sim: Box<dyn Simulator>, cfg: AdapterConfig) -> Result<Self, AdapterError> {
+    pub fn new(
+        session: Session,
+        ks: KeySpace,
+        sim: Box<dyn Simulator>,
+        cfg: AdapterConfig,
+    ) -> Result<Self, AdapterError> {
         let params = ParamStore::new();
-        params.register_float("speed", cfg.speed as f64, 0.1, 60.0, "default forward speed, m/s (next reset)")?;
-        params.register_float("camera_offset", cfg.rig.camera_offset as f64, 0.0, 3.0, "lateral offset of the side cameras, m (next reset)")?;
-        params.register_int("width", cfg.rig.width as i64, 8, 1024, "image width, px (next reset)")?;
-        params.register_int("height", cfg.rig.height as i64, 8, 1024, "image height, px (next reset)")?;
-        params.register_int("action_deadline_ms", cfg.action_deadline.as_millis() as i64, 1, 600_000, "lockstep action deadline, ms")?;
-        params.register_bool("lockstep", cfg.lockstep, "wait for each step's action (else run in real time)")?;
-        params.register_int("max_steps", cfg.max_steps as i64, 1, 10_000_000, "default episode length, steps")?;
-        params.register_float("takeover_s", cfg.takeover_s as f64, 0.0, 600.0, "expert takeover after an intervention, simulated s")?;
+        params.register_float(
+            "speed",
+            cfg.speed as f64,
+            0.1,
+            60.0,
+            "default forward speed, m/s (next reset)",
+        )?;
+        params.register_float(
+            "camera_offset",
+            cfg.rig.camera_offset as f64,
+            0.0,
+            3.0,
+            "lateral offset of the side cameras, m (next reset)",
+        )?;
+        params.register_int(
+            "width",
+            cfg.rig.width as i64,
+            8,
+            1024,
+            "image width, px (next reset)",
+        )?;
+        params.register_int(
+            "height",
+            cfg.rig.height as i64,
+            8,
+            1024,
+            "image height, px (next reset)",
+        )?;
+        params.register_int(
+            "action_deadline_ms",
+            cfg.action_deadline.as_millis() as i64,
+            1,
+            600_000,
+            "lockstep action deadline, ms",
+        )?;
+        params.register_bool(
+            "lockstep",
+            cfg.lockstep,
+            "wait for each step's action (else run in real time)",
+        )?;
+        params.register_int(
+            "max_steps",
+            cfg.max_steps as i64,
+            1,
+            10_000_000,
+            "default episode length, steps",
+        )?;
+        params.register_float(
+            "takeover_s",
+            cfg.takeover_s as f64,
+            0.0,
+            600.0,
+            "expert takeover after an intervention, simulated s",
+        )?;
         Ok(Adapter {
             session,
             ks,
@@ -162,7 +213,10 @@ impl Adapter {
             actions: self.sim.actions(),
             episode: EpisodeInfo {
                 dt: self.sim.dt(),
-                max_steps: self.params.get_i64("max_steps").unwrap_or(self.cfg.max_steps as i64) as u32,
+                max_steps: self
+                    .params
+                    .get_i64("max_steps")
+                    .unwrap_or(self.cfg.max_steps as i64) as u32,
                 lockstep: self.params.get_bool("lockstep").unwrap_or(true),
                 action_deadline_ms: self.deadline().as_millis() as u32,
                 takeover_s: self.takeover_s(),
@@ -181,9 +235,19 @@ impl Adapter {
 
     fn rig(&self) -> RigConfig {
         RigConfig {
-            camera_offset: param_f(&self.params, "camera_offset", self.cfg.rig.camera_offset as f64) as f32,
-            width: self.params.get_i64("width").unwrap_or(self.cfg.rig.width as i64) as u32,
-            height: self.params.get_i64("height").unwrap_or(self.cfg.rig.height as i64) as u32,
+            camera_offset: param_f(
+                &self.params,
+                "camera_offset",
+                self.cfg.rig.camera_offset as f64,
+            ) as f32,
+            width: self
+                .params
+                .get_i64("width")
+                .unwrap_or(self.cfg.rig.width as i64) as u32,
+            height: self
+                .params
+                .get_i64("height")
+                .unwrap_or(self.cfg.rig.height as i64) as u32,
         }
     }
 
@@ -195,9 +259,13 @@ impl Adapter {
             None => self.sim.themes().first().cloned().unwrap_or_default(),
         };
         if !self.sim.themes().contains(&theme) {
-            return Err(bad(SimError::UnknownTheme(theme, self.sim.themes()).to_string()));
+            return Err(bad(
+                SimError::UnknownTheme(theme, self.sim.themes()).to_string()
+            ));
         }
-        let speed = r.speed.unwrap_or(param_f(&self.params, "speed", self.cfg.speed as f64) as f32);
+        let speed = r
+            .speed
+            .unwrap_or(param_f(&self.params, "speed", self.cfg.speed as f64) as f32);
         if !(speed.is_finite() && speed > 0.0 && speed <= 60.0) {
             return Err(bad(format!("speed must be in (0, 60] m/s, got {speed}")));
         }
@@ -207,14 +275,18 @@ impl Adapter {
                 return Err(bad(format!("mixed beta must be in [0, 1], got {beta}")));
             }
         }
-        let max_steps = r
-            .max_steps
-            .unwrap_or(self.params.get_i64("max_steps").unwrap_or(self.cfg.max_steps as i64) as u32);
+        let max_steps = r.max_steps.unwrap_or(
+            self.params
+                .get_i64("max_steps")
+                .unwrap_or(self.cfg.max_steps as i64) as u32,
+        );
         if max_steps == 0 {
             return Err(bad("max_steps must be at least 1".into()));
         }
         let rig = self.rig();
-        self.sim.configure_rig(&rig).map_err(|e| bad(e.to_string()))?;
+        self.sim
+            .configure_rig(&rig)
+            .map_err(|e| bad(e.to_string()))?;
         let noise_seed = r.noise_seed.unwrap_or(r.seed);
         self.sim
             .reset(&EpisodeConfig {
@@ -228,7 +300,11 @@ impl Adapter {
         self.next_episode += 1;
         self.stats.episodes.fetch_add(1, Ordering::Relaxed);
         Ok(Running {
-            ep: Episode { id, mode, max_steps },
+            ep: Episode {
+                id,
+                mode,
+                max_steps,
+            },
             step: 0,
             sim_time: 0.0,
             interventions: 0,
@@ -239,7 +315,13 @@ impl Adapter {
         })
     }
 
-    async fn publish_frame(&mut self, publisher: &zenoh::pubsub::Publisher<'_>, run: &Running, expert: &[f32], done: bool) {
+    async fn publish_frame(
+        &mut self,
+        publisher: &zenoh::pubsub::Publisher<'_>,
+        run: &Running,
+        expert: &[f32],
+        done: bool,
+    ) {
         let n = self.sim.cameras().len();
         self.images.resize_with(n, Vec::new);
         let sim = &self.sim;
@@ -255,7 +337,11 @@ impl Adapter {
             step: run.step,
             sim_time: run.sim_time,
             image: self.sim.image_spec(),
-            images: self.images.iter().map(|v| serde_bytes::Bytes::new(v)).collect(),
+            images: self
+                .images
+                .iter()
+                .map(|v| serde_bytes::Bytes::new(v))
+                .collect(),
             expert_action: expert.to_vec(),
             applied_action: run.applied.clone(),
             driver: run.driver,
@@ -274,13 +360,30 @@ impl Adapter {
     }
 
     /// Serves until `shutdown` resolves.
-    pub async fn run(mut self, shutdown: impl std::future::Future<Output = ()>) -> Result<(), AdapterError> {
+    pub async fn run(
+        mut self,
+        shutdown: impl std::future::Future<Output = ()>,
+    ) -> Result<(), AdapterError> {
         let ks = self.ks.clone();
         let id = self.cfg.id.clone();
-        let info_q = self.session.declare_queryable(ks.sim(&id, SimKey::Info)).await.map_err(BridgeError::zenoh)?;
-        let control_q = self.session.declare_queryable(ks.sim(&id, SimKey::Control)).await.map_err(BridgeError::zenoh)?;
-        let mut actions: BoundedSubscriber = pubsub::subscribe_bounded(&self.session, ks.sim(&id, SimKey::Action), self.cfg.action_queue).await?;
-        let frames = pubsub::publisher(&self.session, ks.sim(&id, SimKey::Frames), Stream::Frames).await?;
+        let info_q = self
+            .session
+            .declare_queryable(ks.sim(&id, SimKey::Info))
+            .await
+            .map_err(BridgeError::zenoh)?;
+        let control_q = self
+            .session
+            .declare_queryable(ks.sim(&id, SimKey::Control))
+            .await
+            .map_err(BridgeError::zenoh)?;
+        let mut actions: BoundedSubscriber = pubsub::subscribe_bounded(
+            &self.session,
+            ks.sim(&id, SimKey::Action),
+            self.cfg.action_queue,
+        )
+        .await?;
+        let frames =
+            pubsub::publisher(&self.session, ks.sim(&id, SimKey::Frames), Stream::Frames).await?;
         let _params = params::serve(&self.session, &ks, &id, self.params.clone()).await?;
         // The token comes last, so whoever sees it can already query everything above.
         let _token = bridge::discovery::announce(&self.session, &ks, Role::Sim, &id).await?;
@@ -304,7 +407,7 @@ impl Adapter {
                         if let Control::Started(r) = self.handle_control(&q, &control_key, &limits, None).await {
                             pending_expert = self.sim.expert_action();
                             self.publish_frame(&frames, &r, &pending_expert, false).await;
-                            running = Some(r);
+                            running = Some(*r);
                         }
                     }
                     Some(a) = actions.rx.recv() => self.note_unexpected_action(&a, &limits, n_actions),
@@ -314,7 +417,11 @@ impl Adapter {
 
             // Wait for this step's action (lockstep) or take the latest one (free-running).
             let lockstep = self.params.get_bool("lockstep").unwrap_or(true);
-            let wait = if lockstep { self.deadline() } else { Duration::from_secs_f32(self.sim.dt()) };
+            let wait = if lockstep {
+                self.deadline()
+            } else {
+                Duration::from_secs_f32(self.sim.dt())
+            };
             let deadline = tokio::time::Instant::now() + wait;
             let mut got: Option<Vec<f32>> = None;
             let mut control = Control::Nothing;
@@ -346,8 +453,9 @@ impl Adapter {
                 Control::Started(r) => {
                     // A reset replaced the running episode.
                     pending_expert = self.sim.expert_action();
-                    self.publish_frame(&frames, &r, &pending_expert, false).await;
-                    running = Some(r);
+                    self.publish_frame(&frames, &r, &pending_expert, false)
+                        .await;
+                    running = Some(*r);
                     continue;
                 }
             }
@@ -401,7 +509,8 @@ impl Adapter {
 
             let done = self.sim.finished() || run.step >= run.ep.max_steps as u64;
             pending_expert = self.sim.expert_action();
-            self.publish_frame(&frames, &run, &pending_expert, done).await;
+            self.publish_frame(&frames, &run, &pending_expert, done)
+                .await;
             if !done {
                 running = Some(run);
             }
@@ -417,8 +526,17 @@ impl Adapter {
     }
 
     /// Answers a control query; a reset that succeeds returns the new episode.
-    async fn handle_control(&mut self, q: &Query, key: &str, limits: &Limits, current: Option<u64>) -> Control {
-        let payload = q.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
+    async fn handle_control(
+        &mut self,
+        q: &Query,
+        key: &str,
+        limits: &Limits,
+        current: Option<u64>,
+    ) -> Control {
+        let payload = q
+            .payload()
+            .map(|p| p.to_bytes().into_owned())
+            .unwrap_or_default();
         let req = match codec::decode_control_request(&payload, limits) {
             Ok(r) => r,
             Err(e) => {
@@ -431,9 +549,12 @@ impl Adapter {
             ControlCommand::Reset(r) => match self.start_episode(&r) {
                 Ok(run) => {
                     tracing::debug!(id = %self.cfg.id, episode = run.ep.id, seed = r.seed, "episode started");
-                    let reply = ControlReply { version: SCHEMA_VERSION, episode: run.ep.id };
+                    let reply = ControlReply {
+                        version: SCHEMA_VERSION,
+                        episode: run.ep.id,
+                    };
                     reply_ok(q, key, codec::encode(&reply)).await;
-                    Control::Started(run)
+                    Control::Started(Box::new(run))
                 }
                 Err((code, msg)) => {
                     reply_error(q, &code, msg).await;
@@ -441,15 +562,28 @@ impl Adapter {
                 }
             },
             ControlCommand::Stop => {
-                let reply = ControlReply { version: SCHEMA_VERSION, episode: current.unwrap_or(0) };
+                let reply = ControlReply {
+                    version: SCHEMA_VERSION,
+                    episode: current.unwrap_or(0),
+                };
                 reply_ok(q, key, codec::encode(&reply)).await;
                 Control::Stopped
             }
         }
     }
 
-    fn note_unexpected_action(&self, a: &bridge::pubsub::Received, limits: &Limits, n_actions: usize) {
-        match codec::decode_action(&a.bytes(), Some(self.cfg.id.as_str()), Some(n_actions), limits) {
+    fn note_unexpected_action(
+        &self,
+        a: &bridge::pubsub::Received,
+        limits: &Limits,
+        n_actions: usize,
+    ) {
+        match codec::decode_action(
+            &a.bytes(),
+            Some(self.cfg.id.as_str()),
+            Some(n_actions),
+            limits,
+        ) {
             Ok(_) => {
                 self.stats.stale_actions.fetch_add(1, Ordering::Relaxed);
             }

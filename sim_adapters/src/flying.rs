@@ -348,7 +348,11 @@ mod tests {
     #[test]
     fn small_rigs_render_whole_episodes_on_every_theme() {
         // The rig the quick preset uses; rendering must never stall on any route.
-        let rig = RigConfig { camera_offset: 0.5, width: 96, height: 32 };
+        let rig = RigConfig {
+            camera_offset: 0.5,
+            width: 96,
+            height: 32,
+        };
         let mut out = vec![Vec::new(); 5];
         for seed in 1u64..=3 {
             // A fresh simulator per route, as a newly started process has.
