@@ -250,16 +250,14 @@ async fn flying_expert_episode_runs_to_done() {
     .await
     .unwrap()
     .episode;
-    let mut steps = 0;
-    loop {
+    let steps = loop {
         let f = next_frame(&mut frames).await;
         let b = codec::decode_frame_bundle(&f, Some("f0"), Some(5), &Limits::default()).unwrap();
         assert_eq!(b.episode, ep);
         assert!(b.step == 0 || b.driver == Driver::Expert, "{:?}", b.driver);
         assert!(!b.state.intervening);
-        steps = b.step;
         if b.done {
-            break;
+            break b.step;
         }
         // An empty action acknowledges the step: the expert drives, nothing is lost.
         actions
@@ -272,7 +270,7 @@ async fn flying_expert_episode_runs_to_done() {
             }))
             .await
             .unwrap();
-    }
+    };
     assert_eq!(steps, 30);
     sim.kill();
 }

@@ -173,6 +173,14 @@ impl ZenohArgs {
     }
 }
 
+/// A TCP port on 127.0.0.1 that was free a moment ago, for tests and local tools that start
+/// several nodes.
+pub fn free_tcp_port() -> std::io::Result<u16> {
+    Ok(std::net::TcpListener::bind("127.0.0.1:0")?
+        .local_addr()?
+        .port())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -238,12 +246,4 @@ mod tests {
             .to_string()
             .contains("nonexistent"));
     }
-}
-
-/// A TCP port on 127.0.0.1 that was free a moment ago, for tests and local tools that start
-/// several nodes.
-pub fn free_tcp_port() -> std::io::Result<u16> {
-    Ok(std::net::TcpListener::bind("127.0.0.1:0")?
-        .local_addr()?
-        .port())
 }

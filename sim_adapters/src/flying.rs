@@ -362,11 +362,9 @@ mod tests {
                 sim.reset(&cfg(seed, theme)).expect("valid config");
                 // The adapter loop's order: expert action, render, step.
                 let mut a = sim.expert_action();
-                for step in 0..250 {
-                    {
-                        sim.render(&mut out);
-                        assert!(out.iter().all(|o| o.len() == 96 * 32 * 3));
-                    }
+                for _ in 0..250 {
+                    sim.render(&mut out);
+                    assert!(out.iter().all(|o| o.len() == 96 * 32 * 3));
                     sim.step(&a);
                     a = sim.expert_action();
                 }
