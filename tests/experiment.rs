@@ -105,20 +105,20 @@ fn run_over_processes_survives_a_killed_simulator_and_records_a_param_set() {
     let log = tmp.path().join("learner.log");
     let mut learner = Proc::start(
         "learner",
-        &learner_args(&config, &run_dir, &zenoh_flags(&prefix, Some(port), &[])),
+        &learner_args(&config, &run_dir, &router_flags(&prefix, port)),
         Some(&log),
     );
-    let flags = zenoh_flags(&prefix, None, &[port]);
+    wait_port(port, Duration::from_secs(30));
+    let flags = client_flags(&prefix, port);
     let mut victim = start_sims("ground", "victim", 1, &flags, None);
     let _survivor = start_sims("ground", "survivor", 1, &flags, None);
 
     // Kill the victim process once it is provably mid-episode.
     let rt = tokio::runtime::Runtime::new().unwrap();
     rt.block_on(async {
-        let s = ZenohArgs::loopback(&prefix, None, &[port])
-            .open()
-            .await
-            .unwrap();
+        let mut za = ZenohArgs::loopback(&prefix, None, &[port]);
+        za.mode = Some("client".into());
+        let s = za.open().await.unwrap();
         let ks = KeySpace::new(&prefix).unwrap();
         let id = bridge::NodeId::new("victim").unwrap();
         let mut frames = bridge::pubsub::subscribe_bounded(&s, ks.sim(&id, SimKey::Frames), 1024)
@@ -144,7 +144,7 @@ fn run_over_processes_survives_a_killed_simulator_and_records_a_param_set() {
             "learner/lr".into(),
             "0.002".into(),
         ];
-        args.extend(zenoh_flags(&prefix, None, &[port]));
+        args.extend(client_flags(&prefix, port));
         let out = std::process::Command::new(bin())
             .args(&args)
             .output()

@@ -97,6 +97,30 @@ pub fn zenoh_flags(prefix: &str, listen: Option<u16>, connect: &[u16]) -> Vec<St
     bridge::ZenohArgs::loopback(prefix, listen, connect).to_args()
 }
 
+/// Flags for a hub that routes for everyone (`-m router`), so every other node only needs a
+/// link to it; peers would otherwise depend on gossip to link to each other directly.
+pub fn router_flags(prefix: &str, port: u16) -> Vec<String> {
+    let mut f = bridge::ZenohArgs::loopback(prefix, Some(port), &[]);
+    f.mode = Some("router".into());
+    f.to_args()
+}
+
+/// Waits until something listens on 127.0.0.1:`port` (clients give up at once otherwise).
+pub fn wait_port(port: u16, timeout: Duration) {
+    let t0 = Instant::now();
+    while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
+        assert!(t0.elapsed() < timeout, "nothing listens on port {port}");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+/// Flags for a client of the hub of [`router_flags`].
+pub fn client_flags(prefix: &str, port: u16) -> Vec<String> {
+    let mut f = bridge::ZenohArgs::loopback(prefix, None, &[port]);
+    f.mode = Some("client".into());
+    f.to_args()
+}
+
 /// Starts `equibridge sim` serving `count` simulators of `family` with small images.
 pub fn start_sims(
     family: &str,
