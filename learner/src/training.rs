@@ -312,13 +312,19 @@ fn run_loop(
         let mut train = LossValues::default();
         train.add_scaled(&st.epoch_sum, 1.0 / st.epoch_batches.max(1) as f64);
         let val = (!args.val.is_empty()).then(|| evaluate(&args.val, bs, loss));
-        tracing::info!(
+        let line = format!(
             "{} epoch {}/{}: train {train}{}",
             args.kind,
             st.epoch + 1,
             cfg.epochs,
             val.map(|v| format!("; val {v}")).unwrap_or_default()
         );
+        // Policy heads train in seconds, dozens per run: their epochs would drown the log.
+        if args.kind == "policy" {
+            tracing::debug!("{line}");
+        } else {
+            tracing::info!("{line}");
+        }
         st.history.push(EpochLog {
             epoch: st.epoch,
             train,
