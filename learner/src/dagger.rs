@@ -6,7 +6,7 @@
 use crate::dataset::{Dataset, DatasetSpec, Sample};
 use crate::error::{IoContext, LearnerError, Result};
 use crate::evaluation::{EvalRow, ParamChangeRecord, Results};
-use crate::experiment::ExperimentConfig;
+use crate::experiment::{ExperimentConfig, RoutesConfig};
 use crate::models::RepresentationModel;
 use crate::policy::Policy;
 use crate::setups::{self, EmbeddingCache, PolicyData, Setup};
@@ -53,6 +53,26 @@ fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     let f = std::fs::File::open(&tmp).at(&tmp)?;
     f.sync_all().at(&tmp)?;
     std::fs::rename(&tmp, path).at(path)
+}
+
+/// One episode per route of `routes`, keyed `{key_prefix}{route}`.
+fn route_jobs(
+    key_prefix: &str,
+    routes: &RoutesConfig,
+    theme: &str,
+    driver: DriverMode,
+) -> Vec<EpisodeJob> {
+    routes
+        .routes
+        .iter()
+        .map(|&seed| EpisodeJob {
+            key: format!("{key_prefix}{seed}"),
+            seed,
+            theme: theme.to_string(),
+            driver,
+            max_steps: routes.steps,
+        })
+        .collect()
 }
 
 /// Registers the learner's live parameters from the config.
@@ -289,20 +309,15 @@ impl Experiment {
             .ok_or_else(|| LearnerError::Other("no simulator".into()))?;
         let name = format!("{family}-{theme}");
         let mut ds = self.open_dataset(&name, &info)?;
-        let jobs: Vec<EpisodeJob> = self
-            .cfg
-            .collect
-            .routes
-            .iter()
-            .map(|&seed| EpisodeJob {
-                key: format!("collect/{name}/route-{seed}"),
-                seed,
-                theme: theme.to_string(),
-                driver: DriverMode::Expert,
-                max_steps: self.cfg.collect.steps,
-            })
-            .filter(|j| !self.state.collected.contains(&j.key))
-            .collect();
+        let jobs: Vec<EpisodeJob> = route_jobs(
+            &format!("collect/{name}/route-"),
+            &self.cfg.collect,
+            theme,
+            DriverMode::Expert,
+        )
+        .into_iter()
+        .filter(|j| !self.state.collected.contains(&j.key))
+        .collect();
         if !jobs.is_empty() {
             tracing::info!(family = %family, theme, episodes = jobs.len(), "collecting expert demonstrations");
             let out = self.run_jobs(pool, jobs, None, Some((&mut ds, 0))).await?;
@@ -397,19 +412,12 @@ impl Experiment {
         key: &str,
         theme: &str,
     ) -> Result<Vec<EpisodeOutcome>> {
-        let jobs = self
-            .cfg
-            .eval
-            .routes
-            .iter()
-            .map(|&seed| EpisodeJob {
-                key: format!("{key}/eval-{seed}"),
-                seed,
-                theme: theme.to_string(),
-                driver: DriverMode::Policy,
-                max_steps: self.cfg.eval.steps,
-            })
-            .collect();
+        let jobs = route_jobs(
+            &format!("{key}/eval-"),
+            &self.cfg.eval,
+            theme,
+            DriverMode::Policy,
+        );
         let mut out = self.run_jobs(pool, jobs, Some(policy), None).await?;
         out.sort_by_key(|o| o.seed);
         Ok(out)
@@ -523,19 +531,16 @@ impl Experiment {
                                 None => self.open_dataset(&dagger_name, &info)?,
                             };
                             let beta = self.cfg.dagger.beta.powi(it as i32);
-                            let jobs = self
-                                .cfg
-                                .dagger
-                                .routes
-                                .iter()
-                                .map(|&s| EpisodeJob {
-                                    key: format!("{collect_key}/route-{s}"),
-                                    seed: s,
-                                    theme: themes.policy.clone(),
-                                    driver: DriverMode::Mixed { beta },
-                                    max_steps: self.cfg.dagger.steps,
-                                })
-                                .collect();
+                            let routes = RoutesConfig {
+                                routes: self.cfg.dagger.routes.clone(),
+                                steps: self.cfg.dagger.steps,
+                            };
+                            let jobs = route_jobs(
+                                &format!("{collect_key}/route-"),
+                                &routes,
+                                &themes.policy,
+                                DriverMode::Mixed { beta },
+                            );
                             self.run_jobs(&mut pool, jobs, Some(&mut prev), Some((&mut ds, it)))
                                 .await?;
                             self.state.dagger_done.push(collect_key);
