@@ -63,7 +63,7 @@ pub async fn run(args: RunArgs, external: bool) -> Result<()> {
                     width: cfg.model.width() as u32,
                     height: cfg.model.height() as u32,
                 };
-                let mut ac = AdapterConfig::new(id, cli_sim::default_speed(family), rig.clone());
+                let mut ac = AdapterConfig::new(id, sim_adapters::default_speed(family), rig.clone());
                 ac.action_deadline = Duration::from_millis(cfg.sims.deadline_ms);
                 let adapter = Adapter::new(
                     session.clone(),

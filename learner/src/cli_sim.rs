@@ -5,7 +5,7 @@ use bridge::wire::Family;
 use bridge::{NodeId, ZenohArgs};
 use clap::{Args, Subcommand};
 use sim_adapters::adapter::{Adapter, AdapterConfig};
-use sim_adapters::{default_rig, RigConfig};
+use sim_adapters::{default_rig, default_speed, RigConfig};
 use std::path::PathBuf;
 use std::time::Duration;
 
@@ -90,12 +90,7 @@ fn rig(family: Family, offset: Option<f32>, width: Option<u32>, height: Option<u
     }
 }
 
-pub fn default_speed(family: Family) -> f32 {
-    match family {
-        Family::Ground => sim_adapters::ground::DEFAULT_SPEED,
-        Family::Flying => sim_adapters::flying::DEFAULT_SPEED,
-    }
-}
+
 
 pub async fn run(args: SimArgs) -> Result<()> {
     match args.sub {

@@ -251,17 +251,12 @@ impl Experiment {
         policy: Option<&mut Policy>,
         dataset: Option<(&mut Dataset, u32)>,
     ) -> Result<Vec<EpisodeOutcome>> {
-        let (h, w) = (
-            self.cfg.model.height() as u32,
-            self.cfg.model.width() as u32,
-        );
         let mut ds = dataset;
         let mut sink = |b: &FrameBundle<'_>, info: &SimInfo, job: &EpisodeJob| -> Result<()> {
             if let Some((d, iteration)) = ds.as_mut() {
                 if d.sim_info(&info.sim_id).is_none() {
                     d.register_sim(info)?;
                 }
-                let _ = (h, w);
                 let s = Sample::from_bundle(b, d.spec(), *iteration, &job.theme)?;
                 d.append(s)?;
                 if b.done {

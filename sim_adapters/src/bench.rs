@@ -101,14 +101,8 @@ pub fn bench_render(seconds_per_case: f32) -> BenchReport {
         .map(|&(family, theme)| {
             let rig = default_rig(family);
             let make = || -> Box<dyn Simulator> {
-                let speed = match family {
-                    Family::Ground => crate::ground::DEFAULT_SPEED,
-                    Family::Flying => crate::flying::DEFAULT_SPEED,
-                };
-                let mut sim: Box<dyn Simulator> = match family {
-                    Family::Ground => Box::new(GroundSim::new(rig.clone())),
-                    Family::Flying => Box::new(FlyingSim::new(rig.clone())),
-                };
+                let speed = crate::rig::default_speed(family);
+                let mut sim = crate::rig::builtin(family, rig.clone());
                 let cfg = EpisodeConfig {
                     seed: 1,
                     theme: theme.into(),

@@ -19,6 +19,6 @@ pub mod track;
 pub use bench::{bench_render, BenchReport, BenchRow};
 pub use flying::FlyingSim;
 pub use ground::GroundSim;
-pub use rig::{builtin, default_rig};
+pub use rig::{builtin, default_rig, default_speed};
 pub use scenery::Theme;
 pub use snapshot::write_rig_snapshot;

@@ -52,6 +52,14 @@ pub(crate) fn validate_rig(rig: &RigConfig) -> Result<(), SimError> {
     Ok(())
 }
 
+/// Default forward speed of a family, m/s.
+pub fn default_speed(family: Family) -> f32 {
+    match family {
+        Family::Ground => crate::ground::DEFAULT_SPEED,
+        Family::Flying => crate::flying::DEFAULT_SPEED,
+    }
+}
+
 /// A built-in simulator of `family` with `rig` (an invalid rig falls back to the default one).
 pub fn builtin(family: Family, rig: RigConfig) -> Box<dyn Simulator> {
     match family {

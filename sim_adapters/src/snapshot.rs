@@ -85,10 +85,7 @@ pub fn write_rig_snapshot(
     rig: &RigConfig,
     scale: u32,
 ) -> Result<(), SnapshotError> {
-    let speed = match family {
-        Family::Ground => crate::ground::DEFAULT_SPEED,
-        Family::Flying => crate::flying::DEFAULT_SPEED,
-    };
+    let speed = crate::rig::default_speed(family);
     let cfg = EpisodeConfig {
         seed,
         theme: theme.into(),
