@@ -1,8 +1,6 @@
 //! Render throughput of the built-in simulators: camera frames per second at the default rig,
 //! on one thread and on every thread of the global rayon pool.
 
-use crate::flying::FlyingSim;
-use crate::ground::GroundSim;
 use crate::rig::default_rig;
 use crate::simulator::{EpisodeConfig, Simulator};
 use bridge::wire::Family;
