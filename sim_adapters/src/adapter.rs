@@ -112,6 +112,10 @@ pub struct Adapter {
     params: ParamStore,
     stats: Arc<AdapterStats>,
     images: Vec<Vec<u8>>,
+    /// The simulator's action ranges and rig size: fixed for its lifetime, so the per-step
+    /// path reads them here instead of rebuilding them from the simulator every step.
+    actions: Vec<ActionSpec>,
+    n_cams: usize,
     next_episode: u64,
 }
 
@@ -181,6 +185,7 @@ impl Adapter {
             600.0,
             "expert takeover after an intervention, simulated s",
         )?;
+        let (actions, n_cams) = (sim.actions(), sim.cameras().len());
         Ok(Adapter {
             session,
             ks,
@@ -189,6 +194,8 @@ impl Adapter {
             params,
             stats: Arc::default(),
             images: Vec::new(),
+            actions,
+            n_cams,
             next_episode: 1,
         })
     }
@@ -322,8 +329,7 @@ impl Adapter {
         expert: &[f32],
         done: bool,
     ) {
-        let n = self.sim.cameras().len();
-        self.images.resize_with(n, Vec::new);
+        self.images.resize_with(self.n_cams, Vec::new);
         let sim = &self.sim;
         let images = &mut self.images;
         tokio::task::block_in_place(|| sim.render(images));
@@ -390,7 +396,7 @@ impl Adapter {
         tracing::info!(%id, family = %self.sim.family(), simulator = self.sim.name(), "simulator ready");
 
         let limits = Limits::default();
-        let n_actions = self.sim.actions().len();
+        let n_actions = self.actions.len();
         let info_key = ks.sim(&id, SimKey::Info);
         let control_key = ks.sim(&id, SimKey::Control);
         let mut running: Option<Running> = None;
@@ -482,10 +488,9 @@ impl Adapter {
                     }
                 }
             };
-            let specs = self.sim.actions();
             let action: Vec<f32> = action
                 .iter()
-                .zip(&specs)
+                .zip(&self.actions)
                 .map(|(v, s)| v.clamp(s.min, s.max))
                 .collect();
             tokio::task::block_in_place(|| self.sim.step(&action));
