@@ -35,8 +35,11 @@ impl EvalRow {
         let n = eps.len().max(1) as f64;
         let interventions: u32 = eps.iter().map(|e| e.interventions).sum();
         let elapsed: f64 = eps.iter().map(|e| e.sim_time_s).sum::<f64>().max(1e-9);
-        // Every built-in and protocol simulator declares a 6 s takeover (DESIGN §1.7).
-        let takeover = 6.0;
+        // Each simulator declares its own takeover; the driving lost to it is summed over episodes.
+        let taken: f64 = eps
+            .iter()
+            .map(|e| e.interventions as f64 * e.takeover_s)
+            .sum();
         EvalRow {
             family,
             setup: setup.to_string(),
@@ -44,7 +47,7 @@ impl EvalRow {
             iteration,
             mean_cte_m: eps.iter().map(|e| e.mean_cte_m).sum::<f64>() / n,
             interventions,
-            autonomy_pct: ((1.0 - interventions as f64 * takeover / elapsed) * 100.0).max(0.0),
+            autonomy_pct: ((1.0 - taken / elapsed) * 100.0).max(0.0),
             policy_train_s: train_s,
             episodes: eps.to_vec(),
         }

@@ -53,6 +53,8 @@ pub struct EpisodeOutcome {
     pub autonomy_pct: f64,
     /// Steps the expert drove because an action missed its deadline.
     pub fallback_steps: u64,
+    /// Expert takeover per intervention that the simulator declared, s.
+    pub takeover_s: f64,
     pub trajectory: Vec<TrajPoint>,
 }
 
@@ -420,6 +422,7 @@ impl SimPool {
                         autonomy_pct: ((1.0 - s.interventions as f64 * takeover / elapsed) * 100.0)
                             .max(0.0),
                         fallback_steps: a.fallback,
+                        takeover_s: takeover,
                         trajectory: a.traj,
                     });
                     continue;
