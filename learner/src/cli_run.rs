@@ -10,8 +10,7 @@ use learner::dagger::{learner_params, Experiment};
 use learner::experiment::ExperimentConfig;
 use learner::models::RepresentationModel;
 use learner::{report, Dataset};
-use sim_adapters::adapter::{Adapter, AdapterConfig};
-use sim_adapters::RigConfig;
+use sim_adapters::adapter::AdapterConfig;
 use std::path::PathBuf;
 use std::time::Duration;
 
@@ -51,30 +50,20 @@ pub async fn run(args: RunArgs, external: bool) -> Result<()> {
     let t0 = std::time::Instant::now();
 
     // Embedded simulators: their own tasks on this session, reached only through Zenoh keys.
-    let (stop_tx, _) = tokio::sync::broadcast::channel::<()>(1);
-    let mut sims = Vec::new();
+    let mut sims = cli_sim::SimTasks::new();
     if !external {
         for &family in &cfg.families {
             for i in 0..cfg.sims.per_family {
                 let id = NodeId::new(format!("emb-{family}-{i}"))?;
-                let d = sim_adapters::default_rig(family);
-                let rig = RigConfig {
-                    camera_offset: cfg.sims.camera_offset.unwrap_or(d.camera_offset),
-                    width: cfg.model.width() as u32,
-                    height: cfg.model.height() as u32,
-                };
-                let mut ac = AdapterConfig::new(id, sim_adapters::default_speed(family), rig.clone());
+                let rig = cli_sim::rig(
+                    family,
+                    cfg.sims.camera_offset,
+                    Some(cfg.model.width() as u32),
+                    Some(cfg.model.height() as u32),
+                );
+                let mut ac = AdapterConfig::new(id, sim_adapters::default_speed(family), rig);
                 ac.action_deadline = Duration::from_millis(cfg.sims.deadline_ms);
-                let adapter = Adapter::new(
-                    session.clone(),
-                    ks.clone(),
-                    sim_adapters::builtin(family, rig),
-                    ac,
-                )?;
-                let mut stop = stop_tx.subscribe();
-                sims.push(tokio::spawn(adapter.run(async move {
-                    let _ = stop.recv().await;
-                })));
+                sims.spawn(&session, &ks, family, ac)?;
             }
         }
     }
@@ -118,13 +107,12 @@ pub async fn run(args: RunArgs, external: bool) -> Result<()> {
     for &family in &cfg.families {
         report::plot_cte(&dir, &results, family)?;
         report::plot_trajectories(&dir, &results, family)?;
-        if let Err(e) = reconstructions(&dir, &cfg, family, exp.device()) {
+        if let Err(e) = reconstructions(&dir, &cfg, family, device) {
             tracing::warn!(family = %family, "reconstruction plot skipped: {e:#}");
         }
     }
-    let _ = stop_tx.send(());
-    for s in sims {
-        let _ = s.await;
+    if let Err(e) = sims.stop().await {
+        tracing::warn!("embedded simulators: {e:#}");
     }
     println!("{md}");
     println!(

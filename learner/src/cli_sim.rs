@@ -81,7 +81,12 @@ pub struct SnapshotArgs {
     pub out: PathBuf,
 }
 
-fn rig(family: Family, offset: Option<f32>, width: Option<u32>, height: Option<u32>) -> RigConfig {
+pub fn rig(
+    family: Family,
+    offset: Option<f32>,
+    width: Option<u32>,
+    height: Option<u32>,
+) -> RigConfig {
     let d = default_rig(family);
     RigConfig {
         camera_offset: offset.unwrap_or(d.camera_offset),
@@ -89,8 +94,6 @@ fn rig(family: Family, offset: Option<f32>, width: Option<u32>, height: Option<u
         height: height.unwrap_or(d.height),
     }
 }
-
-
 
 pub async fn run(args: SimArgs) -> Result<()> {
     match args.sub {
@@ -119,8 +122,7 @@ pub async fn serve(args: ServeArgs) -> Result<()> {
         .id
         .clone()
         .unwrap_or_else(|| format!("{}-{}", args.family, std::process::id()));
-    let mut tasks = Vec::new();
-    let (stop_tx, _) = tokio::sync::broadcast::channel::<()>(1);
+    let mut sims = SimTasks::new();
     for i in 0..args.count.max(1) {
         let id = if args.count > 1 {
             format!("{base}-{i}")
@@ -136,23 +138,57 @@ pub async fn serve(args: ServeArgs) -> Result<()> {
         cfg.lockstep = !args.free_running;
         cfg.action_deadline = Duration::from_millis(args.deadline_ms);
         cfg.max_steps = args.max_steps;
-        let sim = sim_adapters::builtin(args.family, cfg.rig.clone());
-        let adapter = Adapter::new(session.clone(), ks.clone(), sim, cfg)?;
-        let mut stop = stop_tx.subscribe();
-        tasks.push(tokio::spawn(adapter.run(async move {
-            let _ = stop.recv().await;
-        })));
+        sims.spawn(&session, &ks, args.family, cfg)?;
     }
     shutdown_signal().await;
-    let _ = stop_tx.send(());
-    for t in tasks {
-        t.await??;
-    }
+    sims.stop().await?;
     session
         .close()
         .await
         .map_err(|e| anyhow::anyhow!("closing session: {e}"))?;
     Ok(())
+}
+
+/// Built-in simulators served as tasks on one session until stopped; `sim` and `run`'s
+/// embedded simulators both use it.
+pub struct SimTasks {
+    stop: tokio::sync::broadcast::Sender<()>,
+    tasks: Vec<tokio::task::JoinHandle<Result<(), sim_adapters::adapter::AdapterError>>>,
+}
+
+impl SimTasks {
+    pub fn new() -> Self {
+        SimTasks {
+            stop: tokio::sync::broadcast::channel(1).0,
+            tasks: Vec::new(),
+        }
+    }
+
+    /// Serves a built-in simulator of `family` with `cfg` until [`SimTasks::stop`].
+    pub fn spawn(
+        &mut self,
+        session: &zenoh::Session,
+        ks: &bridge::KeySpace,
+        family: Family,
+        cfg: AdapterConfig,
+    ) -> Result<()> {
+        let sim = sim_adapters::builtin(family, cfg.rig.clone());
+        let adapter = Adapter::new(session.clone(), ks.clone(), sim, cfg)?;
+        let mut stop = self.stop.subscribe();
+        self.tasks.push(tokio::spawn(adapter.run(async move {
+            let _ = stop.recv().await;
+        })));
+        Ok(())
+    }
+
+    /// Stops every simulator and waits for it; the first error is returned.
+    pub async fn stop(self) -> Result<()> {
+        let _ = self.stop.send(());
+        for t in self.tasks {
+            t.await??;
+        }
+        Ok(())
+    }
 }
 
 /// Ctrl-C or SIGTERM.

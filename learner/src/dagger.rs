@@ -619,13 +619,9 @@ impl Experiment {
         }
     }
 
-    /// Final live-parameter changes, then the representation models for the report.
+    /// Applies the last live-parameter changes and returns the results to report.
     pub fn finish(&mut self) -> Result<Results> {
         self.apply_params("end of run")?;
         Ok(self.results())
-    }
-
-    pub fn device(&self) -> tch::Device {
-        self.device
     }
 }
