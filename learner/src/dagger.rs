@@ -242,8 +242,10 @@ impl Experiment {
         self.dir.join("data").join(name)
     }
 
-    /// Runs episodes, appending every bundle to `dataset` (when given) and committing after
-    /// each job so a job is only marked done once its samples are durable.
+    /// Runs episodes, appending each finished episode to `dataset` (when given) as one chunk,
+    /// so a job is only marked done once its samples are durable. An episode cut short (its
+    /// simulator left, the job is re-queued) is dropped rather than kept half, and the dataset
+    /// orders chunks canonically, so its indices do not depend on which simulator was faster.
     async fn run_jobs(
         &mut self,
         pool: &mut SimPool,
@@ -252,14 +254,23 @@ impl Experiment {
         dataset: Option<(&mut Dataset, u32)>,
     ) -> Result<Vec<EpisodeOutcome>> {
         let mut ds = dataset;
+        let mut episodes: std::collections::HashMap<String, Vec<Sample>> = Default::default();
         let mut sink = |b: &FrameBundle<'_>, info: &SimInfo, job: &EpisodeJob| -> Result<()> {
             if let Some((d, iteration)) = ds.as_mut() {
                 if d.sim_info(&info.sim_id).is_none() {
                     d.register_sim(info)?;
                 }
-                let s = Sample::from_bundle(b, d.spec(), *iteration, &job.theme)?;
-                d.append(s)?;
+                let s = Sample::from_bundle(b, d.spec(), *iteration, &job.theme, job.seed)?;
+                let buf = episodes.entry(job.key.clone()).or_default();
+                if b.step == 0 {
+                    // A re-queued job starts over on another simulator.
+                    buf.clear();
+                }
+                buf.push(s);
                 if b.done {
+                    for s in episodes.remove(&job.key).unwrap_or_default() {
+                        d.append(s)?;
+                    }
                     d.commit()?;
                 }
             }
@@ -274,11 +285,7 @@ impl Experiment {
         }
         let out = pool.run_jobs(jobs, actor, &mut sink).await;
         tch::set_num_threads(training_threads);
-        let out = out?;
-        if let Some((d, _)) = ds {
-            d.commit()?;
-        }
-        Ok(out)
+        out
     }
 
     fn open_dataset(&self, name: &str, info: &SimInfo) -> Result<Dataset> {

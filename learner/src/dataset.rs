@@ -102,6 +102,9 @@ pub struct SampleMeta {
     /// DAgger iteration that collected the sample (0 = expert demonstrations).
     pub dagger_iteration: u32,
     pub theme: String,
+    /// Route seed of the episode (0 in datasets written before it was recorded).
+    #[serde(default)]
+    pub route: u64,
 }
 
 /// One multi-camera sample to append.
@@ -122,6 +125,7 @@ impl Sample {
         spec: &DatasetSpec,
         dagger_iteration: u32,
         theme: &str,
+        route: u64,
     ) -> Result<Self> {
         if bundle.images.len() != spec.n_cams() {
             return Err(LearnerError::Shape(format!(
@@ -166,6 +170,7 @@ impl Sample {
                 intervening: bundle.state.intervening,
                 dagger_iteration,
                 theme: theme.to_string(),
+                route,
             },
         })
     }
@@ -355,10 +360,27 @@ impl Dataset {
         Ok(ds)
     }
 
+    /// Chunks are kept in a canonical order, by what their first sample is (DAgger iteration,
+    /// theme, route, step), not by when they arrived: several simulators finish episodes in
+    /// whatever order the scheduler gives, and training must not depend on it. Ties keep the
+    /// arrival order. A learner that writes one episode per chunk thus gets the same sample
+    /// indices from the same episodes in every run.
     fn push_chunk(&mut self, c: Chunk) {
-        self.starts.push(self.len);
-        self.len += c.n;
-        self.chunks.push(c);
+        fn key(c: &Chunk) -> Option<(u32, &str, u64, u64)> {
+            c.metas
+                .first()
+                .map(|m| (m.dagger_iteration, m.theme.as_str(), m.route, m.step))
+        }
+        let k = key(&c);
+        let at = self.chunks.partition_point(|o| key(o) <= k);
+        self.chunks.insert(at, c);
+        self.starts.clear();
+        let mut start = 0;
+        for c in &self.chunks {
+            self.starts.push(start);
+            start += c.n;
+        }
+        self.len = start;
     }
 
     fn load_chunk(&self, path: &Path) -> Result<Chunk> {
@@ -723,6 +745,7 @@ pub(crate) mod tests {
             intervening: false,
             dagger_iteration: 0,
             theme: "rural".into(),
+            route: 0,
         }
     }
 
@@ -744,6 +767,36 @@ pub(crate) mod tests {
             expert_action: vec![k as f32 / 10.0],
             meta: meta("s0", k as u64),
         }
+    }
+
+    #[test]
+    fn episodes_are_indexed_in_canonical_order_whatever_order_they_arrive_in() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut ds = Dataset::open_or_create(dir.path(), &spec()).unwrap();
+        ds.register_sim(&sim_info(
+            "s0",
+            &["left", "center", "right"],
+            &[0.05, 0.0, -0.05],
+        ))
+        .unwrap();
+        // Episodes of routes 7, 3 and 5 finish in that order, each committed as it ends.
+        for route in [7u64, 3, 5] {
+            for step in 0..2u8 {
+                let mut s = sample(route as u8 * 10 + step);
+                s.meta.step = step as u64;
+                s.meta.route = route;
+                ds.append(s).unwrap();
+            }
+            ds.commit().unwrap();
+        }
+        let order =
+            |ds: &Dataset| -> Vec<(u64, u64)> { ds.metas().map(|m| (m.route, m.step)).collect() };
+        let want = vec![(3, 0), (3, 1), (5, 0), (5, 1), (7, 0), (7, 1)];
+        assert_eq!(order(&ds), want);
+        assert_eq!(ds.action(2), vec![5.0]);
+        let reopened = Dataset::open(dir.path()).unwrap();
+        assert_eq!(order(&reopened), want);
+        assert_eq!(reopened.action(5), vec![7.1]);
     }
 
     #[test]

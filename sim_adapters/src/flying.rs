@@ -302,7 +302,16 @@ impl Simulator for FlyingSim {
     }
 
     fn off_course(&self) -> bool {
-        self.distance_3d() > OFF_COURSE_DISTANCE
+        let off = self.distance_3d() > OFF_COURSE_DISTANCE;
+        if off {
+            tracing::debug!(
+                lateral = self.proj.lateral,
+                vertical = self.vertical_error(),
+                heading_error = wrap_angle(self.yaw - self.proj.heading),
+                "off course"
+            );
+        }
+        off
     }
 
     fn finished(&self) -> bool {
