@@ -401,9 +401,23 @@ impl Experiment {
             sample,
         };
         tch::manual_seed(seed as i64);
-        let n_actions = parts[0].0.spec().n_actions as i64;
-        let mut policy = Policy::from_representation(repr, n_actions, setup)?;
-        training::train_policy_head(&mut policy, &data, &pc.train, None)?;
+        let ranges = parts[0].0.action_ranges()?;
+        let mut policy = Policy::from_representation(repr, &ranges, setup)?;
+        let report = training::train_policy_head(&mut policy, &data, &pc.train, None)?;
+        if let Some(l) = report.final_losses() {
+            // How much of the label variance the head explains is the first thing to look at
+            // when a policy drives badly (both in the head's normalised action units).
+            let label_var = tch::no_grad(|| {
+                policy
+                    .head
+                    .normalize_actions(&data.actions.to_device(policy.device()))
+            })
+            .var_dim(0i64, true, false)
+            .mean(tch::Kind::Float)
+            .double_value(&[]);
+            let train_mse = report.history.last().map_or(f64::NAN, |e| e.train.total);
+            tracing::info!(setup = %setup, rows = data.len(), train_mse, val_mse = l.total, label_var, "policy trained");
+        }
         Ok(policy)
     }
 

@@ -529,6 +529,32 @@ impl Dataset {
     pub fn sims(&self) -> impl Iterator<Item = &SimInfo> {
         self.sims.values()
     }
+    /// The `(min, max)` of each action over the simulators registered here (the widest, when
+    /// simulators of one family declare different limits).
+    pub fn action_ranges(&self) -> Result<Vec<(f32, f32)>> {
+        let n = self.spec.n_actions as usize;
+        let mut r: Option<Vec<(f32, f32)>> = None;
+        for info in self.sims.values() {
+            if info.actions.len() != n {
+                return Err(LearnerError::Shape(format!(
+                    "simulator {} declares {} actions, the dataset {n}",
+                    info.sim_id,
+                    info.actions.len()
+                )));
+            }
+            let this = info.actions.iter().map(|a| (a.min, a.max));
+            r = Some(match r {
+                None => this.collect(),
+                Some(v) => v
+                    .into_iter()
+                    .zip(this)
+                    .map(|((a, b), (c, d))| (a.min(c), b.max(d)))
+                    .collect(),
+            });
+        }
+        r.ok_or_else(|| LearnerError::NotFound(format!("a simulator in {}", self.dir.display())))
+    }
+
     pub fn sim_info(&self, sim_id: &str) -> Option<&SimInfo> {
         self.sims.get(sim_id)
     }

@@ -354,7 +354,9 @@ mod tests {
         }
         let pl = policy_loss(&pol.forward(&z), &a);
         let names = reached(&pvs, &pl);
-        assert_eq!(names.len(), pvs.variables().len());
+        // Every weight of the head, and not its fixed action scaling.
+        assert_eq!(names.len(), pvs.trainable_variables().len());
+        assert_eq!(pvs.variables().len(), pvs.trainable_variables().len() + 2);
         for (_, t) in m.vs.variables() {
             let g = t.grad();
             assert!(!g.defined() || g.abs().sum(Kind::Double).double_value(&[]) == 0.0);

@@ -489,10 +489,20 @@ impl EmbeddingMap for TranslationMap {
     }
 }
 
-/// The policy MLP π: D → 100 → 50 → 10 → n_actions (ReLU between, linear output).
+/// The policy MLP π: D → 100 → 50 → 10 → n_actions (ReLU between, linear output), followed by
+/// a fixed scaling of its output.
+///
+/// Action components can differ by an order of magnitude (flying: δyaw within ±0.1 rad, δz
+/// within ±1 m), and a plain MSE then all but ignores the small one. The head therefore learns
+/// actions in units of each action's declared half-range, i.e. in [−1, 1], the convention the
+/// ground family's steering already uses. The scaling is saved with the weights, never trained.
+/// (Standardising the input embeddings as well was tried and made ground policies worse: it
+/// lifts low-variance, uninformative dimensions to the scale of the informative ones.)
 #[derive(Debug)]
 pub struct PolicyNet {
     layers: Vec<nn::Linear>,
+    out_offset: Tensor,
+    out_scale: Tensor,
 }
 
 impl PolicyNet {
@@ -503,9 +513,46 @@ impl PolicyNet {
             layers.push(nn::linear(p / format!("fc{i}"), d, h, Default::default()));
             d = h;
         }
-        Self { layers }
+        Self {
+            layers,
+            out_offset: p.zeros_no_train("out_offset", &[n_actions]),
+            out_scale: p.ones_no_train("out_scale", &[n_actions]),
+        }
     }
-    pub fn forward(&self, z: &Tensor) -> Tensor {
+
+    /// Sets the output scaling from each action's declared `(min, max)`.
+    pub fn set_action_ranges(&mut self, ranges: &[(f32, f32)]) -> Result<()> {
+        if ranges.len() as i64 != self.out_scale.size()[0] {
+            return Err(LearnerError::Config(format!(
+                "{} action ranges for a head with {} outputs",
+                ranges.len(),
+                self.out_scale.size()[0]
+            )));
+        }
+        let offset: Vec<f32> = ranges.iter().map(|&(lo, hi)| 0.5 * (lo + hi)).collect();
+        let scale: Vec<f32> = ranges
+            .iter()
+            .map(|&(lo, hi)| {
+                let h = 0.5 * (hi - lo);
+                if h.is_finite() && h > 0.0 {
+                    h
+                } else {
+                    1.0
+                }
+            })
+            .collect();
+        let dev = self.out_scale.device();
+        tch::no_grad(|| {
+            self.out_offset
+                .copy_(&Tensor::from_slice(&offset).to_device(dev));
+            self.out_scale
+                .copy_(&Tensor::from_slice(&scale).to_device(dev));
+        });
+        Ok(())
+    }
+
+    /// The head's output in normalised action units (what the policy loss is computed on).
+    pub fn forward_normalized(&self, z: &Tensor) -> Tensor {
         let mut h = z.shallow_clone();
         let last = self.layers.len() - 1;
         for (i, l) in self.layers.iter().enumerate() {
@@ -516,6 +563,17 @@ impl PolicyNet {
         }
         h
     }
+
+    /// Actions in their own units.
+    pub fn forward(&self, z: &Tensor) -> Tensor {
+        self.forward_normalized(z) * &self.out_scale + &self.out_offset
+    }
+
+    /// `actions` (`[N, n_actions]`, own units) in the head's normalised units.
+    pub fn normalize_actions(&self, actions: &Tensor) -> Tensor {
+        (actions - &self.out_offset) / &self.out_scale
+    }
+
     pub fn parameter_count(&self) -> i64 {
         self.layers
             .iter()
@@ -690,6 +748,29 @@ mod tests {
         let vs = nn::VarStore::new(Device::Cpu);
         let p = PolicyNet::new(&vs.root(), cfg.embedding(), &cfg.policy_hidden, n_actions);
         assert_eq!(p.forward(&z).size(), vec![2 * n_cams as i64, n_actions]);
+    }
+
+    #[test]
+    fn policy_head_learns_in_units_of_each_actions_declared_range() {
+        let _g = crate::fixture::torch_lock();
+        tch::manual_seed(0);
+        let vs = nn::VarStore::new(Device::Cpu);
+        let mut p = PolicyNet::new(&vs.root(), 8, &[16], 2);
+        // The scaling is not a weight: nothing an optimiser would update.
+        assert_eq!(vs.trainable_variables().len(), 4);
+        p.set_action_ranges(&[(-0.1, 0.1), (-1.0, 3.0)]).unwrap();
+        let a = Tensor::from_slice(&[0.05f32, 1.0, -0.1, 3.0]).view([2, 2]);
+        let n = p.normalize_actions(&a);
+        let want = Tensor::from_slice(&[0.5f32, 0.0, -1.0, 1.0]).view([2, 2]);
+        assert!(n.allclose(&want, 1e-6, 1e-6, false));
+        let z = Tensor::randn([3, 8], (Kind::Float, Device::Cpu));
+        let out = p.forward(&z);
+        let back = p.normalize_actions(&out);
+        assert!(back.allclose(&p.forward_normalized(&z), 1e-5, 1e-5, false));
+        assert!(p.set_action_ranges(&[(-1.0, 1.0)]).is_err());
+        // A degenerate range keeps unit scale instead of dividing by zero.
+        p.set_action_ranges(&[(0.0, 0.0), (-1.0, 1.0)]).unwrap();
+        assert!(bool::try_from(p.normalize_actions(&a).isfinite().all()).unwrap());
     }
 
     #[test]

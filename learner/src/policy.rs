@@ -63,13 +63,16 @@ impl Policy {
         })
     }
 
-    /// A fresh head on a copy of `repr`'s encoder (frozen).
+    /// A fresh head on a copy of `repr`'s encoder (frozen), for actions with the declared
+    /// `(min, max)` ranges (see [`crate::dataset::Dataset::action_ranges`]).
     pub fn from_representation(
         repr: &RepresentationModel,
-        n_actions: i64,
+        action_ranges: &[(f32, f32)],
         setup: &Setup,
     ) -> Result<Self> {
-        let p = Self::new(&repr.cfg, n_actions, &setup.to_string(), repr.device())?;
+        let n_actions = action_ranges.len() as i64;
+        let mut p = Self::new(&repr.cfg, n_actions, &setup.to_string(), repr.device())?;
+        p.head.set_action_ranges(action_ranges)?;
         let src = repr.vs.variables();
         tch::no_grad(|| -> Result<()> {
             for (name, mut dst) in p.vs.variables() {

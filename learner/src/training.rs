@@ -424,7 +424,8 @@ pub fn train_representation_model(
 }
 
 /// Trains the policy MLP on prepared embedding–action pairs (the encoder is not involved).
-/// `policy` already holds the frozen encoder; only its head is optimised.
+/// `policy` already holds the frozen encoder and its action ranges; only its head is optimised,
+/// on actions in the head's normalised units.
 pub fn train_policy_head(
     policy: &mut Policy,
     data: &PolicyData,
@@ -433,7 +434,9 @@ pub fn train_policy_head(
 ) -> Result<TrainReport> {
     let device = policy.device();
     let z = data.z.to_device(device);
-    let a = data.actions.to_device(device);
+    let a = policy
+        .head
+        .normalize_actions(&data.actions.to_device(device));
     // Split by source sample so augmented copies of one sample stay on one side.
     let samples: Vec<usize> = {
         let mut s = data.sample.clone();
@@ -459,7 +462,7 @@ pub fn train_policy_head(
     let loss = |idx: &[usize]| {
         let rows: Vec<i64> = idx.iter().map(|&i| i as i64).collect();
         let rows = Tensor::from_slice(&rows).to_device(device);
-        let pred = p.head.forward(&z.index_select(0, &rows));
+        let pred = p.head.forward_normalized(&z.index_select(0, &rows));
         let total = losses::policy_loss(&pred, &a.index_select(0, &rows));
         let zero = Tensor::zeros([], (Kind::Float, device));
         LossTerms {
@@ -512,7 +515,7 @@ pub fn train_policy(
     let data = setups::build_policy_data(setup, repr, dataset, cache, indices, &cfg.setup)?;
     tracing::info!("policy setup {setup}: {} training pairs", data.len());
     tch::manual_seed(cfg.train.seed as i64);
-    let mut policy = Policy::from_representation(repr, dataset.spec().n_actions as i64, setup)?;
+    let mut policy = Policy::from_representation(repr, &dataset.action_ranges()?, setup)?;
     let report = train_policy_head(&mut policy, &data, &cfg.train, ckpt_dir)?;
     Ok((policy, report))
 }
