@@ -217,18 +217,37 @@ fn set_path(root: &mut toml::Value, path: &str, value: &str) -> Result<()> {
     Err(LearnerError::Config(format!("--set {path}: empty key")))
 }
 
-impl ExperimentConfig {
-    /// Loads a preset (or the defaults) and applies `key=value` overrides.
-    pub fn load(path: Option<&Path>, overrides: &[String]) -> Result<Self> {
-        let mut tree = match path {
-            Some(p) => {
-                let text = std::fs::read_to_string(p)
-                    .map_err(|e| LearnerError::Config(format!("{}: {e}", p.display())))?;
-                toml::from_str::<toml::Value>(&text)
-                    .map_err(|e| LearnerError::Config(format!("{}: {e}", p.display())))?
+/// Overlays `over` on `base`: tables merge key by key, anything else replaces.
+fn merge(base: &mut toml::Value, over: toml::Value) {
+    match (base, over) {
+        (toml::Value::Table(b), toml::Value::Table(o)) => {
+            for (k, v) in o {
+                match b.get_mut(&k) {
+                    Some(bv) => merge(bv, v),
+                    None => {
+                        b.insert(k, v);
+                    }
+                }
             }
-            None => toml::Value::Table(toml::Table::new()),
-        };
+        }
+        (b, o) => *b = o,
+    }
+}
+
+impl ExperimentConfig {
+    /// Loads a preset over the defaults and applies `key=value` overrides, so that a single
+    /// field of a table the preset does not mention (e.g. `themes.flying.representation`) can
+    /// be set on its own.
+    pub fn load(path: Option<&Path>, overrides: &[String]) -> Result<Self> {
+        let mut tree = toml::Value::try_from(ExperimentConfig::default())
+            .map_err(|e| LearnerError::Config(e.to_string()))?;
+        if let Some(p) = path {
+            let text = std::fs::read_to_string(p)
+                .map_err(|e| LearnerError::Config(format!("{}: {e}", p.display())))?;
+            let file = toml::from_str::<toml::Value>(&text)
+                .map_err(|e| LearnerError::Config(format!("{}: {e}", p.display())))?;
+            merge(&mut tree, file);
+        }
         for o in overrides {
             let (k, v) = o
                 .split_once('=')
@@ -302,6 +321,11 @@ mod tests {
         assert!(ExperimentConfig::load(None, &["eval.routes=[1]".into()]).is_err());
         assert!(ExperimentConfig::load(None, &["setups=[\"bogus\"]".into()]).is_err());
         assert!(ExperimentConfig::load(None, &["nonsense=1".into()]).is_err());
+        // One field of a table neither the defaults' file nor the preset spells out.
+        let c2 =
+            ExperimentConfig::load(None, &["themes.flying.representation=city".into()]).unwrap();
+        assert_eq!(c2.themes.flying.representation, "city");
+        assert_eq!(c2.themes.flying.policy, c.themes.flying.policy);
         // The defaults survive a round trip through TOML, so runs can record their config.
         let again: ExperimentConfig = toml::from_str(&c.to_toml()).unwrap();
         assert_eq!(again, c);
