@@ -379,6 +379,45 @@ fn push_gates(prims: &mut Vec<Prim>, trail: &Trail3) {
     }
 }
 
+/// Length of one straight piece of the trail's rails, metres.
+const RAIL_PIECE: f32 = 3.0;
+/// Lateral and vertical offsets of the two rails from the trail, metres.
+const RAIL_LATERAL: f32 = 1.5;
+const RAIL_DROP: f32 = 0.6;
+const RAIL_HALF_THICKNESS: f32 = 0.08;
+
+/// Two thin rails flanking the trail just below it, like the edges of a road in the air.
+/// Without them nothing near the vehicle shows where the trail runs (the gates are 45 m apart
+/// and the ground path is beyond the lower image edge from altitude), so neither the expert's
+/// action nor a 0.5 m offset of a camera shows in the images, and a flying policy has
+/// nothing to learn from. (Beads every 4 m were tried first: too small at 96×32 for a policy
+/// to tell the cameras apart.)
+fn push_trail_rails(prims: &mut Vec<Prim>, trail: &Trail3) {
+    let colour = Vec3::new(0.98, 0.86, 0.18);
+    let half = Vec3::new(
+        0.5 * RAIL_PIECE + RAIL_HALF_THICKNESS,
+        RAIL_HALF_THICKNESS,
+        RAIL_HALF_THICKNESS,
+    );
+    let n = (trail.path.length() / RAIL_PIECE).floor() as usize;
+    for k in 0..n {
+        let s = (k as f32 + 0.5) * RAIL_PIECE;
+        let h = trail.path.heading_at(s);
+        let left = Vec2::new(-h.sin(), h.cos());
+        let c = trail.path.point_at(s);
+        let z = trail.z_at(s) - RAIL_DROP;
+        for side in [-1.0f32, 1.0] {
+            prims.push(Prim::boxed(
+                (c + left * side * RAIL_LATERAL).extend(z),
+                half,
+                h,
+                colour,
+                Material::Plain,
+            ));
+        }
+    }
+}
+
 /// Scene of a flying trail in `theme` (park or city).
 pub fn flying_scene(trail: &Trail3, theme: Theme, seed: u64) -> Scene {
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x464c_5953_4345);
@@ -386,6 +425,7 @@ pub fn flying_scene(trail: &Trail3, theme: Theme, seed: u64) -> Scene {
     let raster = RoadRaster::build(path, RASTER_BAND, 1.0);
     let mut prims = Vec::new();
     push_gates(&mut prims, trail);
+    push_trail_rails(&mut prims, trail);
     match theme {
         Theme::City => {
             building_rows(
