@@ -354,9 +354,9 @@ mod tests {
         }
         let pl = policy_loss(&pol.forward(&z), &a);
         let names = reached(&pvs, &pl);
-        // Every weight of the head, and not its fixed action scaling.
+        // Every weight of the head, and not its fixed input centring and action scaling.
         assert_eq!(names.len(), pvs.trainable_variables().len());
-        assert_eq!(pvs.variables().len(), pvs.trainable_variables().len() + 2);
+        assert_eq!(pvs.variables().len(), pvs.trainable_variables().len() + 3);
         for (_, t) in m.vs.variables() {
             let g = t.grad();
             assert!(!g.defined() || g.abs().sum(Kind::Double).double_value(&[]) == 0.0);

@@ -489,18 +489,24 @@ impl EmbeddingMap for TranslationMap {
     }
 }
 
-/// The policy MLP π: D → 100 → 50 → 10 → n_actions (ReLU between, linear output), followed by
-/// a fixed scaling of its output.
+/// The policy MLP π: D → 100 → 50 → 10 → n_actions (ReLU between, linear output), between a
+/// fixed centring of its input and a fixed scaling of its output. Both are statistics saved
+/// with the weights, never trained.
 ///
-/// Action components can differ by an order of magnitude (flying: δyaw within ±0.1 rad, δz
-/// within ±1 m), and a plain MSE then all but ignores the small one. The head therefore learns
-/// actions in units of each action's declared half-range, i.e. in [−1, 1], the convention the
-/// ground family's steering already uses. The scaling is saved with the weights, never trained.
-/// (Standardising the input embeddings as well was tried and made ground policies worse: it
-/// lifts low-variance, uninformative dimensions to the scale of the informative ones.)
+/// - Input: embeddings sit wherever representation learning left them (a mean |z| of 2.4 for
+///   flying), so a fresh head starts with outputs far off and the few hundred steps of policy
+///   training went into removing that offset: flying heads ended worse than predicting the
+///   mean. Subtracting the training rows' mean fixes it. Scaling each dimension as well was
+///   tried and made ground policies worse (it lifts low-variance dimensions to the scale of the
+///   informative ones).
+/// - Output: action components can differ by an order of magnitude (flying: δyaw within
+///   ±0.1 rad, δz within ±1 m), and a plain MSE then all but ignores the small one. The head
+///   learns actions in units of each action's declared half-range, i.e. in [−1, 1], the
+///   convention the ground family's steering already uses.
 #[derive(Debug)]
 pub struct PolicyNet {
     layers: Vec<nn::Linear>,
+    in_mean: Tensor,
     out_offset: Tensor,
     out_scale: Tensor,
 }
@@ -515,9 +521,18 @@ impl PolicyNet {
         }
         Self {
             layers,
+            in_mean: p.zeros_no_train("in_mean", &[in_dim]),
             out_offset: p.zeros_no_train("out_offset", &[n_actions]),
             out_scale: p.ones_no_train("out_scale", &[n_actions]),
         }
+    }
+
+    /// Sets the input centring from the embeddings the head is trained on (`[N, D]`).
+    pub fn fit_input(&mut self, z: &Tensor) {
+        tch::no_grad(|| {
+            let z = z.to_device(self.in_mean.device()).to_kind(Kind::Float);
+            self.in_mean.copy_(&z.mean_dim(0i64, false, Kind::Float));
+        });
     }
 
     /// Sets the output scaling from each action's declared `(min, max)`.
@@ -553,7 +568,7 @@ impl PolicyNet {
 
     /// The head's output in normalised action units (what the policy loss is computed on).
     pub fn forward_normalized(&self, z: &Tensor) -> Tensor {
-        let mut h = z.shallow_clone();
+        let mut h = z - &self.in_mean;
         let last = self.layers.len() - 1;
         for (i, l) in self.layers.iter().enumerate() {
             h = l.forward(&h);
@@ -756,8 +771,17 @@ mod tests {
         tch::manual_seed(0);
         let vs = nn::VarStore::new(Device::Cpu);
         let mut p = PolicyNet::new(&vs.root(), 8, &[16], 2);
-        // The scaling is not a weight: nothing an optimiser would update.
+        // The centring and scaling are not weights: nothing an optimiser would update.
         assert_eq!(vs.trainable_variables().len(), 4);
+        assert_eq!(vs.variables().len(), 7);
+        let z0 = Tensor::randn([5, 8], (Kind::Float, Device::Cpu)) + 3.0;
+        p.fit_input(&z0);
+        let mean = z0.mean_dim(0i64, true, Kind::Float);
+        // Centred: a row at the training mean gives the same output as the zero row did.
+        let at_mean = p.forward_normalized(&mean);
+        p.fit_input(&Tensor::zeros([1, 8], (Kind::Float, Device::Cpu)));
+        let at_zero = p.forward_normalized(&Tensor::zeros([1, 8], (Kind::Float, Device::Cpu)));
+        assert!(at_mean.allclose(&at_zero, 1e-5, 1e-5, false));
         p.set_action_ranges(&[(-0.1, 0.1), (-1.0, 3.0)]).unwrap();
         let a = Tensor::from_slice(&[0.05f32, 1.0, -0.1, 3.0]).view([2, 2]);
         let n = p.normalize_actions(&a);

@@ -425,7 +425,7 @@ pub fn train_representation_model(
 
 /// Trains the policy MLP on prepared embedding–action pairs (the encoder is not involved).
 /// `policy` already holds the frozen encoder and its action ranges; only its head is optimised,
-/// on actions in the head's normalised units.
+/// on actions in the head's normalised units, after its input centring is fitted to `data.z`.
 pub fn train_policy_head(
     policy: &mut Policy,
     data: &PolicyData,
@@ -434,6 +434,7 @@ pub fn train_policy_head(
 ) -> Result<TrainReport> {
     let device = policy.device();
     let z = data.z.to_device(device);
+    policy.head.fit_input(&z);
     let a = policy
         .head
         .normalize_actions(&data.actions.to_device(device));
