@@ -3,10 +3,10 @@
 //! held-out routes. Every finished unit of work is recorded in `state.json` of the run
 //! directory, so a learner restarted on the same directory resumes where it stopped.
 
-use crate::dataset::{Dataset, DatasetSpec, Sample};
+use crate::dataset::{write_atomic, Dataset, DatasetSpec, Sample};
 use crate::error::{IoContext, LearnerError, Result};
 use crate::evaluation::{EvalRow, ParamChangeRecord, Results};
-use crate::experiment::{ExperimentConfig, RoutesConfig};
+use crate::experiment::ExperimentConfig;
 use crate::models::RepresentationModel;
 use crate::policy::Policy;
 use crate::setups::{self, EmbeddingCache, PolicyData, Setup};
@@ -17,7 +17,7 @@ use bridge::wire::{DriverMode, Family, FrameBundle, SimInfo};
 use bridge::KeySpace;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::time::{Duration, Instant};
 use tch::Tensor;
 use zenoh::Session;
@@ -47,30 +47,22 @@ pub struct Experiment {
     started: Instant,
 }
 
-fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let tmp = path.with_extension("tmp");
-    std::fs::write(&tmp, bytes).at(&tmp)?;
-    let f = std::fs::File::open(&tmp).at(&tmp)?;
-    f.sync_all().at(&tmp)?;
-    std::fs::rename(&tmp, path).at(path)
-}
-
-/// One episode per route of `routes`, keyed `{key_prefix}{route}`.
+/// One episode of `steps` steps per route of `routes`, keyed `{key_prefix}{route}`.
 fn route_jobs(
     key_prefix: &str,
-    routes: &RoutesConfig,
+    routes: &[u64],
+    steps: u32,
     theme: &str,
     driver: DriverMode,
 ) -> Vec<EpisodeJob> {
     routes
-        .routes
         .iter()
         .map(|&seed| EpisodeJob {
             key: format!("{key_prefix}{seed}"),
             seed,
             theme: theme.to_string(),
             driver,
-            max_steps: routes.steps,
+            max_steps: steps,
         })
         .collect()
 }
@@ -261,12 +253,17 @@ impl Experiment {
                     d.register_sim(info)?;
                 }
                 let s = Sample::from_bundle(b, d.spec(), *iteration, &job.theme, job.seed)?;
-                let buf = episodes.entry(job.key.clone()).or_default();
                 if b.step == 0 {
                     // A re-queued job starts over on another simulator.
-                    buf.clear();
+                    episodes.remove(&job.key);
                 }
-                buf.push(s);
+                // The key is copied once per episode, not once per frame.
+                match episodes.get_mut(&job.key) {
+                    Some(buf) => buf.push(s),
+                    None => {
+                        episodes.insert(job.key.clone(), vec![s]);
+                    }
+                }
                 if b.done {
                     for s in episodes.remove(&job.key).unwrap_or_default() {
                         d.append(s)?;
@@ -313,7 +310,8 @@ impl Experiment {
         let mut ds = self.open_dataset(&name, &info)?;
         let jobs: Vec<EpisodeJob> = route_jobs(
             &format!("collect/{name}/route-"),
-            &self.cfg.collect,
+            &self.cfg.collect.routes,
+            self.cfg.collect.steps,
             theme,
             DriverMode::Expert,
         )
@@ -403,21 +401,7 @@ impl Experiment {
         tch::manual_seed(seed as i64);
         let ranges = parts[0].0.action_ranges()?;
         let mut policy = Policy::from_representation(repr, &ranges, setup)?;
-        let report = training::train_policy_head(&mut policy, &data, &pc.train, None)?;
-        if let Some(l) = report.final_losses() {
-            // How much of the label variance the head explains is the first thing to look at
-            // when a policy drives badly (both in the head's normalised action units).
-            let label_var = tch::no_grad(|| {
-                policy
-                    .head
-                    .normalize_actions(&data.actions.to_device(policy.device()))
-            })
-            .var_dim(0i64, true, false)
-            .mean(tch::Kind::Float)
-            .double_value(&[]);
-            let train_mse = report.history.last().map_or(f64::NAN, |e| e.train.total);
-            tracing::info!(setup = %setup, rows = data.len(), train_mse, val_mse = l.total, label_var, "policy trained");
-        }
+        training::train_policy_head(&mut policy, &data, &pc.train, None)?;
         Ok(policy)
     }
 
@@ -430,7 +414,8 @@ impl Experiment {
     ) -> Result<Vec<EpisodeOutcome>> {
         let jobs = route_jobs(
             &format!("{key}/eval-"),
-            &self.cfg.eval,
+            &self.cfg.eval.routes,
+            self.cfg.eval.steps,
             theme,
             DriverMode::Policy,
         );
@@ -547,13 +532,10 @@ impl Experiment {
                                 None => self.open_dataset(&dagger_name, &info)?,
                             };
                             let beta = self.cfg.dagger.beta.powi(it as i32);
-                            let routes = RoutesConfig {
-                                routes: self.cfg.dagger.routes.clone(),
-                                steps: self.cfg.dagger.steps,
-                            };
                             let jobs = route_jobs(
                                 &format!("{collect_key}/route-"),
-                                &routes,
+                                &self.cfg.dagger.routes,
+                                self.cfg.dagger.steps,
                                 &themes.policy,
                                 DriverMode::Mixed { beta },
                             );

@@ -483,7 +483,25 @@ pub fn train_policy_head(
     };
     let r = run_loop(&mut vs, args, &loss);
     policy.vs = vs;
-    r
+    let r = r?;
+    if let Some(l) = r.final_losses() {
+        // How much of the label variance the head explains is the first thing to look at when
+        // a policy drives badly (all three in the head's normalised action units).
+        let label_var = a
+            .var_dim(0i64, true, false)
+            .mean(Kind::Float)
+            .double_value(&[]);
+        let train_mse = r.history.last().map_or(f64::NAN, |e| e.train.total);
+        tracing::info!(
+            setup = policy.meta.setup,
+            rows = data.len(),
+            train_mse,
+            val_mse = l.total,
+            label_var,
+            "policy trained"
+        );
+    }
+    Ok(r)
 }
 
 /// Builds the training pairs of `setup` from `repr` on `indices` of `dataset` (all when `None`),
@@ -514,7 +532,6 @@ pub fn train_policy(
         }
     };
     let data = setups::build_policy_data(setup, repr, dataset, cache, indices, &cfg.setup)?;
-    tracing::info!("policy setup {setup}: {} training pairs", data.len());
     tch::manual_seed(cfg.train.seed as i64);
     let mut policy = Policy::from_representation(repr, &dataset.action_ranges()?, setup)?;
     let report = train_policy_head(&mut policy, &data, &cfg.train, ckpt_dir)?;
