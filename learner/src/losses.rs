@@ -155,22 +155,26 @@ pub(crate) fn representation_losses_terms(
             })
             .collect();
         if terms.eq {
+            // Scale-free: the per-element MSE relative to the spread of the target embeddings
+            // over the batch. Without it L_eq, weighted ×10, is minimised by shrinking or
+            // collapsing every embedding towards one point, which L_rc alone does not prevent
+            // (the decoder rescales); with it, shrinking gains nothing and collapsing costs, and
+            // 1.0 means "no better than predicting the batch mean", so the terms have about the
+            // same scale as the paper asks. One spread per camera serves every pair into it.
+            let spreads: Vec<Tensor> = (0..n)
+                .map(|j| {
+                    let target = zc.select(1, j);
+                    (&target - target.mean_dim(0, true, Kind::Float))
+                        .square()
+                        .mean(Kind::Float)
+                        .clamp_min(1e-6)
+                })
+                .collect();
             let per_pair: Vec<Tensor> = pairs
                 .iter()
                 .zip(&mapped)
                 .map(|(&(_, j), zp)| {
-                    let target = zc.select(1, j as i64);
-                    // Scale-free: the per-element MSE relative to the spread of the target
-                    // embeddings over the batch. Without it L_eq, weighted ×10, is minimised by
-                    // shrinking or collapsing every embedding towards one point, which L_rc
-                    // alone does not prevent (the decoder rescales); with it, shrinking gains
-                    // nothing and collapsing costs, and 1.0 means "no better than predicting the
-                    // batch mean", so the terms have about the same scale as the paper asks.
-                    let spread = (&target - target.mean_dim(0, true, Kind::Float))
-                        .square()
-                        .mean(Kind::Float)
-                        .clamp_min(1e-6);
-                    zp.mse_loss(&target, Reduction::Mean) / spread
+                    zp.mse_loss(&zc.select(1, j as i64), Reduction::Mean) / &spreads[j]
                 })
                 .collect();
             eq = Tensor::stack(&per_pair, 0).sum(Kind::Float);
