@@ -374,9 +374,13 @@ impl Dataset {
         let k = key(&c);
         let at = self.chunks.partition_point(|o| key(o) <= k);
         self.chunks.insert(at, c);
-        self.starts.clear();
-        let mut start = 0;
-        for c in &self.chunks {
+        // Offsets before the insertion point are unchanged.
+        self.starts.truncate(at);
+        let mut start = match at {
+            0 => 0,
+            _ => self.starts[at - 1] + self.chunks[at - 1].n,
+        };
+        for c in &self.chunks[at..] {
             self.starts.push(start);
             start += c.n;
         }
