@@ -23,6 +23,12 @@ pub struct EvalRow {
     pub episodes: Vec<EpisodeOutcome>,
 }
 
+/// Autonomy as the NVIDIA paper defines it: the share of `elapsed_s` not lost to takeovers
+/// (`taken_s` in all), in percent, never below 0.
+pub fn autonomy_pct(taken_s: f64, elapsed_s: f64) -> f64 {
+    ((1.0 - taken_s / elapsed_s.max(1e-9)) * 100.0).max(0.0)
+}
+
 impl EvalRow {
     pub fn from_outcomes(
         family: Family,
@@ -47,7 +53,7 @@ impl EvalRow {
             iteration,
             mean_cte_m: eps.iter().map(|e| e.mean_cte_m).sum::<f64>() / n,
             interventions,
-            autonomy_pct: ((1.0 - taken / elapsed) * 100.0).max(0.0),
+            autonomy_pct: autonomy_pct(taken, elapsed),
             policy_train_s: train_s,
             episodes: eps.to_vec(),
         }

@@ -419,8 +419,10 @@ impl SimPool {
                         } else {
                             0.0
                         },
-                        autonomy_pct: ((1.0 - s.interventions as f64 * takeover / elapsed) * 100.0)
-                            .max(0.0),
+                        autonomy_pct: crate::evaluation::autonomy_pct(
+                            s.interventions as f64 * takeover,
+                            elapsed,
+                        ),
                         fallback_steps: a.fallback,
                         takeover_s: takeover,
                         trajectory: a.traj,
