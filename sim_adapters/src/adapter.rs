@@ -112,10 +112,9 @@ pub struct Adapter {
     params: ParamStore,
     stats: Arc<AdapterStats>,
     images: Vec<Vec<u8>>,
-    /// The simulator's action ranges and rig size: fixed for its lifetime, so the per-step
-    /// path reads them here instead of rebuilding them from the simulator every step.
+    /// The simulator's action ranges: fixed for its lifetime, so the per-step path reads them
+    /// here instead of rebuilding them from the simulator every step.
     actions: Vec<ActionSpec>,
-    n_cams: usize,
     next_episode: u64,
 }
 
@@ -185,7 +184,9 @@ impl Adapter {
             600.0,
             "expert takeover after an intervention, simulated s",
         )?;
-        let (actions, n_cams) = (sim.actions(), sim.cameras().len());
+        // One image buffer per camera (their number is fixed), reused for every frame.
+        let images = vec![Vec::new(); sim.cameras().len()];
+        let actions = sim.actions();
         Ok(Adapter {
             session,
             ks,
@@ -193,9 +194,8 @@ impl Adapter {
             sim,
             params,
             stats: Arc::default(),
-            images: Vec::new(),
+            images,
             actions,
-            n_cams,
             next_episode: 1,
         })
     }
@@ -217,7 +217,7 @@ impl Adapter {
             simulator: self.sim.name().to_string(),
             cameras: self.sim.cameras(),
             image: self.sim.image_spec(),
-            actions: self.sim.actions(),
+            actions: self.actions.clone(),
             episode: EpisodeInfo {
                 dt: self.sim.dt(),
                 max_steps: self
@@ -329,7 +329,6 @@ impl Adapter {
         expert: &[f32],
         done: bool,
     ) {
-        self.images.resize_with(self.n_cams, Vec::new);
         let sim = &self.sim;
         let images = &mut self.images;
         tokio::task::block_in_place(|| sim.render(images));

@@ -8,7 +8,8 @@ use std::time::{Duration, Instant};
 
 /// CPU time of the calling thread, nanoseconds, where Linux exposes it: lets single-thread
 /// figures be measured per CPU-second on a machine that is busy with other work.
-pub fn thread_cpu_ns() -> Option<u64> {
+#[cfg(test)]
+fn thread_cpu_ns() -> Option<u64> {
     let s = std::fs::read_to_string("/proc/thread-self/schedstat").ok()?;
     s.split_whitespace().next()?.parse().ok()
 }
@@ -171,7 +172,7 @@ mod workload {
         let (family, theme) = case.split_once('-').expect("family-theme");
         let family: Family = family.parse().expect("family");
         let mut sim = crate::builtin(family, default_rig(family));
-        let speed = if family == Family::Ground { 8.0 } else { 10.0 };
+        let speed = crate::rig::default_speed(family);
         sim.reset(&EpisodeConfig {
             seed: 1,
             theme: theme.into(),

@@ -415,7 +415,7 @@ struct Grid {
     /// something taller than the level: a ray above the level can jump `skip - 1` cells
     /// horizontally without missing anything. Lets rays cross fields, forests and low streets
     /// in a few steps.
-    skip: [Vec<u8>; 4],
+    skip: [Vec<u8>; SKIP_LEVELS.len()],
     /// Bounding circle and top of each primitive (cx, cy, r, ztop), tested before the exact
     /// intersection because most candidates are misses.
     bound: Vec<[f32; 4]>,
