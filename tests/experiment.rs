@@ -3,7 +3,7 @@
 //! learner killed and restarted on its run directory.
 
 use bridge::codec::{self, Limits};
-use bridge::{KeySpace, SimKey, ZenohArgs};
+use bridge::{KeySpace, SimKey};
 use equibridge_e2e::*;
 use std::path::Path;
 use std::time::{Duration, Instant};
@@ -116,9 +116,7 @@ fn run_over_processes_survives_a_killed_simulator_and_records_a_param_set() {
     // Kill the victim process once it is provably mid-episode.
     let rt = tokio::runtime::Runtime::new().unwrap();
     rt.block_on(async {
-        let mut za = ZenohArgs::loopback(&prefix, None, &[port]);
-        za.mode = Some("client".into());
-        let s = za.open().await.unwrap();
+        let s = client_args(&prefix, port).open().await.unwrap();
         let ks = KeySpace::new(&prefix).unwrap();
         let id = bridge::NodeId::new("victim").unwrap();
         let mut frames = bridge::pubsub::subscribe_bounded(&s, ks.sim(&id, SimKey::Frames), 1024)

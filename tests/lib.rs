@@ -114,11 +114,16 @@ pub fn wait_port(port: u16, timeout: Duration) {
     }
 }
 
-/// Flags for a client of the hub of [`router_flags`].
-pub fn client_flags(prefix: &str, port: u16) -> Vec<String> {
+/// Settings of a client of the hub of [`router_flags`], for a session opened in the test.
+pub fn client_args(prefix: &str, port: u16) -> bridge::ZenohArgs {
     let mut f = bridge::ZenohArgs::loopback(prefix, None, &[port]);
     f.mode = Some("client".into());
-    f.to_args()
+    f
+}
+
+/// Flags for a client process of the hub of [`router_flags`].
+pub fn client_flags(prefix: &str, port: u16) -> Vec<String> {
+    client_args(prefix, port).to_args()
 }
 
 /// Starts `equibridge sim` serving `count` simulators of `family` with small images.
