@@ -116,7 +116,12 @@ fn run_over_processes_survives_a_killed_simulator_and_records_a_param_set() {
     // Kill the victim process once it is provably mid-episode.
     let rt = tokio::runtime::Runtime::new().unwrap();
     rt.block_on(async {
-        let s = client_args(&prefix, port).open().await.unwrap();
+        let s = client_args(&prefix, port).open().await.unwrap_or_else(|e| {
+            panic!(
+                "joining the learner's network: {e}\nlearner log:\n{}",
+                std::fs::read_to_string(&log).unwrap_or_default()
+            )
+        });
         let ks = KeySpace::new(&prefix).unwrap();
         let id = bridge::NodeId::new("victim").unwrap();
         let mut frames = bridge::pubsub::subscribe_bounded(&s, ks.sim(&id, SimKey::Frames), 1024)

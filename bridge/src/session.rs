@@ -116,6 +116,20 @@ impl ZenohArgs {
                 .insert_json5("scouting/multicast/enabled", "false")
                 .map_err(cfg_err)?;
         }
+        // Zenoh's clients try their router once and give up. Nodes of one experiment are
+        // often started together, so a client here keeps trying for a while unless the user
+        // chose a connect timeout.
+        if config
+            .get_json("connect/timeout_ms")
+            .is_ok_and(|v| v == "null")
+        {
+            config
+                .insert_json5(
+                    "connect/timeout_ms",
+                    &format!("{{ router: -1, peer: -1, client: {CLIENT_CONNECT_TIMEOUT_MS} }}"),
+                )
+                .map_err(cfg_err)?;
+        }
         for kv in &self.cfg {
             let (k, v) = kv
                 .split_once(':')
@@ -175,10 +189,59 @@ impl ZenohArgs {
 
 /// A TCP port on 127.0.0.1 that was free a moment ago, for tests and local tools that start
 /// several nodes.
+///
+/// It is drawn below the kernel's ephemeral range on purpose: a port from `bind(0)` lies inside
+/// that range, and until the node meant to listen on it has bound it, any other process's
+/// `bind(0)` (a Zenoh peer's default `tcp/[::]:0` listener, say) may take it — then the
+/// listener fails and a client meant for it reaches a stranger.
 pub fn free_tcp_port() -> std::io::Result<u16> {
+    let low = ephemeral_range_start().unwrap_or(32768);
+    let span = low.saturating_sub(PRIVATE_PORTS_FROM);
+    if span > 0 {
+        let mut draw = port_draw_seed();
+        for _ in 0..256 {
+            // xorshift64: enough spread to keep parallel tests apart; no crypto needed.
+            draw ^= draw << 13;
+            draw ^= draw >> 7;
+            draw ^= draw << 17;
+            let port = PRIVATE_PORTS_FROM + (draw % u64::from(span)) as u16;
+            if std::net::TcpListener::bind(("127.0.0.1", port)).is_ok() {
+                return Ok(port);
+            }
+        }
+    }
     Ok(std::net::TcpListener::bind("127.0.0.1:0")?
         .local_addr()?
         .port())
+}
+
+/// How long a client keeps trying to reach its router at start (Zenoh's default is one try).
+pub const CLIENT_CONNECT_TIMEOUT_MS: i64 = 10_000;
+
+/// Below the usual registered services (Zenoh's 7447 included) and above the ones that need root.
+const PRIVATE_PORTS_FROM: u16 = 20000;
+
+/// The first port of the kernel's ephemeral range (Linux); `None` elsewhere.
+fn ephemeral_range_start() -> Option<u16> {
+    std::fs::read_to_string("/proc/sys/net/ipv4/ip_local_port_range")
+        .ok()?
+        .split_whitespace()
+        .next()?
+        .parse()
+        .ok()
+}
+
+/// A seed that differs between processes and between calls in one process.
+fn port_draw_seed() -> u64 {
+    use std::hash::{BuildHasher, Hasher};
+    static CALLS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+    let mut h = std::collections::hash_map::RandomState::new().build_hasher();
+    h.write_u32(std::process::id());
+    h.write_u64(CALLS.fetch_add(1, std::sync::atomic::Ordering::Relaxed));
+    if let Ok(t) = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH) {
+        h.write_u128(t.as_nanos());
+    }
+    h.finish() | 1
 }
 
 #[cfg(test)]
@@ -190,6 +253,22 @@ mod tests {
     struct Cli {
         #[command(flatten)]
         z: ZenohArgs,
+    }
+
+    #[test]
+    fn free_ports_avoid_the_ephemeral_range() {
+        let low = ephemeral_range_start().unwrap_or(32768);
+        let ports: Vec<u16> = (0..20).map(|_| free_tcp_port().unwrap()).collect();
+        for p in &ports {
+            assert!(
+                (PRIVATE_PORTS_FROM..low).contains(p),
+                "{p} outside the private range"
+            );
+        }
+        let mut distinct = ports.clone();
+        distinct.sort_unstable();
+        distinct.dedup();
+        assert!(distinct.len() > 15, "draws repeat: {ports:?}");
     }
 
     #[test]

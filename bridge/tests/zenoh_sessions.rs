@@ -338,3 +338,35 @@ async fn liveliness_join_and_leave() {
         e => panic!("expected a leave, got {e:?}"),
     }
 }
+
+/// A client started before its router keeps trying and joins once the router listens.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn client_started_before_its_router_joins_when_it_appears() {
+    let prefix = unique_prefix("late-router");
+    let port = free_tcp_port().unwrap();
+    let mut client = ZenohArgs::loopback(&prefix, None, &[port]);
+    client.mode = Some("client".into());
+    let joining = tokio::spawn(async move { client.open().await });
+    tokio::time::sleep(Duration::from_millis(1500)).await;
+    assert!(
+        !joining.is_finished(),
+        "the client gave up before the router came"
+    );
+    let mut router = ZenohArgs::loopback(&prefix, Some(port), &[]);
+    router.mode = Some("router".into());
+    let _router = router.open().await.unwrap();
+    let client = tokio::time::timeout(Duration::from_secs(15), joining)
+        .await
+        .expect("client joined in time")
+        .unwrap()
+        .expect("client session");
+    drop(client);
+
+    // A connect timeout the user chose is kept: 0 is Zenoh's own "try once".
+    let mut impatient = ZenohArgs::loopback(&prefix, None, &[free_tcp_port().unwrap()]);
+    impatient.mode = Some("client".into());
+    impatient.cfg = vec!["connect/timeout_ms:0".into()];
+    let t0 = std::time::Instant::now();
+    assert!(impatient.open().await.is_err());
+    assert!(t0.elapsed() < Duration::from_secs(5));
+}

@@ -456,6 +456,10 @@ def add_zenoh_args(p: argparse.ArgumentParser) -> None:
                    help="key-space prefix shared by every node of an experiment (env EQUIBRIDGE_PREFIX)")
 
 
+CLIENT_CONNECT_TIMEOUT_MS = 10_000
+"""How long a client keeps trying to reach its router at start (Zenoh's default is one try)."""
+
+
 def zenoh_config(args: argparse.Namespace) -> Any:
     """The Zenoh configuration the flags describe (raises ValueError with the bad flag named)."""
     import zenoh
@@ -475,6 +479,11 @@ def zenoh_config(args: argparse.Namespace) -> Any:
         config.insert_json5("listen/endpoints", json.dumps(args.listen))
     if args.no_multicast_scouting:
         config.insert_json5("scouting/multicast/enabled", "false")
+    # As on the Rust side: Zenoh's clients try their router once; nodes of one experiment are
+    # often started together, so keep trying for a while unless the user chose a timeout.
+    if config.get_json("connect/timeout_ms") == "null":
+        config.insert_json5("connect/timeout_ms",
+                            f"{{ router: -1, peer: -1, client: {CLIENT_CONNECT_TIMEOUT_MS} }}")
     for kv in args.cfg:
         k, sep, v = kv.partition(":")
         if not sep:

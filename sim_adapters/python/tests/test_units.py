@@ -90,3 +90,17 @@ def test_param_store_validation() -> None:
             p.set(name, v)
         assert e.value.code == code
     assert p.reply_for("node", "mode")["kind"] == {"str": {"choices": ["a", "b"]}}
+
+
+def test_clients_keep_trying_their_router_unless_told_otherwise() -> None:
+    import argparse
+    import json
+
+    from equibridge_adapters.protocol import CLIENT_CONNECT_TIMEOUT_MS, add_zenoh_args, zenoh_config
+
+    p = argparse.ArgumentParser()
+    add_zenoh_args(p)
+    default = zenoh_config(p.parse_args(["-m", "client", "-e", "tcp/127.0.0.1:20001"]))
+    assert json.loads(default.get_json("connect/timeout_ms"))["client"] == CLIENT_CONNECT_TIMEOUT_MS
+    chosen = zenoh_config(p.parse_args(["-m", "client", "--cfg", "connect/timeout_ms:0"]))
+    assert json.loads(chosen.get_json("connect/timeout_ms")) == 0
