@@ -189,6 +189,7 @@ pub fn decode_frame_bundle<'a>(
         s.yaw,
         s.speed,
         s.cross_track_error,
+        s.vertical_error,
         s.progress,
     ];
     check_finite(&state_vals, "state")?;
@@ -409,6 +410,25 @@ mod tests {
     }
 
     #[test]
+    fn bundles_of_adapters_without_vertical_error_still_decode() {
+        use serde_cbor::Value;
+        let imgs = vec![vec![7u8; 24]; 3];
+        let mut v: Value = serde_cbor::from_slice(&encode(&bundle(&imgs, 4, 2))).unwrap();
+        let Value::Map(top) = &mut v else {
+            panic!("a bundle is a map")
+        };
+        let Some(Value::Map(state)) = top.get_mut(&Value::Text("state".into())) else {
+            panic!("a bundle has a state map")
+        };
+        assert!(state
+            .remove(&Value::Text("vertical_error".into()))
+            .is_some());
+        let old = serde_cbor::to_vec(&v).unwrap();
+        let b = decode_frame_bundle(&old, Some("g0"), Some(3), &Limits::default()).unwrap();
+        assert_eq!(b.state.vertical_error, 0.0);
+    }
+
+    #[test]
     fn images_are_cbor_byte_strings() {
         let imgs = vec![vec![1u8, 2, 3]];
         let bytes = encode(&bundle(&imgs, 1, 1));
@@ -570,22 +590,23 @@ mod tests {
             prop::array::uniform3(-1e4f32..1e4),
             -4f32..4.0,
             0f32..40.0,
-            -10f32..10.0,
+            (-10f32..10.0, -10f32..10.0),
             0f32..1.0,
             any::<bool>(),
             0u32..100,
         )
-            .prop_map(|(position, yaw, speed, cte, progress, intervening, n)| {
-                VehicleState {
+            .prop_map(
+                |(position, yaw, speed, (cte, vertical), progress, intervening, n)| VehicleState {
                     position,
                     yaw,
                     speed,
                     cross_track_error: cte,
+                    vertical_error: vertical,
                     progress,
                     intervening,
                     interventions: n,
-                }
-            })
+                },
+            )
     }
 
     proptest! {

@@ -152,6 +152,10 @@ pub struct VehicleState {
     pub speed: f32,
     /// Signed distance to the reference path, metres, + = vehicle right of the path.
     pub cross_track_error: f32,
+    /// Signed height above the reference path, metres, + = above; 0 for ground vehicles.
+    /// Absent in bundles of older adapters, hence the default.
+    #[serde(default)]
+    pub vertical_error: f32,
     /// Fraction of the route completed, in [0, 1].
     pub progress: f32,
     /// The expert is driving because of an intervention.

@@ -36,7 +36,7 @@ pub fn write_report(dir: &Path, results: &Results, notes: &[String]) -> Result<S
         md,
         "Model `{}` at {}×{} (embedding {}), {} seed(s) {:?}{}, {} DAgger iteration(s) after iteration 0 (β_i = {}^i), \
          held-out routes {:?} ({} steps each). Values are mean ± 95% interval over seeds; cross-track error is the mean \
-         |distance to the reference path| while the policy drives; interventions are summed over the held-out routes; \
+         distance to the reference path while the policy drives (lateral on the ground, 3-D in the air); interventions are summed over the held-out routes; \
          autonomy = (1 − n·6 s / elapsed)·100.\n",
         c.model.variant,
         c.model.height(),

@@ -384,7 +384,9 @@ impl SimPool {
                 sink(&b, &handle.info, &act.job)?;
                 let s = &b.state;
                 if b.step > 0 && !s.intervening {
-                    act.cte_sum += s.cross_track_error.abs() as f64;
+                    // Distance to the reference path: 3-D for flying vehicles, as the
+                    // 2.5 m takeover rule measures it (vertical_error is 0 on the ground).
+                    act.cte_sum += s.cross_track_error.hypot(s.vertical_error) as f64;
                     act.cte_n += 1;
                 }
                 if b.driver == Driver::Fallback {

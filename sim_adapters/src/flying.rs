@@ -295,6 +295,7 @@ impl Simulator for FlyingSim {
             yaw: self.yaw,
             speed: self.cfg.speed,
             cross_track_error: self.proj.lateral,
+            vertical_error: self.vertical_error(),
             progress: (self.travelled / self.trail.path.length()).clamp(0.0, 1.0),
             intervening: false,
             interventions: 0,
@@ -406,6 +407,7 @@ mod tests {
         let mut sim = FlyingSim::new(default_rig(Family::Flying));
         sim.place_on_route(0.2, 1.0, 1.0);
         assert!((sim.state().cross_track_error - 1.0).abs() < 0.02);
+        assert!((sim.state().vertical_error - 1.0).abs() < 0.02);
         assert!((sim.distance_3d() - 2f32.sqrt()).abs() < 0.03);
         let [dyaw, dz] = sim.expert_command();
         // Right of and above the trail: turn left (counter-clockwise, δyaw < 0) and descend.

@@ -295,6 +295,7 @@ impl Simulator for GroundSim {
             yaw: self.yaw,
             speed: self.cfg.speed,
             cross_track_error: self.proj.lateral,
+            vertical_error: 0.0,
             progress: (self.travelled / self.track.reference.length()).clamp(0.0, 1.0),
             intervening: false,
             interventions: 0,

@@ -441,6 +441,7 @@ class JsbsimFlyer(Simulator):
                 "yaw": wrap_angle(math.pi / 2 - f["attitude/psi-rad"]),
                 "speed": float(f["velocities/vt-fps"] * FT),
                 "cross_track_error": float(self.lat),
+                "vertical_error": float(self.dz),
                 "progress": float(np.clip(self.s / TRAIL_LENGTH, 0.0, 1.0))}
 
     def distance(self) -> float:

@@ -189,7 +189,8 @@ def decode_frame_bundle(payload: bytes, expected_sim: str | None, cameras: int |
             raise WireError("malformed", f"bad driver {b['driver']!r} or done")
         w, h, enc = int(image["width"]), int(image["height"]), image["encoding"]
         nums = list(b["expert_action"]) + list(b["applied_action"]) + list(state["position"]) + [
-            state["yaw"], state["speed"], state["cross_track_error"], state["progress"], b["sim_time"]]
+            state["yaw"], state["speed"], state["cross_track_error"], state.get("vertical_error", 0.0),
+            state["progress"], b["sim_time"]]
         if not all(_is_num(x) for x in nums) or not all(isinstance(i, bytes) for i in images):
             raise WireError("malformed", "mistyped numbers or images")
     except (KeyError, TypeError, ValueError) as e:
@@ -597,7 +598,8 @@ class Simulator(abc.ABC):
 
     @abc.abstractmethod
     def state(self) -> dict:
-        """{"position": [x, y, z], "yaw", "speed", "cross_track_error" (+ = right), "progress"}."""
+        """{"position": [x, y, z], "yaw", "speed", "cross_track_error" (+ = right), "progress"},
+        and for flying vehicles "vertical_error" (+ = above the reference path)."""
 
     @abc.abstractmethod
     def off_course(self) -> bool:
@@ -830,6 +832,7 @@ class Adapter:
         st = self.sim.state()
         state = {"position": [float(x) for x in st["position"]], "yaw": float(st["yaw"]),
                  "speed": float(st["speed"]), "cross_track_error": float(st["cross_track_error"]),
+                 "vertical_error": float(st.get("vertical_error", 0.0)),
                  "progress": float(min(max(st["progress"], 0.0), 1.0)),
                  "intervening": run.takeover_until is not None, "interventions": run.interventions}
         bundle = {"version": SCHEMA_VERSION, "sim_id": self.cfg.id, "episode": run.episode, "step": run.step,

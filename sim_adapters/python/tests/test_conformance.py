@@ -68,6 +68,7 @@ def test_reset_publishes_step0(sim: Harness) -> None:
     st = f["state"]
     assert st["interventions"] == 0 and st["intervening"] is False
     assert 0 <= st["progress"] <= 1 and abs(st["cross_track_error"]) < 1.0
+    assert abs(st["vertical_error"]) < 1.0  # every adapter says it; 0 on the ground
     # Images are not blank: the scene has some contrast.
     img = f["images"][1]
     assert max(img) - min(img) > 30
