@@ -47,15 +47,22 @@ pub struct EpisodeOutcome {
     pub steps: u64,
     pub sim_time_s: f64,
     pub interventions: u32,
-    /// Mean |cross-track error| over the steps the policy (not the takeover expert) drove, m.
+    /// Mean distance to the reference path (3-D for flying vehicles) over the steps the policy
+    /// (not the takeover expert) drove, m.
     pub mean_cte_m: f64,
     /// (1 − n·takeover / elapsed)·100.
     pub autonomy_pct: f64,
     /// Steps the expert drove because an action missed its deadline.
     pub fallback_steps: u64,
-    /// Expert takeover per intervention that the simulator declared, s.
+    /// Expert takeover per intervention that the simulator declared, s. Runs recorded before
+    /// the field existed used DESIGN's 6 s.
+    #[serde(default = "design_takeover_s")]
     pub takeover_s: f64,
     pub trajectory: Vec<TrajPoint>,
+}
+
+fn design_takeover_s() -> f64 {
+    6.0
 }
 
 struct SimHandle {
@@ -498,5 +505,19 @@ impl SimPool {
             tracing::warn!(dropped, "frames dropped because the learner fell behind");
         }
         Ok(outcomes)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn outcomes_recorded_before_takeover_s_still_load() {
+        let old = r#"{"key": "k", "sim_id": "g0", "seed": 101, "steps": 200, "sim_time_s": 20.0,
+            "interventions": 1, "mean_cte_m": 0.3, "autonomy_pct": 70.0, "fallback_steps": 0,
+            "trajectory": []}"#;
+        let e: EpisodeOutcome = serde_json::from_str(old).unwrap();
+        assert_eq!(e.takeover_s, 6.0);
     }
 }
