@@ -481,9 +481,25 @@ pub fn train_policy_head(
         ckpt_dir,
         config_json: serde_json::to_value(cfg)?,
     };
+    let val_rows = args.val.clone();
     let r = run_loop(&mut vs, args, &loss);
     policy.vs = vs;
     let r = r?;
+    // Per action: the share of its validation variance the head explains. A head that fits
+    // one action and not another (δz but not δyaw, say) looks fine in the total.
+    let val_r2: Vec<f64> = if val_rows.len() > 1 {
+        let rows: Vec<i64> = val_rows.iter().map(|&i| i as i64).collect();
+        let rows = Tensor::from_slice(&rows).to_device(device);
+        let truth = a.index_select(0, &rows);
+        let pred = tch::no_grad(|| policy.head.forward_normalized(&z.index_select(0, &rows)));
+        let resid = (&pred - &truth).square().mean_dim(0i64, false, Kind::Float);
+        let var = truth.var_dim(0i64, true, false);
+        let r2 = Tensor::ones_like(&var) - resid / var.clamp_min(1e-12);
+        Vec::<f64>::try_from(r2.to_kind(Kind::Double).to_device(tch::Device::Cpu))
+            .unwrap_or_default()
+    } else {
+        Vec::new()
+    };
     if let Some(l) = r.final_losses() {
         // How much of the label variance the head explains is the first thing to look at when
         // a policy drives badly (all three in the head's normalised action units).
@@ -498,6 +514,7 @@ pub fn train_policy_head(
             train_mse,
             val_mse = l.total,
             label_var,
+            val_r2 = ?val_r2,
             "policy trained"
         );
     }

@@ -263,6 +263,14 @@ impl Simulator for FlyingSim {
         };
         let dyaw_cw = get(0, MAX_DYAW);
         let dz_down = get(1, MAX_DZ);
+        tracing::trace!(
+            lateral = self.proj.lateral,
+            vertical = self.vertical_error(),
+            dyaw_cw,
+            dz_down,
+            expert = ?self.expert_command(),
+            "step"
+        );
         self.yaw = wrap_angle(self.yaw - dyaw_cw);
         let v = self.cfg.speed;
         let xy = self.pos.truncate() + Vec2::new(self.yaw.cos(), self.yaw.sin()) * (v * DT);
