@@ -84,9 +84,15 @@ async fn ground_sim_over_zenoh() {
             ..Default::default()
         })
     };
+    let unknown_camera = ControlCommand::Reset(ResetRequest {
+        seed: 1,
+        cameras: Some(vec!["center".into(), "periscope".into()]),
+        ..Default::default()
+    });
     for (cmd, needle) in [
         (bad(Some("moon"), None), "theme"),
         (bad(None, Some(-1.0)), "speed"),
+        (unknown_camera, "periscope"),
     ] {
         match control(&s, &ks, &id, cmd).await {
             Err(BridgeError::Remote { code, message, .. }) => {
@@ -206,6 +212,34 @@ async fn ground_sim_over_zenoh() {
             .episode,
         ep
     );
+
+    // An episode that asks for the center camera only: the others come empty.
+    let ep = control(
+        &s,
+        &ks,
+        &id,
+        ControlCommand::Reset(ResetRequest {
+            seed: 3,
+            driver: Some(DriverMode::Policy),
+            max_steps: Some(5),
+            cameras: Some(vec!["center".into()]),
+            ..Default::default()
+        }),
+    )
+    .await
+    .unwrap()
+    .episode;
+    let f = loop {
+        let f = next_frame(&mut frames).await;
+        let b = codec::decode_frame_bundle(&f, Some("g0"), Some(3), &lim).unwrap();
+        if b.episode == ep {
+            break f;
+        }
+    };
+    let b = codec::decode_frame_bundle(&f, Some("g0"), Some(3), &lim).unwrap();
+    let lens: Vec<usize> = b.images.iter().map(|i| i.len()).collect();
+    assert_eq!(lens, [0, 96 * 32 * 3, 0]);
+    control(&s, &ks, &id, ControlCommand::Stop).await.unwrap();
     sim.kill();
 }
 

@@ -208,9 +208,18 @@ pub fn decode_frame_bundle<'a>(
     if b.images.is_empty() {
         return Err(WireError::BadShape("no images".into()));
     }
+    if b.images.iter().all(|i| i.is_empty()) {
+        return Err(WireError::BadShape("every image is empty".into()));
+    }
     if b.image.encoding == ImageEncoding::Rgb8 {
         let want = b.image.rgb8_len();
-        if let Some((i, img)) = b.images.iter().enumerate().find(|(_, i)| i.len() != want) {
+        // Empty: a camera the episode did not ask to render (ResetRequest::cameras).
+        if let Some((i, img)) = b
+            .images
+            .iter()
+            .enumerate()
+            .find(|(_, i)| !i.is_empty() && i.len() != want)
+        {
             return Err(WireError::BadShape(format!(
                 "image {i} has {} bytes, {}x{} RGB8 needs {want}",
                 img.len(),
@@ -407,6 +416,22 @@ mod tests {
         }
         assert!(matches!(b.sim_id, Cow::Borrowed(_)));
         assert_eq!(b.images[2].len(), 24);
+    }
+
+    #[test]
+    fn cameras_left_unrendered_are_empty_but_not_all_of_them() {
+        let lim = Limits::default();
+        let some = vec![Vec::new(), vec![0u8; 24], Vec::new()];
+        let bytes = encode(&bundle(&some, 4, 2));
+        let b = decode_frame_bundle(&bytes, None, Some(3), &lim).unwrap();
+        assert!(b.images[0].is_empty() && b.images[1].len() == 24);
+        let none = vec![Vec::new(); 3];
+        assert_eq!(
+            decode_frame_bundle(&encode(&bundle(&none, 4, 2)), None, Some(3), &lim)
+                .unwrap_err()
+                .kind(),
+            RejectKind::BadShape
+        );
     }
 
     #[test]
@@ -650,7 +675,7 @@ mod tests {
         #[test]
         fn control_round_trips(seed in any::<u64>(), beta in 0f32..1.0, speed in prop::option::of(0.1f32..30.0), stop in any::<bool>()) {
             let command = if stop { ControlCommand::Stop } else {
-                ControlCommand::Reset(ResetRequest { seed, theme: Some("rural".into()), driver: Some(DriverMode::Mixed { beta }), speed, max_steps: Some(10), noise_seed: None })
+                ControlCommand::Reset(ResetRequest { seed, theme: Some("rural".into()), driver: Some(DriverMode::Mixed { beta }), speed, max_steps: Some(10), noise_seed: None, cameras: speed.map(|_| vec!["center".into()]) })
             };
             let r = ControlRequest { version: SCHEMA_VERSION, command };
             prop_assert_eq!(decode_control_request(&encode(&r), &Limits::default()).unwrap(), r);

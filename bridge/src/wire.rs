@@ -241,6 +241,11 @@ pub struct ResetRequest {
     /// Seed for expert noise and mixed-mode coin flips (defaults to `seed`).
     #[serde(default)]
     pub noise_seed: Option<u64>,
+    /// Cameras to render in this episode, by name; the others' images are empty in its
+    /// bundles. Every camera when absent. A learner that drives from one camera asks for that
+    /// one and the simulator renders 3–5× less; a simulator may ignore it and send them all.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub cameras: Option<Vec<String>>,
 }
 
 /// What a control query asks for.

@@ -10,7 +10,7 @@ use crate::experiment::ExperimentConfig;
 use crate::models::RepresentationModel;
 use crate::policy::Policy;
 use crate::setups::{self, EmbeddingCache, PolicyData, Setup};
-use crate::simpool::{EpisodeJob, EpisodeOutcome, PoolConfig, SimPool};
+use crate::simpool::{EpisodeJob, EpisodeOutcome, PoolConfig, SimPool, POLICY_CAMERA};
 use crate::training::{self, PolicyTrainConfig, RepresentationTrainConfig};
 use bridge::params::ParamStore;
 use bridge::wire::{DriverMode, Family, FrameBundle, SimInfo};
@@ -63,6 +63,7 @@ fn route_jobs(
             theme: theme.to_string(),
             driver,
             max_steps: steps,
+            cameras: None,
         })
         .collect()
 }
@@ -418,7 +419,14 @@ impl Experiment {
             self.cfg.eval.steps,
             theme,
             DriverMode::Policy,
-        );
+        )
+        .into_iter()
+        // Nothing is recorded: the simulators need render only what the policy looks at.
+        .map(|j| EpisodeJob {
+            cameras: Some(vec![POLICY_CAMERA.into()]),
+            ..j
+        })
+        .collect();
         let mut out = self.run_jobs(pool, jobs, Some(policy), None).await?;
         out.sort_by_key(|o| o.seed);
         Ok(out)

@@ -135,6 +135,11 @@ impl Sample {
             )));
         }
         let mut images = Vec::with_capacity(spec.n_cams() * spec.image_len());
+        if let Some(k) = bundle.images.iter().position(|i| i.is_empty()) {
+            return Err(LearnerError::Shape(format!(
+                "camera {k} was not rendered in this episode; a dataset needs every camera"
+            )));
+        }
         for img in &bundle.images {
             let (w, h) = (bundle.image.width as usize, bundle.image.height as usize);
             let decoded;

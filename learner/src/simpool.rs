@@ -26,7 +26,12 @@ pub struct EpisodeJob {
     pub theme: String,
     pub driver: DriverMode,
     pub max_steps: u32,
+    /// Cameras the simulator renders (every one when `None`); see `ResetRequest::cameras`.
+    pub cameras: Option<Vec<String>>,
 }
+
+/// The camera policies drive from.
+pub const POLICY_CAMERA: &str = "center";
 
 /// One point of a driven trajectory, with the reference point beside it.
 #[derive(Clone, Copy, Debug, Serialize, Deserialize, PartialEq)]
@@ -184,7 +189,7 @@ impl SimPool {
                     return Ok(());
                 }
                 let id = NodeId::new(info.sim_id.clone())?;
-                let Some(center) = info.camera_index("center") else {
+                let Some(center) = info.camera_index(POLICY_CAMERA) else {
                     tracing::warn!(sim = %id, "simulator has no camera named center; ignoring it");
                     return Ok(());
                 };
@@ -243,6 +248,7 @@ impl SimPool {
                 speed: None,
                 max_steps: Some(job.max_steps),
                 noise_seed: Some(job.seed.wrapping_mul(7919).wrapping_add(17)),
+                cameras: job.cameras.clone(),
             }),
         };
         let bytes = query_one(
@@ -378,7 +384,13 @@ impl SimPool {
                     Some(handle.info.cameras.len()),
                     &limits,
                 ) {
-                    Ok(b) => b,
+                    Ok(b) if !b.images[handle.center].is_empty() => b,
+                    Ok(_) => {
+                        // Its simulator left out the one camera every job renders.
+                        let e = codec::WireError::BadShape("the center image is empty".into());
+                        self.rejects.record(&r.key, &e);
+                        continue;
+                    }
                     Err(e) => {
                         self.rejects.record(&r.key, &e);
                         continue;

@@ -94,6 +94,8 @@ struct Running {
     applied: Vec<f32>,
     driver: Driver,
     rng: ChaCha8Rng,
+    /// Per camera: rendered and sent in this episode (ResetRequest::cameras).
+    wanted: Vec<bool>,
 }
 
 /// What a control query did to the episode.
@@ -290,6 +292,21 @@ impl Adapter {
         if max_steps == 0 {
             return Err(bad("max_steps must be at least 1".into()));
         }
+        let names: Vec<String> = self.sim.cameras().into_iter().map(|c| c.name).collect();
+        let wanted = match &r.cameras {
+            None => vec![true; names.len()],
+            Some(asked) => {
+                if asked.is_empty() {
+                    return Err(bad("cameras, when given, must name at least one".into()));
+                }
+                if let Some(unknown) = asked.iter().find(|a| !names.contains(a)) {
+                    return Err(bad(format!(
+                        "no camera named {unknown:?}; the rig has {names:?}"
+                    )));
+                }
+                names.iter().map(|n| asked.contains(n)).collect()
+            }
+        };
         let rig = self.rig();
         self.sim
             .configure_rig(&rig)
@@ -319,6 +336,7 @@ impl Adapter {
             applied: Vec::new(),
             driver: Driver::Expert,
             rng: ChaCha8Rng::seed_from_u64(noise_seed ^ 0x5eed_d1ce),
+            wanted,
         })
     }
 
@@ -331,7 +349,7 @@ impl Adapter {
     ) {
         let sim = &self.sim;
         let images = &mut self.images;
-        tokio::task::block_in_place(|| sim.render(images));
+        tokio::task::block_in_place(|| sim.render_some(images, &run.wanted));
         let mut state = self.sim.state();
         state.intervening = run.takeover_until.is_some();
         state.interventions = run.interventions;
@@ -345,7 +363,8 @@ impl Adapter {
             images: self
                 .images
                 .iter()
-                .map(|v| serde_bytes::Bytes::new(v))
+                .zip(&run.wanted)
+                .map(|(v, &w)| serde_bytes::Bytes::new(if w { v } else { &[] }))
                 .collect(),
             expert_action: expert.to_vec(),
             applied_action: run.applied.clone(),

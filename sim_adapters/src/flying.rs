@@ -2,7 +2,7 @@
 //! along a 3-D trail with gates, with five cameras and a trail-tracking expert.
 
 use crate::ground::{build_cameras, gaussian, track_curvature};
-use crate::render::{render_rig, Camera, Scene, VehiclePose};
+use crate::render::{render_rig, render_rig_some, Camera, Scene, VehiclePose};
 use crate::rig::{default_rig, validate_rig};
 use crate::scenery::{flying_scene, Theme};
 use crate::simulator::{EpisodeConfig, RigConfig, SimError, Simulator};
@@ -285,6 +285,10 @@ impl Simulator for FlyingSim {
 
     fn render(&self, out: &mut [Vec<u8>]) {
         render_rig(&self.scene, &self.cams, &self.vehicle_pose(), out);
+    }
+
+    fn render_some(&self, out: &mut [Vec<u8>], wanted: &[bool]) {
+        render_rig_some(&self.scene, &self.cams, &self.vehicle_pose(), out, wanted);
     }
 
     fn expert_action(&mut self) -> Vec<f32> {

@@ -1,7 +1,7 @@
 //! `GroundSim`: a kinematic-bicycle car in the right lane of a procedural closed-loop road, with
 //! three forward cameras and a lane-centre tracking expert.
 
-use crate::render::{render_rig, Camera, Scene, VehiclePose};
+use crate::render::{render_rig, render_rig_some, Camera, Scene, VehiclePose};
 use crate::rig::{default_rig, validate_rig};
 use crate::scenery::{ground_scene, Theme};
 use crate::simulator::{EpisodeConfig, RigConfig, SimError, Simulator};
@@ -279,6 +279,10 @@ impl Simulator for GroundSim {
 
     fn render(&self, out: &mut [Vec<u8>]) {
         render_rig(&self.scene, &self.cams, &self.vehicle_pose(), out);
+    }
+
+    fn render_some(&self, out: &mut [Vec<u8>], wanted: &[bool]) {
+        render_rig_some(&self.scene, &self.cams, &self.vehicle_pose(), out, wanted);
     }
 
     fn expert_action(&mut self) -> Vec<f32> {

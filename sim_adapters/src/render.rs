@@ -1096,15 +1096,30 @@ const ROWS_PER_TASK: usize = 8;
 /// Render every camera of a rig into `out` (one RGB8 buffer per camera, resized only when the
 /// size changes), in parallel on the current rayon pool.
 pub fn render_rig(scene: &Scene, cams: &[Camera], vp: &VehiclePose, out: &mut [Vec<u8>]) {
-    for (buf, cam) in out.iter_mut().zip(cams) {
+    render_rig_some(scene, cams, vp, out, &[]);
+}
+
+/// [`render_rig`] for the cameras where `wanted` is true (every camera past its end), leaving
+/// the other buffers untouched.
+pub fn render_rig_some(
+    scene: &Scene,
+    cams: &[Camera],
+    vp: &VehiclePose,
+    out: &mut [Vec<u8>],
+    wanted: &[bool],
+) {
+    let want = |k: usize| wanted.get(k).copied().unwrap_or(true);
+    for (k, (buf, cam)) in out.iter_mut().zip(cams).enumerate() {
         let len = cam.width as usize * cam.height as usize * 3;
-        if buf.len() != len {
+        if want(k) && buf.len() != len {
             buf.resize(len, 0);
         }
     }
     out.par_iter_mut()
         .zip(cams.par_iter())
-        .for_each(|(buf, cam)| {
+        .enumerate()
+        .filter(|(k, _)| want(*k))
+        .for_each(|(_, (buf, cam))| {
             let row_bytes = cam.width as usize * 3;
             buf.par_chunks_mut(row_bytes * ROWS_PER_TASK)
                 .enumerate()

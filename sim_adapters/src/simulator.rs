@@ -54,6 +54,12 @@ pub trait Simulator: Send {
     fn step(&mut self, action: &[f32]);
     /// Render every camera as raw RGB8 into `out` (one buffer per camera, resized as needed).
     fn render(&self, out: &mut [Vec<u8>]);
+    /// Render only the cameras where `wanted` is true (the others' buffers are left as they
+    /// are). Simulators that cannot choose render them all.
+    fn render_some(&self, out: &mut [Vec<u8>], wanted: &[bool]) {
+        let _ = wanted;
+        self.render(out);
+    }
     /// The expert's action for the current state.
     fn expert_action(&mut self) -> Vec<f32>;
     /// Current state with signed cross-track error and route progress.

@@ -205,9 +205,12 @@ def decode_frame_bundle(payload: bytes, expected_sim: str | None, cameras: int |
         raise WireError("bad_shape", f"{len(images)} images for a rig of {cameras} cameras")
     if not images:
         raise WireError("bad_shape", "no images")
+    if all(len(img) == 0 for img in images):
+        raise WireError("bad_shape", "every image is empty")
     if enc == "rgb8":
         for i, img in enumerate(images):
-            if len(img) != w * h * 3:
+            # Empty: a camera the episode did not ask to render (reset.cameras).
+            if img and len(img) != w * h * 3:
                 raise WireError("bad_shape", f"image {i} has {len(img)} bytes, {w}x{h} RGB8 needs {w * h * 3}")
     return b
 
@@ -220,6 +223,7 @@ class ResetRequest:
     speed: float | None = None
     max_steps: int | None = None
     noise_seed: int | None = None
+    cameras: list[str] | None = None  # render only these; the others' images are empty
 
 
 def decode_control_request(payload: bytes) -> ResetRequest | str:
@@ -258,9 +262,12 @@ def decode_control_request(payload: bytes) -> ResetRequest | str:
     noise_seed = r.get("noise_seed")
     if noise_seed is not None and not _is_uint(noise_seed):
         raise WireError("malformed", f"reset.noise_seed must be an unsigned integer, got {noise_seed!r}")
+    cameras = r.get("cameras")
+    if cameras is not None and not (isinstance(cameras, list) and all(isinstance(c, str) for c in cameras)):
+        raise WireError("malformed", f"reset.cameras must be a list of camera names, got {cameras!r}")
     return ResetRequest(seed=seed, theme=theme, driver=driver,
                         speed=None if speed is None else float(speed), max_steps=max_steps,
-                        noise_seed=noise_seed)
+                        noise_seed=noise_seed, cameras=cameras)
 
 
 def error_reply(code: str, message: str) -> bytes:
@@ -655,6 +662,7 @@ class _Running:
     takeover_until: float | None = None
     applied: list[float] = field(default_factory=list)
     driver: str = "expert"
+    wanted: list[bool] | None = None  # per camera: sent in this episode (None: all)
 
 
 class Adapter:
@@ -775,6 +783,15 @@ class Adapter:
         rig = RigConfig(camera_offset=float(self.params.get("camera_offset")),
                         width=int(self.params.get("width")), height=int(self.params.get("height")))
         self.sim.configure_rig(rig)
+        wanted = None
+        if r.cameras is not None:
+            names = [c["name"] for c in self.sim.cameras()]
+            if not r.cameras:
+                raise SimError("cameras, when given, must name at least one")
+            unknown = [c for c in r.cameras if c not in names]
+            if unknown:
+                raise SimError(f"no camera named {unknown[0]!r}; the rig has {names}")
+            wanted = [n in r.cameras for n in names]
         noise_seed = r.noise_seed if r.noise_seed is not None else r.seed
         self.sim.reset(seed=r.seed, theme=theme, speed=speed, noise_seed=noise_seed)
         self._refresh_sim_info()
@@ -782,7 +799,7 @@ class Adapter:
         self._next_episode += 1
         self.stats.episodes += 1
         return _Running(episode=ep, mode=mode, max_steps=max_steps,
-                        rng=random.Random(noise_seed ^ 0x5EEDD1CE))
+                        rng=random.Random(noise_seed ^ 0x5EEDD1CE), wanted=wanted)
 
     def _handle_control(self, query: Any, current: int | None) -> _Running | str | None:
         """Answers one control query; returns a started episode, "stop", or None."""
@@ -823,6 +840,10 @@ class Adapter:
         h, w = int(spec["height"]), int(spec["width"])
         blobs = []
         for i, img in enumerate(images):
+            if run.wanted is not None and not run.wanted[i]:
+                # Rendered anyway (the Simulator interface renders the whole rig), not sent.
+                blobs.append(b"")
+                continue
             a = np.asarray(img)
             if a.shape != (h, w, 3) or a.dtype != np.uint8:
                 log.error("camera %d rendered %s %s, expected (%d, %d, 3) uint8; sending black", i,

@@ -155,6 +155,16 @@ def test_expert_episode_paced_by_acks_ends_with_done(sim: Harness) -> None:
     assert c.stop() == 0
 
 
+def test_an_episode_can_ask_for_some_cameras(sim: Harness) -> None:
+    c = sim.client
+    names = [cam["name"] for cam in c.info["cameras"]]
+    ep = c.reset(11, max_steps=5, cameras=[names[1]])
+    f = c.next_frame(ep, 0)
+    lens = [len(img) for img in f["images"]]
+    assert lens == [WIDTH * HEIGHT * 3 if i == 1 else 0 for i in range(len(names))]
+    c.stop()
+
+
 def test_control_bad_arguments_are_bad_request(sim: Harness) -> None:
     c = sim.client
     cases = [
@@ -163,6 +173,7 @@ def test_control_bad_arguments_are_bad_request(sim: Harness) -> None:
         ({"seed": "abc"}, "seed" if sim.is_python else None),
         ({"seed": 1, "driver": {"mixed": {"beta": 2.0}}}, "beta"),
         ({"seed": 1, "max_steps": 0}, "max_steps"),
+        ({"seed": 1, "cameras": ["periscope"]}, "periscope"),
     ]
     for reset, field in cases:
         with pytest.raises(QueryError) as e:
