@@ -361,6 +361,20 @@ impl Experiment {
         if let Some(l) = report.final_losses() {
             tracing::info!(family = %family, theme, rc = l.rc, eq = l.eq, eq_rc = l.eq_rc, "representation trained");
         }
+        if let Some(c) = data.spec().camera_index(POLICY_CAMERA) {
+            // On up to 256 samples spread over the dataset: do the maps move embeddings the
+            // way the cameras do? The policy's augmented rows are only as good as that.
+            let step = (data.len() / 256).max(1);
+            let idx: Vec<usize> = (0..data.len()).step_by(step).take(256).collect();
+            let all: Vec<usize> = (0..data.spec().n_cams()).collect();
+            let x = data.batch_images(&idx, &all, self.device);
+            let names = &data.spec().camera_names;
+            let agreement: Vec<String> = crate::losses::shift_agreement(&model, &x, c)
+                .iter()
+                .map(|s| format!("{}: cos {:.2} ratio {:.2}", names[s.to], s.cos, s.ratio))
+                .collect();
+            tracing::info!(family = %family, theme, ?agreement, "maps from the center camera");
+        }
         std::fs::create_dir_all(path.parent().unwrap_or(&self.dir)).at(&self.dir)?;
         model.save(&path)?;
         write_atomic(

@@ -210,6 +210,51 @@ pub fn policy_loss(pred: &Tensor, actions: &Tensor) -> Tensor {
     pred.mse_loss(actions, Reduction::Mean)
 }
 
+/// How well the maps out of camera `from` predict the *change* of view, which is what the
+/// augmented policy data rests on (L_eq mixes it with the scene content all cameras share).
+/// Per target camera `j ≠ from`, over the batch `images: [B, n, 3, H, W]`:
+/// - `cos`: mean cosine between the predicted shift M(Z_from) − Z_from and the real shift
+///   Z_j − Z_from (1: the map moves the embedding the way the camera does; 0 for an identity map);
+/// - `ratio`: ‖M(Z_from) − Z_j‖² / ‖Z_from − Z_j‖², below 1 when the map beats "no change".
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ShiftAgreement {
+    pub to: usize,
+    pub cos: f64,
+    pub ratio: f64,
+}
+
+pub fn shift_agreement(
+    model: &RepresentationModel,
+    images: &Tensor,
+    from: usize,
+) -> Vec<ShiftAgreement> {
+    tch::no_grad(|| {
+        let n = images.size()[1] as usize;
+        let zf = model.encode(&images.select(1, from as i64));
+        (0..n)
+            .filter(|&j| j != from)
+            .filter_map(|j| {
+                let m = model.learned_map(from, j)?;
+                let zj = model.encode(&images.select(1, j as i64));
+                let zp = m.forward(&zf);
+                let (pred, real) = (&zp - &zf, &zj - &zf);
+                let norms = pred.norm_scalaropt_dim(2, [1i64].as_slice(), false)
+                    * real.norm_scalaropt_dim(2, [1i64].as_slice(), false);
+                let dots = (&pred * &real).sum_dim_intlist([1i64].as_slice(), false, Kind::Float);
+                // An unmoved prediction has no direction: it counts as 0, not as NaN.
+                let cos = dots / norms.clamp_min(1e-12);
+                let ratio = (&zp - &zj).square().sum(Kind::Float)
+                    / real.square().sum(Kind::Float).clamp_min(1e-12);
+                Some(ShiftAgreement {
+                    to: j,
+                    cos: cos.mean(Kind::Float).double_value(&[]),
+                    ratio: ratio.double_value(&[]),
+                })
+            })
+            .collect()
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -249,6 +294,26 @@ mod tests {
             .collect();
         out.sort();
         out
+    }
+
+    #[test]
+    fn shift_agreement_of_identity_and_perfect_maps() {
+        let _g = crate::fixture::torch_lock();
+        tch::manual_seed(3);
+        // Residual maps start as the identity: no shift predicted, error = the real shift.
+        let m = RepresentationModel::new(&small_cfg(), 3, Device::Cpu).unwrap();
+        let x = batch(&m, 4);
+        let a = shift_agreement(&m, &x, 1);
+        assert_eq!(a.iter().map(|s| s.to).collect::<Vec<_>>(), [0, 2]);
+        for s in &a {
+            assert_eq!(s.cos, 0.0);
+            assert!((s.ratio - 1.0).abs() < 1e-5, "{s:?}");
+        }
+        // The same images in every camera: no real shift either, so any map scores 0/NaN-free.
+        let same = x.select(1, 0).unsqueeze(1).repeat([1, 3, 1, 1, 1]);
+        for s in shift_agreement(&m, &same, 1) {
+            assert!(s.cos.is_finite() && s.ratio.is_finite(), "{s:?}");
+        }
     }
 
     #[test]
