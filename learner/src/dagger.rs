@@ -47,13 +47,15 @@ pub struct Experiment {
     started: Instant,
 }
 
-/// One episode of `steps` steps per route of `routes`, keyed `{key_prefix}{route}`.
+/// One episode of `steps` steps per route of `routes`, keyed `{key_prefix}{route}`, rendering
+/// `cameras` (every camera when `None`).
 fn route_jobs(
     key_prefix: &str,
     routes: &[u64],
     steps: u32,
     theme: &str,
     driver: DriverMode,
+    cameras: Option<&[&str]>,
 ) -> Vec<EpisodeJob> {
     routes
         .iter()
@@ -63,7 +65,7 @@ fn route_jobs(
             theme: theme.to_string(),
             driver,
             max_steps: steps,
-            cameras: None,
+            cameras: cameras.map(|c| c.iter().map(|s| s.to_string()).collect()),
         })
         .collect()
 }
@@ -315,6 +317,7 @@ impl Experiment {
             self.cfg.collect.steps,
             theme,
             DriverMode::Expert,
+            None,
         )
         .into_iter()
         .filter(|j| !self.state.collected.contains(&j.key))
@@ -433,14 +436,9 @@ impl Experiment {
             self.cfg.eval.steps,
             theme,
             DriverMode::Policy,
-        )
-        .into_iter()
-        // Nothing is recorded: the simulators need render only what the policy looks at.
-        .map(|j| EpisodeJob {
-            cameras: Some(vec![POLICY_CAMERA.into()]),
-            ..j
-        })
-        .collect();
+            // Nothing is recorded: the simulators need render only what the policy looks at.
+            Some(&[POLICY_CAMERA]),
+        );
         let mut out = self.run_jobs(pool, jobs, Some(policy), None).await?;
         out.sort_by_key(|o| o.seed);
         Ok(out)
@@ -560,6 +558,7 @@ impl Experiment {
                                 self.cfg.dagger.steps,
                                 &themes.policy,
                                 DriverMode::Mixed { beta },
+                                None,
                             );
                             self.run_jobs(&mut pool, jobs, Some(&mut prev), Some((&mut ds, it)))
                                 .await?;
