@@ -195,16 +195,12 @@ impl ZenohArgs {
 /// `bind(0)` (a Zenoh peer's default `tcp/[::]:0` listener, say) may take it — then the
 /// listener fails and a client meant for it reaches a stranger.
 pub fn free_tcp_port() -> std::io::Result<u16> {
+    use rand::Rng;
     let low = ephemeral_range_start().unwrap_or(32768);
-    let span = low.saturating_sub(PRIVATE_PORTS_FROM);
-    if span > 0 {
-        let mut draw = port_draw_seed();
+    if low > PRIVATE_PORTS_FROM {
+        let mut rng = rand::thread_rng();
         for _ in 0..256 {
-            // xorshift64: enough spread to keep parallel tests apart; no crypto needed.
-            draw ^= draw << 13;
-            draw ^= draw >> 7;
-            draw ^= draw << 17;
-            let port = PRIVATE_PORTS_FROM + (draw % u64::from(span)) as u16;
+            let port = rng.gen_range(PRIVATE_PORTS_FROM..low);
             if std::net::TcpListener::bind(("127.0.0.1", port)).is_ok() {
                 return Ok(port);
             }
@@ -229,19 +225,6 @@ fn ephemeral_range_start() -> Option<u16> {
         .next()?
         .parse()
         .ok()
-}
-
-/// A seed that differs between processes and between calls in one process.
-fn port_draw_seed() -> u64 {
-    use std::hash::{BuildHasher, Hasher};
-    static CALLS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
-    let mut h = std::collections::hash_map::RandomState::new().build_hasher();
-    h.write_u32(std::process::id());
-    h.write_u64(CALLS.fetch_add(1, std::sync::atomic::Ordering::Relaxed));
-    if let Ok(t) = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH) {
-        h.write_u128(t.as_nanos());
-    }
-    h.finish() | 1
 }
 
 #[cfg(test)]
