@@ -485,6 +485,24 @@ pub fn train_policy_head(
     let r = run_loop(&mut vs, args, &loss);
     policy.vs = vs;
     let r = r?;
+    if let Some(l) = r.final_losses() {
+        log_policy_fit(policy, &z, &a, &val_rows, data.len(), &r, l.total);
+    }
+    Ok(r)
+}
+
+/// Logs how well a trained head fits, all in its normalised action units: how much of the
+/// label variance it explains is the first thing to look at when a policy drives badly.
+fn log_policy_fit(
+    policy: &Policy,
+    z: &Tensor,
+    a: &Tensor,
+    val_rows: &[usize],
+    rows: usize,
+    r: &TrainReport,
+    val_mse: f64,
+) {
+    let device = policy.device();
     // Per action: the share of its validation variance the head explains. A head that fits
     // one action and not another (δz but not δyaw, say) looks fine in the total.
     let val_r2: Vec<f64> = if val_rows.len() > 1 {
@@ -500,25 +518,20 @@ pub fn train_policy_head(
     } else {
         Vec::new()
     };
-    if let Some(l) = r.final_losses() {
-        // How much of the label variance the head explains is the first thing to look at when
-        // a policy drives badly (all three in the head's normalised action units).
-        let label_var = a
-            .var_dim(0i64, true, false)
-            .mean(Kind::Float)
-            .double_value(&[]);
-        let train_mse = r.history.last().map_or(f64::NAN, |e| e.train.total);
-        tracing::info!(
-            setup = policy.meta.setup,
-            rows = data.len(),
-            train_mse,
-            val_mse = l.total,
-            label_var,
-            val_r2 = ?val_r2,
-            "policy trained"
-        );
-    }
-    Ok(r)
+    let label_var = a
+        .var_dim(0i64, true, false)
+        .mean(Kind::Float)
+        .double_value(&[]);
+    let train_mse = r.history.last().map_or(f64::NAN, |e| e.train.total);
+    tracing::info!(
+        setup = policy.meta.setup,
+        rows,
+        train_mse,
+        val_mse,
+        label_var,
+        val_r2 = ?val_r2,
+        "policy trained"
+    );
 }
 
 /// Builds the training pairs of `setup` from `repr` on `indices` of `dataset` (all when `None`),
