@@ -364,21 +364,42 @@ impl Experiment {
         if let Some(l) = report.final_losses() {
             tracing::info!(family = %family, theme, rc = l.rc, eq = l.eq, eq_rc = l.eq_rc, "representation trained");
         }
-        if let Some(c) = data.spec().camera_index(POLICY_CAMERA) {
+        std::fs::create_dir_all(path.parent().unwrap_or(&self.dir)).at(&self.dir)?;
+        let center = data.spec().camera_index(POLICY_CAMERA);
+        let fit = &self.cfg.representation.map_fit;
+        if let (Some(c), true) = (center, fit.epochs > 0) {
+            let all: Vec<usize> = (0..data.len()).collect();
+            let cache = EmbeddingCache::compute(&model, data, &all, 256, true)?;
+            let r = training::fit_maps_from(&model, &cache, c, fit, seed)?;
+            let names = &data.spec().camera_names;
+            let ratios: Vec<String> =
+                r.to.iter()
+                    .zip(r.ratio_before.iter().zip(&r.ratio_after))
+                    .map(|(&j, (b, a))| format!("{}: {b:.2} → {a:.2}", names[j]))
+                    .collect();
+            tracing::info!(family = %family, theme, best_epoch = r.best_epoch, steps = r.steps,
+                elapsed_s = r.elapsed_s, ?ratios, "maps fitted to the frozen encoder (validation shift ratio)");
+            write_atomic(
+                &self
+                    .dir
+                    .join("models")
+                    .join(format!("rep-{name}-map-fit.json")),
+                &serde_json::to_vec_pretty(&r)?,
+            )?;
+        }
+        if let Some(c) = center {
             // On up to 256 samples spread over the dataset: do the maps move embeddings the
             // way the cameras do? The policy's augmented rows are only as good as that.
             let step = (data.len() / 256).max(1);
             let idx: Vec<usize> = (0..data.len()).step_by(step).take(256).collect();
             let all: Vec<usize> = (0..data.spec().n_cams()).collect();
             let x = data.batch_images(&idx, &all, self.device);
-            let names = &data.spec().camera_names;
-            let agreement: Vec<String> = crate::losses::shift_agreement(&model, &x, c)
-                .iter()
-                .map(|s| format!("{}: cos {:.2} ratio {:.2}", names[s.to], s.cos, s.ratio))
-                .collect();
+            let agreement = agreement_lines(
+                &crate::losses::shift_agreement(&model, &x, c),
+                &data.spec().camera_names,
+            );
             tracing::info!(family = %family, theme, ?agreement, "maps from the center camera");
         }
-        std::fs::create_dir_all(path.parent().unwrap_or(&self.dir)).at(&self.dir)?;
         model.save(&path)?;
         write_atomic(
             &self.dir.join("models").join(format!("rep-{name}.json")),
@@ -501,6 +522,17 @@ impl Experiment {
             };
             let all: Vec<usize> = (0..policy_data.len()).collect();
             let cache_ood = EmbeddingCache::compute(&ood, &policy_data, &all, 256, true)?;
+            if let (Some(c), Some(_)) = (policy_data.spec().camera_index(POLICY_CAMERA), &rep_data)
+            {
+                // The maps were fitted in another theme: how far do they carry into this one?
+                let z = cache_ood.z.to_device(ood.device());
+                let agreement = agreement_lines(
+                    &crate::losses::embedding_shift_agreement(&ood, &z, c),
+                    &policy_data.spec().camera_names,
+                );
+                tracing::info!(family = %family, theme = %themes.policy, ?agreement,
+                    "out-of-distribution maps from the center camera, on the policy's data");
+            }
             let cache_in = match &indist {
                 Some(m) => Some(EmbeddingCache::compute(m, &policy_data, &all, 256, true)?),
                 None => None,
@@ -648,4 +680,11 @@ impl Experiment {
         self.apply_params("end of run")?;
         Ok(self.results())
     }
+}
+
+/// One "camera: cos C ratio R" entry per target camera, for the logs.
+fn agreement_lines(a: &[crate::losses::ShiftAgreement], names: &[String]) -> Vec<String> {
+    a.iter()
+        .map(|s| format!("{}: cos {:.2} ratio {:.2}", names[s.to], s.cos, s.ratio))
+        .collect()
 }

@@ -4,7 +4,7 @@
 use crate::error::{LearnerError, Result};
 use crate::losses::LossWeights;
 use crate::models::ModelConfig;
-use crate::training::TrainConfig;
+use crate::training::{MapFitConfig, TrainConfig};
 use bridge::wire::Family;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
@@ -32,9 +32,12 @@ impl Default for ThemesConfig {
                 representation: "rural".into(),
                 policy: "urban".into(),
             },
+            // The paper's directions (§IV): ground maps trained on a highway among green
+            // hills and tested in a town; flying maps trained in a dense urban area and tested
+            // in a park with a single paved path.
             flying: FamilyThemes {
-                representation: "park".into(),
-                policy: "city".into(),
+                representation: "city".into(),
+                policy: "park".into(),
             },
         }
     }
@@ -94,6 +97,8 @@ impl Default for DaggerConfig {
 pub struct RepresentationSection {
     pub train: TrainConfig,
     pub loss: LossWeights,
+    /// The second stage that fits the maps out of the center camera to the frozen encoder.
+    pub map_fit: MapFitConfig,
 }
 
 /// How the embedded simulators are started (ignored with `--external`).

@@ -229,13 +229,28 @@ pub fn shift_agreement(
     from: usize,
 ) -> Vec<ShiftAgreement> {
     tch::no_grad(|| {
-        let n = images.size()[1] as usize;
-        let zf = model.encode(&images.select(1, from as i64));
+        let s = images.size();
+        let z = model
+            .encode(&images.view([s[0] * s[1], s[2], s[3], s[4]]))
+            .view([s[0], s[1], -1]);
+        embedding_shift_agreement(model, &z, from)
+    })
+}
+
+/// [`shift_agreement`] on embeddings `z: [B, n, D]` already computed (on the model's device).
+pub fn embedding_shift_agreement(
+    model: &RepresentationModel,
+    z: &Tensor,
+    from: usize,
+) -> Vec<ShiftAgreement> {
+    tch::no_grad(|| {
+        let n = z.size()[1] as usize;
+        let zf = z.select(1, from as i64);
         (0..n)
             .filter(|&j| j != from)
             .filter_map(|j| {
                 let m = model.learned_map(from, j)?;
-                let zj = model.encode(&images.select(1, j as i64));
+                let zj = z.select(1, j as i64);
                 let zp = m.forward(&zf);
                 let (pred, real) = (&zp - &zf, &zj - &zf);
                 let norms = pred.norm_scalaropt_dim(2, [1i64].as_slice(), false)

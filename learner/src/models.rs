@@ -618,6 +618,10 @@ impl fmt::Debug for RepresentationModel {
     }
 }
 
+fn map_name(i: usize, j: usize) -> String {
+    format!("m{i}_{j}")
+}
+
 impl RepresentationModel {
     /// A freshly initialised model. Initialisation draws from torch's global RNG: call
     /// `tch::manual_seed` first for reproducible weights.
@@ -635,8 +639,7 @@ impl RepresentationModel {
         for i in 0..n_cams {
             for j in 0..n_cams {
                 maps.push(
-                    (i != j)
-                        .then(|| EquivariantMap::new(&(&root / "maps" / format!("m{i}_{j}")), cfg)),
+                    (i != j).then(|| EquivariantMap::new(&(&root / "maps" / map_name(i, j)), cfg)),
                 );
             }
         }
@@ -652,6 +655,11 @@ impl RepresentationModel {
 
     pub fn device(&self) -> Device {
         self.vs.device()
+    }
+
+    /// Name prefix of the variables of M_{i→j} in [`Self::vs`].
+    pub fn map_var_prefix(i: usize, j: usize) -> String {
+        format!("maps.{}.", map_name(i, j))
     }
 
     /// The learned map M_{i→j} (`None` when `i == j` or out of range).

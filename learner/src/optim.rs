@@ -55,10 +55,15 @@ impl std::fmt::Debug for Adam {
 impl Adam {
     /// Optimises every variable of `vs` that requires grad.
     pub fn new(vs: &VarStore, cfg: AdamConfig) -> Self {
+        Self::new_matching(vs, cfg, |_| true)
+    }
+
+    /// Optimises the variables of `vs` that require grad and whose name passes `keep`.
+    pub fn new_matching(vs: &VarStore, cfg: AdamConfig, keep: impl Fn(&str) -> bool) -> Self {
         let mut params: Vec<(String, Tensor)> = vs
             .variables()
             .into_iter()
-            .filter(|(_, t)| t.requires_grad())
+            .filter(|(name, t)| t.requires_grad() && keep(name))
             .collect();
         params.sort_by(|a, b| a.0.cmp(&b.0));
         let m = params.iter().map(|(_, t)| t.zeros_like()).collect();

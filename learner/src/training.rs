@@ -26,7 +26,7 @@ use std::io::IsTerminal;
 use std::path::Path;
 use std::time::Instant;
 use tch::nn::VarStore;
-use tch::{Kind, Tensor};
+use tch::{Kind, Reduction, Tensor};
 
 /// Optimisation loop settings shared by both kinds of training.
 #[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
@@ -423,6 +423,160 @@ pub fn train_representation_model(
     r
 }
 
+/// Fitting the maps out of one camera to the frozen encoder: a second stage after the joint
+/// training of §III-A–C, which is not in the paper (set `epochs = 0` for the paper alone).
+///
+/// Why: the maps start as the identity and the joint stage gives them only as many Adam steps
+/// as the encoder gets (a few dozen in the quick preset), so they end up predicting a small part
+/// of the real change of view, while the policy's augmented rows pair their output with a full
+/// label correction. Here only L_eq's terms `‖z(I_j) − M_{from→j}(z(I_from))‖²` are minimised,
+/// over the maps' weights alone, on cached embeddings (no image is encoded again), and the
+/// weights of the epoch with the best validation shift ratio are kept.
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct MapFitConfig {
+    /// Passes over the training split (default 100; 0: off, the paper's joint training alone).
+    pub epochs: usize,
+    /// Samples per batch (default 64).
+    pub batch_size: usize,
+    /// Adam settings (default lr 1e-3).
+    pub adam: AdamConfig,
+    /// Fraction of samples held out to pick the best epoch (default 0.1; 0: the training split).
+    pub val_fraction: f64,
+}
+
+impl Default for MapFitConfig {
+    fn default() -> Self {
+        Self {
+            epochs: 100,
+            batch_size: 64,
+            adam: AdamConfig {
+                lr: 1e-3,
+                ..AdamConfig::default()
+            },
+            val_fraction: 0.1,
+        }
+    }
+}
+
+/// What [`fit_maps_from`] did. Ratios are `‖M(Z_from) − Z_j‖² / ‖Z_from − Z_j‖²` on the
+/// validation split, one per target camera `to[k]` (1: no better than predicting no change).
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
+pub struct MapFitReport {
+    pub from: usize,
+    pub to: Vec<usize>,
+    pub ratio_before: Vec<f64>,
+    pub ratio_after: Vec<f64>,
+    /// Epoch whose weights were kept (0: those before fitting).
+    pub best_epoch: usize,
+    pub steps: u64,
+    pub n_train: usize,
+    pub n_val: usize,
+    pub elapsed_s: f64,
+}
+
+/// Fits every map `M_{from→j}` of `model` to the embeddings of `cache` (see [`MapFitConfig`]).
+/// Deterministic for a given `seed` (split and sample order).
+pub fn fit_maps_from(
+    model: &RepresentationModel,
+    cache: &EmbeddingCache,
+    from: usize,
+    cfg: &MapFitConfig,
+    seed: u64,
+) -> Result<MapFitReport> {
+    let t0 = Instant::now();
+    let n = model.n_cams;
+    if from >= n || cache.z.size().get(1) != Some(&(n as i64)) {
+        return Err(LearnerError::Shape(format!(
+            "maps from camera {from}: the model has {n} cameras, the cache {:?}",
+            cache.z.size()
+        )));
+    }
+    let to: Vec<usize> = (0..n).filter(|&j| j != from).collect();
+    let prefixes: Vec<String> = to
+        .iter()
+        .map(|&j| RepresentationModel::map_var_prefix(from, j))
+        .collect();
+    let mine = |name: &str| prefixes.iter().any(|p| name.starts_with(p.as_str()));
+    let mut adam = Adam::new_matching(&model.vs, cfg.adam, mine);
+    let z = cache.z.to_device(model.device());
+    let positions: Vec<usize> = (0..cache.len()).collect();
+    let (train, mut val) = split_indices(&positions, cfg.val_fraction, seed);
+    let n_val = val.len();
+    if val.is_empty() {
+        val = train.clone();
+    }
+    let rows = |idx: &[usize]| {
+        let i: Vec<i64> = idx.iter().map(|&i| i as i64).collect();
+        z.index_select(0, &Tensor::from_slice(&i).to_device(z.device()))
+    };
+    let zval = rows(&val);
+    let ratios = || -> Vec<f64> {
+        losses::embedding_shift_agreement(model, &zval, from)
+            .iter()
+            .map(|s| s.ratio)
+            .collect()
+    };
+    let score = |r: &[f64]| r.iter().sum::<f64>() / r.len().max(1) as f64;
+    let snapshot = || -> Vec<(String, Tensor)> {
+        let mut v: Vec<(String, Tensor)> = model
+            .vs
+            .variables()
+            .into_iter()
+            .filter(|(name, _)| mine(name))
+            .map(|(name, t)| (name, t.detach().copy()))
+            .collect();
+        v.sort_by(|a, b| a.0.cmp(&b.0));
+        v
+    };
+    let ratio_before = ratios();
+    let (mut best, mut best_epoch, mut best_w) = (score(&ratio_before), 0, snapshot());
+    let bs = cfg.batch_size.max(1);
+    for epoch in 0..cfg.epochs {
+        for batch in epoch_order(&train, seed, epoch).chunks(bs) {
+            let zb = rows(batch);
+            let zf = zb.select(1, from as i64);
+            let per_target: Vec<Tensor> = to
+                .iter()
+                .filter_map(|&j| {
+                    let m = model.learned_map(from, j)?;
+                    Some(
+                        m.forward(&zf)
+                            .mse_loss(&zb.select(1, j as i64), Reduction::Mean),
+                    )
+                })
+                .collect();
+            adam.zero_grad();
+            Tensor::stack(&per_target, 0).sum(Kind::Float).backward();
+            adam.step();
+        }
+        let r = score(&ratios());
+        if r < best {
+            (best, best_epoch, best_w) = (r, epoch + 1, snapshot());
+        }
+    }
+    // Put back the best epoch's weights.
+    let mut vars = model.vs.variables();
+    tch::no_grad(|| {
+        for (name, w) in &best_w {
+            if let Some(v) = vars.get_mut(name) {
+                v.copy_(w);
+            }
+        }
+    });
+    Ok(MapFitReport {
+        from,
+        to,
+        ratio_before,
+        ratio_after: ratios(),
+        best_epoch,
+        steps: adam.step,
+        n_train: train.len(),
+        n_val,
+        elapsed_s: t0.elapsed().as_secs_f64(),
+    })
+}
+
 /// Trains the policy MLP on prepared embedding–action pairs (the encoder is not involved).
 /// `policy` already holds the frozen encoder and its action ranges; only its head is optimised,
 /// on actions in the head's normalised units, after its input centring is fitted to `data.z`.
@@ -701,5 +855,78 @@ mod tests {
         assert!(last.rc < first.rc);
         assert!(e_l < e_r, "learned {e_l} not better than random {e_r}");
         assert!(e_l < e_t, "learned {e_l} not better than translation {e_t}");
+    }
+
+    /// Embeddings whose views differ by a fixed nonlinear function of the center one: fitting
+    /// must explain most of the shift, and must touch only the maps out of the center camera.
+    #[test]
+    fn map_fit_learns_the_shift_and_touches_only_its_maps() {
+        let _g = crate::fixture::torch_lock();
+        tch::manual_seed(11);
+        let model = RepresentationModel::new(&fixture::test_model_cfg(), 3, tch::Device::Cpu)
+            .expect("a valid model");
+        let d = model.cfg.embedding();
+        let zc = Tensor::randn([400, d], (Kind::Float, tch::Device::Cpu));
+        let w = Tensor::randn([d, d], (Kind::Float, tch::Device::Cpu)) * (0.5 / (d as f64).sqrt());
+        let shift = zc.matmul(&w).tanh();
+        let z = Tensor::stack(&[&zc + &shift, zc.shallow_clone(), &zc - &shift * 0.5], 1);
+        let cache = EmbeddingCache {
+            indices: (0..400).collect(),
+            z,
+        };
+        let before: Vec<(String, Tensor)> = model
+            .vs
+            .variables()
+            .into_iter()
+            .map(|(n, t)| (n, t.detach().copy()))
+            .collect();
+        let off = MapFitConfig {
+            epochs: 0,
+            ..MapFitConfig::default()
+        };
+        let r0 = fit_maps_from(&model, &cache, 1, &off, 0).expect("fit");
+        assert_eq!((r0.best_epoch, r0.steps), (0, 0));
+        assert_eq!(r0.ratio_before, r0.ratio_after);
+        for (_, &ratio) in r0.to.iter().zip(&r0.ratio_before) {
+            assert!(
+                (ratio - 1.0).abs() < 1e-5,
+                "identity maps score 1, got {ratio}"
+            );
+        }
+        let cfg = MapFitConfig {
+            epochs: 60,
+            ..MapFitConfig::default()
+        };
+        let r = fit_maps_from(&model, &cache, 1, &cfg, 0).expect("fit");
+        assert_eq!(r.to, [0, 2]);
+        assert!(r.best_epoch > 0 && r.n_val > 0);
+        for &ratio in &r.ratio_after {
+            assert!(
+                ratio < 0.3,
+                "the fit explains too little of the shift: {r:?}"
+            );
+        }
+        let fitted = [
+            RepresentationModel::map_var_prefix(1, 0),
+            RepresentationModel::map_var_prefix(1, 2),
+        ];
+        let now = model.vs.variables();
+        for (name, old) in &before {
+            let same = now[name].equal(old);
+            let mine = fitted.iter().any(|p| name.starts_with(p.as_str()));
+            // Output layers start at zero, so every fitted map's output layer must have moved.
+            if mine && name.contains(".l2.") {
+                assert!(!same, "{name} did not move");
+            }
+            if !mine {
+                assert!(
+                    same,
+                    "{name} changed but is not a map out of the center camera"
+                );
+            }
+        }
+        // The kept weights are those of the best epoch: refitting from them cannot start worse.
+        let again = fit_maps_from(&model, &cache, 1, &off, 0).expect("fit");
+        assert_eq!(again.ratio_before, r.ratio_after);
     }
 }
