@@ -182,6 +182,18 @@ fn run_over_processes_survives_a_killed_simulator_and_records_a_param_set() {
         log.contains("episode lost with its simulator"),
         "the kill did not hit an episode:\n{log}"
     );
+    // The maps were fitted to the frozen encoder, and the kept weights are no worse than before.
+    let fit: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(run_dir.join("models/rep-ground-rural-s0-map-fit.json")).unwrap(),
+    )
+    .unwrap();
+    let (before, after) = (
+        fit["ratio_before"].as_array().unwrap(),
+        fit["ratio_after"].as_array().unwrap(),
+    );
+    assert_eq!(before.len(), 2, "{fit}");
+    let mean = |v: &[serde_json::Value]| v.iter().filter_map(|x| x.as_f64()).sum::<f64>();
+    assert!(mean(after) <= mean(before), "{fit}");
     for png in [
         "cte_ground.png",
         "trajectory_ground.png",
@@ -250,6 +262,12 @@ fn learner_killed_mid_run_resumes_with_its_dataset_intact() {
     let r = results(&run_dir);
     assert_every_setup(&r);
     assert!(r["rows"].as_array().unwrap().len() > rows_before);
+    // The report's wall time covers the killed invocation too.
+    let report = std::fs::read_to_string(run_dir.join("report.md")).unwrap();
+    assert!(
+        report.contains(" over 2 invocations, this one "),
+        "{report}"
+    );
     assert_eq!(
         collected_before, 4,
         "both themes' two routes were collected before the kill"

@@ -87,9 +87,16 @@ pub async fn run(args: RunArgs, external: bool) -> Result<()> {
     }
     let results = exp.finish()?;
 
+    let invocations = match exp.invocations() {
+        1 => String::new(),
+        n => format!(
+            " over {n} invocations, this one {:.0} s",
+            t0.elapsed().as_secs_f64()
+        ),
+    };
     let notes = vec![format!(
-        "Wall time {:.0} s on {} ({}), {} simulators: {}.",
-        t0.elapsed().as_secs_f64(),
+        "Wall time {:.0} s{invocations} on {} ({}), {} simulators: {}.",
+        exp.wall_s(),
         if device == tch::Device::Cpu {
             "CPU".to_string()
         } else {

@@ -32,6 +32,12 @@ struct State {
     /// DAgger rollouts whose samples are durable.
     dagger_done: Vec<String>,
     param_changes: Vec<ParamChangeRecord>,
+    /// Wall seconds spent by every invocation on this run directory, up to the last save.
+    #[serde(default)]
+    wall_s: f64,
+    /// Invocations that worked on this run directory (a resume adds one).
+    #[serde(default)]
+    invocations: u32,
 }
 
 /// A running experiment.
@@ -45,6 +51,8 @@ pub struct Experiment {
     changes: tokio::sync::broadcast::Receiver<bridge::params::ParamChange>,
     state: State,
     started: Instant,
+    /// `state.wall_s` as loaded: the earlier invocations' share.
+    earlier_s: f64,
 }
 
 /// One episode of `steps` steps per route of `routes`, keyed `{key_prefix}{route}`, rendering
@@ -160,10 +168,12 @@ impl Experiment {
     ) -> Result<Self> {
         std::fs::create_dir_all(&dir).at(&dir)?;
         let state_path = dir.join("state.json");
-        let state: State = match std::fs::read(&state_path) {
+        let mut state: State = match std::fs::read(&state_path) {
             Ok(b) => serde_json::from_slice(&b)?,
             Err(_) => State::default(),
         };
+        state.invocations += 1;
+        let earlier_s = state.wall_s;
         if !state.rows.is_empty() || !state.collected.is_empty() {
             tracing::info!(dir = %dir.display(), rows = state.rows.len(), collected = state.collected.len(), "resuming run");
         }
@@ -179,10 +189,22 @@ impl Experiment {
             changes,
             state,
             started: Instant::now(),
+            earlier_s,
         })
     }
 
-    fn save_state(&self) -> Result<()> {
+    /// Wall seconds of work on this run directory, earlier invocations included.
+    pub fn wall_s(&self) -> f64 {
+        self.earlier_s + self.started.elapsed().as_secs_f64()
+    }
+
+    /// Invocations on this run directory, this one included.
+    pub fn invocations(&self) -> u32 {
+        self.state.invocations
+    }
+
+    fn save_state(&mut self) -> Result<()> {
+        self.state.wall_s = self.wall_s();
         write_atomic(
             &self.dir.join("state.json"),
             &serde_json::to_vec_pretty(&self.state)?,
@@ -522,8 +544,12 @@ impl Experiment {
             };
             let all: Vec<usize> = (0..policy_data.len()).collect();
             let cache_ood = EmbeddingCache::compute(&ood, &policy_data, &all, 256, true)?;
-            if let (Some(c), Some(_)) = (policy_data.spec().camera_index(POLICY_CAMERA), &rep_data)
-            {
+            let fresh = seed == seeds[0] || !self.cfg.share_representation;
+            if let (Some(c), Some(_), true) = (
+                policy_data.spec().camera_index(POLICY_CAMERA),
+                &rep_data,
+                fresh,
+            ) {
                 // The maps were fitted in another theme: how far do they carry into this one?
                 let z = cache_ood.z.to_device(ood.device());
                 let agreement = agreement_lines(
@@ -678,6 +704,7 @@ impl Experiment {
     /// Applies the last live-parameter changes and returns the results to report.
     pub fn finish(&mut self) -> Result<Results> {
         self.apply_params("end of run")?;
+        self.save_state()?;
         Ok(self.results())
     }
 }

@@ -50,6 +50,15 @@ pub fn write_report(dir: &Path, results: &Results, notes: &[String]) -> Result<S
         c.eval.routes,
         c.eval.steps
     );
+    let fit = &c.representation.map_fit;
+    if fit.epochs > 0 {
+        let _ = writeln!(
+            md,
+            "Not in the paper: after the joint representation training, the maps out of the center camera were fitted to \
+             the frozen encoder for {} epochs (Adam lr {}, best validation epoch kept; `representation.map_fit`).\n",
+            fit.epochs, fit.adam.lr
+        );
+    }
     for n in notes {
         let _ = writeln!(md, "{n}\n");
     }
