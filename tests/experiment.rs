@@ -177,6 +177,10 @@ fn run_over_processes_survives_a_killed_simulator_and_records_a_param_set() {
     );
     let report = std::fs::read_to_string(run_dir.join("report.md")).unwrap();
     assert!(report.contains("| lr | 0.002 |"), "{report}");
+    assert!(
+        report.contains("Reconstructions on `rural` images"),
+        "{report}"
+    );
     let log = std::fs::read_to_string(&log).unwrap();
     assert!(
         log.contains("episode lost with its simulator"),

@@ -110,14 +110,24 @@ pub async fn run(args: RunArgs, external: bool) -> Result<()> {
             format!("{} per family", cfg.sims.per_family)
         }
     )];
-    let md = report::write_report(&dir, &results, &notes)?;
+    let mut family_notes = Vec::new();
     for &family in &cfg.families {
         report::plot_cte(&dir, &results, family)?;
         report::plot_trajectories(&dir, &results, family)?;
-        if let Err(e) = reconstructions(&dir, &cfg, family, device) {
-            tracing::warn!(family = %family, "reconstruction plot skipped: {e:#}");
+        match reconstructions(&dir, &cfg, family, device) {
+            Ok(Some(r)) => family_notes.push((
+                family,
+                format!(
+                    "Reconstructions on `{}` images, the representation's own theme; the decoder's error on real center \
+                     images is {r:.2} of their spread (1: no better than decoding the mean image).",
+                    cfg.themes.of(family).representation
+                ),
+            )),
+            Ok(None) => {}
+            Err(e) => tracing::warn!(family = %family, "reconstruction plot skipped: {e:#}"),
         }
     }
+    let md = report::write_report(&dir, &results, &notes, &family_notes)?;
     if let Err(e) = sims.stop().await {
         tracing::warn!("embedded simulators: {e:#}");
     }
@@ -129,17 +139,21 @@ pub async fn run(args: RunArgs, external: bool) -> Result<()> {
     Ok(())
 }
 
+/// The reconstruction plot of `family`'s first representation, on the data it was trained on
+/// (where its maps and decoder can be judged); returns the decoder's error ratio.
 fn reconstructions(
     dir: &std::path::Path,
     cfg: &ExperimentConfig,
     family: Family,
     device: tch::Device,
-) -> Result<()> {
+) -> Result<Option<f64>> {
     let th = cfg.themes.of(family);
-    let data = Dataset::open(dir.join("data").join(format!("{family}-{}", th.policy)))?;
+    let data = Dataset::open(
+        dir.join("data")
+            .join(format!("{family}-{}", th.representation)),
+    )?;
     let name = format!("{family}-{}-s{}", th.representation, cfg.seeds[0]);
     let mut model = RepresentationModel::new(&cfg.model, data.spec().n_cams(), device)?;
     model.load(&dir.join("models").join(format!("rep-{name}.ot")))?;
-    report::plot_reconstructions(dir, family, &model, &data, 4)?;
-    Ok(())
+    Ok(report::plot_reconstructions(dir, family, &model, &data, 4)?)
 }

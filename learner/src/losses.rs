@@ -270,6 +270,21 @@ pub fn embedding_shift_agreement(
     })
 }
 
+/// The decoder's error on real images `images: [B, 3, H, W]` relative to their spread over
+/// the batch: `‖I − p(z(I))‖² / ‖I − mean(I)‖²` (1: no better than decoding the mean image).
+pub fn reconstruction_ratio(model: &RepresentationModel, images: &Tensor) -> f64 {
+    tch::no_grad(|| {
+        let err = (model.decoder.forward(&model.encode(images)) - images)
+            .square()
+            .sum(Kind::Float);
+        let spread = (images - images.mean_dim(0, true, Kind::Float))
+            .square()
+            .sum(Kind::Float)
+            .clamp_min(1e-12);
+        (err / spread).double_value(&[])
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -329,6 +344,37 @@ mod tests {
         for s in shift_agreement(&m, &same, 1) {
             assert!(s.cos.is_finite() && s.ratio.is_finite(), "{s:?}");
         }
+    }
+
+    #[test]
+    fn reconstruction_ratio_by_hand() {
+        let _g = crate::fixture::torch_lock();
+        tch::manual_seed(4);
+        let m = RepresentationModel::new(&small_cfg(), 3, Device::Cpu).unwrap();
+        let x = batch(&m, 5).select(1, 0);
+        let rec = tch::no_grad(|| m.decoder.forward(&m.encode(&x)));
+        let mut err = 0.0;
+        let mut spread = 0.0;
+        let mean = x.mean_dim(0, true, Kind::Float);
+        for b in 0..5 {
+            err += (rec.get(b) - x.get(b))
+                .square()
+                .sum(Kind::Double)
+                .double_value(&[]);
+            spread += (x.get(b) - mean.get(0))
+                .square()
+                .sum(Kind::Double)
+                .double_value(&[]);
+        }
+        let r = reconstruction_ratio(&m, &x);
+        assert!(
+            (r - err / spread).abs() < 1e-4 * r,
+            "{r} vs {}",
+            err / spread
+        );
+        // One image repeated has no spread: the ratio stays finite.
+        let same = x.get(0).unsqueeze(0).repeat([3, 1, 1, 1]);
+        assert!(reconstruction_ratio(&m, &same).is_finite());
     }
 
     #[test]

@@ -22,8 +22,14 @@ fn pm((m, h): (f64, f64), digits: usize) -> String {
     }
 }
 
-/// Writes `results.json` and `report.md`; returns the markdown.
-pub fn write_report(dir: &Path, results: &Results, notes: &[String]) -> Result<String> {
+/// Writes `results.json` and `report.md`; returns the markdown. `notes` go under the header,
+/// `family_notes` under their family's plots.
+pub fn write_report(
+    dir: &Path,
+    results: &Results,
+    notes: &[String],
+    family_notes: &[(Family, String)],
+) -> Result<String> {
     std::fs::write(
         dir.join("results.json"),
         serde_json::to_vec_pretty(results)?,
@@ -125,6 +131,9 @@ pub fn write_report(dir: &Path, results: &Results, notes: &[String]) -> Result<S
             let _ = writeln!(md);
         }
         let _ = writeln!(md, "\n![cross-track error vs DAgger iteration](cte_{family}.png)\n\n![trajectories](trajectory_{family}.png)\n\n![reconstructions](reconstructions_{family}.png)\n");
+        for (_, n) in family_notes.iter().filter(|(f, _)| f == family) {
+            let _ = writeln!(md, "{n}\n");
+        }
     }
     if !results.param_changes.is_empty() {
         let _ = writeln!(md, "## Live parameter changes\n\n| parameter | value | applied at | t (s) |\n|---|---|---|---|");
@@ -309,25 +318,27 @@ pub fn plot_trajectories(dir: &Path, results: &Results, family: Family) -> Resul
 }
 
 /// Real side-camera images beside those decoded from M_{c→side}(Z_c), for a few samples.
+/// Returns the decoder's [`crate::losses::reconstruction_ratio`] on up to 64 real center images
+/// spread over `data` (`None` when the rig has no center, left and right cameras).
 pub fn plot_reconstructions(
     dir: &Path,
     family: Family,
     model: &RepresentationModel,
     data: &Dataset,
     samples: usize,
-) -> Result<()> {
+) -> Result<Option<f64>> {
     let spec = data.spec();
     let (Some(c), Some(l), Some(r)) = (
         spec.camera_index("center"),
         spec.camera_index("left"),
         spec.camera_index("right"),
     ) else {
-        return Ok(());
+        return Ok(None);
     };
     let (h, w) = (spec.height as usize, spec.width as usize);
     let n = samples.min(data.len());
     if n == 0 {
-        return Ok(());
+        return Ok(None);
     }
     let idx: Vec<usize> = (0..n).map(|k| k * data.len() / n).collect();
     let decode = |side: usize| -> Result<Vec<u8>> {
@@ -384,5 +395,10 @@ pub fn plot_reconstructions(
     let path = dir.join(format!("reconstructions_{family}.png"));
     img.save(&path)
         .map_err(|e| LearnerError::Image(e.to_string()))?;
-    Ok(())
+    let m = data.len().min(64);
+    let spread: Vec<usize> = (0..m).map(|k| k * data.len() / m).collect();
+    let x = data
+        .batch_images(&spread, &[c], model.device())
+        .select(1, 0);
+    Ok(Some(crate::losses::reconstruction_ratio(model, &x)))
 }
