@@ -387,38 +387,42 @@ impl Experiment {
             tracing::info!(family = %family, theme, rc = l.rc, eq = l.eq, eq_rc = l.eq_rc, "representation trained");
         }
         std::fs::create_dir_all(path.parent().unwrap_or(&self.dir)).at(&self.dir)?;
-        let center = data.spec().camera_index(POLICY_CAMERA);
-        let fit = &self.cfg.representation.map_fit;
-        if let (Some(c), true) = (center, fit.epochs > 0) {
-            let all: Vec<usize> = (0..data.len()).collect();
-            let cache = EmbeddingCache::compute(&model, data, &all, 256, true)?;
-            let r = training::fit_maps_from(&model, &cache, c, fit, seed)?;
-            let names = &data.spec().camera_names;
-            let ratios: Vec<String> =
-                r.to.iter()
-                    .zip(r.ratio_before.iter().zip(&r.ratio_after))
-                    .map(|(&j, (b, a))| format!("{}: {b:.2} → {a:.2}", names[j]))
-                    .collect();
-            tracing::info!(family = %family, theme, best_epoch = r.best_epoch, steps = r.steps,
-                elapsed_s = r.elapsed_s, ?ratios, "maps fitted to the frozen encoder (validation shift ratio)");
-            write_atomic(
-                &self
-                    .dir
-                    .join("models")
-                    .join(format!("rep-{name}-map-fit.json")),
-                &serde_json::to_vec_pretty(&r)?,
-            )?;
-        }
-        if let Some(c) = center {
-            // On up to 256 samples spread over the dataset: do the maps move embeddings the
-            // way the cameras do? The policy's augmented rows are only as good as that.
+        if let Some(c) = data.spec().camera_index(POLICY_CAMERA) {
+            let fit = &self.cfg.representation.map_fit;
+            // The agreement below looks at up to 256 samples spread over the dataset; the fit
+            // needs them all. Either way every image is encoded once.
             let step = (data.len() / 256).max(1);
-            let idx: Vec<usize> = (0..data.len()).step_by(step).take(256).collect();
-            let all: Vec<usize> = (0..data.spec().n_cams()).collect();
-            let x = data.batch_images(&idx, &all, self.device);
+            let sample: Vec<usize> = (0..data.len()).step_by(step).take(256).collect();
+            let all: Vec<usize> = (0..data.len()).collect();
+            let encoded = if fit.epochs > 0 { &all } else { &sample };
+            let cache = EmbeddingCache::compute(&model, data, encoded, 256, true)?;
+            let names = &data.spec().camera_names;
+            let z = if fit.epochs > 0 {
+                let r = training::fit_maps_from(&model, &cache, c, fit, seed)?;
+                let ratios: Vec<String> =
+                    r.to.iter()
+                        .zip(r.ratio_before.iter().zip(&r.ratio_after))
+                        .map(|(&j, (b, a))| format!("{}: {b:.2} → {a:.2}", names[j]))
+                        .collect();
+                tracing::info!(family = %family, theme, best_epoch = r.best_epoch, steps = r.steps,
+                    elapsed_s = r.elapsed_s, ?ratios, "maps fitted to the frozen encoder (validation shift ratio)");
+                write_atomic(
+                    &self
+                        .dir
+                        .join("models")
+                        .join(format!("rep-{name}-map-fit.json")),
+                    &serde_json::to_vec_pretty(&r)?,
+                )?;
+                let rows: Vec<i64> = sample.iter().map(|&i| i as i64).collect();
+                cache.z.index_select(0, &Tensor::from_slice(&rows))
+            } else {
+                cache.z.shallow_clone()
+            };
+            // Do the maps move embeddings the way the cameras do? The policy's augmented rows
+            // are only as good as that.
             let agreement = agreement_lines(
-                &crate::losses::shift_agreement(&model, &x, c),
-                &data.spec().camera_names,
+                &crate::losses::shift_agreement(&model, &z.to_device(self.device), c),
+                names,
             );
             tracing::info!(family = %family, theme, ?agreement, "maps from the center camera");
         }
@@ -553,7 +557,7 @@ impl Experiment {
                 // The maps were fitted in another theme: how far do they carry into this one?
                 let z = cache_ood.z.to_device(ood.device());
                 let agreement = agreement_lines(
-                    &crate::losses::embedding_shift_agreement(&ood, &z, c),
+                    &crate::losses::shift_agreement(&ood, &z, c),
                     &policy_data.spec().camera_names,
                 );
                 tracing::info!(family = %family, theme = %themes.policy, ?agreement,

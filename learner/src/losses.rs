@@ -212,7 +212,7 @@ pub fn policy_loss(pred: &Tensor, actions: &Tensor) -> Tensor {
 
 /// How well the maps out of camera `from` predict the *change* of view, which is what the
 /// augmented policy data rests on (L_eq mixes it with the scene content all cameras share).
-/// Per target camera `j ≠ from`, over the batch `images: [B, n, 3, H, W]`:
+/// Per target camera `j ≠ from`, over a batch of samples:
 /// - `cos`: mean cosine between the predicted shift M(Z_from) − Z_from and the real shift
 ///   Z_j − Z_from (1: the map moves the embedding the way the camera does; 0 for an identity map);
 /// - `ratio`: ‖M(Z_from) − Z_j‖² / ‖Z_from − Z_j‖², below 1 when the map beats "no change".
@@ -223,22 +223,9 @@ pub struct ShiftAgreement {
     pub ratio: f64,
 }
 
+/// [`ShiftAgreement`] of the maps out of `from`, on embeddings `z: [B, n, D]` of every camera
+/// (on the model's device).
 pub fn shift_agreement(
-    model: &RepresentationModel,
-    images: &Tensor,
-    from: usize,
-) -> Vec<ShiftAgreement> {
-    tch::no_grad(|| {
-        let s = images.size();
-        let z = model
-            .encode(&images.view([s[0] * s[1], s[2], s[3], s[4]]))
-            .view([s[0], s[1], -1]);
-        embedding_shift_agreement(model, &z, from)
-    })
-}
-
-/// [`shift_agreement`] on embeddings `z: [B, n, D]` already computed (on the model's device).
-pub fn embedding_shift_agreement(
     model: &RepresentationModel,
     z: &Tensor,
     from: usize,
@@ -333,7 +320,12 @@ mod tests {
         // Residual maps start as the identity: no shift predicted, error = the real shift.
         let m = RepresentationModel::new(&small_cfg(), 3, Device::Cpu).unwrap();
         let x = batch(&m, 4);
-        let a = shift_agreement(&m, &x, 1);
+        let agreement = |x: &Tensor| {
+            let s = x.size();
+            let z = tch::no_grad(|| m.encode(&x.view([s[0] * s[1], s[2], s[3], s[4]])));
+            shift_agreement(&m, &z.view([s[0], s[1], -1]), 1)
+        };
+        let a = agreement(&x);
         assert_eq!(a.iter().map(|s| s.to).collect::<Vec<_>>(), [0, 2]);
         for s in &a {
             assert_eq!(s.cos, 0.0);
@@ -341,7 +333,7 @@ mod tests {
         }
         // The same images in every camera: no real shift either, so any map scores 0/NaN-free.
         let same = x.select(1, 0).unsqueeze(1).repeat([1, 3, 1, 1, 1]);
-        for s in shift_agreement(&m, &same, 1) {
+        for s in agreement(&same) {
             assert!(s.cos.is_finite() && s.ratio.is_finite(), "{s:?}");
         }
     }

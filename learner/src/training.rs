@@ -512,22 +512,20 @@ pub fn fit_maps_from(
     };
     let zval = rows(&val);
     let ratios = || -> Vec<f64> {
-        losses::embedding_shift_agreement(model, &zval, from)
+        losses::shift_agreement(model, &zval, from)
             .iter()
             .map(|s| s.ratio)
             .collect()
     };
     let score = |r: &[f64]| r.iter().sum::<f64>() / r.len().max(1) as f64;
     let snapshot = || -> Vec<(String, Tensor)> {
-        let mut v: Vec<(String, Tensor)> = model
+        model
             .vs
             .variables()
             .into_iter()
             .filter(|(name, _)| mine(name))
             .map(|(name, t)| (name, t.detach().copy()))
-            .collect();
-        v.sort_by(|a, b| a.0.cmp(&b.0));
-        v
+            .collect()
     };
     let ratio_before = ratios();
     let (mut best, mut best_epoch, mut best_w) = (score(&ratio_before), 0, snapshot());
