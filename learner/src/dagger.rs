@@ -548,11 +548,11 @@ impl Experiment {
             };
             let all: Vec<usize> = (0..policy_data.len()).collect();
             let cache_ood = EmbeddingCache::compute(&ood, &policy_data, &all, 256, true)?;
-            let fresh = seed == seeds[0] || !self.cfg.share_representation;
+            // Once per representation: every seed after the first reuses a shared one.
             if let (Some(c), Some(_), true) = (
                 policy_data.spec().camera_index(POLICY_CAMERA),
                 &rep_data,
-                fresh,
+                seed == rep_seed,
             ) {
                 // The maps were fitted in another theme: how far do they carry into this one?
                 let z = cache_ood.z.to_device(ood.device());
