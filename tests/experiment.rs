@@ -196,8 +196,8 @@ fn run_over_processes_survives_a_killed_simulator_and_records_a_param_set() {
         fit["ratio_after"].as_array().unwrap(),
     );
     assert_eq!(before.len(), 2, "{fit}");
-    let mean = |v: &[serde_json::Value]| v.iter().filter_map(|x| x.as_f64()).sum::<f64>();
-    assert!(mean(after) <= mean(before), "{fit}");
+    let sum = |v: &[serde_json::Value]| v.iter().filter_map(|x| x.as_f64()).sum::<f64>();
+    assert!(sum(after) <= sum(before), "{fit}");
     for png in [
         "cte_ground.png",
         "trajectory_ground.png",

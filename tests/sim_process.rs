@@ -229,15 +229,13 @@ async fn ground_sim_over_zenoh() {
     .await
     .unwrap()
     .episode;
-    let f = loop {
+    let lens: Vec<usize> = loop {
         let f = next_frame(&mut frames).await;
         let b = codec::decode_frame_bundle(&f, Some("g0"), Some(3), &lim).unwrap();
         if b.episode == ep {
-            break f;
+            break b.images.iter().map(|i| i.len()).collect();
         }
     };
-    let b = codec::decode_frame_bundle(&f, Some("g0"), Some(3), &lim).unwrap();
-    let lens: Vec<usize> = b.images.iter().map(|i| i.len()).collect();
     assert_eq!(lens, [0, 96 * 32 * 3, 0]);
     control(&s, &ks, &id, ControlCommand::Stop).await.unwrap();
     sim.kill();
