@@ -503,8 +503,27 @@ impl Grid {
     /// Nearest primitive hit before `t_max`: (t, normal, primitive index).
     #[inline]
     fn trace(&self, prims: &[Prim], o: Vec3, d: Vec3, t_max: f32) -> Option<(f32, Vec3, u32)> {
+        self.walk(prims, o, d, t_max).0
+    }
+
+    /// Most iterations a walk can take: every iteration either moves one cell along x or y, or
+    /// jumps strictly forward over at least one empty cell, or descends to a lower skip level;
+    /// so a ray visits at most `nx + ny` cells twice over, plus the level changes.
+    fn walk_budget(&self) -> u32 {
+        2 * (self.nx + self.ny) as u32 + 2 * SKIP_LEVELS.len() as u32 + 8
+    }
+
+    /// [`Self::trace`] and the number of loop iterations it took (never above
+    /// [`Self::walk_budget`]; tests check that the budget is never what stopped a walk).
+    fn walk(
+        &self,
+        prims: &[Prim],
+        o: Vec3,
+        d: Vec3,
+        t_max: f32,
+    ) -> (Option<(f32, Vec3, u32)>, u32) {
         if self.nx == 0 {
-            return None;
+            return (None, 0);
         }
         let x1 = self.x0 + self.nx as f32 * self.cs;
         let y1 = self.y0 + self.ny as f32 * self.cs;
@@ -515,7 +534,7 @@ impl Grid {
             for (oo, dd, a, b) in [(o.x, d.x, self.x0, x1), (o.y, d.y, self.y0, y1)] {
                 if dd.abs() < 1e-12 {
                     if oo < a || oo > b {
-                        return None;
+                        return (None, 0);
                     }
                 } else {
                     let inv = 1.0 / dd;
@@ -530,12 +549,13 @@ impl Grid {
             t1 = t1.min((self.zmax - o.z) / d.z);
         } else if o.z > self.zmax {
             if d.z >= 0.0 {
-                return None;
+                return (None, 0);
             }
             t0 = t0.max((self.zmax - o.z) / d.z);
         }
-        if t0 >= t1 {
-            return None;
+        // Also rejects NaN bounds (a NaN pose): `!(t0 < t1)` rather than `t0 >= t1`.
+        if !(t0 < t1) {
+            return (None, 0);
         }
         let p = o + d * t0;
         let mut ix = (((p.x - self.x0) * self.inv_cs) as i32).clamp(0, self.nx - 1);
@@ -556,7 +576,10 @@ impl Grid {
         // The last few primitives tested: big buildings span many cells.
         let mut mailbox = [u32::MAX; 4];
         let mut mb = 0usize;
-        loop {
+        let budget = self.walk_budget();
+        let mut steps = 0u32;
+        while steps < budget {
+            steps += 1;
             let c = (iy * self.nx + ix) as usize;
             let exit = next_x.min(next_y);
             let z_in = o.z + d.z * t_in;
@@ -567,7 +590,12 @@ impl Grid {
                 if d.z < 0.0 && level > 0 {
                     t = t.min((SKIP_LEVELS[level] - o.z) / d.z);
                 }
-                if t > exit {
+                // A jump must move forward. Clamped to the level's crossing, `t` can equal
+                // `t_in` when the walk already stands there (z rounds to just above the level);
+                // if the cell found at that point also ends before it (p rounds into the cell
+                // behind a boundary), jumping would land on the same `t` and cell forever — the
+                // flying hang. Then the cell is tested and stepped through instead.
+                if t > exit && t > t_in {
                     if t >= best {
                         break;
                     }
@@ -627,7 +655,7 @@ impl Grid {
                 next_y += tdy;
             }
         }
-        hit.map(|(n, k)| (best, n, k))
+        (hit.map(|(n, k)| (best, n, k)), steps)
     }
 
     /// Ray parameter of the next cell boundary along one axis from cell `i`.
@@ -1132,6 +1160,8 @@ pub fn render_rig_some(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
 
     fn plain_scene(prims: Vec<Prim>) -> Scene {
         Scene::new(
@@ -1292,6 +1322,122 @@ mod tests {
                 (Some(g), Some(b)) => assert!((g - b).abs() < 1e-3, "ray {k}: {g} vs {b}"),
                 (None, None) => {}
                 other => panic!("ray {k}: {other:?}"),
+            }
+        }
+    }
+
+    /// The real flying and ground scenes, every theme.
+    fn built_in_scenes() -> Vec<(&'static str, Scene)> {
+        use crate::scenery::{flying_scene, ground_scene, Theme};
+        use crate::track::{RoadTrack, Trail3};
+        let mut v = Vec::new();
+        for seed in [1u64, 6] {
+            let trail = Trail3::generate(seed);
+            v.push(("park", flying_scene(&trail, Theme::Park, seed)));
+            v.push(("city", flying_scene(&trail, Theme::City, seed)));
+            let road = RoadTrack::generate(seed);
+            v.push(("rural", ground_scene(&road, Theme::Rural, seed)));
+            v.push(("urban", ground_scene(&road, Theme::Urban, seed)));
+        }
+        v
+    }
+
+    /// Descending rays aimed at the points where a skip level's height meets a cell boundary:
+    /// the walk jumps there (clamped to the level's crossing) and, when the point rounds into the
+    /// cell behind the boundary, used to jump to the same parameter forever (the flying hang:
+    /// every rayon thread spinning in the grid walk).
+    #[test]
+    fn walks_through_level_crossings_on_cell_boundaries_end() {
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        for (name, scene) in built_in_scenes() {
+            let g = &scene.grid;
+            let budget = g.walk_budget();
+            let mut worst = 0;
+            for _ in 0..40_000 {
+                let level = SKIP_LEVELS[rng.gen_range(1..SKIP_LEVELS.len())];
+                let along_x = rng.gen_bool(0.5);
+                let i = rng.gen_range(1..g.nx.max(2)) as f32;
+                let j = rng.gen_range(1..g.ny.max(2)) as f32;
+                let (bx, by) = (g.x0 + i * g.cs, g.y0 + j * g.cs);
+                let p = if along_x {
+                    Vec3::new(bx, by + rng.gen::<f32>() * g.cs, level)
+                } else {
+                    Vec3::new(bx + rng.gen::<f32>() * g.cs, by, level)
+                };
+                let a = rng.gen::<f32>() * TAU;
+                let dz = -rng.gen_range(0.005f32..0.4);
+                let d = Vec3::new(a.cos(), a.sin(), dz).normalize();
+                let o = p - d * rng.gen_range(5.0f32..120.0);
+                let (_, steps) = g.walk(&scene.prims, o, d, 400.0);
+                worst = worst.max(steps);
+                assert!(
+                    steps < budget,
+                    "{name}: ray {o:?} {d:?} ran out of its budget"
+                );
+            }
+            assert!(worst > 0, "{name}: no ray entered the grid");
+        }
+    }
+
+    /// Any pose a policy can reach — far off the trail, outside the grid, under the ground, at
+    /// absurd heights, NaN or infinite — renders in bounded time: no walk needs its budget.
+    #[test]
+    fn random_and_absurd_poses_render_in_bounded_time() {
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        let cam = Camera::new(
+            Pose {
+                position: [0.0, 0.0, 0.0],
+                yaw: 0.0,
+                pitch: 0.05,
+                roll: 0.0,
+            },
+            60.0,
+            40,
+            14,
+        );
+        for (name, scene) in built_in_scenes() {
+            let g = &scene.grid;
+            let (w, h) = (g.nx as f32 * g.cs, g.ny as f32 * g.cs);
+            let mut poses: Vec<VehiclePose> = (0..150)
+                .map(|_| VehiclePose {
+                    position: Vec3::new(
+                        g.x0 + rng.gen_range(-0.5f32..1.5) * w,
+                        g.y0 + rng.gen_range(-0.5f32..1.5) * h,
+                        rng.gen_range(-10.0f32..80.0),
+                    ),
+                    yaw: rng.gen_range(-10.0f32..10.0),
+                })
+                .collect();
+            for v in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY, 1e9, -1e9, 1e30] {
+                for axis in 0..3 {
+                    let mut p = Vec3::new(g.x0 + 0.5 * w, g.y0 + 0.5 * h, 3.0);
+                    p[axis] = v;
+                    poses.push(VehiclePose {
+                        position: p,
+                        yaw: 0.3,
+                    });
+                }
+                poses.push(VehiclePose {
+                    position: Vec3::new(g.x0 + 0.5 * w, g.y0 + 0.5 * h, 3.0),
+                    yaw: v,
+                });
+            }
+            let budget = g.walk_budget();
+            for vp in &poses {
+                let o = cam.origin(vp);
+                let (s, c) = vp.yaw.sin_cos();
+                for b in &cam.dirs {
+                    let d = Vec3::new(c * b.x - s * b.y, s * b.x + c * b.y, b.z);
+                    let (_, steps) = g.walk(&scene.prims, o, d, 0.85 * scene.atmosphere.fog_far);
+                    assert!(
+                        steps < budget,
+                        "{name}: pose {vp:?} ray {d:?} hit the budget"
+                    );
+                }
+                // And the whole frame, shading included, comes back.
+                let mut out = vec![Vec::new()];
+                render_rig(&scene, std::slice::from_ref(&cam), vp, &mut out);
+                assert_eq!(out[0].len(), 40 * 14 * 3);
             }
         }
     }
