@@ -80,6 +80,24 @@ enum BenchCommand {
 enum DatasetCommand {
     /// Sample count, chunks, cameras and simulators of a dataset (torn chunks are reported).
     Info { dir: std::path::PathBuf },
+    /// Train a representation on a dataset as `run` does (model, loss, training and map-fit
+    /// settings of the experiment config) and measure it: gradient shares per loss term, the
+    /// viewpoint probe, the decoder's error, learned against translation maps. Writes
+    /// `OUT/models/rep-<family>-<theme>-s<seed>{.ot,-diagnostics.json}`.
+    Representation {
+        dir: std::path::PathBuf,
+        /// Experiment preset (TOML), e.g. configs/quick.toml.
+        #[arg(long)]
+        config: Option<std::path::PathBuf>,
+        /// Override a config value, e.g. --set representation.train.epochs=10 (repeatable).
+        #[arg(long = "set", value_name = "KEY=VALUE")]
+        set: Vec<String>,
+        /// Output directory (its checkpoints/ let a second call resume).
+        #[arg(long, short)]
+        out: std::path::PathBuf,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
 }
 
 #[derive(Subcommand)]
@@ -120,7 +138,7 @@ fn main() -> Result<()> {
     let rt = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()?;
-    rt.block_on(async move {
+    let out = rt.block_on(async move {
         match cli.command {
             Command::Run(args) => {
                 let ext = args.external;
@@ -130,6 +148,16 @@ fn main() -> Result<()> {
             Command::Sim(args) => cli_sim::run(args).await,
             Command::Bench { what } => bench(what).await,
             Command::Params { op } => params_cmd(op).await,
+            Command::Dataset {
+                op:
+                    DatasetCommand::Representation {
+                        dir,
+                        config,
+                        set,
+                        out,
+                        seed,
+                    },
+            } => representation_cmd(&dir, config.as_deref(), &set, &out, seed),
             Command::Dataset {
                 op: DatasetCommand::Info { dir },
             } => {
@@ -149,7 +177,48 @@ fn main() -> Result<()> {
                 Ok(())
             }
         }
-    })
+    });
+    // An embedded simulator stuck inside a step (rendering, in `block_in_place`) would keep the
+    // runtime's drop waiting for it forever, and a learner that has already failed with a clear
+    // error would never exit. Give blocking work a moment, then leave it behind.
+    rt.shutdown_timeout(Duration::from_secs(5));
+    out
+}
+
+fn representation_cmd(
+    dir: &std::path::Path,
+    config: Option<&std::path::Path>,
+    set: &[String],
+    out: &std::path::Path,
+    seed: u64,
+) -> Result<()> {
+    let cfg = learner::experiment::ExperimentConfig::load(config, set)?;
+    if cfg.threads > 0 {
+        tch::set_num_threads(cfg.threads);
+    }
+    let device = learner::parse_device(&cfg.device)?;
+    let data = learner::Dataset::open(dir).with_context(|| format!("opening {}", dir.display()))?;
+    let family: bridge::wire::Family = data
+        .spec()
+        .family
+        .as_deref()
+        .context("the dataset does not record its family")?
+        .parse()
+        .map_err(anyhow::Error::msg)?;
+    let theme = data
+        .metas()
+        .next()
+        .map(|m| m.theme.clone())
+        .context("the dataset is empty")?;
+    let model = learner::dagger::train_representation_stage(
+        &cfg, out, device, family, &theme, seed, &data,
+    )?;
+    let path = out
+        .join("models")
+        .join(format!("rep-{family}-{theme}-s{seed}.ot"));
+    model.save(&path)?;
+    println!("{}", path.display());
+    Ok(())
 }
 
 async fn bench(what: BenchCommand) -> Result<()> {
