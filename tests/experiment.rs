@@ -303,3 +303,87 @@ fn count_samples(dir: &Path) -> usize {
         .and_then(|n| n.trim().parse().ok())
         .unwrap_or_else(|| panic!("no sample count in {text}"))
 }
+
+/// SIGKILL between an episode's commit and the learner's record of it in `state.json`: the
+/// resumed learner finds the episode in the dataset (its chunk carries the job key) and does not
+/// collect it again. Three routes on two simulators, so the kill lands while the third runs.
+#[test]
+fn learner_killed_between_commit_and_state_never_duplicates_an_episode() {
+    let tmp = tempfile::tempdir().unwrap();
+    let prefix = prefix("exactly-once");
+    let port = free_port();
+    let config = tiny_config(tmp.path(), 60);
+    let text = std::fs::read_to_string(&config)
+        .unwrap()
+        .replace("routes = [1, 2]\n", "routes = [1, 2, 3]\n")
+        .replace(
+            "setups = [\"center\", \"equivariant\", \"all-cameras\", \"noise-0.1\", \"random-map\", \"translation-map\"]",
+            "setups = [\"center\"]",
+        );
+    std::fs::write(&config, text).unwrap();
+    let run_dir = tmp.path().join("run");
+    let _sims = start_sims(
+        "ground",
+        "x",
+        2,
+        &zenoh_flags(&prefix, Some(port), &[]),
+        None,
+    );
+    let flags = zenoh_flags(&prefix, None, &[port]);
+    let urban = run_dir.join("data").join("ground-urban");
+    let chunks = |d: &Path| {
+        std::fs::read_dir(d.join("chunks"))
+            .map(|r| {
+                r.filter_map(|e| e.ok())
+                    .filter(|e| e.path().extension().is_some_and(|x| x == "eqc"))
+                    .count()
+            })
+            .unwrap_or(0)
+    };
+    let log1 = tmp.path().join("learner1.log");
+    let mut first = Proc::start(
+        "learner",
+        &learner_args(&config, &run_dir, &flags),
+        Some(&log1),
+    );
+    wait_until(
+        "the first committed episode",
+        Duration::from_secs(300),
+        || chunks(&urban) >= 1,
+    );
+    first.kill();
+    let state = std::fs::read_to_string(run_dir.join("state.json")).unwrap_or_default();
+    assert!(
+        !state.contains("collect/ground-urban"),
+        "the kill came after the state was saved: nothing to test\n{state}"
+    );
+    let committed = chunks(&urban);
+    assert!(
+        (1..3).contains(&committed),
+        "{committed} chunks at the kill"
+    );
+
+    let log2 = tmp.path().join("learner2.log");
+    let mut second = Proc::start(
+        "learner",
+        &learner_args(&config, &run_dir, &flags),
+        Some(&log2),
+    );
+    assert_eq!(
+        second.wait(Duration::from_secs(400)),
+        Some(true),
+        "resumed learner failed:\n{}",
+        std::fs::read_to_string(&log2).unwrap_or_default()
+    );
+    let log2 = std::fs::read_to_string(&log2).unwrap();
+    assert!(
+        log2.contains("episodes already committed by an earlier invocation"),
+        "{log2}"
+    );
+    // Exactly one chunk per route, each a whole episode of 61 bundles.
+    for theme in ["urban", "rural"] {
+        let d = run_dir.join("data").join(format!("ground-{theme}"));
+        assert_eq!(chunks(&d), 3, "{theme}: chunks");
+        assert_eq!(count_samples(&d), 3 * 61, "{theme}: samples");
+    }
+}

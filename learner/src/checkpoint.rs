@@ -32,6 +32,10 @@ pub struct EpochLog {
     /// Mean validation losses after the epoch (None without a validation split).
     pub val: Option<LossValues>,
     pub seconds: f64,
+    /// Each weighted term's gradient on the encoder at the epoch's start (representation
+    /// training; absent for policies and for an epoch resumed mid-way).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub grad_shares: Option<crate::diagnostics::GradientShares>,
 }
 
 /// Loop counters and history saved with a checkpoint.

@@ -112,6 +112,14 @@ pub async fn run(args: RunArgs, external: bool) -> Result<()> {
     )];
     let mut family_notes = Vec::new();
     for &family in &cfg.families {
+        let name = format!(
+            "{family}-{}-s{}",
+            cfg.themes.of(family).representation,
+            cfg.seeds[0]
+        );
+        if let Some(n) = report::diagnostics_note(&dir, &name)? {
+            family_notes.push((family, n));
+        }
         report::plot_cte(&dir, &results, family)?;
         report::plot_trajectories(&dir, &results, family)?;
         match reconstructions(&dir, &cfg, family, device) {

@@ -4,6 +4,7 @@
 //! directory, so a learner restarted on the same directory resumes where it stopped.
 
 use crate::dataset::{write_atomic, Dataset, DatasetSpec, Sample};
+use crate::diagnostics;
 use crate::error::{IoContext, LearnerError, Result};
 use crate::evaluation::{EvalRow, ParamChangeRecord, Results};
 use crate::experiment::ExperimentConfig;
@@ -290,7 +291,8 @@ impl Experiment {
                     }
                 }
                 if b.done {
-                    for s in episodes.remove(&job.key).unwrap_or_default() {
+                    for mut s in episodes.remove(&job.key).unwrap_or_default() {
+                        s.meta.job.clone_from(&job.key);
                         d.append(s)?;
                     }
                     d.commit()?;
@@ -344,6 +346,7 @@ impl Experiment {
         .into_iter()
         .filter(|j| !self.state.collected.contains(&j.key))
         .collect();
+        let jobs = skip_committed(jobs, &ds);
         if !jobs.is_empty() {
             tracing::info!(family = %family, theme, episodes = jobs.len(), "collecting expert demonstrations");
             let out = self.run_jobs(pool, jobs, None, Some((&mut ds, 0))).await?;
@@ -367,70 +370,22 @@ impl Experiment {
         self.apply_params(&format!("representation {family}/{theme}/seed {seed}"))?;
         let name = format!("{family}-{theme}-s{seed}");
         let path = self.dir.join("models").join(format!("rep-{name}.ot"));
-        let mut model =
-            RepresentationModel::new(&self.cfg.model, data.spec().n_cams(), self.device)?;
         if path.exists() {
+            let mut model =
+                RepresentationModel::new(&self.cfg.model, data.spec().n_cams(), self.device)?;
             model.load(&path)?;
             return Ok(model);
         }
-        let mut rc = RepresentationTrainConfig {
-            model: self.cfg.model.clone(),
-            loss: self.cfg.representation.loss,
-            train: self.cfg.representation.train.clone(),
-        };
-        rc.train.seed = seed;
-        let ckpt = self.dir.join("checkpoints").join(format!("rep-{name}"));
-        tracing::info!(family = %family, theme, seed, samples = data.len(), "training representation");
-        let (model, report) =
-            training::train_representation(&rc, data, None, Some(&ckpt), self.device)?;
-        if let Some(l) = report.final_losses() {
-            tracing::info!(family = %family, theme, rc = l.rc, eq = l.eq, eq_rc = l.eq_rc, "representation trained");
-        }
-        std::fs::create_dir_all(path.parent().unwrap_or(&self.dir)).at(&self.dir)?;
-        if let Some(c) = data.spec().camera_index(POLICY_CAMERA) {
-            let fit = &self.cfg.representation.map_fit;
-            // The agreement below looks at up to 256 samples spread over the dataset; the fit
-            // needs them all. Either way every image is encoded once.
-            let step = (data.len() / 256).max(1);
-            let sample: Vec<usize> = (0..data.len()).step_by(step).take(256).collect();
-            let all: Vec<usize> = (0..data.len()).collect();
-            let encoded = if fit.epochs > 0 { &all } else { &sample };
-            let cache = EmbeddingCache::compute(&model, data, encoded, 256, true)?;
-            let names = &data.spec().camera_names;
-            let z = if fit.epochs > 0 {
-                let r = training::fit_maps_from(&model, &cache, c, fit, seed)?;
-                let ratios: Vec<String> =
-                    r.to.iter()
-                        .zip(r.ratio_before.iter().zip(&r.ratio_after))
-                        .map(|(&j, (b, a))| format!("{}: {b:.2} → {a:.2}", names[j]))
-                        .collect();
-                tracing::info!(family = %family, theme, best_epoch = r.best_epoch, steps = r.steps,
-                    elapsed_s = r.elapsed_s, ?ratios, "maps fitted to the frozen encoder (validation shift ratio)");
-                write_atomic(
-                    &self
-                        .dir
-                        .join("models")
-                        .join(format!("rep-{name}-map-fit.json")),
-                    &serde_json::to_vec_pretty(&r)?,
-                )?;
-                let rows: Vec<i64> = sample.iter().map(|&i| i as i64).collect();
-                cache.z.index_select(0, &Tensor::from_slice(&rows))
-            } else {
-                cache.z.shallow_clone()
-            };
-            // Do the maps move embeddings the way the cameras do? The policy's augmented rows
-            // are only as good as that.
-            let agreement = agreement_lines(
-                &crate::losses::shift_agreement(&model, &z.to_device(self.device), c),
-                names,
-            );
-            tracing::info!(family = %family, theme, ?agreement, "maps from the center camera");
-        }
-        model.save(&path)?;
-        write_atomic(
-            &self.dir.join("models").join(format!("rep-{name}.json")),
-            &serde_json::to_vec_pretty(&report.history)?,
+        let model = train_representation_stage(
+            &self.cfg,
+            &self.dir,
+            self.device,
+            family,
+            theme,
+            seed,
+            data,
         )?;
+        model.save(&path)?;
         Ok(model)
     }
 
@@ -622,6 +577,7 @@ impl Experiment {
                                 DriverMode::Mixed { beta },
                                 None,
                             );
+                            let jobs = skip_committed(jobs, &ds);
                             self.run_jobs(&mut pool, jobs, Some(&mut prev), Some((&mut ds, it)))
                                 .await?;
                             self.state.dagger_done.push(collect_key);
@@ -711,6 +667,140 @@ impl Experiment {
         self.save_state()?;
         Ok(self.results())
     }
+}
+
+/// Trains the representation `{family}-{theme}-s{seed}` of `cfg` on `data` (resuming from its
+/// checkpoints under `dir`), measures it before and after ([`diagnostics`]), fits its maps when
+/// `representation.map_fit` asks for it, and writes the diagnostics and the map fit's report
+/// under `dir/models/`. The caller saves the model.
+pub fn train_representation_stage(
+    cfg: &ExperimentConfig,
+    dir: &std::path::Path,
+    device: tch::Device,
+    family: Family,
+    theme: &str,
+    seed: u64,
+    data: &Dataset,
+) -> Result<RepresentationModel> {
+    let name = format!("{family}-{theme}-s{seed}");
+    let path = dir.join("models").join(format!("rep-{name}.ot"));
+    let mut rc = RepresentationTrainConfig {
+        model: cfg.model.clone(),
+        loss: cfg.representation.loss,
+        train: cfg.representation.train.clone(),
+    };
+    rc.train.seed = seed;
+    let ckpt = dir.join("checkpoints").join(format!("rep-{name}"));
+    let all: Vec<usize> = (0..data.len()).collect();
+    let held_out = diagnostics::held_out(data, &all);
+    let center = data.spec().camera_index(POLICY_CAMERA);
+    // The untrained network, drawn exactly as training draws it: what training adds to (or
+    // removes from) random convolutional features.
+    let before = match center {
+        Some(c) => {
+            let fresh = training::init_representation(&cfg.model, seed, data, device)?;
+            let z = EmbeddingCache::compute(&fresh, data, &all, 256, true)?.z;
+            Some(diagnostics::Snapshot::take(
+                &fresh, data, &all, &z, &held_out, c,
+            )?)
+        }
+        None => None,
+    };
+    tracing::info!(family = %family, theme, seed, samples = data.len(), "training representation");
+    let (model, report) = training::train_representation(&rc, data, None, Some(&ckpt), device)?;
+    if let Some(l) = report.final_losses() {
+        tracing::info!(family = %family, theme, rc = l.rc, eq = l.eq, eq_rc = l.eq_rc,
+            steps = report.steps, "representation trained");
+    }
+    std::fs::create_dir_all(path.parent().unwrap_or(dir)).at(dir)?;
+    if let (Some(c), Some(before)) = (center, before) {
+        let fit = &cfg.representation.map_fit;
+        let cache = EmbeddingCache::compute(&model, data, &all, 256, true)?;
+        let z = cache.z.to_device(device);
+        let names = &data.spec().camera_names;
+        let after = diagnostics::Snapshot::take(&model, data, &all, &z, &held_out, c)?;
+        let maps_joint = diagnostics::MapRatios::measure(&model, &z, c, &held_out, names);
+        let maps_fitted = if fit.epochs > 0 {
+            let r = training::fit_maps_from(&model, &cache, c, fit, seed)?;
+            let ratios: Vec<String> =
+                r.to.iter()
+                    .zip(r.ratio_before.iter().zip(&r.ratio_after))
+                    .map(|(&j, (b, a))| format!("{}: {b:.2} → {a:.2}", names[j]))
+                    .collect();
+            tracing::info!(family = %family, theme, best_epoch = r.best_epoch, steps = r.steps,
+                elapsed_s = r.elapsed_s, ?ratios, "maps fitted to the frozen encoder (validation shift ratio)");
+            write_atomic(
+                &dir.join("models").join(format!("rep-{name}-map-fit.json")),
+                &serde_json::to_vec_pretty(&r)?,
+            )?;
+            Some(diagnostics::MapRatios::measure(
+                &model, &z, c, &held_out, names,
+            ))
+        } else {
+            None
+        };
+        // Do the maps move embeddings the way the cameras do? The policy's augmented rows
+        // are only as good as that.
+        let agreement = agreement_lines(&crate::losses::shift_agreement(&model, &z, c), names);
+        tracing::info!(family = %family, theme, ?agreement, "maps from the center camera");
+        let last_batch: Vec<usize> = all
+            .iter()
+            .step_by((all.len() / 64).max(1))
+            .take(64)
+            .copied()
+            .collect();
+        let cams: Vec<usize> = (0..model.n_cams).collect();
+        let final_shares = diagnostics::gradient_shares(
+            &model,
+            &data.batch_images(&last_batch, &cams, device),
+            &rc.loss,
+        );
+        let diag = diagnostics::RepresentationDiagnostics {
+            loss: rc.loss,
+            steps: report.steps,
+            epochs: report.history.len(),
+            n_train_samples: report.n_train,
+            n_probe_val_samples: held_out.iter().filter(|&&v| v).count(),
+            gradient_shares: report
+                .history
+                .iter()
+                .filter_map(|e| e.grad_shares)
+                .chain(std::iter::once(final_shares))
+                .collect(),
+            before,
+            after,
+            maps_joint,
+            maps_fitted,
+        };
+        diag.log(family, theme);
+        write_atomic(
+            &dir.join("models")
+                .join(format!("rep-{name}-diagnostics.json")),
+            &serde_json::to_vec_pretty(&diag)?,
+        )?;
+    }
+    write_atomic(
+        &dir.join("models").join(format!("rep-{name}.json")),
+        &serde_json::to_vec_pretty(&report.history)?,
+    )?;
+    Ok(model)
+}
+
+/// `jobs` less those whose episode is already in `ds` (committed by an earlier invocation that
+/// died before it recorded the job as done in `state.json`).
+fn skip_committed(jobs: Vec<EpisodeJob>, ds: &Dataset) -> Vec<EpisodeJob> {
+    let done = ds.job_keys();
+    let (skip, run): (Vec<_>, Vec<_>) = jobs
+        .into_iter()
+        .partition(|j| done.contains(j.key.as_str()));
+    if !skip.is_empty() {
+        tracing::info!(
+            dataset = %ds.dir().display(),
+            jobs = ?skip.iter().map(|j| j.key.as_str()).collect::<Vec<_>>(),
+            "episodes already committed by an earlier invocation: not collected again"
+        );
+    }
+    run
 }
 
 /// One "camera: cos C ratio R" entry per target camera, for the logs.

@@ -105,6 +105,11 @@ pub struct SampleMeta {
     /// Route seed of the episode (0 in datasets written before it was recorded).
     #[serde(default)]
     pub route: u64,
+    /// Key of the learner's job (one episode) that collected the sample, written with the
+    /// episode's chunk: the chunk *is* the record that the job is done, so a learner killed
+    /// between the commit and its `state.json` never collects the episode twice.
+    #[serde(default, skip_serializing_if = "String::is_empty")]
+    pub job: String,
 }
 
 /// One multi-camera sample to append.
@@ -176,6 +181,7 @@ impl Sample {
                 dagger_iteration,
                 theme: theme.to_string(),
                 route,
+                job: String::new(),
             },
         })
     }
@@ -674,6 +680,14 @@ impl Dataset {
             .collect()
     }
 
+    /// Job keys of every committed sample (see [`SampleMeta::job`]).
+    pub fn job_keys(&self) -> std::collections::BTreeSet<&str> {
+        self.metas()
+            .map(|m| m.job.as_str())
+            .filter(|k| !k.is_empty())
+            .collect()
+    }
+
     pub fn meta(&self, i: usize) -> &SampleMeta {
         let (c, k) = self.locate(i);
         &c.metas[k]
@@ -781,6 +795,7 @@ pub(crate) mod tests {
             dagger_iteration: 0,
             theme: "rural".into(),
             route: 0,
+            job: String::new(),
         }
     }
 

@@ -8,6 +8,8 @@
 //! - [`optim`]: Adam on VarStore tensors with saveable state.
 //! - [`checkpoint`]: atomic checkpoints (weights, optimizer, counters) for exact resume.
 //! - [`training`]: representation learning and policy learning loops.
+//! - [`diagnostics`]: what the representation learns and keeps (gradient shares per loss term,
+//!   viewpoint probe, decoder error, learned maps against the translation map).
 //! - [`setups`]: policy training data for every setup (center, equivariant, all-cameras,
 //!   noise-σ, random-map, translation-map).
 //! - [`policy`]: the deployable encoder + policy with batched inference.
@@ -19,6 +21,7 @@ pub mod checkpoint;
 pub mod dagger;
 pub mod dataset;
 pub mod device;
+pub mod diagnostics;
 pub mod error;
 pub mod evaluation;
 pub mod experiment;

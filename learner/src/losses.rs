@@ -13,7 +13,7 @@
 //! which is what the paper's choice of λ assumes. In `L_eq` the target `z(I_j)` is not detached:
 //! θ receives gradient through both sides, as in the paper's joint optimisation of θ and M.
 
-use crate::models::RepresentationModel;
+use crate::models::{EmbeddingMap, RepresentationModel};
 use serde::{Deserialize, Serialize};
 use tch::{Kind, Reduction, Tensor};
 
@@ -223,22 +223,17 @@ pub struct ShiftAgreement {
     pub ratio: f64,
 }
 
-/// [`ShiftAgreement`] of the maps out of `from`, on embeddings `z: [B, n, D]` of every camera
+/// [`ShiftAgreement`] of `map` out of `from` (learned, translation, ...), on embeddings `z: [B, n, D]` of every camera
 /// (on the model's device).
-pub fn shift_agreement(
-    model: &RepresentationModel,
-    z: &Tensor,
-    from: usize,
-) -> Vec<ShiftAgreement> {
+pub fn shift_agreement(map: &dyn EmbeddingMap, z: &Tensor, from: usize) -> Vec<ShiftAgreement> {
     tch::no_grad(|| {
         let n = z.size()[1] as usize;
         let zf = z.select(1, from as i64);
         (0..n)
             .filter(|&j| j != from)
-            .filter_map(|j| {
-                let m = model.learned_map(from, j)?;
+            .map(|j| {
                 let zj = z.select(1, j as i64);
-                let zp = m.forward(&zf);
+                let zp = map.map(&zf, from, j);
                 let (pred, real) = (&zp - &zf, &zj - &zf);
                 let norms = pred.norm_scalaropt_dim(2, [1i64].as_slice(), false)
                     * real.norm_scalaropt_dim(2, [1i64].as_slice(), false);
@@ -247,11 +242,11 @@ pub fn shift_agreement(
                 let cos = dots / norms.clamp_min(1e-12);
                 let ratio = (&zp - &zj).square().sum(Kind::Float)
                     / real.square().sum(Kind::Float).clamp_min(1e-12);
-                Some(ShiftAgreement {
+                ShiftAgreement {
                     to: j,
                     cos: cos.mean(Kind::Float).double_value(&[]),
                     ratio: ratio.double_value(&[]),
-                })
+                }
             })
             .collect()
     })

@@ -107,6 +107,9 @@ pub struct ModelConfig {
     /// has no such layer); it fixes the scale of each embedding, but not a collapse of all
     /// embeddings towards one vector.
     pub normalize_embedding: bool,
+    /// Start the decoder's output at the training images' mean colour instead of mid-grey
+    /// (the paper does not say how its decoder is initialised). Default true.
+    pub decoder_mean_init: bool,
 }
 
 impl Default for ModelConfig {
@@ -120,6 +123,7 @@ impl Default for ModelConfig {
             map_residual: true,
             policy_hidden: vec![100, 50, 10],
             normalize_embedding: false,
+            decoder_mean_init: true,
         }
     }
 }
@@ -277,6 +281,20 @@ impl Encoder {
         }
     }
 
+    /// Every trainable tensor of the encoder (handles to the same variables).
+    pub fn parameters(&self) -> Vec<Tensor> {
+        let layers = self
+            .convs
+            .iter()
+            .map(|c| (&c.ws, c.bs.as_ref()))
+            .chain(std::iter::once((&self.embed.ws, self.embed.bs.as_ref())));
+        layers
+            .flat_map(|(w, b)| {
+                std::iter::once(w.shallow_clone()).chain(b.map(|b| b.shallow_clone()))
+            })
+            .collect()
+    }
+
     /// Parameters of the convolutions only (not the embedding layer).
     pub fn conv_parameter_count(&self) -> i64 {
         self.convs
@@ -343,6 +361,25 @@ impl Decoder {
             start: [c_last, h_last, w_last],
             layers,
         })
+    }
+
+    /// Sets the output layer's bias so that an embedding decoding to no feature at all yields
+    /// `rgb` (the data's mean colour, in `(0, 1)`): the sigmoid's logit of it. With a zero bias
+    /// an untrained decoder draws mid-grey, further from the images than their mean is.
+    pub fn set_output_colour(&mut self, rgb: [f64; 3]) {
+        if let Some(last) = self.layers.last_mut() {
+            let logit: Vec<f32> = rgb
+                .iter()
+                .map(|&c| {
+                    let c = c.clamp(1e-3, 1.0 - 1e-3);
+                    (c / (1.0 - c)).ln() as f32
+                })
+                .collect();
+            tch::no_grad(|| {
+                last.bs
+                    .copy_(&Tensor::from_slice(&logit).to_device(last.bs.device()))
+            });
+        }
     }
 
     /// Embeddings `[N, D]` → images `[N, 3, H, W]` in `(0, 1)`.

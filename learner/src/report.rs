@@ -149,6 +149,82 @@ pub fn write_report(
     Ok(md)
 }
 
+/// The representation diagnostics of `models/rep-<name>-diagnostics.json` as a markdown note
+/// (`None` when the run wrote none, e.g. a rig without a center camera).
+pub fn diagnostics_note(dir: &Path, name: &str) -> Result<Option<String>> {
+    let path = dir
+        .join("models")
+        .join(format!("rep-{name}-diagnostics.json"));
+    let bytes = match std::fs::read(&path) {
+        Ok(b) => b,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+        Err(e) => return Err(e).at(&path),
+    };
+    let d: crate::diagnostics::RepresentationDiagnostics = serde_json::from_slice(&bytes)?;
+    let mut md = String::new();
+    let _ = writeln!(
+        md,
+        "Representation `{name}`: loss λ = ({}, {}, {}), {} Adam steps over {} epochs on {} samples; \
+         probes and decoder on {} held-out samples (whole episodes).\n",
+        d.loss.rc, d.loss.eq, d.loss.eq_rc, d.steps, d.epochs, d.n_train_samples, d.n_probe_val_samples
+    );
+    let _ = writeln!(md, "| measure | untrained | trained |\n|---|---|---|");
+    let (b, a) = (&d.before, &d.after);
+    let _ = writeln!(
+        md,
+        "| probe R²: camera lateral offset | {:.3} | {:.3} |",
+        b.probe.lateral_offset_r2, a.probe.lateral_offset_r2
+    );
+    if let (Some(vb), Some(va)) = (b.probe.vertical_offset_r2, a.probe.vertical_offset_r2) {
+        let _ = writeln!(
+            md,
+            "| probe R²: camera vertical offset | {vb:.3} | {va:.3} |"
+        );
+    }
+    let _ = writeln!(
+        md,
+        "| probe R²: cross-track error (center camera) | {:.3} | {:.3} |",
+        b.probe.cte_r2, a.probe.cte_r2
+    );
+    let _ = writeln!(
+        md,
+        "| decoder error / image spread | {:.2} | {:.2} |",
+        b.decoder_ratio, a.decoder_ratio
+    );
+    let share = |g: Option<&crate::diagnostics::GradientShares>| {
+        g.map(|g| {
+            let [r, e, q] = g.shares();
+            format!("{:.0} / {:.0} / {:.0} %", 100.0 * r, 100.0 * e, 100.0 * q)
+        })
+        .unwrap_or_default()
+    };
+    let _ = writeln!(
+        md,
+        "| gradient on the encoder, rc / eq / eq-rc | {} | {} |",
+        share(d.gradient_shares.first()),
+        share(d.gradient_shares.last())
+    );
+    let ratios = |v: &[f64]| {
+        v.iter()
+            .map(|r| format!("{r:.2}"))
+            .collect::<Vec<_>>()
+            .join(", ")
+    };
+    let _ = write!(
+        md,
+        "\nHeld-out shift ratio ‖M(Z_c) − Z_j‖² / ‖Z_c − Z_j‖² for {} (1: no better than predicting no change): \
+         jointly trained maps {}, translation map {}",
+        d.maps_joint.to.join(", "),
+        ratios(&d.maps_joint.learned),
+        ratios(&d.maps_joint.translation)
+    );
+    if let Some(f) = &d.maps_fitted {
+        let _ = write!(md, ", maps after the post-hoc fit {}", ratios(&f.learned));
+    }
+    let _ = writeln!(md, ".");
+    Ok(Some(md))
+}
+
 /// Cross-track error vs DAgger iteration, one line per setup.
 pub fn plot_cte(dir: &Path, results: &Results, family: Family) -> Result<()> {
     let agg = aggregate(results, family);

@@ -11,6 +11,7 @@
 
 use crate::checkpoint::{self, CheckpointState, EpochLog};
 use crate::dataset::Dataset;
+use crate::diagnostics::{self, GradientShares};
 use crate::error::{LearnerError, Result};
 use crate::losses::{self, LossTerms, LossValues, LossWeights};
 use crate::models::{ModelConfig, RepresentationModel};
@@ -179,6 +180,8 @@ struct LoopArgs<'a> {
     cfg: &'a TrainConfig,
     ckpt_dir: Option<&'a Path>,
     config_json: serde_json::Value,
+    /// Measured at the start of every epoch and logged with it (representation training).
+    grad_shares: Option<&'a dyn Fn() -> GradientShares>,
 }
 
 fn run_loop(
@@ -269,6 +272,10 @@ fn run_loop(
             format!("{} epoch {}/{}", args.kind, st.epoch + 1, cfg.epochs),
         );
         pb.set_position(st.batch_in_epoch as u64);
+        let shares = match args.grad_shares {
+            Some(f) if st.batch_in_epoch == 0 => Some(f()),
+            _ => None,
+        };
         while st.batch_in_epoch < n_batches {
             st.elapsed_s = elapsed0 + started.elapsed().as_secs_f64();
             let over_steps = cfg.max_steps.is_some_and(|m| st.step >= m);
@@ -313,11 +320,14 @@ fn run_loop(
         train.add_scaled(&st.epoch_sum, 1.0 / st.epoch_batches.max(1) as f64);
         let val = (!args.val.is_empty()).then(|| evaluate(&args.val, bs, loss));
         let line = format!(
-            "{} epoch {}/{}: train {train}{}",
+            "{} epoch {}/{}: train {train}{}{}",
             args.kind,
             st.epoch + 1,
             cfg.epochs,
-            val.map(|v| format!("; val {v}")).unwrap_or_default()
+            val.map(|v| format!("; val {v}")).unwrap_or_default(),
+            shares
+                .map(|g| format!("; gradient on the encoder at the epoch's start: {g}"))
+                .unwrap_or_default()
         );
         // Policy heads train in seconds, dozens per run: their epochs would drown the log.
         if args.kind == "policy" {
@@ -330,6 +340,7 @@ fn run_loop(
             train,
             val,
             seconds: t_epoch.elapsed().as_secs_f64(),
+            grad_shares: shares,
         });
         st.epoch += 1;
         st.batch_in_epoch = 0;
@@ -382,10 +393,33 @@ pub fn train_representation(
             cfg.model.width()
         )));
     }
-    tch::manual_seed(cfg.train.seed as i64);
-    let mut model = RepresentationModel::new(&cfg.model, spec.n_cams(), device)?;
+    let mut model = init_representation(&cfg.model, cfg.train.seed, dataset, device)?;
     let report = train_representation_model(&mut model, cfg, dataset, indices, ckpt_dir)?;
     Ok((model, report))
+}
+
+/// A representation model as training starts it: weights drawn after `tch::manual_seed(seed)`,
+/// the decoder's output at the dataset's mean colour when `cfg.decoder_mean_init` (estimated on
+/// up to 256 samples spread over the dataset, every camera).
+pub fn init_representation(
+    cfg: &ModelConfig,
+    seed: u64,
+    dataset: &Dataset,
+    device: tch::Device,
+) -> Result<RepresentationModel> {
+    tch::manual_seed(seed as i64);
+    let n_cams = dataset.spec().n_cams();
+    let mut model = RepresentationModel::new(cfg, n_cams, device)?;
+    if cfg.decoder_mean_init && !dataset.is_empty() {
+        let step = (dataset.len() / 256).max(1);
+        let idx: Vec<usize> = (0..dataset.len()).step_by(step).take(256).collect();
+        let cams: Vec<usize> = (0..n_cams).collect();
+        let x = dataset.batch_images(&idx, &cams, device); // [B, n, 3, H, W]
+        let mean = x.mean_dim([0i64, 1, 3, 4].as_slice(), false, Kind::Double);
+        let rgb: Vec<f64> = Vec::<f64>::try_from(&mean.to_device(tch::Device::Cpu))?;
+        model.decoder.set_output_colour([rgb[0], rgb[1], rgb[2]]);
+    }
+    Ok(model)
 }
 
 /// Like [`train_representation`] on an existing model (e.g. to fine-tune).
@@ -410,6 +444,17 @@ pub fn train_representation_model(
         let x = dataset.batch_images(idx, &cams, device);
         losses::representation_losses(m, &x, &weights)
     };
+    // One fixed batch, so that the shares of successive epochs are comparable.
+    let probe_batch: Vec<usize> = val
+        .iter()
+        .chain(&train)
+        .take(cfg.train.batch_size.max(1))
+        .copied()
+        .collect();
+    let shares = || {
+        let x = dataset.batch_images(&probe_batch, &cams, device);
+        diagnostics::gradient_shares(m, &x, &weights)
+    };
     let args = LoopArgs {
         kind: "representation",
         train,
@@ -417,6 +462,7 @@ pub fn train_representation_model(
         cfg: &cfg.train,
         ckpt_dir,
         config_json: serde_json::to_value(cfg)?,
+        grad_shares: Some(&shares),
     };
     let r = run_loop(&mut vs, args, &loss);
     model.vs = vs;
@@ -632,6 +678,7 @@ pub fn train_policy_head(
         cfg,
         ckpt_dir,
         config_json: serde_json::to_value(cfg)?,
+        grad_shares: None,
     };
     let val_rows = args.val.clone();
     let r = run_loop(&mut vs, args, &loss);
