@@ -155,6 +155,13 @@ pub struct ProbeReport {
     /// The vehicle's signed cross-track error, from the center camera's embedding (what a
     /// policy must read to steer back).
     pub cte_r2: f64,
+    /// Each side camera's lateral offset from the center camera, from the change of embedding
+    /// `z_j − z_c`: what the maps must predict. A view-invariant encoder drives it to 0.
+    #[serde(default)]
+    pub lateral_shift_r2: f64,
+    /// The same for the vertical offset (`None` when all cameras share one height).
+    #[serde(default)]
+    pub vertical_shift_r2: Option<f64>,
 }
 
 impl std::fmt::Display for ProbeReport {
@@ -163,7 +170,16 @@ impl std::fmt::Display for ProbeReport {
         if let Some(v) = self.vertical_offset_r2 {
             write!(f, ", vertical offset R² {v:.3}")?;
         }
-        write!(f, ", cross-track error R² {:.3}", self.cte_r2)
+        write!(f, ", cross-track error R² {:.3}", self.cte_r2)?;
+        write!(
+            f,
+            "; from z_j − z_c: lateral shift R² {:.3}",
+            self.lateral_shift_r2
+        )?;
+        if let Some(v) = self.vertical_shift_r2 {
+            write!(f, ", vertical shift R² {v:.3}")?;
+        }
+        Ok(())
     }
 }
 
@@ -213,10 +229,36 @@ pub fn viewpoint_probe(
         .map(|&i| data.meta(i).cross_track_error)
         .collect();
     let cte_r2 = ridge_r2(&z.select(1, center as i64), &Tensor::from_slice(&cte), val)?;
+    // Rows (sample, side camera): z_j − z_c against p_j − p_c.
+    let sides: Vec<i64> = (0..cams).filter(|&j| j != center as i64).collect();
+    let zc = z.select(1, center as i64).unsqueeze(1);
+    let diff = (z.index_select(1, &Tensor::from_slice(&sides).to_device(z.device())) - zc)
+        .reshape([n * sides.len() as i64, d]);
+    let val_sides: Vec<bool> = val
+        .iter()
+        .flat_map(|&v| std::iter::repeat_n(v, sides.len()))
+        .collect();
+    let shift = |axis: usize| {
+        let v: Vec<f32> = (0..n)
+            .flat_map(|_| {
+                sides
+                    .iter()
+                    .map(|&j| pos[j as usize][axis] - pos[center][axis])
+            })
+            .collect();
+        Tensor::from_slice(&v)
+    };
+    let lateral_shift_r2 = ridge_r2(&diff, &shift(1), &val_sides)?;
+    let vertical_shift_r2 = match vertical_offset_r2 {
+        Some(_) => Some(ridge_r2(&diff, &shift(2), &val_sides)?),
+        None => None,
+    };
     Ok(ProbeReport {
         lateral_offset_r2,
         vertical_offset_r2,
         cte_r2,
+        lateral_shift_r2,
+        vertical_shift_r2,
     })
 }
 
@@ -404,6 +446,7 @@ mod tests {
             rc: 1.0,
             eq: 1.0,
             eq_rc: 0.0,
+            ..LossWeights::default()
         };
         let g1 = gradient_shares(&m, &x, &w);
         assert!(g1.norms[0] > 0.0 && g1.norms[1] > 0.0 && g1.norms[2] == 0.0);

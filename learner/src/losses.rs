@@ -27,6 +27,20 @@ pub struct LossWeights {
     pub eq: f64,
     /// λ3, reconstruction through the maps.
     pub eq_rc: f64,
+    /// How each pair's L_eq term is scaled (see [`EqForm`]).
+    pub eq_form: EqForm,
+}
+
+/// The form of L_eq's per-pair term.
+#[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq, Eq, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum EqForm {
+    /// The paper's: the per-element mean squared error of the embeddings.
+    Paper,
+    /// That error divided by the target embeddings' spread over the batch (1 = no better than
+    /// predicting the batch mean), so that shrinking every embedding gains nothing.
+    #[default]
+    Spread,
 }
 
 impl Default for LossWeights {
@@ -35,6 +49,7 @@ impl Default for LossWeights {
             rc: 1.0,
             eq: 10.0,
             eq_rc: 1.0,
+            eq_form: EqForm::default(),
         }
     }
 }
@@ -162,6 +177,7 @@ pub(crate) fn representation_losses_terms(
             // 1.0 means "no better than predicting the batch mean", so the terms have about the
             // same scale as the paper asks. One spread per camera serves every pair into it.
             let spreads: Vec<Tensor> = (0..n)
+                .filter(|_| w.eq_form == EqForm::Spread)
                 .map(|j| {
                     let target = zc.select(1, j);
                     (&target - target.mean_dim(0, true, Kind::Float))
@@ -174,7 +190,11 @@ pub(crate) fn representation_losses_terms(
                 .iter()
                 .zip(&mapped)
                 .map(|(&(_, j), zp)| {
-                    zp.mse_loss(&zc.select(1, j as i64), Reduction::Mean) / &spreads[j]
+                    let mse = zp.mse_loss(&zc.select(1, j as i64), Reduction::Mean);
+                    match w.eq_form {
+                        EqForm::Spread => mse / &spreads[j],
+                        EqForm::Paper => mse,
+                    }
                 })
                 .collect();
             eq = Tensor::stack(&per_pair, 0).sum(Kind::Float);

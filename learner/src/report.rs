@@ -164,9 +164,14 @@ pub fn diagnostics_note(dir: &Path, name: &str) -> Result<Option<String>> {
     let mut md = String::new();
     let _ = writeln!(
         md,
-        "Representation `{name}`: loss λ = ({}, {}, {}), {} Adam steps over {} epochs on {} samples; \
+        "Representation `{name}`: loss λ = ({}, {}, {}), L_eq in the {} form, {} Adam steps over {} epochs on {} samples; \
          probes and decoder on {} held-out samples (whole episodes).\n",
-        d.loss.rc, d.loss.eq, d.loss.eq_rc, d.steps, d.epochs, d.n_train_samples, d.n_probe_val_samples
+        d.loss.rc, d.loss.eq, d.loss.eq_rc,
+        match d.loss.eq_form {
+            crate::losses::EqForm::Paper => "paper's (per-element mean squared error)",
+            crate::losses::EqForm::Spread => "spread-scaled (error / the target embeddings' spread over the batch)",
+        },
+        d.steps, d.epochs, d.n_train_samples, d.n_probe_val_samples
     );
     let _ = writeln!(md, "| measure | untrained | trained |\n|---|---|---|");
     let (b, a) = (&d.before, &d.after);
@@ -186,6 +191,17 @@ pub fn diagnostics_note(dir: &Path, name: &str) -> Result<Option<String>> {
         "| probe R²: cross-track error (center camera) | {:.3} | {:.3} |",
         b.probe.cte_r2, a.probe.cte_r2
     );
+    let _ = writeln!(
+        md,
+        "| probe R²: side camera's lateral offset from z_j − z_c | {:.3} | {:.3} |",
+        b.probe.lateral_shift_r2, a.probe.lateral_shift_r2
+    );
+    if let (Some(vb), Some(va)) = (b.probe.vertical_shift_r2, a.probe.vertical_shift_r2) {
+        let _ = writeln!(
+            md,
+            "| probe R²: side camera's vertical offset from z_j − z_c | {vb:.3} | {va:.3} |"
+        );
+    }
     let _ = writeln!(
         md,
         "| decoder error / image spread | {:.2} | {:.2} |",
