@@ -60,6 +60,7 @@ pub async fn run(args: RunArgs, external: bool) -> Result<()> {
                     cfg.sims.camera_offset,
                     Some(cfg.model.width() as u32),
                     Some(cfg.model.height() as u32),
+                    cfg.sims.labels.parse().map_err(anyhow::Error::msg)?,
                 );
                 let mut ac = AdapterConfig::new(id, sim_adapters::default_speed(family), rig);
                 ac.action_deadline = Duration::from_millis(cfg.sims.deadline_ms);
@@ -119,6 +120,21 @@ pub async fn run(args: RunArgs, external: bool) -> Result<()> {
         );
         if let Some(n) = report::diagnostics_note(&dir, &name)? {
             family_notes.push((family, n));
+        }
+        let policy_data = dir
+            .join("data")
+            .join(format!("{family}-{}", cfg.themes.of(family).policy));
+        if let Some(n) = Dataset::open(&policy_data)
+            .ok()
+            .and_then(|d| report::labels_note(&d))
+        {
+            family_notes.push((
+                family,
+                format!(
+                    "{n} Embedded simulators were started with `sims.labels = \"{}\"`.",
+                    cfg.sims.labels
+                ),
+            ));
         }
         report::plot_cte(&dir, &results, family)?;
         report::plot_trajectories(&dir, &results, family)?;

@@ -5,7 +5,7 @@ use bridge::wire::Family;
 use bridge::{NodeId, ZenohArgs};
 use clap::{Args, Subcommand};
 use sim_adapters::adapter::{Adapter, AdapterConfig};
-use sim_adapters::{default_rig, default_speed, RigConfig};
+use sim_adapters::{default_rig, default_speed, LabelSource, RigConfig};
 use std::path::PathBuf;
 use std::time::Duration;
 
@@ -41,6 +41,10 @@ pub struct ServeArgs {
     /// Lateral offset of the side cameras, m.
     #[arg(long)]
     pub camera_offset: Option<f32>,
+    /// Label corrections declared per camera: `expert` (the simulator's expert response to
+    /// the camera's displacement) or `paper` (the paper's constants).
+    #[arg(long, default_value = "expert")]
+    pub labels: LabelSource,
     #[arg(long)]
     pub width: Option<u32>,
     #[arg(long)]
@@ -86,12 +90,14 @@ pub fn rig(
     offset: Option<f32>,
     width: Option<u32>,
     height: Option<u32>,
+    labels: LabelSource,
 ) -> RigConfig {
     let d = default_rig(family);
     RigConfig {
         camera_offset: offset.unwrap_or(d.camera_offset),
         width: width.unwrap_or(d.width),
         height: height.unwrap_or(d.height),
+        labels,
     }
 }
 
@@ -102,7 +108,7 @@ pub async fn run(args: SimArgs) -> Result<()> {
                 Family::Ground => "rural".into(),
                 Family::Flying => "park".into(),
             });
-            let r = rig(s.family, None, s.width, s.height);
+            let r = rig(s.family, None, s.width, s.height, LabelSource::Expert);
             sim_adapters::write_rig_snapshot(
                 &s.out, s.family, &theme, s.seed, s.progress, &r, s.scale,
             )
@@ -133,7 +139,13 @@ pub async fn serve(args: ServeArgs) -> Result<()> {
         let mut cfg = AdapterConfig::new(
             id,
             args.speed.unwrap_or(default_speed(args.family)),
-            rig(args.family, args.camera_offset, args.width, args.height),
+            rig(
+                args.family,
+                args.camera_offset,
+                args.width,
+                args.height,
+                args.labels,
+            ),
         );
         cfg.lockstep = !args.free_running;
         cfg.action_deadline = Duration::from_millis(args.deadline_ms);

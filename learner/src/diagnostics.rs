@@ -162,6 +162,14 @@ pub struct ProbeReport {
     /// The same for the vertical offset (`None` when all cameras share one height).
     #[serde(default)]
     pub vertical_shift_r2: Option<f64>,
+    /// Each camera's label (expert action + that camera's correction), from that camera's
+    /// embedding, mean over the actions: what the all-cameras policy learns, read linearly.
+    #[serde(default)]
+    pub label_r2: f64,
+    /// Mean over the embedding's dimensions of their standard deviation over the samples (the
+    /// scale the policy head sees; it is only centred).
+    #[serde(default)]
+    pub embedding_std: f64,
 }
 
 impl std::fmt::Display for ProbeReport {
@@ -171,6 +179,7 @@ impl std::fmt::Display for ProbeReport {
             write!(f, ", vertical offset R² {v:.3}")?;
         }
         write!(f, ", cross-track error R² {:.3}", self.cte_r2)?;
+        write!(f, ", label R² {:.3}", self.label_r2)?;
         write!(
             f,
             "; from z_j − z_c: lateral shift R² {:.3}",
@@ -179,7 +188,7 @@ impl std::fmt::Display for ProbeReport {
         if let Some(v) = self.vertical_shift_r2 {
             write!(f, ", vertical shift R² {v:.3}")?;
         }
-        Ok(())
+        write!(f, "; embedding std {:.3}", self.embedding_std)
     }
 }
 
@@ -253,12 +262,34 @@ pub fn viewpoint_probe(
         Some(_) => Some(ridge_r2(&diff, &shift(2), &val_sides)?),
         None => None,
     };
+    let n_actions = data.spec().n_actions as usize;
+    let mut labels = vec![Vec::with_capacity(flat.size()[0] as usize); n_actions];
+    for &i in indices {
+        let a = data.action(i);
+        for cam in 0..cams as usize {
+            let corr = data.label_correction(i, cam)?;
+            for (k, l) in labels.iter_mut().enumerate() {
+                l.push(a[k] + corr[k]);
+            }
+        }
+    }
+    let mut label_r2 = 0.0;
+    for l in &labels {
+        label_r2 += ridge_r2(&flat, &Tensor::from_slice(l), &val_rows)? / n_actions.max(1) as f64;
+    }
+    let embedding_std = flat
+        .to_kind(Kind::Double)
+        .std_dim(0, true, false)
+        .mean(Kind::Double)
+        .double_value(&[]);
     Ok(ProbeReport {
         lateral_offset_r2,
         vertical_offset_r2,
         cte_r2,
         lateral_shift_r2,
         vertical_shift_r2,
+        label_r2,
+        embedding_std,
     })
 }
 

@@ -30,6 +30,16 @@ pub fn autonomy_pct(taken_s: f64, elapsed_s: f64) -> f64 {
 }
 
 impl EvalRow {
+    /// Interventions per minute of simulated held-out driving.
+    pub fn interventions_per_min(&self) -> f64 {
+        let minutes = self.episodes.iter().map(|e| e.sim_time_s).sum::<f64>() / 60.0;
+        if minutes > 0.0 {
+            self.interventions as f64 / minutes
+        } else {
+            0.0
+        }
+    }
+
     pub fn from_outcomes(
         family: Family,
         setup: &str,
@@ -107,6 +117,8 @@ pub struct Aggregate {
     pub seeds: usize,
     pub cte: (f64, f64),
     pub interventions: (f64, f64),
+    /// Interventions per minute of held-out driving (the totals depend on the routes' length).
+    pub interventions_per_min: (f64, f64),
     pub autonomy: (f64, f64),
 }
 
@@ -142,6 +154,7 @@ pub fn aggregate(results: &Results, family: Family) -> Vec<Aggregate> {
                 seeds: rows.len(),
                 cte: f(|r| r.mean_cte_m),
                 interventions: f(|r| r.interventions as f64),
+                interventions_per_min: f(EvalRow::interventions_per_min),
                 autonomy: f(|r| r.autonomy_pct),
             });
         }

@@ -109,6 +109,9 @@ pub struct SimsConfig {
     pub per_family: usize,
     /// Lateral offset of the side cameras, m (default: the family's).
     pub camera_offset: Option<f32>,
+    /// Label corrections the embedded simulators declare: `expert` (each simulator's expert
+    /// response to a camera's displacement) or `paper` (the paper's constants).
+    pub labels: String,
     pub deadline_ms: u64,
     /// How long to wait for simulators to appear, s.
     pub discovery_timeout_s: f64,
@@ -119,6 +122,7 @@ impl Default for SimsConfig {
         SimsConfig {
             per_family: 2,
             camera_offset: None,
+            labels: "expert".into(),
             deadline_ms: 5000,
             discovery_timeout_s: 30.0,
         }

@@ -8,6 +8,7 @@
 //! - [`optim`]: Adam on VarStore tensors with saveable state.
 //! - [`checkpoint`]: atomic checkpoints (weights, optimizer, counters) for exact resume.
 //! - [`training`]: representation learning and policy learning loops.
+//! - [`statistics`]: paired comparisons of the setups with hierarchical bootstrap intervals.
 //! - [`diagnostics`]: what the representation learns and keeps (gradient shares per loss term,
 //!   viewpoint probe, decoder error, learned maps against the translation map).
 //! - [`setups`]: policy training data for every setup (center, equivariant, all-cameras,
@@ -32,6 +33,7 @@ pub mod policy;
 pub mod report;
 pub mod setups;
 pub mod simpool;
+pub mod statistics;
 pub mod training;
 
 #[cfg(test)]

@@ -30,11 +30,13 @@ pub fn write_report(
     notes: &[String],
     family_notes: &[(Family, String)],
 ) -> Result<String> {
-    std::fs::write(
-        dir.join("results.json"),
-        serde_json::to_vec_pretty(results)?,
-    )
-    .at(dir.join("results.json"))?;
+    let stats = crate::statistics::compute(results, 2000, 0);
+    let mut json = serde_json::to_value(results)?;
+    if let Some(o) = json.as_object_mut() {
+        o.insert("statistics".into(), serde_json::to_value(&stats)?);
+    }
+    std::fs::write(dir.join("results.json"), serde_json::to_vec_pretty(&json)?)
+        .at(dir.join("results.json"))?;
     let c = &results.config;
     let mut md = String::new();
     let _ = writeln!(md, "# equibridge run `{}`\n", results.name);
@@ -87,17 +89,19 @@ pub fn write_report(
             "## {family}\n\nRepresentation and maps trained in `{}` (out of distribution), policies trained and tested in `{}`{in_dist}.\n",
             th.representation, th.policy
         );
-        let _ = writeln!(md, "### DAgger iteration 0\n\n| setup | interventions | autonomy (%) | cross-track error (m) |\n|---|---|---|---|");
+        let _ = writeln!(md, "### DAgger iteration 0\n\n| setup | interventions | interventions / min | autonomy (%) | cross-track error (m) |\n|---|---|---|---|---|");
         for a in agg.iter().filter(|a| a.iteration == 0) {
             let _ = writeln!(
                 md,
-                "| {} | {} | {} | {} |",
+                "| {} | {} | {} | {} | {} |",
                 a.setup,
                 pm(a.interventions, 1),
+                pm(a.interventions_per_min, 2),
                 pm(a.autonomy, 1),
                 pm(a.cte, 2)
             );
         }
+        paired_section(&mut md, &stats, *family);
         let its: Vec<u32> = {
             let mut v: Vec<u32> = agg.iter().map(|a| a.iteration).collect();
             v.sort_unstable();
@@ -149,6 +153,96 @@ pub fn write_report(
     Ok(md)
 }
 
+/// The label corrections the simulators of `data` declared (they label the side cameras of the
+/// all-cameras and augmented setups), one line.
+pub fn labels_note(data: &Dataset) -> Option<String> {
+    let names: Vec<String> = data.spec().camera_names.clone();
+    let per_sim: Vec<String> = data
+        .sims()
+        .map(|info| {
+            let cams: Vec<String> = info
+                .cameras
+                .iter()
+                .filter(|c| c.label_correction.iter().any(|&v| v != 0.0))
+                .map(|c| {
+                    let v: Vec<String> = c
+                        .label_correction
+                        .iter()
+                        .map(|v| format!("{v:+.4}"))
+                        .collect();
+                    format!("{} ⟨{}⟩", c.name, v.join(", "))
+                })
+                .collect();
+            format!(
+                "`{}` ({}): {}",
+                info.sim_id,
+                info.simulator,
+                cams.join(", ")
+            )
+        })
+        .collect();
+    (!per_sim.is_empty()).then(|| {
+        format!(
+            "Label corrections declared by the simulators (added to the expert's action for each camera of {}): {}.",
+            names.join("/"),
+            per_sim.join("; ")
+        )
+    })
+}
+
+/// The paired comparisons of `family`: equivariant against every other setup, and the share of
+/// the center → all-cameras gap it closes, per DAgger iteration.
+fn paired_section(md: &mut String, stats: &crate::statistics::Statistics, family: Family) {
+    let paired: Vec<_> = stats.paired.iter().filter(|p| p.family == family).collect();
+    if paired.is_empty() {
+        return;
+    }
+    let _ = writeln!(
+        md,
+        "\n### Paired comparisons\n\nEvery setup ran on the same seeds, routes and start states: differences are taken per \
+         (seed, route) episode, intervals are 95 % hierarchical bootstrap intervals ({} resamples of seeds, then of routes \
+         within each seed). Negative: equivariant stays closer to the path.\n",
+        stats.resamples
+    );
+    let _ = writeln!(
+        md,
+        "| iteration | comparison | episodes | Δ cross-track error (m) | 95 % interval | interval excludes 0 |\n|---|---|---|---|---|---|"
+    );
+    for p in &paired {
+        let _ = writeln!(
+            md,
+            "| {} | {} − {} | {} | {:+.3} | [{:+.3}, {:+.3}] | {} |",
+            p.iteration,
+            p.subject,
+            p.other,
+            p.episodes,
+            p.mean,
+            p.lo,
+            p.hi,
+            if p.separated() { "yes" } else { "no" }
+        );
+    }
+    for g in stats.gap_closed.iter().filter(|g| g.family == family) {
+        let _ = writeln!(
+            md,
+            "\nIteration {}: equivariant closes {:.0} % of the center → all-cameras cross-track error gap \
+             (95 % interval [{:.0} %, {:.0} %], {} episodes over {} seeds{}).",
+            g.iteration,
+            100.0 * g.share,
+            100.0 * g.lo,
+            100.0 * g.hi,
+            g.episodes,
+            g.seeds,
+            if g.undefined_resamples > 0 {
+                format!("; {} resamples without a positive gap left out", g.undefined_resamples)
+            } else {
+                String::new()
+            }
+        );
+    }
+    let _ = writeln!(md);
+}
+
 /// The representation diagnostics of `models/rep-<name>-diagnostics.json` as a markdown note
 /// (`None` when the run wrote none, e.g. a rig without a center camera).
 pub fn diagnostics_note(dir: &Path, name: &str) -> Result<Option<String>> {
@@ -190,6 +284,16 @@ pub fn diagnostics_note(dir: &Path, name: &str) -> Result<Option<String>> {
         md,
         "| probe R²: cross-track error (center camera) | {:.3} | {:.3} |",
         b.probe.cte_r2, a.probe.cte_r2
+    );
+    let _ = writeln!(
+        md,
+        "| probe R²: each camera's label (expert action + correction) | {:.3} | {:.3} |",
+        b.probe.label_r2, a.probe.label_r2
+    );
+    let _ = writeln!(
+        md,
+        "| embedding std (mean over dimensions) | {:.3} | {:.3} |",
+        b.probe.embedding_std, a.probe.embedding_std
     );
     let _ = writeln!(
         md,

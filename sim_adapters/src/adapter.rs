@@ -257,6 +257,7 @@ impl Adapter {
                 .params
                 .get_i64("height")
                 .unwrap_or(self.cfg.rig.height as i64) as u32,
+            labels: self.cfg.rig.labels,
         }
     }
 

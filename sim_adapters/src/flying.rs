@@ -5,7 +5,7 @@ use crate::ground::{build_cameras, gaussian, track_curvature};
 use crate::render::{render_rig, render_rig_some, Camera, Scene, VehiclePose};
 use crate::rig::{default_rig, validate_rig};
 use crate::scenery::{flying_scene, Theme};
-use crate::simulator::{EpisodeConfig, RigConfig, SimError, Simulator};
+use crate::simulator::{EpisodeConfig, LabelSource, RigConfig, SimError, Simulator};
 use crate::track::{wrap_angle, Projection, Trail3};
 use bridge::wire::{ActionSpec, CameraInfo, Family, ImageEncoding, ImageSpec, Pose, VehicleState};
 use glam::{Vec2, Vec3};
@@ -30,19 +30,53 @@ pub const OFF_COURSE_DISTANCE: f32 = 2.5;
 
 const THEMES: [&str; 2] = ["park", "city"];
 
+/// The expert's yaw law: δyaw per step (rad, clockwise +) for a vehicle `lateral` m right of
+/// the trail, `heading_error` rad off its heading, where it curves by `kref` 1/m.
+pub fn yaw_law(speed: f32, lateral: f32, heading_error: f32, kref: f32) -> f32 {
+    let kappa = track_curvature(speed, lateral, heading_error, kref);
+    (-kappa * speed * DT).clamp(-MAX_DYAW, MAX_DYAW)
+}
+
+/// The expert's altitude law: δz per step (m, downward +) for a vehicle `above` m over the
+/// trail, which climbs by `climb` m over the coming step.
+pub fn climb_law(above: f32, climb: f32) -> f32 {
+    (0.5 * above - climb).clamp(-MAX_DZ, MAX_DZ)
+}
+
+/// Label correction ⟨δyaw, δz⟩ of a camera at body offset `(y left, z up)` (see
+/// [`LabelSource`]).
+pub fn camera_correction(y: f32, z: f32, labels: LabelSource) -> [f32; 2] {
+    let sign = |v: f32| v.signum() * f32::from(v != 0.0);
+    match labels {
+        LabelSource::Paper => [0.03 * sign(y), 0.5 * sign(z)],
+        // A vehicle standing at that camera: `y` m left of the trail (lateral −y), `z` m above.
+        LabelSource::Expert => [
+            yaw_law(DEFAULT_SPEED, -y, 0.0, 0.0) - yaw_law(DEFAULT_SPEED, 0.0, 0.0, 0.0),
+            climb_law(z, 0.0) - climb_law(0.0, 0.0),
+        ],
+    }
+}
+
 /// Cameras of the flying rig, in wire order: left, center, right, top, bottom.
 pub fn flying_cameras(rig: &RigConfig) -> Vec<CameraInfo> {
     let d = rig.camera_offset;
     let v = VERTICAL_OFFSET;
     [
-        ("left", [0.0, d, 0.0], [0.03, 0.0]),
-        ("center", [0.0, 0.0, 0.0], [0.0, 0.0]),
-        ("right", [0.0, -d, 0.0], [-0.03, 0.0]),
-        ("top", [0.0, 0.0, v], [0.0, 0.5]),
-        ("bottom", [0.0, 0.0, -v], [0.0, -0.5]),
+        ("left", [0.0, d, 0.0]),
+        ("center", [0.0, 0.0, 0.0]),
+        ("right", [0.0, -d, 0.0]),
+        ("top", [0.0, 0.0, v]),
+        ("bottom", [0.0, 0.0, -v]),
     ]
     .iter()
-    .map(|&(name, position, corr)| CameraInfo {
+    .map(|&(name, position)| {
+        (
+            name,
+            position,
+            camera_correction(position[1], position[2], rig.labels),
+        )
+    })
+    .map(|(name, position, corr)| CameraInfo {
         name: name.into(),
         pose: Pose {
             position,
@@ -164,13 +198,11 @@ impl FlyingSim {
         let p = &self.trail.path;
         let v = self.cfg.speed;
         let kref = p.curvature_at(self.proj.s + 0.5 * v * DT);
-        let kappa = track_curvature(v, self.proj.lateral, self.yaw - self.proj.heading, kref);
-        let dyaw_cw = (-kappa * v * DT).clamp(-MAX_DYAW, MAX_DYAW);
+        let dyaw_cw = yaw_law(v, self.proj.lateral, self.yaw - self.proj.heading, kref);
         // Follow the profile one step ahead and close half the remaining altitude error per step.
         let z_now = self.trail.z_at(self.proj.s);
         let z_next = self.trail.z_at(self.proj.s + v * DT);
-        let dz_down = (0.5 * (self.pos.z - z_now) + (z_now - z_next)).clamp(-MAX_DZ, MAX_DZ);
-        [dyaw_cw, dz_down]
+        [dyaw_cw, climb_law(self.pos.z - z_now, z_next - z_now)]
     }
 }
 
@@ -374,6 +406,7 @@ mod tests {
             camera_offset: 0.5,
             width: 96,
             height: 32,
+            labels: LabelSource::Expert,
         };
         let mut out = vec![Vec::new(); 5];
         for seed in 1u64..=3 {
@@ -429,9 +462,62 @@ mod tests {
             .into_iter()
             .map(|c| (c.name, c.label_correction))
             .collect();
-        assert_eq!(names[0], ("left".to_string(), vec![0.03, 0.0]));
-        assert_eq!(names[3], ("top".to_string(), vec![0.0, 0.5]));
-        assert_eq!(names[4], ("bottom".to_string(), vec![0.0, -0.5]));
+        // Left: turn right (clockwise +); top: descend (downward +); nothing else moves.
+        assert!(names[0].1[0] > 0.0 && names[0].1[1] == 0.0, "{names:?}");
+        assert_eq!(names[2].1, vec![-names[0].1[0], 0.0]);
+        assert!(names[3].1[0] == 0.0 && names[3].1[1] > 0.0, "{names:?}");
+        assert_eq!(names[4].1, vec![0.0, -names[3].1[1]]);
+        let paper = FlyingSim::new(RigConfig {
+            labels: LabelSource::Paper,
+            ..default_rig(Family::Flying)
+        });
+        let corr: Vec<Vec<f32>> = paper
+            .cameras()
+            .into_iter()
+            .map(|c| c.label_correction)
+            .collect();
+        assert_eq!(
+            corr,
+            [
+                [0.03, 0.0],
+                [0.0, 0.0],
+                [-0.03, 0.0],
+                [0.0, 0.5],
+                [0.0, -0.5]
+            ]
+            .map(|c| c.to_vec())
+        );
+    }
+
+    /// Each camera's expert label is the change of the expert's command with the vehicle
+    /// standing where that camera is (beside or above the trail) on a real route.
+    #[test]
+    fn expert_labels_are_the_experts_response_at_each_camera() {
+        let mut sim = FlyingSim::new(default_rig(Family::Flying));
+        for progress in [0.15f32, 0.5, 0.85] {
+            sim.place_on_route(progress, 0.0, 0.0);
+            let on_path = sim.expert_command();
+            for c in sim.cameras() {
+                let [_, y, z] = c.pose.position;
+                sim.place_on_route(progress, -y, z);
+                let there = sim.expert_command();
+                for k in 0..2 {
+                    assert!(
+                        (there[k] - on_path[k] - c.label_correction[k]).abs() < 1e-3,
+                        "{} action {k}: expert {} vs label {}",
+                        c.name,
+                        there[k] - on_path[k],
+                        c.label_correction[k]
+                    );
+                }
+            }
+        }
+        // About 7.5× below the paper's 0.03 rad for a 0.5 m offset: the paper's vehicle is not ours.
+        let left = &sim.cameras()[0];
+        assert!(
+            (0.003..0.006).contains(&left.label_correction[0]),
+            "{left:?}"
+        );
     }
 
     #[test]

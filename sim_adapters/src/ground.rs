@@ -4,7 +4,7 @@
 use crate::render::{render_rig, render_rig_some, Camera, Scene, VehiclePose};
 use crate::rig::{default_rig, validate_rig};
 use crate::scenery::{ground_scene, Theme};
-use crate::simulator::{EpisodeConfig, RigConfig, SimError, Simulator};
+use crate::simulator::{EpisodeConfig, LabelSource, RigConfig, SimError, Simulator};
 use crate::track::{wrap_angle, Projection, RoadTrack, LANE_WIDTH};
 use bridge::wire::{ActionSpec, CameraInfo, Family, ImageEncoding, ImageSpec, Pose, VehicleState};
 use glam::Vec2;
@@ -22,31 +22,47 @@ pub const CAMERA_HEIGHT: f32 = 1.4;
 /// Downward pitch of every camera, radians (6°).
 pub const CAMERA_PITCH: f32 = 0.105;
 pub const HFOV_DEG: f32 = 65.0;
-/// Label correction of the left camera (the right one gets the opposite).
-pub const SIDE_CORRECTION: f32 = 0.05;
+/// The paper's label correction of the left camera (the right one gets the opposite).
+pub const PAPER_SIDE_CORRECTION: f32 = 0.05;
+
+/// The expert's steering law: normalised steering (+ = right) for a vehicle `lateral` m right of
+/// the lane centre, `heading_error` rad off the lane's heading, where the lane curves by
+/// `kref` 1/m.
+pub fn steering_law(speed: f32, lateral: f32, heading_error: f32, kref: f32) -> f32 {
+    (-track_curvature(speed, lateral, heading_error, kref) / MAX_CURVATURE).clamp(-1.0, 1.0)
+}
+
+/// Label correction of a camera `y` m left of the vehicle's axis (see [`LabelSource`]).
+pub fn side_correction(y: f32, labels: LabelSource) -> f32 {
+    match labels {
+        LabelSource::Paper => PAPER_SIDE_CORRECTION * y.signum() * f32::from(y != 0.0),
+        // A vehicle standing at that camera is `y` m left of the lane centre: lateral −y.
+        LabelSource::Expert => {
+            steering_law(DEFAULT_SPEED, -y, 0.0, 0.0) - steering_law(DEFAULT_SPEED, 0.0, 0.0, 0.0)
+        }
+    }
+}
 
 const THEMES: [&str; 2] = ["rural", "urban"];
 
 /// Cameras of the ground rig, in wire order: left, center, right.
 pub fn ground_cameras(rig: &RigConfig) -> Vec<CameraInfo> {
-    [
-        ("left", rig.camera_offset, SIDE_CORRECTION),
-        ("center", 0.0, 0.0),
-        ("right", -rig.camera_offset, -SIDE_CORRECTION),
-    ]
-    .iter()
-    .map(|&(name, y, corr)| CameraInfo {
-        name: name.into(),
-        pose: Pose {
-            position: [1.2, y, CAMERA_HEIGHT],
-            yaw: 0.0,
-            pitch: CAMERA_PITCH,
-            roll: 0.0,
-        },
-        hfov_deg: HFOV_DEG,
-        label_correction: vec![corr],
-    })
-    .collect()
+    let d = rig.camera_offset;
+    [("left", d), ("center", 0.0), ("right", -d)]
+        .iter()
+        .map(|&(name, y)| (name, y, side_correction(y, rig.labels)))
+        .map(|(name, y, corr)| CameraInfo {
+            name: name.into(),
+            pose: Pose {
+                position: [1.2, y, CAMERA_HEIGHT],
+                yaw: 0.0,
+                pitch: CAMERA_PITCH,
+                roll: 0.0,
+            },
+            hfov_deg: HFOV_DEG,
+            label_correction: vec![corr],
+        })
+        .collect()
 }
 
 pub(crate) fn build_cameras(infos: &[CameraInfo], rig: &RigConfig) -> Vec<Camera> {
@@ -185,8 +201,7 @@ impl GroundSim {
         let v = self.cfg.speed;
         // Feedforward half a step ahead: the command acts over the whole coming step.
         let kref = r.curvature_at(self.proj.s + 0.5 * v * DT);
-        let kappa = track_curvature(v, self.proj.lateral, self.yaw - self.proj.heading, kref);
-        (-kappa / MAX_CURVATURE).clamp(-1.0, 1.0)
+        steering_law(v, self.proj.lateral, self.yaw - self.proj.heading, kref)
     }
 }
 
@@ -391,9 +406,49 @@ mod tests {
             cams.iter().map(|c| c.name.as_str()).collect::<Vec<_>>(),
             ["left", "center", "right"]
         );
-        assert_eq!(cams[0].label_correction, vec![0.05]);
-        assert_eq!(cams[2].label_correction, vec![-0.05]);
         assert!(cams[0].pose.position[1] > 0.0);
+        // The left camera's label steers right, the right one's left, the center's not at all.
+        assert!(cams[0].label_correction[0] > 0.0);
+        assert_eq!(cams[1].label_correction, vec![0.0]);
+        assert_eq!(cams[2].label_correction, vec![-cams[0].label_correction[0]]);
+        let paper = GroundSim::new(RigConfig {
+            labels: LabelSource::Paper,
+            ..default_rig(Family::Ground)
+        });
+        let corr: Vec<f32> = paper
+            .cameras()
+            .iter()
+            .map(|c| c.label_correction[0])
+            .collect();
+        assert_eq!(corr, [0.05, 0.0, -0.05]);
+    }
+
+    /// Each camera's expert label is what the expert does with the vehicle standing where that
+    /// camera is, less what it does on the lane centre: placed there on a real route, the
+    /// expert's action changes by exactly the declared correction.
+    #[test]
+    fn expert_labels_are_the_experts_response_at_each_camera() {
+        for offset in [0.25f32, 0.5, 1.0] {
+            let mut sim = GroundSim::new(RigConfig {
+                camera_offset: offset,
+                ..default_rig(Family::Ground)
+            });
+            for progress in [0.1f32, 0.45, 0.8] {
+                sim.place_on_route(progress, 0.0);
+                let on_path = sim.expert_action()[0];
+                for c in sim.cameras() {
+                    sim.place_on_route(progress, -c.pose.position[1]);
+                    let there = sim.expert_action()[0];
+                    assert!(
+                        (there - on_path - c.label_correction[0]).abs() < 1e-3,
+                        "{} at {offset} m: expert {} vs label {}",
+                        c.name,
+                        there - on_path,
+                        c.label_correction[0]
+                    );
+                }
+            }
+        }
     }
 
     #[test]
@@ -444,6 +499,7 @@ mod tests {
             camera_offset: 0.5,
             width: 200,
             height: 66,
+            labels: LabelSource::Expert,
         });
         sim.reset(&cfg(2, "rural")).expect("valid config");
         // On a straight-ish stretch with the car in the lane, the nearest centre-line dash.

@@ -4,7 +4,7 @@
 
 pub mod simulator;
 
-pub use simulator::{EpisodeConfig, RigConfig, SimError, Simulator};
+pub use simulator::{EpisodeConfig, LabelSource, RigConfig, SimError, Simulator};
 pub mod adapter;
 
 pub mod bench;

@@ -553,8 +553,8 @@ impl Grid {
             }
             t0 = t0.max((self.zmax - o.z) / d.z);
         }
-        // Also rejects NaN bounds (a NaN pose): `!(t0 < t1)` rather than `t0 >= t1`.
-        if !(t0 < t1) {
+        // Also rejects NaN bounds (a NaN pose), which compare as neither less nor greater.
+        if t0.partial_cmp(&t1) != Some(std::cmp::Ordering::Less) {
             return (None, 0);
         }
         let p = o + d * t0;

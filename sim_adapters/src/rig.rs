@@ -2,7 +2,7 @@
 
 use crate::flying::FlyingSim;
 use crate::ground::GroundSim;
-use crate::simulator::{RigConfig, SimError, Simulator};
+use crate::simulator::{LabelSource, RigConfig, SimError, Simulator};
 use bridge::wire::Family;
 
 /// Default rig of a family: 66×200 images (PilotNet's input); side cameras 0.25 m (ground) or
@@ -15,6 +15,7 @@ pub fn default_rig(family: Family) -> RigConfig {
         },
         width: 200,
         height: 66,
+        labels: LabelSource::Expert,
     }
 }
 

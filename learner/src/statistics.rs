@@ -1,0 +1,307 @@
+//! Paired comparisons of the setups (issue: results with power). Every setup is evaluated on the
+//! same seeds, routes and start states, so the unit of comparison is one (seed, route) episode
+//! and two setups are compared on the units they share. Intervals come from a hierarchical
+//! bootstrap: resample seeds (each seed trained its own policies), then routes within each drawn
+//! seed; percentiles 2.5 and 97.5 of the resampled statistic.
+
+use crate::evaluation::Results;
+use bridge::wire::Family;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+
+/// The setup whose effect is measured, and the two ends of the gap it should close.
+pub const SUBJECT: &str = "equivariant";
+pub const LOWER: &str = "center";
+pub const UPPER: &str = "all-cameras";
+
+/// `subject − other` in mean cross-track error (m) over shared episodes; negative: `subject`
+/// stays closer to the path.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct PairedDifference {
+    pub family: Family,
+    pub iteration: u32,
+    pub subject: String,
+    pub other: String,
+    pub seeds: usize,
+    pub episodes: usize,
+    pub mean: f64,
+    pub lo: f64,
+    pub hi: f64,
+}
+
+impl PairedDifference {
+    /// The interval excludes zero.
+    pub fn separated(&self) -> bool {
+        self.lo > 0.0 || self.hi < 0.0
+    }
+}
+
+/// Share of the `center → all-cameras` CTE gap that `equivariant` closes:
+/// `(cte_center − cte_equivariant) / (cte_center − cte_all)`.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct GapClosed {
+    pub family: Family,
+    pub iteration: u32,
+    pub seeds: usize,
+    pub episodes: usize,
+    pub share: f64,
+    pub lo: f64,
+    pub hi: f64,
+    /// Resamples where the gap was not positive (the share is undefined there); left out.
+    pub undefined_resamples: usize,
+}
+
+/// Everything [`compute`] finds, written into `results.json`.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq, Default)]
+pub struct Statistics {
+    pub resamples: usize,
+    pub paired: Vec<PairedDifference>,
+    pub gap_closed: Vec<GapClosed>,
+}
+
+/// `(seed, route)` → mean CTE of that episode, per `(family, setup, iteration)`.
+type Units = BTreeMap<(u64, u64), f64>;
+
+fn units(results: &Results) -> BTreeMap<(Family, String, u32), Units> {
+    let mut out: BTreeMap<(Family, String, u32), Units> = BTreeMap::new();
+    for r in &results.rows {
+        let u = out
+            .entry((r.family, r.setup.clone(), r.iteration))
+            .or_default();
+        for e in &r.episodes {
+            u.insert((r.seed, e.seed), e.mean_cte_m);
+        }
+    }
+    out
+}
+
+/// The units all of `sets` share, grouped by seed: `[(seed, [route, ...]), ...]`.
+fn shared(sets: &[&Units]) -> Vec<(u64, Vec<u64>)> {
+    let mut by_seed: BTreeMap<u64, Vec<u64>> = BTreeMap::new();
+    if let Some(first) = sets.first() {
+        for &(s, r) in first.keys() {
+            if sets.iter().all(|u| u.contains_key(&(s, r))) {
+                by_seed.entry(s).or_default().push(r);
+            }
+        }
+    }
+    by_seed.into_iter().collect()
+}
+
+/// Draws one hierarchical resample of `groups`: the units' `(seed, route)` keys.
+fn resample(groups: &[(u64, Vec<u64>)], rng: &mut ChaCha8Rng) -> Vec<(u64, u64)> {
+    let mut out = Vec::new();
+    for _ in 0..groups.len() {
+        let (seed, routes) = &groups[rng.gen_range(0..groups.len())];
+        for _ in 0..routes.len() {
+            out.push((*seed, routes[rng.gen_range(0..routes.len())]));
+        }
+    }
+    out
+}
+
+fn percentile(sorted: &[f64], p: f64) -> f64 {
+    if sorted.is_empty() {
+        return f64::NAN;
+    }
+    let k = (p * (sorted.len() - 1) as f64).round() as usize;
+    sorted[k.min(sorted.len() - 1)]
+}
+
+fn mean_over(u: &Units, keys: &[(u64, u64)]) -> f64 {
+    keys.iter().map(|k| u[k]).sum::<f64>() / keys.len().max(1) as f64
+}
+
+/// Paired differences of [`SUBJECT`] against every other setup, and the gap it closes, per
+/// family and DAgger iteration; `resamples` bootstrap draws from a ChaCha stream of `seed`.
+pub fn compute(results: &Results, resamples: usize, seed: u64) -> Statistics {
+    let all = units(results);
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut stats = Statistics {
+        resamples,
+        ..Statistics::default()
+    };
+    let keys: Vec<(Family, u32)> = {
+        let mut k: Vec<_> = all
+            .keys()
+            .filter(|(_, s, _)| s == SUBJECT)
+            .map(|(f, _, i)| (*f, *i))
+            .collect();
+        k.dedup();
+        k
+    };
+    for (family, it) in keys {
+        let subject = &all[&(family, SUBJECT.to_string(), it)];
+        for ((f, other, i), u) in &all {
+            if *f != family || *i != it || other == SUBJECT {
+                continue;
+            }
+            let groups = shared(&[subject, u]);
+            let n: usize = groups.iter().map(|g| g.1.len()).sum();
+            if n == 0 {
+                continue;
+            }
+            let point: Vec<(u64, u64)> = groups
+                .iter()
+                .flat_map(|(s, rs)| rs.iter().map(move |r| (*s, *r)))
+                .collect();
+            let diff = |k: &[(u64, u64)]| mean_over(subject, k) - mean_over(u, k);
+            let mut draws: Vec<f64> = (0..resamples)
+                .map(|_| diff(&resample(&groups, &mut rng)))
+                .collect();
+            draws.sort_by(f64::total_cmp);
+            stats.paired.push(PairedDifference {
+                family,
+                iteration: it,
+                subject: SUBJECT.into(),
+                other: other.clone(),
+                seeds: groups.len(),
+                episodes: n,
+                mean: diff(&point),
+                lo: percentile(&draws, 0.025),
+                hi: percentile(&draws, 0.975),
+            });
+        }
+        let (Some(lower), Some(upper)) = (
+            all.get(&(family, LOWER.to_string(), it)),
+            all.get(&(family, UPPER.to_string(), it)),
+        ) else {
+            continue;
+        };
+        let groups = shared(&[subject, lower, upper]);
+        let n: usize = groups.iter().map(|g| g.1.len()).sum();
+        if n == 0 {
+            continue;
+        }
+        let share = |k: &[(u64, u64)]| {
+            let (c, e, a) = (
+                mean_over(lower, k),
+                mean_over(subject, k),
+                mean_over(upper, k),
+            );
+            (c - a > 0.0).then(|| (c - e) / (c - a))
+        };
+        let point: Vec<(u64, u64)> = groups
+            .iter()
+            .flat_map(|(s, rs)| rs.iter().map(move |r| (*s, *r)))
+            .collect();
+        let mut undefined = 0;
+        let mut draws: Vec<f64> = (0..resamples)
+            .filter_map(|_| {
+                let v = share(&resample(&groups, &mut rng));
+                undefined += usize::from(v.is_none());
+                v
+            })
+            .collect();
+        draws.sort_by(f64::total_cmp);
+        stats.gap_closed.push(GapClosed {
+            family,
+            iteration: it,
+            seeds: groups.len(),
+            episodes: n,
+            share: share(&point).unwrap_or(f64::NAN),
+            lo: percentile(&draws, 0.025),
+            hi: percentile(&draws, 0.975),
+            undefined_resamples: undefined,
+        });
+    }
+    stats
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::evaluation::EvalRow;
+    use crate::experiment::ExperimentConfig;
+    use crate::simpool::EpisodeOutcome;
+
+    fn row(setup: &str, seed: u64, ctes: &[f64]) -> EvalRow {
+        let eps: Vec<EpisodeOutcome> = ctes
+            .iter()
+            .enumerate()
+            .map(|(r, &c)| EpisodeOutcome {
+                key: format!("eval/{r}"),
+                sim_id: "s".into(),
+                seed: 100 + r as u64,
+                steps: 10,
+                sim_time_s: 1.0,
+                interventions: 0,
+                mean_cte_m: c,
+                autonomy_pct: 100.0,
+                fallback_steps: 0,
+                takeover_s: 6.0,
+                trajectory: Vec::new(),
+            })
+            .collect();
+        EvalRow::from_outcomes(Family::Ground, setup, seed, 0, &eps, 0.0)
+    }
+
+    fn results(rows: Vec<EvalRow>) -> Results {
+        Results {
+            name: "t".into(),
+            config: ExperimentConfig::default(),
+            rows,
+            param_changes: Vec::new(),
+        }
+    }
+
+    #[test]
+    fn a_constant_paired_difference_has_a_zero_width_interval() {
+        // Equivariant is 0.1 m better than center on every episode, whatever the route's
+        // difficulty: the paired interval is exactly [-0.1, -0.1].
+        let mut rows = Vec::new();
+        for seed in 0..4 {
+            let base: Vec<f64> = (0..5)
+                .map(|r| 0.3 + 0.2 * r as f64 + 0.05 * seed as f64)
+                .collect();
+            rows.push(row("center", seed, &base));
+            rows.push(row(
+                "equivariant",
+                seed,
+                &base.iter().map(|c| c - 0.1).collect::<Vec<_>>(),
+            ));
+            rows.push(row(
+                "all-cameras",
+                seed,
+                &base.iter().map(|c| c - 0.2).collect::<Vec<_>>(),
+            ));
+        }
+        let s = compute(&results(rows), 500, 1);
+        let d = s.paired.iter().find(|p| p.other == "center").unwrap();
+        assert_eq!((d.seeds, d.episodes), (4, 20));
+        assert!(
+            (d.mean + 0.1).abs() < 1e-12 && (d.lo + 0.1).abs() < 1e-9 && (d.hi + 0.1).abs() < 1e-9
+        );
+        assert!(d.separated());
+        let g = &s.gap_closed[0];
+        assert!(
+            (g.share - 0.5).abs() < 1e-9 && (g.lo - 0.5).abs() < 1e-9,
+            "{g:?}"
+        );
+        assert_eq!(g.undefined_resamples, 0);
+    }
+
+    #[test]
+    fn noise_without_effect_straddles_zero_and_only_shared_units_count() {
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let mut rows = Vec::new();
+        for seed in 0..5 {
+            let c: Vec<f64> = (0..8).map(|_| rng.gen_range(0.2..0.6)).collect();
+            let e: Vec<f64> = (0..8).map(|_| rng.gen_range(0.2..0.6)).collect();
+            rows.push(row("center", seed, &c));
+            rows.push(row("equivariant", seed, &e));
+        }
+        // A setup evaluated on fewer routes is compared on those only.
+        rows.push(row("noise-0.1", 0, &[0.4, 0.4]));
+        let s = compute(&results(rows), 2000, 2);
+        let d = s.paired.iter().find(|p| p.other == "center").unwrap();
+        assert!(d.lo < 0.0 && d.hi > 0.0, "{d:?}");
+        assert!(!d.separated());
+        let n = s.paired.iter().find(|p| p.other == "noise-0.1").unwrap();
+        assert_eq!((n.seeds, n.episodes), (1, 2));
+        // No all-cameras rows: no gap to close.
+        assert!(s.gap_closed.is_empty());
+    }
+}
