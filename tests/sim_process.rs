@@ -71,8 +71,10 @@ async fn ground_sim_over_zenoh() {
     assert_eq!(info.family, Family::Ground);
     let names: Vec<_> = info.cameras.iter().map(|c| c.name.as_str()).collect();
     assert_eq!(names, ["left", "center", "right"]);
-    assert_eq!(info.cameras[0].label_correction, vec![0.05]);
-    assert_eq!(info.cameras[2].label_correction, vec![-0.05]);
+    // Derived from the expert: the left camera's label steers right, the right one's left.
+    let left = info.cameras[0].label_correction[0];
+    assert!(left > 0.0, "{left}");
+    assert_eq!(info.cameras[2].label_correction, vec![-left]);
     assert_eq!((info.image.width, info.image.height), (96, 32));
 
     // Bad control arguments: each a clear error, and the simulator goes on.

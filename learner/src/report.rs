@@ -223,6 +223,15 @@ fn paired_section(md: &mut String, stats: &crate::statistics::Statistics, family
         );
     }
     for g in stats.gap_closed.iter().filter(|g| g.family == family) {
+        if !g.share.is_finite() {
+            let _ = writeln!(
+                md,
+                "\nIteration {}: all-cameras is not closer to the path than center on these {} episodes, so there is no \
+                 gap for equivariant to close (the share is undefined).",
+                g.iteration, g.episodes
+            );
+            continue;
+        }
         let _ = writeln!(
             md,
             "\nIteration {}: equivariant closes {:.0} % of the center → all-cameras cross-track error gap \

@@ -44,13 +44,33 @@ THEMES = ["day"]
 STEERING_RANGE = math.pi / 4  # highway-env's ContinuousAction default, rad at |action| = 1
 VIEW_WIDTH_M, VIEW_NEAR_M, VIEW_FAR_M = 16.0, -2.0, 30.0
 SOURCE_SCALING = 10.0  # px per metre of the top-down render
-SIDE_CORRECTION = 0.05
+PAPER_SIDE_CORRECTION = 0.05  # the paper's ground label correction
 HFOV_DEG = 2 * math.degrees(math.atan2(VIEW_WIDTH_M / 2, VIEW_FAR_M))  # nominal, for SimInfo
 
 
 def _wrap(a: float) -> float:
     return (a + math.pi) % (2 * math.pi) - math.pi
 
+
+
+def lane_keeping_steering(speed: float, lat: float, course_error: float, kappa: float, length: float) -> float:
+    """The expert's law: normalised steering for a car `lat` m right of the lane centre whose
+    course is `course_error` rad off the lane's heading, where the lane curves by `kappa` 1/m."""
+    v = max(speed, 1.0)
+    heading_rate = v * kappa + 2.5 * _wrap(math.asin(float(np.clip(-0.8 * lat / v, -1, 1))) - course_error)
+    slip = math.asin(float(np.clip(length / 2 / v * heading_rate, -1, 1)))
+    steering = math.atan(2 * math.tan(slip))
+    return float(np.clip(steering / STEERING_RANGE, -1.0, 1.0))
+
+
+def side_correction(y: float, labels: str, length: float) -> float:
+    """Label correction of a camera `y` m left of the axis: with "expert", the expert's steering
+    for a car standing there (`y` m left of the lane centre, on course, on a straight lane, at the
+    default speed) less its steering on the centre line."""
+    if labels == "paper":
+        return math.copysign(PAPER_SIDE_CORRECTION, y) if y else 0.0
+    return (lane_keeping_steering(DEFAULT_SPEED, -y, 0.0, 0.0, length)
+            - lane_keeping_steering(DEFAULT_SPEED, 0.0, 0.0, 0.0, length))
 
 class HighwaySim(Simulator):
     """highway-env ego vehicle in lockstep; expert = lane keeping on the starting lane index."""
@@ -135,8 +155,9 @@ class HighwaySim(Simulator):
     def cameras(self) -> list[dict]:
         o = self.rig.camera_offset
         # A top-down view looks straight down (pitch π/2) from above the vehicle.
-        return [camera_info(n, [0.0, y, 10.0], 0.0, math.pi / 2, 0.0, HFOV_DEG, [c])
-                for n, y, c in (("left", o, SIDE_CORRECTION), ("center", 0.0, 0.0), ("right", -o, -SIDE_CORRECTION))]
+        return [camera_info(n, [0.0, y, 10.0], 0.0, math.pi / 2, 0.0, HFOV_DEG,
+                            [side_correction(y, self.rig.labels, self.ego.LENGTH)])
+                for n, y in (("left", o), ("center", 0.0), ("right", -o))]
 
     def image_spec(self) -> dict:
         return {"width": self.rig.width, "height": self.rig.height, "encoding": "rgb8"}
@@ -210,16 +231,11 @@ class HighwaySim(Simulator):
         """Lane keeping: curvature feedforward plus feedback on the heading error and on the
         lateral offset, converted through highway-env's kinematic bicycle to a steering angle."""
         s, lat, lane = self._local()
-        v = max(self.speed, 1.0)
         kappa = _wrap(lane.heading_at(s + 1.0) - lane.heading_at(s - 1.0)) / 2.0
-        heading_ref = lane.heading_at(s) + math.asin(float(np.clip(-0.8 * lat / v, -1, 1)))
         # The kinematic bicycle moves along heading + slip angle, not along its heading.
         prev_steer = float(getattr(self.ego, "action", {}).get("steering", 0.0))
-        course = self.ego.heading + math.atan(0.5 * math.tan(prev_steer))
-        heading_rate = v * kappa + 2.5 * _wrap(heading_ref - course)
-        slip = math.asin(float(np.clip(self.ego.LENGTH / 2 / v * heading_rate, -1, 1)))
-        steering = math.atan(2 * math.tan(slip))
-        return [float(np.clip(steering / STEERING_RANGE, -1.0, 1.0))]
+        course_error = _wrap(self.ego.heading + math.atan(0.5 * math.tan(prev_steer)) - lane.heading_at(s))
+        return [lane_keeping_steering(self.speed, lat, course_error, kappa, self.ego.LENGTH)]
 
     def state(self) -> dict:
         s, lat, lane = self._local()
@@ -250,7 +266,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                    help="other vehicles (default: none on the racetrack, 20 on the highway)")
 
     def make(args: argparse.Namespace) -> HighwaySim:
-        return HighwaySim(RigConfig(args.camera_offset, args.width, args.height), args.scenario, args.vehicles)
+        return HighwaySim(RigConfig(args.camera_offset, args.width, args.height, args.labels),
+                          args.scenario, args.vehicles)
 
     return run_adapter(make, p, argv)
 

@@ -82,6 +82,28 @@ with _quiet_stdout():
     import jsbsim
 
 
+
+def heading_offset(lat: float, speed: float) -> float:
+    """The expert's course offset (rad, clockwise +) for an aircraft `lat` m right of the trail:
+    the course that closes the lateral error with time constant TAU_LAT (right → turn left)."""
+    return math.asin(float(np.clip(-lat / TAU_LAT / max(speed, 1.0), -0.5, 0.5)))
+
+
+def altitude_offset(above: float) -> float:
+    """The expert's altitude setpoint offset (m) for an aircraft `above` m over the trail."""
+    return -float(np.clip(K_ALT * above, -10.0, 10.0))
+
+
+def camera_correction(y: float, z: float, labels: str) -> list[float]:
+    """Label correction ⟨δyaw, δz⟩ of a camera at (`y` m left, `z` m up): with "expert", the change
+    of the expert's command for an aircraft standing there, steady on the trail at the default
+    speed (its setpoints on the schedule, so the command is the setpoint offsets, clipped)."""
+    if labels == "paper":
+        sign = lambda v: math.copysign(1.0, v) if v else 0.0  # noqa: E731
+        return [0.03 * sign(y), 0.5 * sign(z)]
+    return [float(np.clip(heading_offset(-y, DEFAULT_SPEED), -MAX_DYAW, MAX_DYAW)),
+            float(np.clip(-altitude_offset(z), -MAX_DZ, MAX_DZ))]
+
 class Trail:
     """A 3-D reference path (world x, y and altitude above ground sampled along arclength `s`)
     with gates every GATE_SPACING metres and a painted ground mask for rendering."""
@@ -217,10 +239,10 @@ class JsbsimFlyer(Simulator):
 
     def cameras(self) -> list[dict]:
         d, v = self.rig.camera_offset, VERTICAL_OFFSET
-        rows = [("left", [0.0, d, 0.0], [0.03, 0.0]), ("center", [0.0, 0.0, 0.0], [0.0, 0.0]),
-                ("right", [0.0, -d, 0.0], [-0.03, 0.0]), ("top", [0.0, 0.0, v], [0.0, 0.5]),
-                ("bottom", [0.0, 0.0, -v], [0.0, -0.5])]
-        return [camera_info(n, pos, 0.0, CAMERA_PITCH, 0.0, HFOV_DEG, c) for n, pos, c in rows]
+        rows = [("left", [0.0, d, 0.0]), ("center", [0.0, 0.0, 0.0]), ("right", [0.0, -d, 0.0]),
+                ("top", [0.0, 0.0, v]), ("bottom", [0.0, 0.0, -v])]
+        return [camera_info(n, pos, 0.0, CAMERA_PITCH, 0.0, HFOV_DEG,
+                            camera_correction(pos[1], pos[2], self.rig.labels)) for n, pos in rows]
 
     def image_spec(self) -> dict:
         return {"width": self.rig.width, "height": self.rig.height, "encoding": "rgb8"}
@@ -429,10 +451,9 @@ class JsbsimFlyer(Simulator):
         # Off the trail: command a course relative to the trail that closes the lateral error
         # with time constant TAU_LAT (lat + = right → turn left), minus the course error the
         # aircraft already has (seen as its lateral rate), which damps the slow heading loop.
-        want_rate = -self.lat / TAU_LAT
-        hdg += math.degrees(math.asin(float(np.clip(want_rate / v, -0.5, 0.5))))
+        hdg += math.degrees(heading_offset(self.lat, v))
         hdg -= math.degrees(math.asin(float(np.clip(self.lat_rate / v, -0.5, 0.5))))
-        alt_ft -= float(np.clip(K_ALT * self.dz, -10.0, 10.0)) / FT  # above → lower the setpoint
+        alt_ft += altitude_offset(self.dz) / FT
         return list(self._toward(hdg, alt_ft))
 
     def state(self) -> dict:
@@ -459,7 +480,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                     speed=DEFAULT_SPEED, camera_offset=0.25)
 
     def make(args: argparse.Namespace) -> JsbsimFlyer:
-        return JsbsimFlyer(RigConfig(args.camera_offset, args.width, args.height))
+        return JsbsimFlyer(RigConfig(args.camera_offset, args.width, args.height, args.labels))
 
     return run_adapter(make, p, argv)
 

@@ -45,7 +45,7 @@ DEFAULT_SPEED = 8.0
 LANE_WIDTH = 3.5
 MAX_CURVATURE = 0.2  # 1/m at full steering: a 5 m turning radius
 CAMERA_X, CAMERA_HEIGHT, CAMERA_PITCH, HFOV_DEG = 1.2, 1.4, 0.105, 65.0
-SIDE_CORRECTION = 0.05
+PAPER_SIDE_CORRECTION = 0.05  # the paper's ground label correction
 THEMES = ["rural", "urban"]
 
 
@@ -159,6 +159,28 @@ def scene_xml(road: Loop, seed: int, theme: str, rig: RigConfig) -> str:
 </mujoco>"""
 
 
+
+def look_ahead(speed: float) -> float:
+    """The expert's look-ahead distance, m: growing with speed."""
+    return max(5.0, 0.9 * speed)
+
+
+def pursuit_steering(alpha: float, dist: float) -> float:
+    """The expert's law: normalised steering (+ right) of pure pursuit towards a point `dist` m
+    away at bearing `alpha` (rad, CCW +) from the heading."""
+    kappa = 2.0 * math.sin(alpha) / max(dist, 1e-6)
+    return float(np.clip(-kappa / MAX_CURVATURE, -1.0, 1.0))
+
+
+def side_correction(y: float, labels: str) -> float:
+    """Label correction of a camera `y` m left of the axis: with "expert", the expert's steering
+    for a car standing there on a straight lane, heading along it, at the default speed (the
+    look-ahead point is then `y` m to its right), less its steering on the centre line."""
+    if labels == "paper":
+        return math.copysign(PAPER_SIDE_CORRECTION, y) if y else 0.0
+    ld = look_ahead(DEFAULT_SPEED)
+    return pursuit_steering(math.atan2(-y, ld), math.hypot(ld, y)) - pursuit_steering(0.0, ld)
+
 class MujocoCar(Simulator):
     """Kinematic bicycle car on a MuJoCo-rendered road; expert = pure pursuit on the lane centre."""
 
@@ -222,8 +244,9 @@ class MujocoCar(Simulator):
 
     def cameras(self) -> list[dict]:
         o = self.rig.camera_offset
-        return [camera_info(n, [CAMERA_X, y, CAMERA_HEIGHT], 0.0, CAMERA_PITCH, 0.0, HFOV_DEG, [c])
-                for n, y, c in (("left", o, SIDE_CORRECTION), ("center", 0.0, 0.0), ("right", -o, -SIDE_CORRECTION))]
+        return [camera_info(n, [CAMERA_X, y, CAMERA_HEIGHT], 0.0, CAMERA_PITCH, 0.0, HFOV_DEG,
+                            [side_correction(y, self.rig.labels)])
+                for n, y in (("left", o), ("center", 0.0), ("right", -o))]
 
     def image_spec(self) -> dict:
         return {"width": self.rig.width, "height": self.rig.height, "encoding": "rgb8"}
@@ -274,12 +297,10 @@ class MujocoCar(Simulator):
 
     def expert_action(self) -> list[float]:
         """Pure pursuit on the right-lane centre, look-ahead growing with speed."""
-        ld = max(5.0, 0.9 * self.speed)
+        ld = look_ahead(self.speed)
         target = self.ref.point_at(self._proj.s + ld)
         dx, dy = target[0] - self.x, target[1] - self.y
-        alpha = math.atan2(dy, dx) - self.yaw
-        kappa = 2.0 * math.sin(alpha) / math.hypot(dx, dy)
-        return [float(np.clip(-kappa / MAX_CURVATURE, -1.0, 1.0))]
+        return [pursuit_steering(math.atan2(dy, dx) - self.yaw, math.hypot(dx, dy))]
 
     def state(self) -> dict:
         return {"position": [self.x, self.y, 0.0], "yaw": self.yaw, "speed": self.speed,
@@ -299,7 +320,8 @@ class MujocoCar(Simulator):
 
 
 def make(args: argparse.Namespace) -> MujocoCar:
-    return MujocoCar(RigConfig(camera_offset=args.camera_offset, width=args.width, height=args.height))
+    return MujocoCar(RigConfig(camera_offset=args.camera_offset, width=args.width, height=args.height,
+                                labels=args.labels))
 
 
 def main(argv: Sequence[str] | None = None) -> int:

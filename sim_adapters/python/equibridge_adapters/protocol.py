@@ -544,6 +544,9 @@ class RigConfig:
     camera_offset: float
     width: int
     height: int
+    # Where each camera's label correction comes from: "expert" (the simulator's expert response
+    # to that camera's displacement, as the Rust simulators do) or "paper" (the paper's constants).
+    labels: str = "expert"
 
 
 class Simulator(abc.ABC):
@@ -781,7 +784,8 @@ class Adapter:
         if max_steps < 1:
             raise SimError("max_steps must be at least 1")
         rig = RigConfig(camera_offset=float(self.params.get("camera_offset")),
-                        width=int(self.params.get("width")), height=int(self.params.get("height")))
+                        width=int(self.params.get("width")), height=int(self.params.get("height")),
+                        labels=self.cfg.rig.labels)
         self.sim.configure_rig(rig)
         wanted = None
         if r.cameras is not None:
@@ -1045,6 +1049,8 @@ def base_parser(description: str, *, width: int, height: int, speed: float, came
     p.add_argument("--height", type=int, default=height, help=f"image height, px (default {height})")
     p.add_argument("--camera-offset", type=float, default=camera_offset,
                    help=f"lateral offset of the side cameras, m (default {camera_offset})")
+    p.add_argument("--labels", choices=["expert", "paper"], default="expert",
+                   help="label corrections: the expert's response to each camera's displacement, or the paper's constants")
     p.add_argument("--speed", type=float, default=speed, help=f"default forward speed, m/s (default {speed})")
     p.add_argument("--max-steps", type=int, default=max_steps, help=f"default episode length (default {max_steps})")
     p.add_argument("--action-deadline-ms", type=int, default=1000, help="lockstep action deadline (default 1000)")
@@ -1071,7 +1077,8 @@ def run_adapter(make_sim: Callable[[argparse.Namespace], Simulator], parser: arg
     except ValueError as e:
         parser.error(str(e))
     cfg = AdapterConfig(id=args.id, speed=args.speed,
-                        rig=RigConfig(camera_offset=args.camera_offset, width=args.width, height=args.height),
+                        rig=RigConfig(camera_offset=args.camera_offset, width=args.width, height=args.height,
+                                      labels=args.labels),
                         lockstep=not args.free_running, action_deadline_ms=args.action_deadline_ms,
                         takeover_s=args.takeover_s, max_steps=args.max_steps)
     adapter = Adapter(session, args.prefix, sim, cfg)

@@ -39,13 +39,15 @@ def test_info_is_valid(sim: Harness) -> None:
     assert n == (1 if sim.family == "ground" else 2)
     for a in info["actions"]:
         assert a["min"] < a["max"] and isinstance(a["name"], str) and isinstance(a["unit"], str)
+    # Each simulator derives its corrections from its own expert (or uses the paper's): their
+    # values differ, their directions do not. Left steers right (+), top descends (+).
     corr = {c["name"]: c["label_correction"] for c in info["cameras"]}
-    if sim.family == "ground":
-        assert corr["left"] == pytest.approx([0.05]) and corr["right"] == pytest.approx([-0.05])
-        assert corr["center"] == pytest.approx([0.0])
-    else:
-        assert corr["left"] == pytest.approx([0.03, 0]) and corr["right"] == pytest.approx([-0.03, 0])
-        assert corr["top"] == pytest.approx([0, 0.5]) and corr["bottom"] == pytest.approx([0, -0.5])
+    assert corr["center"] == pytest.approx([0.0] * n)
+    assert corr["left"][0] > 0 and corr["right"] == pytest.approx([-v for v in corr["left"]])
+    if sim.family == "flying":
+        assert corr["left"][1] == pytest.approx(0.0)
+        assert corr["top"][0] == pytest.approx(0.0) and corr["top"][1] > 0
+        assert corr["bottom"] == pytest.approx([-v for v in corr["top"]])
     for c in info["cameras"]:
         assert len(c["pose"]["position"]) == 3 and all(math.isfinite(x) for x in c["pose"]["position"])
         assert 0 < c["hfov_deg"] < 180
