@@ -380,10 +380,24 @@ fn learner_killed_between_commit_and_state_never_duplicates_an_episode() {
         log2.contains("episodes already committed by an earlier invocation"),
         "{log2}"
     );
-    // Exactly one chunk per route, each a whole episode of 61 bundles.
+    // Exactly one chunk per route, each a whole episode of 61 bundles, and `dataset verify`
+    // finds nothing wrong with any dataset of the run.
     for theme in ["urban", "rural"] {
         let d = run_dir.join("data").join(format!("ground-{theme}"));
         assert_eq!(chunks(&d), 3, "{theme}: chunks");
         assert_eq!(count_samples(&d), 3 * 61, "{theme}: samples");
+    }
+    for d in std::fs::read_dir(run_dir.join("data")).unwrap() {
+        let d = d.unwrap().path();
+        let out = std::process::Command::new(bin())
+            .args(["dataset", "verify", &d.display().to_string()])
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{}: {}",
+            d.display(),
+            String::from_utf8_lossy(&out.stdout)
+        );
     }
 }

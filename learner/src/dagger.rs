@@ -318,7 +318,13 @@ impl Experiment {
             self.cfg.model.height() as u32,
             self.cfg.model.width() as u32,
         );
-        Dataset::open_or_create(self.dataset_dir(name), &spec)
+        let ds = Dataset::open_or_create(self.dataset_dir(name), &spec)?;
+        // A resume builds on what earlier invocations stored: say so if any of it is wrong.
+        let report = ds.verify();
+        for p in &report.problems {
+            tracing::warn!(dataset = name, "dataset verify: {p}");
+        }
+        Ok(ds)
     }
 
     /// Expert demonstrations of one family in one theme.

@@ -240,6 +240,15 @@ struct Chunk {
     metas: Vec<SampleMeta>,
 }
 
+/// What [`Dataset::verify`] found.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct VerifyReport {
+    pub chunks: usize,
+    pub samples: usize,
+    /// One line per problem; empty when the dataset is clean.
+    pub problems: Vec<String>,
+}
+
 /// An open dataset directory. Reads are served from memory-mapped chunks.
 pub struct Dataset {
     dir: PathBuf,
@@ -251,6 +260,8 @@ pub struct Dataset {
     len: usize,
     next_chunk: u64,
     pending: Vec<Sample>,
+    /// Chunks that failed their checks on open (path, reason): skipped, reported by `verify`.
+    skipped: Vec<(PathBuf, String)>,
 }
 
 impl std::fmt::Debug for Dataset {
@@ -361,11 +372,15 @@ impl Dataset {
             len: 0,
             next_chunk,
             pending: Vec::new(),
+            skipped: Vec::new(),
         };
         for (_, path) in names {
             match ds.load_chunk(&path) {
                 Ok(c) => ds.push_chunk(c),
-                Err(e) => tracing::warn!("skipping chunk {}: {e}", path.display()),
+                Err(e) => {
+                    tracing::warn!("skipping chunk {}: {e}", path.display());
+                    ds.skipped.push((path, e.to_string()));
+                }
             }
         }
         Ok(ds)
@@ -680,6 +695,85 @@ impl Dataset {
             .collect()
     }
 
+    /// Checks what opening does not: every chunk holds one whole episode of one simulator with
+    /// consecutive steps, no episode or job is stored twice, every action is finite, and every
+    /// sample's simulator is registered with a rig matching the spec. Chunks skipped on open
+    /// (CRC, length, shape) are reported too.
+    pub fn verify(&self) -> VerifyReport {
+        let mut problems: Vec<String> = self
+            .skipped
+            .iter()
+            .map(|(p, e)| format!("{}: skipped on open: {e}", p.display()))
+            .collect();
+        let mut episodes: BTreeMap<(&str, u64), &Path> = BTreeMap::new();
+        let mut jobs: BTreeMap<&str, &Path> = BTreeMap::new();
+        for (c, &start) in self.chunks.iter().zip(&self.starts) {
+            let name = c.path.display();
+            let Some(first) = c.metas.first() else {
+                problems.push(format!("{name}: empty chunk"));
+                continue;
+            };
+            for (k, m) in c.metas.iter().enumerate() {
+                if (m.sim_id.as_str(), m.episode) != (first.sim_id.as_str(), first.episode) {
+                    problems.push(format!("{name}: sample {k} is from another episode"));
+                    break;
+                }
+                if m.step != first.step + k as u64 {
+                    problems.push(format!(
+                        "{name}: step {} where {} was due (a gap)",
+                        m.step,
+                        first.step + k as u64
+                    ));
+                    break;
+                }
+            }
+            if let Some(other) = episodes.insert((first.sim_id.as_str(), first.episode), &c.path) {
+                problems.push(format!(
+                    "{name}: episode {} of {} is also in {}",
+                    first.episode,
+                    first.sim_id,
+                    other.display()
+                ));
+            }
+            if !first.job.is_empty() {
+                if let Some(other) = jobs.insert(first.job.as_str(), &c.path) {
+                    problems.push(format!(
+                        "{name}: job {} is also in {}",
+                        first.job,
+                        other.display()
+                    ));
+                }
+            }
+            if !self.sims.contains_key(&first.sim_id) {
+                problems.push(format!(
+                    "{name}: simulator {} is not registered",
+                    first.sim_id
+                ));
+            }
+            if (0..c.n).any(|k| self.action(start + k).iter().any(|a| !a.is_finite())) {
+                problems.push(format!("{name}: non-finite expert action"));
+            }
+        }
+        for info in self.sims.values() {
+            if info.cameras.len() != self.spec.n_cams()
+                || info
+                    .cameras
+                    .iter()
+                    .any(|c| c.label_correction.len() != self.spec.n_actions as usize)
+            {
+                problems.push(format!(
+                    "simulator {}: its rig does not match the dataset's",
+                    info.sim_id
+                ));
+            }
+        }
+        VerifyReport {
+            chunks: self.chunks.len(),
+            samples: self.len,
+            problems,
+        }
+    }
+
     /// Job keys of every committed sample (see [`SampleMeta::job`]).
     pub fn job_keys(&self) -> std::collections::BTreeSet<&str> {
         self.metas()
@@ -847,6 +941,61 @@ pub(crate) mod tests {
         let reopened = Dataset::open(dir.path()).unwrap();
         assert_eq!(order(&reopened), want);
         assert_eq!(reopened.action(5), vec![7.1]);
+    }
+
+    /// One committed episode of `steps` on simulator s0, `episode`, with job key `job`.
+    fn commit_episode(ds: &mut Dataset, episode: u64, steps: &[u64], job: &str) {
+        for &step in steps {
+            let mut s = sample(step as u8);
+            s.meta.step = step;
+            s.meta.episode = episode;
+            s.meta.job = job.into();
+            ds.append(s).unwrap();
+        }
+        ds.commit().unwrap();
+    }
+
+    #[test]
+    fn verify_finds_duplicates_gaps_bad_values_and_torn_chunks() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut ds = Dataset::open_or_create(dir.path(), &spec()).unwrap();
+        ds.register_sim(&sim_info(
+            "s0",
+            &["left", "center", "right"],
+            &[0.05, 0.0, -0.05],
+        ))
+        .unwrap();
+        commit_episode(&mut ds, 0, &[0, 1, 2], "collect/a/route-1");
+        commit_episode(&mut ds, 1, &[0, 1, 2], "collect/a/route-2");
+        let clean = ds.verify();
+        assert_eq!((clean.chunks, clean.samples), (2, 6));
+        assert!(clean.problems.is_empty(), "{:?}", clean.problems);
+        // The same job again (a resume that collected it twice), a step gap, the same episode
+        // of the same simulator twice. (Non-finite actions are refused by `append` already.)
+        commit_episode(&mut ds, 2, &[0, 1], "collect/a/route-1");
+        commit_episode(&mut ds, 3, &[0, 2], "collect/a/route-3");
+        commit_episode(&mut ds, 3, &[5], "collect/a/route-4");
+        let r = ds.verify();
+        let has = |what: &str| r.problems.iter().any(|p| p.contains(what));
+        assert!(has("job collect/a/route-1 is also in"), "{:?}", r.problems);
+        assert!(has("step 2 where 1 was due"), "{:?}", r.problems);
+        assert!(has("episode 3 of s0 is also in"), "{:?}", r.problems);
+        assert_eq!(r.problems.len(), 3, "{:?}", r.problems);
+        // A torn chunk is skipped on open, and verify says so.
+        let path = ds.chunk_paths()[0].to_path_buf();
+        let len = std::fs::metadata(&path).unwrap().len();
+        std::fs::OpenOptions::new()
+            .write(true)
+            .open(&path)
+            .unwrap()
+            .set_len(len - 5)
+            .unwrap();
+        let r = Dataset::open(dir.path()).unwrap().verify();
+        assert!(
+            r.problems.iter().any(|p| p.contains("skipped on open")),
+            "{:?}",
+            r.problems
+        );
     }
 
     #[test]

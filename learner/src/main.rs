@@ -80,6 +80,9 @@ enum BenchCommand {
 enum DatasetCommand {
     /// Sample count, chunks, cameras and simulators of a dataset (torn chunks are reported).
     Info { dir: std::path::PathBuf },
+    /// Check a dataset: chunk CRCs and shapes, whole episodes with consecutive steps, no
+    /// episode or job stored twice, finite actions, registered rigs. Exits 1 on any problem.
+    Verify { dir: std::path::PathBuf },
     /// Train a representation on a dataset as `run` does (model, loss, training and map-fit
     /// settings of the experiment config) and measure it: gradient shares per loss term, the
     /// viewpoint probe, the decoder's error, learned against translation maps. Writes
@@ -158,6 +161,23 @@ fn main() -> Result<()> {
                         seed,
                     },
             } => representation_cmd(&dir, config.as_deref(), &set, &out, seed),
+            Command::Dataset {
+                op: DatasetCommand::Verify { dir },
+            } => {
+                let d = learner::Dataset::open(&dir)
+                    .with_context(|| format!("opening {}", dir.display()))?;
+                let r = d.verify();
+                println!("chunks: {}", r.chunks);
+                println!("samples: {}", r.samples);
+                for p in &r.problems {
+                    println!("problem: {p}");
+                }
+                if !r.problems.is_empty() {
+                    bail!("{}: {} problem(s)", dir.display(), r.problems.len());
+                }
+                println!("clean");
+                Ok(())
+            }
             Command::Dataset {
                 op: DatasetCommand::Info { dir },
             } => {
