@@ -102,21 +102,20 @@ pub fn held_out(data: &Dataset, indices: &[usize]) -> Vec<bool> {
         .collect()
 }
 
+/// Indices (an `[n]` int64 tensor on the CPU) of the rows whose `val` flag is `want`.
+fn rows_where(val: &[bool], want: bool) -> Tensor {
+    let rows: Vec<i64> = (0..val.len() as i64)
+        .filter(|&i| val[i as usize] == want)
+        .collect();
+    Tensor::from_slice(&rows)
+}
+
 /// R² on the validation rows of a ridge regression `y ≈ X w + b` fitted on the training rows
 /// (features standardised on the training rows; ridge 1e-2 per row). `x: [N, D]`, `y: [N]`.
 fn ridge_r2(x: &Tensor, y: &Tensor, val: &[bool]) -> Result<f64> {
     let x = x.to_kind(Kind::Double).to_device(tch::Device::Cpu);
     let y = y.to_kind(Kind::Double).to_device(tch::Device::Cpu);
-    let pick = |want: bool| {
-        let rows: Vec<i64> = val
-            .iter()
-            .enumerate()
-            .filter(|(_, &v)| v == want)
-            .map(|(i, _)| i as i64)
-            .collect();
-        Tensor::from_slice(&rows)
-    };
-    let (tr, va) = (pick(false), pick(true));
+    let (tr, va) = (rows_where(val, false), rows_where(val, true));
     let (m_tr, m_va) = (tr.size()[0], va.size()[0]);
     if m_tr < 2 || m_va < 2 {
         return Err(LearnerError::Shape(format!(
@@ -311,15 +310,7 @@ impl MapRatios {
         val: &[bool],
         names: &[String],
     ) -> Self {
-        let rows = |want: bool| {
-            let r: Vec<i64> = val
-                .iter()
-                .enumerate()
-                .filter(|(_, &v)| v == want)
-                .map(|(i, _)| i as i64)
-                .collect();
-            z.index_select(0, &Tensor::from_slice(&r).to_device(z.device()))
-        };
+        let rows = |want: bool| z.index_select(0, &rows_where(val, want).to_device(z.device()));
         let (zt, zv) = (rows(false), rows(true));
         let translation = TranslationMap::fit(&zt, center);
         let ratios = |m: &dyn EmbeddingMap| -> Vec<f64> {

@@ -90,6 +90,14 @@ fn shared(sets: &[&Units]) -> Vec<(u64, Vec<u64>)> {
     by_seed.into_iter().collect()
 }
 
+/// Every unit of `groups`, once: the point estimate's sample.
+fn flatten(groups: &[(u64, Vec<u64>)]) -> Vec<(u64, u64)> {
+    groups
+        .iter()
+        .flat_map(|(s, rs)| rs.iter().map(move |r| (*s, *r)))
+        .collect()
+}
+
 /// Draws one hierarchical resample of `groups`: the units' `(seed, route)` keys.
 fn resample(groups: &[(u64, Vec<u64>)], rng: &mut ChaCha8Rng) -> Vec<(u64, u64)> {
     let mut out = Vec::new();
@@ -143,10 +151,7 @@ pub fn compute(results: &Results, resamples: usize, seed: u64) -> Statistics {
             if n == 0 {
                 continue;
             }
-            let point: Vec<(u64, u64)> = groups
-                .iter()
-                .flat_map(|(s, rs)| rs.iter().map(move |r| (*s, *r)))
-                .collect();
+            let point = flatten(&groups);
             let diff = |k: &[(u64, u64)]| mean_over(subject, k) - mean_over(u, k);
             let mut draws: Vec<f64> = (0..resamples)
                 .map(|_| diff(&resample(&groups, &mut rng)))
@@ -183,10 +188,7 @@ pub fn compute(results: &Results, resamples: usize, seed: u64) -> Statistics {
             );
             (c - a > 0.0).then(|| (c - e) / (c - a))
         };
-        let point: Vec<(u64, u64)> = groups
-            .iter()
-            .flat_map(|(s, rs)| rs.iter().map(move |r| (*s, *r)))
-            .collect();
+        let point = flatten(&groups);
         let mut undefined = 0;
         let mut draws: Vec<f64> = (0..resamples)
             .filter_map(|_| {
