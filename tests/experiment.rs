@@ -245,19 +245,7 @@ fn learner_killed_mid_run_resumes_with_its_dataset_intact() {
     let rows_before = state["rows"].as_object().unwrap().len();
     let collected_before = state["collected"].as_array().unwrap().len();
 
-    let log2 = tmp.path().join("learner2.log");
-    let mut second = Proc::start(
-        "learner",
-        &learner_args(&config, &run_dir, &flags),
-        Some(&log2),
-    );
-    assert_eq!(
-        second.wait(Duration::from_secs(400)),
-        Some(true),
-        "resumed learner failed:\n{}",
-        std::fs::read_to_string(&log2).unwrap_or_default()
-    );
-    let log2 = std::fs::read_to_string(&log2).unwrap();
+    let log2 = resume_learner(tmp.path(), &config, &run_dir, &flags);
     assert!(log2.contains("resuming run"), "{log2}");
     assert!(
         !log2.contains("collecting expert demonstrations"),
@@ -284,6 +272,20 @@ fn learner_killed_mid_run_resumes_with_its_dataset_intact() {
         let n = count_samples(&d);
         assert_eq!(n, 2 * r as usize, "{theme} dataset has {n} samples");
     }
+}
+
+/// Starts a second learner on `run_dir` (after the first was killed), waits for it to finish
+/// successfully, and returns its log.
+fn resume_learner(tmp: &Path, config: &Path, run_dir: &Path, flags: &[String]) -> String {
+    let log = tmp.join("learner2.log");
+    let mut second = Proc::start("learner", &learner_args(config, run_dir, flags), Some(&log));
+    assert_eq!(
+        second.wait(Duration::from_secs(400)),
+        Some(true),
+        "resumed learner failed:\n{}",
+        std::fs::read_to_string(&log).unwrap_or_default()
+    );
+    std::fs::read_to_string(&log).unwrap()
 }
 
 /// Samples in a dataset directory, through the learner's own loader.
@@ -363,19 +365,7 @@ fn learner_killed_between_commit_and_state_never_duplicates_an_episode() {
         "{committed} chunks at the kill"
     );
 
-    let log2 = tmp.path().join("learner2.log");
-    let mut second = Proc::start(
-        "learner",
-        &learner_args(&config, &run_dir, &flags),
-        Some(&log2),
-    );
-    assert_eq!(
-        second.wait(Duration::from_secs(400)),
-        Some(true),
-        "resumed learner failed:\n{}",
-        std::fs::read_to_string(&log2).unwrap_or_default()
-    );
-    let log2 = std::fs::read_to_string(&log2).unwrap();
+    let log2 = resume_learner(tmp.path(), &config, &run_dir, &flags);
     assert!(
         log2.contains("episodes already committed by an earlier invocation"),
         "{log2}"

@@ -916,13 +916,7 @@ pub(crate) mod tests {
     #[test]
     fn episodes_are_indexed_in_canonical_order_whatever_order_they_arrive_in() {
         let dir = tempfile::tempdir().unwrap();
-        let mut ds = Dataset::open_or_create(dir.path(), &spec()).unwrap();
-        ds.register_sim(&sim_info(
-            "s0",
-            &["left", "center", "right"],
-            &[0.05, 0.0, -0.05],
-        ))
-        .unwrap();
+        let mut ds = dataset_with_s0(dir.path());
         // Episodes of routes 7, 3 and 5 finish in that order, each committed as it ends.
         for route in [7u64, 3, 5] {
             for step in 0..2u8 {
@@ -943,6 +937,18 @@ pub(crate) mod tests {
         assert_eq!(reopened.action(5), vec![7.1]);
     }
 
+    /// A new dataset of [`spec`] at `dir` with simulator s0 registered.
+    fn dataset_with_s0(dir: &Path) -> Dataset {
+        let mut ds = Dataset::open_or_create(dir, &spec()).unwrap();
+        ds.register_sim(&sim_info(
+            "s0",
+            &["left", "center", "right"],
+            &[0.05, 0.0, -0.05],
+        ))
+        .unwrap();
+        ds
+    }
+
     /// One committed episode of `steps` on simulator s0, `episode`, with job key `job`.
     fn commit_episode(ds: &mut Dataset, episode: u64, steps: &[u64], job: &str) {
         for &step in steps {
@@ -958,13 +964,7 @@ pub(crate) mod tests {
     #[test]
     fn verify_finds_duplicates_gaps_bad_values_and_torn_chunks() {
         let dir = tempfile::tempdir().unwrap();
-        let mut ds = Dataset::open_or_create(dir.path(), &spec()).unwrap();
-        ds.register_sim(&sim_info(
-            "s0",
-            &["left", "center", "right"],
-            &[0.05, 0.0, -0.05],
-        ))
-        .unwrap();
+        let mut ds = dataset_with_s0(dir.path());
         commit_episode(&mut ds, 0, &[0, 1, 2], "collect/a/route-1");
         commit_episode(&mut ds, 1, &[0, 1, 2], "collect/a/route-2");
         let clean = ds.verify();
@@ -1068,13 +1068,7 @@ pub(crate) mod tests {
     fn batch_tensor_layout() {
         tch::set_num_threads(1);
         let dir = tempfile::tempdir().unwrap();
-        let mut ds = Dataset::open_or_create(dir.path(), &spec()).unwrap();
-        ds.register_sim(&sim_info(
-            "s0",
-            &["left", "center", "right"],
-            &[0.05, 0.0, -0.05],
-        ))
-        .unwrap();
+        let mut ds = dataset_with_s0(dir.path());
         for k in 0..4 {
             ds.append(sample(k)).unwrap();
         }

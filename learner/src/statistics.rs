@@ -110,6 +110,12 @@ fn resample(groups: &[(u64, Vec<u64>)], rng: &mut ChaCha8Rng) -> Vec<(u64, u64)>
     out
 }
 
+/// The 95 % percentile interval of bootstrap `draws` (NaN bounds when there are none).
+fn interval(mut draws: Vec<f64>) -> (f64, f64) {
+    draws.sort_by(f64::total_cmp);
+    (percentile(&draws, 0.025), percentile(&draws, 0.975))
+}
+
 fn percentile(sorted: &[f64], p: f64) -> f64 {
     if sorted.is_empty() {
         return f64::NAN;
@@ -153,10 +159,10 @@ pub fn compute(results: &Results, resamples: usize, seed: u64) -> Statistics {
             }
             let point = flatten(&groups);
             let diff = |k: &[(u64, u64)]| mean_over(subject, k) - mean_over(u, k);
-            let mut draws: Vec<f64> = (0..resamples)
+            let draws: Vec<f64> = (0..resamples)
                 .map(|_| diff(&resample(&groups, &mut rng)))
                 .collect();
-            draws.sort_by(f64::total_cmp);
+            let (lo, hi) = interval(draws);
             stats.paired.push(PairedDifference {
                 family,
                 iteration: it,
@@ -165,8 +171,8 @@ pub fn compute(results: &Results, resamples: usize, seed: u64) -> Statistics {
                 seeds: groups.len(),
                 episodes: n,
                 mean: diff(&point),
-                lo: percentile(&draws, 0.025),
-                hi: percentile(&draws, 0.975),
+                lo,
+                hi,
             });
         }
         let (Some(lower), Some(upper)) = (
@@ -190,22 +196,22 @@ pub fn compute(results: &Results, resamples: usize, seed: u64) -> Statistics {
         };
         let point = flatten(&groups);
         let mut undefined = 0;
-        let mut draws: Vec<f64> = (0..resamples)
+        let draws: Vec<f64> = (0..resamples)
             .filter_map(|_| {
                 let v = share(&resample(&groups, &mut rng));
                 undefined += usize::from(v.is_none());
                 v
             })
             .collect();
-        draws.sort_by(f64::total_cmp);
+        let (lo, hi) = interval(draws);
         stats.gap_closed.push(GapClosed {
             family,
             iteration: it,
             seeds: groups.len(),
             episodes: n,
             share: share(&point).unwrap_or(f64::NAN),
-            lo: percentile(&draws, 0.025),
-            hi: percentile(&draws, 0.975),
+            lo,
+            hi,
             undefined_resamples: undefined,
         });
     }
