@@ -60,7 +60,7 @@ pub async fn run(args: RunArgs, external: bool) -> Result<()> {
                     cfg.sims.camera_offset,
                     Some(cfg.model.width() as u32),
                     Some(cfg.model.height() as u32),
-                    cfg.sims.labels.parse().map_err(anyhow::Error::msg)?,
+                    cfg.sims.labels,
                 );
                 let mut ac = AdapterConfig::new(id, sim_adapters::default_speed(family), rig);
                 ac.action_deadline = Duration::from_millis(cfg.sims.deadline_ms);
@@ -132,7 +132,7 @@ pub async fn run(args: RunArgs, external: bool) -> Result<()> {
                 family,
                 format!(
                     "{n} Embedded simulators were started with `sims.labels = \"{}\"`.",
-                    cfg.sims.labels
+                    cfg.sims.labels.as_str()
                 ),
             ));
         }

@@ -749,18 +749,6 @@ pub fn train_representation_stage(
         // are only as good as that.
         let agreement = agreement_lines(&crate::losses::shift_agreement(&model, &z, c), names);
         tracing::info!(family = %family, theme, ?agreement, "maps from the center camera");
-        let last_batch: Vec<usize> = all
-            .iter()
-            .step_by((all.len() / 64).max(1))
-            .take(64)
-            .copied()
-            .collect();
-        let cams: Vec<usize> = (0..model.n_cams).collect();
-        let final_shares = diagnostics::gradient_shares(
-            &model,
-            &data.batch_images(&last_batch, &cams, device),
-            &rc.loss,
-        );
         let diag = diagnostics::RepresentationDiagnostics {
             loss: rc.loss,
             steps: report.steps,
@@ -771,7 +759,7 @@ pub fn train_representation_stage(
                 .history
                 .iter()
                 .filter_map(|e| e.grad_shares)
-                .chain(std::iter::once(final_shares))
+                .chain(report.final_grad_shares)
                 .collect(),
             before,
             after,

@@ -117,6 +117,10 @@ pub struct TrainReport {
     pub n_train: usize,
     pub n_val: usize,
     pub elapsed_s: f64,
+    /// Representation training: the gradient shares after the last step, on the batch the
+    /// epochs' shares were measured on.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub final_grad_shares: Option<GradientShares>,
 }
 
 impl TrainReport {
@@ -359,6 +363,7 @@ fn run_loop(
         n_train: args.train.len(),
         n_val: args.val.len(),
         elapsed_s: st.elapsed_s,
+        final_grad_shares: args.grad_shares.map(|f| f()),
     })
 }
 

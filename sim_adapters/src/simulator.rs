@@ -37,7 +37,8 @@ pub struct RigConfig {
 }
 
 /// Where a simulator's label corrections come from.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
 pub enum LabelSource {
     /// The simulator's own expert: its action for a vehicle standing where that camera is (on
     /// a straight stretch, heading along the path, at the family's default speed), less its
