@@ -6,7 +6,7 @@ use anyhow::{Context, Result};
 use bridge::wire::Family;
 use bridge::{NodeId, ZenohArgs};
 use clap::Args;
-use learner::dagger::{learner_params, Experiment};
+use learner::dagger::{learner_params, representation_name, representation_path, Experiment};
 use learner::experiment::ExperimentConfig;
 use learner::models::RepresentationModel;
 use learner::{report, Dataset};
@@ -113,11 +113,7 @@ pub async fn run(args: RunArgs, external: bool) -> Result<()> {
     )];
     let mut family_notes = Vec::new();
     for &family in &cfg.families {
-        let name = format!(
-            "{family}-{}-s{}",
-            cfg.themes.of(family).representation,
-            cfg.seeds[0]
-        );
+        let name = representation_name(family, &cfg.themes.of(family).representation, cfg.seeds[0]);
         if let Some(n) = report::diagnostics_note(&dir, &name)? {
             family_notes.push((family, n));
         }
@@ -176,8 +172,12 @@ fn reconstructions(
         dir.join("data")
             .join(format!("{family}-{}", th.representation)),
     )?;
-    let name = format!("{family}-{}-s{}", th.representation, cfg.seeds[0]);
     let mut model = RepresentationModel::new(&cfg.model, data.spec().n_cams(), device)?;
-    model.load(&dir.join("models").join(format!("rep-{name}.ot")))?;
+    model.load(&representation_path(
+        dir,
+        family,
+        &th.representation,
+        cfg.seeds[0],
+    ))?;
     Ok(report::plot_reconstructions(dir, family, &model, &data, 4)?)
 }

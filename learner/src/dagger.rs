@@ -374,25 +374,14 @@ impl Experiment {
         data: &Dataset,
     ) -> Result<RepresentationModel> {
         self.apply_params(&format!("representation {family}/{theme}/seed {seed}"))?;
-        let name = format!("{family}-{theme}-s{seed}");
-        let path = self.dir.join("models").join(format!("rep-{name}.ot"));
+        let path = representation_path(&self.dir, family, theme, seed);
         if path.exists() {
             let mut model =
                 RepresentationModel::new(&self.cfg.model, data.spec().n_cams(), self.device)?;
             model.load(&path)?;
             return Ok(model);
         }
-        let model = train_representation_stage(
-            &self.cfg,
-            &self.dir,
-            self.device,
-            family,
-            theme,
-            seed,
-            data,
-        )?;
-        model.save(&path)?;
-        Ok(model)
+        train_representation_stage(&self.cfg, &self.dir, self.device, family, theme, seed, data)
     }
 
     fn train_on(
@@ -678,7 +667,7 @@ impl Experiment {
 /// Trains the representation `{family}-{theme}-s{seed}` of `cfg` on `data` (resuming from its
 /// checkpoints under `dir`), measures it before and after ([`diagnostics`]), fits its maps when
 /// `representation.map_fit` asks for it, and writes the diagnostics and the map fit's report
-/// under `dir/models/`. The caller saves the model.
+/// under `dir/models/` next to the model ([`representation_path`]).
 pub fn train_representation_stage(
     cfg: &ExperimentConfig,
     dir: &std::path::Path,
@@ -688,8 +677,8 @@ pub fn train_representation_stage(
     seed: u64,
     data: &Dataset,
 ) -> Result<RepresentationModel> {
-    let name = format!("{family}-{theme}-s{seed}");
-    let path = dir.join("models").join(format!("rep-{name}.ot"));
+    let name = representation_name(family, theme, seed);
+    let path = representation_path(dir, family, theme, seed);
     let mut rc = RepresentationTrainConfig {
         model: cfg.model.clone(),
         loss: cfg.representation.loss,
@@ -777,7 +766,27 @@ pub fn train_representation_stage(
         &dir.join("models").join(format!("rep-{name}.json")),
         &serde_json::to_vec_pretty(&report.history)?,
     )?;
+    model.save(&path)?;
     Ok(model)
+}
+
+/// What a representation's files under `models/` are named after: `rep-<name>.ot`,
+/// `rep-<name>-diagnostics.json`, `rep-<name>-map-fit.json`, `rep-<name>.json`.
+pub fn representation_name(family: Family, theme: &str, seed: u64) -> String {
+    format!("{family}-{theme}-s{seed}")
+}
+
+/// The weights of representation [`representation_name`] in the run directory `dir`.
+pub fn representation_path(
+    dir: &std::path::Path,
+    family: Family,
+    theme: &str,
+    seed: u64,
+) -> PathBuf {
+    dir.join("models").join(format!(
+        "rep-{}.ot",
+        representation_name(family, theme, seed)
+    ))
 }
 
 /// `jobs` less those whose episode is already in `ds` (committed by an earlier invocation that

@@ -230,14 +230,11 @@ fn representation_cmd(
         .next()
         .map(|m| m.theme.clone())
         .context("the dataset is empty")?;
-    let model = learner::dagger::train_representation_stage(
-        &cfg, out, device, family, &theme, seed, &data,
-    )?;
-    let path = out
-        .join("models")
-        .join(format!("rep-{family}-{theme}-s{seed}.ot"));
-    model.save(&path)?;
-    println!("{}", path.display());
+    learner::dagger::train_representation_stage(&cfg, out, device, family, &theme, seed, &data)?;
+    println!(
+        "{}",
+        learner::dagger::representation_path(out, family, &theme, seed).display()
+    );
     Ok(())
 }
 
