@@ -1,6 +1,8 @@
 //! Helpers for the end-to-end tests: the `equibridge` binary, child processes that are killed
 //! when dropped, free ports and unique prefixes so tests can run in parallel.
 
+pub mod rogue;
+
 use std::path::PathBuf;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};

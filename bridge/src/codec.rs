@@ -26,6 +26,10 @@ pub enum WireError {
     NonFinite(&'static str),
     #[error("bad shape: {0}")]
     BadShape(String),
+    /// Well-formed, but not what the sender's own `SimInfo` declares (image size or
+    /// encoding, action ranges, progress).
+    #[error("does not match the simulator's SimInfo: {0}")]
+    Mismatch(String),
 }
 
 impl WireError {
@@ -38,6 +42,7 @@ impl WireError {
             WireError::IdMismatch { .. } => RejectKind::IdMismatch,
             WireError::NonFinite(_) => RejectKind::NonFinite,
             WireError::BadShape(_) => RejectKind::BadShape,
+            WireError::Mismatch(_) => RejectKind::Mismatch,
         }
     }
 }
@@ -51,16 +56,18 @@ pub enum RejectKind {
     IdMismatch,
     NonFinite,
     BadShape,
+    Mismatch,
 }
 
 impl RejectKind {
-    pub const ALL: [RejectKind; 6] = [
+    pub const ALL: [RejectKind; 7] = [
         RejectKind::Oversized,
         RejectKind::Malformed,
         RejectKind::UnknownVersion,
         RejectKind::IdMismatch,
         RejectKind::NonFinite,
         RejectKind::BadShape,
+        RejectKind::Mismatch,
     ];
     pub fn as_str(self) -> &'static str {
         match self {
@@ -70,6 +77,7 @@ impl RejectKind {
             RejectKind::IdMismatch => "id_mismatch",
             RejectKind::NonFinite => "non_finite",
             RejectKind::BadShape => "bad_shape",
+            RejectKind::Mismatch => "mismatch",
         }
     }
 }
@@ -227,6 +235,60 @@ pub fn decode_frame_bundle<'a>(
                 b.image.height
             )));
         }
+    }
+    Ok(b)
+}
+
+/// Decodes a bundle from the simulator that `info` describes and checks it against that
+/// description: everything [`decode_frame_bundle`] checks, plus the image size and encoding,
+/// one expert action per declared action and within its range, an applied action of the
+/// declared length (or none), and progress within [0, 1]. This is what a learner stores, so
+/// a simulator that contradicts its own `SimInfo` can never put data into a dataset.
+pub fn decode_frame_bundle_for<'a>(
+    bytes: &'a [u8],
+    info: &SimInfo,
+    limits: &Limits,
+) -> Result<FrameBundle<'a>, WireError> {
+    let b = decode_frame_bundle(bytes, Some(&info.sim_id), Some(info.cameras.len()), limits)?;
+    if b.image != info.image {
+        return Err(WireError::Mismatch(format!(
+            "images are {}x{} {:?}, SimInfo declares {}x{} {:?}",
+            b.image.width,
+            b.image.height,
+            b.image.encoding,
+            info.image.width,
+            info.image.height,
+            info.image.encoding
+        )));
+    }
+    let n = info.actions.len();
+    if b.expert_action.len() != n {
+        return Err(WireError::BadShape(format!(
+            "{} expert action values for {n} declared actions",
+            b.expert_action.len()
+        )));
+    }
+    if !b.applied_action.is_empty() && b.applied_action.len() != n {
+        return Err(WireError::BadShape(format!(
+            "{} applied action values for {n} declared actions",
+            b.applied_action.len()
+        )));
+    }
+    for (v, spec) in b.expert_action.iter().zip(&info.actions) {
+        // Adapters clamp their expert to the declared range; the slack only absorbs rounding.
+        let slack = 1e-6 * (spec.max - spec.min).abs().max(1.0);
+        if *v < spec.min - slack || *v > spec.max + slack {
+            return Err(WireError::Mismatch(format!(
+                "expert {} = {v} outside its declared range [{}, {}]",
+                spec.name, spec.min, spec.max
+            )));
+        }
+    }
+    if !(-1e-3..=1.0 + 1e-3).contains(&b.state.progress) {
+        return Err(WireError::Mismatch(format!(
+            "progress {} outside [0, 1]",
+            b.state.progress
+        )));
     }
     Ok(b)
 }

@@ -7,6 +7,8 @@ use crate::error::BridgeError;
 use crate::keys::{KeySpace, NodeId, ParsedKey, Role, SimKey};
 use crate::query::query_one;
 use crate::wire::SimInfo;
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex};
 use std::time::Duration;
 use tokio::sync::mpsc;
 use zenoh::liveliness::LivelinessToken;
@@ -52,6 +54,10 @@ pub async fn fetch_sim_info(
 
 /// Watches simulators join and leave. Simulators already alive are reported first. The
 /// watcher runs until the receiver is dropped.
+///
+/// Each joining simulator's `SimInfo` is fetched in a task of its own, so tokens without an
+/// info queryable (or a slow simulator) delay nobody else. A simulator that leaves while its
+/// info is being fetched is never reported as joined.
 pub async fn watch_sims(
     session: &Session,
     ks: &KeySpace,
@@ -66,6 +72,9 @@ pub async fn watch_sims(
     let (tx, rx) = mpsc::channel(64);
     let session = session.clone();
     let ks = ks.clone();
+    // Token generation per simulator: a fetch reports its result only if no later put or
+    // delete of the same token came in meanwhile.
+    let generations: Arc<Mutex<HashMap<String, u64>>> = Arc::default();
     tokio::spawn(async move {
         while let Ok(sample) = sub.recv_async().await {
             let key = sample.key_expr().as_str();
@@ -73,37 +82,60 @@ pub async fn watch_sims(
                 tracing::debug!(key, "ignoring liveliness token outside the key space");
                 continue;
             };
-            let event = match sample.kind() {
+            let generation = {
+                // A poisoned lock only means a fetch task panicked; the map is still sound.
+                let mut g = generations.lock().unwrap_or_else(|p| p.into_inner());
+                let n = g.entry(id.to_string()).or_insert(0);
+                *n += 1;
+                *n
+            };
+            match sample.kind() {
                 SampleKind::Put => {
-                    // The info queryable is declared before the token, but routing may lag
-                    // the token by a moment: retry a few times before giving up on it.
-                    let mut info = None;
-                    for attempt in 0..5 {
-                        match fetch_sim_info(&session, &ks, &id, info_timeout).await {
-                            Ok(i) => {
-                                info = Some(i);
-                                break;
-                            }
-                            Err(e) => {
-                                tracing::debug!(%id, attempt, "info query failed: {e}");
-                                tokio::time::sleep(Duration::from_millis(50 << attempt)).await;
-                            }
-                        }
-                    }
-                    match info {
-                        Some(i) => DiscoveryEvent::Joined(Box::new(i)),
-                        None => {
+                    let (session, ks, tx, generations) =
+                        (session.clone(), ks.clone(), tx.clone(), generations.clone());
+                    tokio::spawn(async move {
+                        let Some(info) = fetch_with_retries(&session, &ks, &id, info_timeout).await
+                        else {
                             tracing::warn!(%id, "simulator is alive but its info cannot be fetched; ignoring it");
-                            continue;
+                            return;
+                        };
+                        let current = generations
+                            .lock()
+                            .unwrap_or_else(|p| p.into_inner())
+                            .get(id.as_str())
+                            .copied();
+                        if current == Some(generation) {
+                            let _ = tx.send(DiscoveryEvent::Joined(Box::new(info))).await;
                         }
+                    });
+                }
+                SampleKind::Delete => {
+                    if tx.send(DiscoveryEvent::Left(id)).await.is_err() {
+                        break;
                     }
                 }
-                SampleKind::Delete => DiscoveryEvent::Left(id),
-            };
-            if tx.send(event).await.is_err() {
-                break;
             }
         }
     });
     Ok(rx)
+}
+
+/// The info queryable is declared before the token, but routing may lag the token by a
+/// moment: a few tries with growing pauses before giving up on a simulator.
+async fn fetch_with_retries(
+    session: &Session,
+    ks: &KeySpace,
+    id: &NodeId,
+    timeout: Duration,
+) -> Option<SimInfo> {
+    for attempt in 0..5 {
+        match fetch_sim_info(session, ks, id, timeout).await {
+            Ok(i) => return Some(i),
+            Err(e) => {
+                tracing::debug!(%id, attempt, "info query failed: {e}");
+                tokio::time::sleep(Duration::from_millis(50 << attempt)).await;
+            }
+        }
+    }
+    None
 }

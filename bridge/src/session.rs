@@ -14,7 +14,12 @@ pub const RENDEZVOUS_PORT: u16 = 7447;
 #[derive(clap::Args, Clone, Debug, Default, PartialEq)]
 pub struct ZenohArgs {
     /// A Zenoh configuration file (JSON5), e.g. configs/zenoh/peer.json5.
-    #[arg(short = 'c', long = "zenoh-config", value_name = "FILE")]
+    #[arg(
+        id = "zenoh_config",
+        short = 'c',
+        long = "zenoh-config",
+        value_name = "FILE"
+    )]
     pub config: Option<PathBuf>,
     /// Zenoh mode.
     #[arg(short = 'm', long, value_parser = ["peer", "client", "router"])]

@@ -22,9 +22,6 @@ pub struct RunArgs {
     /// Override a config value, e.g. --set dagger.iterations=1 (repeatable).
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub set: Vec<String>,
-    /// Use the simulators found on the bridge instead of starting embedded ones.
-    #[arg(long)]
-    pub external: bool,
     /// Run directory (default: {runs_dir}/{name}); given again, the run resumes.
     #[arg(long)]
     pub run_dir: Option<PathBuf>,

@@ -11,10 +11,12 @@ use crate::experiment::ExperimentConfig;
 use crate::models::RepresentationModel;
 use crate::policy::Policy;
 use crate::setups::{self, EmbeddingCache, PolicyData, Setup};
-use crate::simpool::{EpisodeJob, EpisodeOutcome, PoolConfig, SimPool, POLICY_CAMERA};
+use crate::simpool::{
+    EpisodeJob, EpisodeOutcome, Frame, PoolConfig, Quarantined, RigNeeds, SimPool, POLICY_CAMERA,
+};
 use crate::training::{self, PolicyTrainConfig, RepresentationTrainConfig};
 use bridge::params::ParamStore;
-use bridge::wire::{DriverMode, Family, FrameBundle, SimInfo};
+use bridge::wire::{DriverMode, Family, SimInfo};
 use bridge::KeySpace;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
@@ -39,6 +41,9 @@ struct State {
     /// Invocations that worked on this run directory (a resume adds one).
     #[serde(default)]
     invocations: u32,
+    /// Simulators the run stopped using, and why (the latest record per simulator and family).
+    #[serde(default)]
+    quarantined: Vec<Quarantined>,
 }
 
 /// A running experiment.
@@ -273,12 +278,10 @@ impl Experiment {
     ) -> Result<Vec<EpisodeOutcome>> {
         let mut ds = dataset;
         let mut episodes: std::collections::HashMap<String, Vec<Sample>> = Default::default();
-        let mut sink = |b: &FrameBundle<'_>, info: &SimInfo, job: &EpisodeJob| -> Result<()> {
+        let mut sink = |f: &Frame<'_>, info: &SimInfo, job: &EpisodeJob| -> Result<()> {
             if let Some((d, iteration)) = ds.as_mut() {
-                if d.sim_info(&info.sim_id).is_none() {
-                    d.register_sim(info)?;
-                }
-                let s = Sample::from_bundle(b, d.spec(), *iteration, &job.theme, job.seed)?;
+                let b = &f.bundle;
+                let s = Sample::from_bundle(b, &f.rgb, d.spec(), *iteration, &job.theme, job.seed)?;
                 if b.step == 0 {
                     // A re-queued job starts over on another simulator.
                     episodes.remove(&job.key);
@@ -291,6 +294,10 @@ impl Experiment {
                     }
                 }
                 if b.done {
+                    // Only a simulator with a whole valid episode enters the dataset's records.
+                    if d.sim_info(&info.sim_id).is_none() {
+                        d.register_sim(info)?;
+                    }
                     for mut s in episodes.remove(&job.key).unwrap_or_default() {
                         s.meta.job.clone_from(&job.key);
                         d.append(s)?;
@@ -309,16 +316,51 @@ impl Experiment {
         }
         let out = pool.run_jobs(jobs, actor, &mut sink).await;
         tch::set_num_threads(training_threads);
+        self.record_quarantines(pool);
         out
     }
 
-    fn open_dataset(&self, name: &str, info: &SimInfo) -> Result<Dataset> {
-        let spec = DatasetSpec::from_sim_info(
-            info,
-            self.cfg.model.height() as u32,
-            self.cfg.model.width() as u32,
-        );
-        let ds = Dataset::open_or_create(self.dataset_dir(name), &spec)?;
+    /// Keeps the pool's quarantined simulators in `state.json` (for the report).
+    fn record_quarantines(&mut self, pool: &SimPool) {
+        for q in pool.quarantined() {
+            let known = &mut self.state.quarantined;
+            known.retain(|k| !(k.sim_id == q.sim_id && k.family == q.family));
+            known.push(q);
+        }
+    }
+
+    /// Opens (or creates) a dataset of `family`. Its cameras come from the config; its action
+    /// count from the simulators with those cameras (most of them agree; ties go to the lowest
+    /// id), so no single simulator, however its id sorts, decides the rig. Simulators with
+    /// another rig are not used from then on.
+    async fn open_dataset(
+        &self,
+        name: &str,
+        family: Family,
+        pool: &mut SimPool,
+    ) -> Result<Dataset> {
+        let dir = self.dataset_dir(name);
+        let ds = if Dataset::exists(&dir) {
+            Dataset::open(&dir)?
+        } else {
+            let cameras = self.cfg.sims.cameras.of(family).to_vec();
+            let wait = Duration::from_secs_f64(self.cfg.sims.discovery_timeout_s);
+            let info = pool.wait_for_rig(&cameras, wait).await?.ok_or_else(|| {
+                LearnerError::Other(format!(
+                    "no {family} simulator has the cameras {cameras:?} (sims.cameras.{family})"
+                ))
+            })?;
+            let spec = DatasetSpec::from_sim_info(
+                &info,
+                self.cfg.model.height() as u32,
+                self.cfg.model.width() as u32,
+            );
+            Dataset::open_or_create(&dir, &spec)?
+        };
+        pool.require_rig(RigNeeds {
+            cameras: ds.spec().camera_names.clone(),
+            n_actions: ds.spec().n_actions as usize,
+        });
         // A resume builds on what earlier invocations stored: say so if any of it is wrong.
         let report = ds.verify();
         for p in &report.problems {
@@ -334,13 +376,8 @@ impl Experiment {
         family: Family,
         theme: &str,
     ) -> Result<Dataset> {
-        let info = pool
-            .sim_infos()
-            .into_iter()
-            .next()
-            .ok_or_else(|| LearnerError::Other("no simulator".into()))?;
         let name = format!("{family}-{theme}");
-        let mut ds = self.open_dataset(&name, &info)?;
+        let mut ds = self.open_dataset(&name, family, pool).await?;
         let jobs: Vec<EpisodeJob> = route_jobs(
             &format!("collect/{name}/route-"),
             &self.cfg.collect.routes,
@@ -443,7 +480,14 @@ impl Experiment {
 
     /// Runs one family end to end.
     pub async fn run_family(&mut self, family: Family) -> Result<()> {
-        let mut pool = SimPool::new(&self.session, &self.ks, family, PoolConfig::default()).await?;
+        let sims = &self.cfg.sims;
+        let pool_cfg = PoolConfig {
+            stall_timeout: Duration::from_secs_f64(sims.stall_timeout_s),
+            max_strikes: sims.max_strikes,
+            theme_map: sims.theme_map.clone(),
+            ..PoolConfig::default()
+        };
+        let mut pool = SimPool::new(&self.session, &self.ks, family, pool_cfg).await?;
         let want = self.cfg.sims.per_family.max(1);
         let n = pool
             .wait_for(
@@ -556,12 +600,9 @@ impl Experiment {
                                     it - 1,
                                 )?,
                             };
-                            let info = pool.sim_infos().into_iter().next().ok_or_else(|| {
-                                LearnerError::Other(format!("no {family} simulator left"))
-                            })?;
                             let mut ds = match dagger_ds.take() {
                                 Some(d) => d,
-                                None => self.open_dataset(&dagger_name, &info)?,
+                                None => self.open_dataset(&dagger_name, family, &mut pool).await?,
                             };
                             let beta = self.cfg.dagger.beta.powi(it as i32);
                             let jobs = route_jobs(
@@ -653,6 +694,7 @@ impl Experiment {
             config: self.cfg.clone(),
             rows: self.state.rows.values().cloned().collect(),
             param_changes: self.state.param_changes.clone(),
+            quarantined: self.state.quarantined.clone(),
         }
     }
 

@@ -30,9 +30,11 @@
 //! other chunk still loads. Leftover `.tmp` files (a crash during commit) are removed.
 
 use crate::error::{IoContext, LearnerError, Result};
+use bridge::codec::WireError;
 use bridge::wire::{Driver, FrameBundle, ImageEncoding, SimInfo};
 use memmap2::Mmap;
 use serde::{Deserialize, Serialize};
+use std::borrow::Cow;
 use std::collections::BTreeMap;
 use std::fs::{self, File, OpenOptions};
 use std::io::Write;
@@ -123,49 +125,32 @@ pub struct Sample {
 }
 
 impl Sample {
-    /// Builds a sample from a received frame bundle: decodes PNG/JPEG if needed and resizes every
-    /// camera image to the dataset's size.
+    /// Builds a sample from a received frame bundle whose images `rgb` has decoded (see
+    /// [`decode_rgb8`]), resizing every camera image to the dataset's size.
     pub fn from_bundle(
         bundle: &FrameBundle<'_>,
+        rgb: &[Cow<'_, [u8]>],
         spec: &DatasetSpec,
         dagger_iteration: u32,
         theme: &str,
         route: u64,
     ) -> Result<Self> {
-        if bundle.images.len() != spec.n_cams() {
+        if rgb.len() != spec.n_cams() {
             return Err(LearnerError::Shape(format!(
                 "bundle has {} images, dataset expects {}",
-                bundle.images.len(),
+                rgb.len(),
                 spec.n_cams()
             )));
         }
-        let mut images = Vec::with_capacity(spec.n_cams() * spec.image_len());
-        if let Some(k) = bundle.images.iter().position(|i| i.is_empty()) {
+        if let Some(k) = rgb.iter().position(|i| i.is_empty()) {
             return Err(LearnerError::Shape(format!(
                 "camera {k} was not rendered in this episode; a dataset needs every camera"
             )));
         }
-        for img in &bundle.images {
-            let (w, h) = (bundle.image.width as usize, bundle.image.height as usize);
-            let decoded;
-            let raw: &[u8] = match bundle.image.encoding {
-                ImageEncoding::Rgb8 => img,
-                ImageEncoding::Png | ImageEncoding::Jpeg => {
-                    let d = image::load_from_memory(img)
-                        .map_err(|e| LearnerError::Image(e.to_string()))?
-                        .to_rgb8();
-                    if d.width() as usize != w || d.height() as usize != h {
-                        return Err(LearnerError::Shape(format!(
-                            "decoded image {}x{} but bundle says {w}x{h}",
-                            d.width(),
-                            d.height()
-                        )));
-                    }
-                    decoded = d.into_raw();
-                    &decoded
-                }
-            };
-            let resized = resize_rgb8(raw, w, h, spec.width as usize, spec.height as usize)?;
+        let (w, h) = (bundle.image.width as usize, bundle.image.height as usize);
+        let mut images = Vec::with_capacity(spec.n_cams() * spec.image_len());
+        for img in rgb {
+            let resized = resize_rgb8(img, w, h, spec.width as usize, spec.height as usize)?;
             images.extend_from_slice(&resized);
         }
         Ok(Self {
@@ -185,6 +170,53 @@ impl Sample {
             },
         })
     }
+}
+
+/// The RGB8 pixels (HWC, at the bundle's declared size) of every camera of a decoded bundle:
+/// raw RGB8 is borrowed, PNG and JPEG are decoded; a camera the episode left out stays empty.
+/// An image that does not decode, or decodes to another size, makes the whole bundle bad:
+/// the decoder is told the declared size up front, so a forged header cannot make it
+/// allocate more than one declared image.
+pub fn decode_rgb8<'a>(
+    bundle: &FrameBundle<'a>,
+) -> std::result::Result<Vec<Cow<'a, [u8]>>, WireError> {
+    let spec = bundle.image;
+    let (w, h) = (spec.width, spec.height);
+    bundle
+        .images
+        .iter()
+        .enumerate()
+        .map(|(i, img)| {
+            let img: &'a [u8] = img;
+            if img.is_empty() || spec.encoding == ImageEncoding::Rgb8 {
+                return Ok(Cow::Borrowed(img));
+            }
+            let format = match spec.encoding {
+                ImageEncoding::Png => image::ImageFormat::Png,
+                _ => image::ImageFormat::Jpeg,
+            };
+            let mut limits = image::Limits::default();
+            limits.max_image_width = Some(w);
+            limits.max_image_height = Some(h);
+            limits.max_alloc = Some(4 * spec.rgb8_len() as u64 + (1 << 16));
+            let mut reader = image::ImageReader::with_format(std::io::Cursor::new(img), format);
+            reader.limits(limits);
+            let decoded = reader
+                .decode()
+                .map_err(|e| {
+                    WireError::BadShape(format!("image {i} is not a valid {format:?}: {e}"))
+                })?
+                .to_rgb8();
+            if decoded.width() != w || decoded.height() != h {
+                return Err(WireError::BadShape(format!(
+                    "image {i} decodes to {}x{}, the bundle declares {w}x{h}",
+                    decoded.width(),
+                    decoded.height()
+                )));
+            }
+            Ok(Cow::Owned(decoded.into_raw()))
+        })
+        .collect()
 }
 
 /// Bilinear resize of an RGB8 HWC image (pixel-center aligned, like OpenCV's `INTER_LINEAR`);
@@ -306,6 +338,11 @@ fn u32_at(b: &[u8], off: usize) -> u32 {
 
 impl Dataset {
     /// Creates a new dataset at `dir`, or opens the existing one if its spec equals `spec`.
+    /// Whether `dir` holds a dataset.
+    pub fn exists(dir: impl AsRef<Path>) -> bool {
+        dir.as_ref().join(SPEC_FILE).exists()
+    }
+
     pub fn open_or_create(dir: impl AsRef<Path>, spec: &DatasetSpec) -> Result<Self> {
         let dir = dir.as_ref();
         if dir.join(SPEC_FILE).exists() {

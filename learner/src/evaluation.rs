@@ -86,6 +86,9 @@ pub struct Results {
     pub config: ExperimentConfig,
     pub rows: Vec<EvalRow>,
     pub param_changes: Vec<ParamChangeRecord>,
+    /// Simulators the run stopped using, and why.
+    #[serde(default)]
+    pub quarantined: Vec<crate::simpool::Quarantined>,
 }
 
 /// Mean and 95% half-interval of `xs` (0 for a single value).

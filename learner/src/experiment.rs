@@ -115,6 +115,45 @@ pub struct SimsConfig {
     pub deadline_ms: u64,
     /// How long to wait for simulators to appear, s.
     pub discovery_timeout_s: f64,
+    /// A simulator running an episode that sends no frame for this long is quarantined, s.
+    pub stall_timeout_s: f64,
+    /// Consecutive failed episodes (a bundle that contradicts the simulator's `SimInfo` or its
+    /// episode) or unanswered resets after which a simulator is quarantined.
+    pub max_strikes: u32,
+    /// Config themes mapped onto a simulator's own theme names (`urban = "day"`), used for
+    /// simulators that do not know the config's theme.
+    pub theme_map: std::collections::BTreeMap<String, String>,
+    /// The cameras, in order, that each family's datasets record; simulators with another rig
+    /// are not used.
+    pub cameras: FamilyCameras,
+}
+
+/// Camera names of each family's rig.
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct FamilyCameras {
+    pub ground: Vec<String>,
+    pub flying: Vec<String>,
+}
+
+impl Default for FamilyCameras {
+    /// The built-in simulators' rigs, which the Python adapters share.
+    fn default() -> Self {
+        let names = |v: &[&str]| v.iter().map(|s| s.to_string()).collect();
+        FamilyCameras {
+            ground: names(&["left", "center", "right"]),
+            flying: names(&["left", "center", "right", "top", "bottom"]),
+        }
+    }
+}
+
+impl FamilyCameras {
+    pub fn of(&self, f: Family) -> &[String] {
+        match f {
+            Family::Ground => &self.ground,
+            Family::Flying => &self.flying,
+        }
+    }
 }
 
 impl Default for SimsConfig {
@@ -125,6 +164,10 @@ impl Default for SimsConfig {
             labels: sim_adapters::LabelSource::Expert,
             deadline_ms: 5000,
             discovery_timeout_s: 30.0,
+            stall_timeout_s: 20.0,
+            max_strikes: 3,
+            theme_map: Default::default(),
+            cameras: FamilyCameras::default(),
         }
     }
 }
@@ -297,6 +340,35 @@ impl ExperimentConfig {
         }
         if !(0.0..=1.0).contains(&self.dagger.beta) {
             return Err(LearnerError::Config("dagger.beta must be in [0, 1]".into()));
+        }
+        let sims = &self.sims;
+        for (name, v) in [
+            ("sims.discovery_timeout_s", sims.discovery_timeout_s),
+            ("sims.stall_timeout_s", sims.stall_timeout_s),
+        ] {
+            if !(v.is_finite() && v > 0.0 && v <= 86_400.0) {
+                return Err(LearnerError::Config(format!(
+                    "{name} = {v}: must be within (0, 86400] s"
+                )));
+            }
+        }
+        if sims.max_strikes == 0 {
+            return Err(LearnerError::Config(
+                "sims.max_strikes must be at least 1".into(),
+            ));
+        }
+        for f in &self.families {
+            if !sims
+                .cameras
+                .of(*f)
+                .iter()
+                .any(|c| c == crate::simpool::POLICY_CAMERA)
+            {
+                return Err(LearnerError::Config(format!(
+                    "sims.cameras.{f} must include {:?}, the camera policies drive from",
+                    crate::simpool::POLICY_CAMERA
+                )));
+            }
         }
         self.model.validate()?;
         Ok(())

@@ -41,6 +41,11 @@ pub enum EqForm {
     /// predicting the batch mean), so that shrinking every embedding gains nothing.
     #[default]
     Spread,
+    /// That error divided by the mean squared difference between the two cameras' embeddings
+    /// over the batch: the share of the cross-camera shift the map fails to predict (1 = the
+    /// identity map). Making the cameras' embeddings equal, which the other forms reward,
+    /// gains nothing here.
+    Shift,
 }
 
 impl Default for LossWeights {
@@ -189,10 +194,18 @@ pub(crate) fn representation_losses_terms(
             let per_pair: Vec<Tensor> = pairs
                 .iter()
                 .zip(&mapped)
-                .map(|(&(_, j), zp)| {
-                    let mse = zp.mse_loss(&zc.select(1, j as i64), Reduction::Mean);
+                .map(|(&(i, j), zp)| {
+                    let target = zc.select(1, j as i64);
+                    let mse = zp.mse_loss(&target, Reduction::Mean);
                     match w.eq_form {
                         EqForm::Spread => mse / &spreads[j],
+                        EqForm::Shift => {
+                            let shift = (&target - zc.select(1, i as i64))
+                                .square()
+                                .mean(Kind::Float)
+                                .clamp_min(1e-6);
+                            mse / shift
+                        }
                         EqForm::Paper => mse,
                     }
                 })

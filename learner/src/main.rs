@@ -23,7 +23,13 @@ struct Cli {
 #[derive(Subcommand)]
 enum Command {
     /// The whole experiment: embedded simulators (unless --external), learner, report.
-    Run(cli_run::RunArgs),
+    Run {
+        #[command(flatten)]
+        args: cli_run::RunArgs,
+        /// Use the simulators found on the bridge instead of starting embedded ones.
+        #[arg(long)]
+        external: bool,
+    },
     /// Only the learner: the experiment on the simulators found on the bridge.
     Learn(cli_run::RunArgs),
     /// Serve built-in simulators over the bridge (or `sim snapshot` to look at a rig).
@@ -129,13 +135,28 @@ fn init_tracing() {
     let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| {
         tracing_subscriber::EnvFilter::new("info,zenoh=warn,zenoh_transport=warn")
     });
+    // Colour only on a terminal: logs redirected to a file or a pipe stay plain text.
+    use std::io::IsTerminal;
     tracing_subscriber::fmt()
         .with_env_filter(filter)
         .with_writer(std::io::stderr)
+        .with_ansi(std::io::stderr().is_terminal())
         .init();
 }
 
-fn main() -> Result<()> {
+/// Errors end the process with one message (the chain of causes on one line) and exit code
+/// 1, never with a stack trace, whatever `RUST_BACKTRACE` says.
+fn main() -> std::process::ExitCode {
+    match run_cli() {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
+
+fn run_cli() -> Result<()> {
     init_tracing();
     let cli = Cli::parse();
     let rt = tokio::runtime::Builder::new_multi_thread()
@@ -143,10 +164,7 @@ fn main() -> Result<()> {
         .build()?;
     let out = rt.block_on(async move {
         match cli.command {
-            Command::Run(args) => {
-                let ext = args.external;
-                cli_run::run(args, ext).await
-            }
+            Command::Run { args, external } => cli_run::run(args, external).await,
             Command::Learn(args) => cli_run::run(args, true).await,
             Command::Sim(args) => cli_sim::run(args).await,
             Command::Bench { what } => bench(what).await,
@@ -327,4 +345,30 @@ async fn params_cmd(op: ParamsCommand) -> Result<()> {
         }
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn zenoh_and_experiment_configs_are_separate_flags_on_run_and_learn() {
+        for sub in ["run", "learn"] {
+            let cli =
+                Cli::try_parse_from(["equibridge", sub, "-c", "z.json5", "--config", "q.toml"])
+                    .unwrap_or_else(|e| panic!("{sub}: {e}"));
+            let args = match cli.command {
+                Command::Run { args, .. } | Command::Learn(args) => args,
+                _ => panic!("parsed as another subcommand"),
+            };
+            assert_eq!(args.config.as_deref(), Some(std::path::Path::new("q.toml")));
+            assert_eq!(
+                args.zenoh.config.as_deref(),
+                Some(std::path::Path::new("z.json5"))
+            );
+        }
+        // `--external` belongs to `run` alone.
+        assert!(Cli::try_parse_from(["equibridge", "learn", "--external"]).is_err());
+        assert!(Cli::try_parse_from(["equibridge", "run", "--external"]).is_ok());
+    }
 }

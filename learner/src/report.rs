@@ -149,6 +149,28 @@ pub fn write_report(
             );
         }
     }
+    if !results.quarantined.is_empty() {
+        let _ = writeln!(
+            md,
+            "## Simulators not used
+
+Quarantined during the run; their episodes ran on the others and nothing they sent              was stored.
+
+| simulator | implementation | family | why |
+|---|---|---|---|"
+        );
+        for q in &results.quarantined {
+            let _ = writeln!(
+                md,
+                "| `{}` | {} | {} | {:?}: {} |",
+                q.sim_id,
+                q.simulator,
+                q.family,
+                q.kind,
+                q.reason.replace('|', "\\|")
+            );
+        }
+    }
     std::fs::write(dir.join("report.md"), &md).at(dir.join("report.md"))?;
     Ok(md)
 }
@@ -273,6 +295,7 @@ pub fn diagnostics_note(dir: &Path, name: &str) -> Result<Option<String>> {
         match d.loss.eq_form {
             crate::losses::EqForm::Paper => "paper's (per-element mean squared error)",
             crate::losses::EqForm::Spread => "spread-scaled (error / the target embeddings' spread over the batch)",
+            crate::losses::EqForm::Shift => "shift-scaled (error / the mean squared difference of the two cameras' embeddings)",
         },
         d.steps, d.epochs, d.n_train_samples, d.n_probe_val_samples
     );

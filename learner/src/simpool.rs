@@ -2,9 +2,14 @@
 //! scheduling across every simulator present, lockstep actions with inference batched across
 //! simulators, and per-episode metrics. Simulators may join or leave at any time; an episode
 //! lost with its simulator is queued again for another one.
+//!
+//! No simulator is trusted: each is used only for the jobs its `SimInfo` says it can run,
+//! every bundle is checked against that `SimInfo` and against its episode's step sequence
+//! before anyone sees it, and a simulator that keeps failing, refuses what it declared or
+//! stops sending is quarantined. The run goes on with the others.
 
 use crate::error::{LearnerError, Result};
-use bridge::codec::{self, Limits};
+use bridge::codec::{self, Limits, WireError};
 use bridge::discovery::{self, DiscoveryEvent};
 use bridge::keys::{KeySpace, NodeId, ParsedKey, SimKey};
 use bridge::pubsub::{self, BoundedSubscriber, Stream};
@@ -12,8 +17,10 @@ use bridge::query::query_one;
 use bridge::rejects::Rejects;
 use bridge::wire::*;
 use serde::{Deserialize, Serialize};
-use std::collections::{BTreeMap, VecDeque};
+use std::borrow::Cow;
+use std::collections::{BTreeMap, BTreeSet, VecDeque};
 use std::time::Duration;
+use tokio::time::Instant;
 use zenoh::pubsub::Publisher;
 use zenoh::Session;
 
@@ -70,22 +77,6 @@ fn design_takeover_s() -> f64 {
     6.0
 }
 
-struct SimHandle {
-    info: SimInfo,
-    actions: Publisher<'static>,
-    center: usize,
-}
-
-struct Active {
-    job: EpisodeJob,
-    episode: u64,
-    cte_sum: f64,
-    cte_n: u64,
-    fallback: u64,
-    traj: Vec<TrajPoint>,
-    last_step: Option<u64>,
-}
-
 /// Something that turns a batch of center-camera images into actions.
 pub trait Actor {
     /// `images[k]` is RGB8 HWC of `width × height`.
@@ -98,8 +89,17 @@ impl Actor for crate::policy::Policy {
     }
 }
 
-/// What the pool hands to the caller for every received bundle of a running job.
-pub type FrameSink<'s> = dyn FnMut(&FrameBundle<'_>, &SimInfo, &EpisodeJob) -> Result<()> + 's;
+/// A received bundle that passed every check, with its images as RGB8.
+pub struct Frame<'a> {
+    pub bundle: FrameBundle<'a>,
+    /// One per camera, HWC at `bundle.image`'s size; empty for a camera the job left out.
+    pub rgb: Vec<Cow<'a, [u8]>>,
+}
+
+/// What the pool hands to the caller for every accepted bundle of a running job. The bundles
+/// of one job arrive in step order from 0; a job that starts again at step 0 (it was queued
+/// again) replaces whatever the caller kept of it.
+pub type FrameSink<'s> = dyn FnMut(&Frame<'_>, &SimInfo, &EpisodeJob) -> Result<()> + 's;
 
 /// Settings of a pool.
 #[derive(Clone, Debug)]
@@ -113,6 +113,11 @@ pub struct PoolConfig {
     pub trajectory_stride: u64,
     /// How long a policy step waits for the other simulators' frames to batch inference.
     pub batch_window: Duration,
+    /// Consecutive failed episodes or resets after which a simulator is quarantined.
+    pub max_strikes: u32,
+    /// Config themes mapped onto a simulator's own theme names, for simulators that do not
+    /// know the config's.
+    pub theme_map: BTreeMap<String, String>,
 }
 
 impl Default for PoolConfig {
@@ -123,8 +128,194 @@ impl Default for PoolConfig {
             join_timeout: Duration::from_secs(60),
             trajectory_stride: 1,
             batch_window: Duration::from_millis(3),
+            max_strikes: 3,
+            theme_map: BTreeMap::new(),
         }
     }
+}
+
+/// The rig a dataset needs: simulators with another one are not used.
+#[derive(Clone, Debug, PartialEq)]
+pub struct RigNeeds {
+    pub cameras: Vec<String>,
+    pub n_actions: usize,
+}
+
+impl RigNeeds {
+    fn mismatch(&self, info: &SimInfo) -> Option<String> {
+        let names: Vec<&str> = info.cameras.iter().map(|c| c.name.as_str()).collect();
+        if names != self.cameras.iter().map(String::as_str).collect::<Vec<_>>() {
+            return Some(format!(
+                "its cameras {names:?} are not the dataset's {:?}",
+                self.cameras
+            ));
+        }
+        (info.actions.len() != self.n_actions).then(|| {
+            format!(
+                "it declares {} actions, the dataset {}",
+                info.actions.len(),
+                self.n_actions
+            )
+        })
+    }
+}
+
+/// Why a simulator is not used.
+#[derive(Clone, Copy, Debug, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "kebab-case")]
+pub enum QuarantineKind {
+    /// It cannot serve this run (cameras, themes) or refused a reset it should accept.
+    Incapable,
+    /// Its rig is not the dataset's.
+    RigMismatch,
+    /// Its bundles kept failing validation.
+    Invalid,
+    /// It stopped answering resets or sending frames. It may come back by joining again.
+    Unresponsive,
+}
+
+/// A simulator the run stopped using, and why; listed in the report.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct Quarantined {
+    pub sim_id: String,
+    pub simulator: String,
+    pub family: Family,
+    pub kind: QuarantineKind,
+    pub reason: String,
+}
+
+struct SimHandle {
+    info: SimInfo,
+    actions: Publisher<'static>,
+    center: usize,
+    /// Consecutive failures (episodes discarded, resets unanswered); 0 after a good episode.
+    strikes: u32,
+    /// No reset before this instant (backoff after a failure).
+    retry_at: Option<Instant>,
+    /// Jobs it was found unable to run (logged once each).
+    cannot_serve: BTreeSet<String>,
+}
+
+struct Active {
+    job: EpisodeJob,
+    episode: u64,
+    cte_sum: f64,
+    cte_n: u64,
+    fallback: u64,
+    traj: Vec<TrajPoint>,
+    last_step: Option<u64>,
+    last_frame: Instant,
+}
+
+impl Active {
+    fn new(job: EpisodeJob, episode: u64) -> Self {
+        Active {
+            job,
+            episode,
+            cte_sum: 0.0,
+            cte_n: 0,
+            fallback: 0,
+            traj: Vec::new(),
+            last_step: None,
+            last_frame: Instant::now(),
+        }
+    }
+}
+
+/// A bundle that needs an action.
+struct Pending {
+    sim: String,
+    episode: u64,
+    step: u64,
+    image: Option<Vec<u8>>,
+    size: (usize, usize),
+}
+
+/// The jobs of one `run_jobs` call.
+#[derive(Default)]
+struct Jobs {
+    queue: VecDeque<EpisodeJob>,
+    active: BTreeMap<String, Active>,
+    outcomes: Vec<EpisodeOutcome>,
+}
+
+impl Jobs {
+    /// Puts a running job back at the front of the queue (its simulator left or failed).
+    fn requeue(&mut self, sim: &str) -> Option<String> {
+        let a = self.active.remove(sim)?;
+        let key = a.job.key.clone();
+        self.queue.push_front(a.job);
+        Some(key)
+    }
+}
+
+/// What one bundle means for its episode.
+enum Verdict<'a> {
+    /// Not for the running episode (an earlier one, a duplicate): ignored.
+    Ignore,
+    /// Rejected alone and counted; the episode goes on (a step no episode of this job reaches).
+    Reject(WireError),
+    /// The episode cannot be kept: discarded and queued again, a strike for the simulator.
+    Fail(String, Option<WireError>),
+    Accept(Frame<'a>),
+}
+
+/// Checks one bundle of a running episode against its simulator's `SimInfo` and against
+/// the episode: its step sequence, where it may end, and its images.
+fn judge<'a>(bytes: &'a [u8], info: &SimInfo, center: usize, a: &Active) -> Verdict<'a> {
+    let b = match codec::decode_frame_bundle_for(bytes, info, &Limits::default()) {
+        Ok(b) => b,
+        Err(e) => return Verdict::Fail(format!("bad bundle: {e}"), Some(e)),
+    };
+    if b.episode != a.episode || a.last_step.is_some_and(|s| b.step <= s) {
+        return Verdict::Ignore;
+    }
+    let max = a.job.max_steps as u64;
+    if b.step > max {
+        // No bundle of this episode can have it: a forgery, which must not move the expected
+        // step (the real stream goes on).
+        return Verdict::Reject(WireError::Mismatch(format!(
+            "step {} beyond the episode's {max} steps",
+            b.step
+        )));
+    }
+    let expected = a.last_step.map_or(0, |s| s + 1);
+    if b.step != expected {
+        return Verdict::Fail(format!("step {} where {expected} was due", b.step), None);
+    }
+    if b.done && b.step < max && b.state.progress < 1.0 - 1e-3 {
+        return Verdict::Fail(
+            format!(
+                "done at step {} of {max} with the route {:.0} % complete",
+                b.step,
+                100.0 * b.state.progress
+            ),
+            None,
+        );
+    }
+    if b.images[center].is_empty() {
+        return Verdict::Fail("the center image is empty".into(), None);
+    }
+    match crate::dataset::decode_rgb8(&b) {
+        Ok(rgb) => Verdict::Accept(Frame { bundle: b, rgb }),
+        Err(e) => Verdict::Fail(format!("bad image: {e}"), Some(e)),
+    }
+}
+
+/// Of `infos` (in id order), one whose cameras are `cameras` and whose action count most of
+/// those agree on; ties go to the lowest id.
+fn majority_info<'a>(infos: &[&'a SimInfo], cameras: &[String]) -> Option<&'a SimInfo> {
+    let with: Vec<&SimInfo> = infos
+        .iter()
+        .copied()
+        .filter(|i| i.cameras.iter().map(|c| &c.name).eq(cameras.iter()))
+        .collect();
+    let votes = |n: usize| with.iter().filter(|i| i.actions.len() == n).count();
+    // `max_by_key` keeps the last maximum: iterate in reverse so ties go to the lowest id.
+    with.iter()
+        .rev()
+        .max_by_key(|i| votes(i.actions.len()))
+        .copied()
 }
 
 /// The simulators of one family.
@@ -136,9 +327,13 @@ pub struct SimPool {
     sims: BTreeMap<String, SimHandle>,
     events: tokio::sync::mpsc::Receiver<DiscoveryEvent>,
     frames: BoundedSubscriber,
+    rig: Option<RigNeeds>,
+    quarantined: BTreeMap<String, Quarantined>,
     pub rejects: Rejects,
     /// Simulators that left while running an episode.
     pub lost_episodes: u64,
+    /// Episodes thrown away because a bundle failed validation.
+    pub discarded_episodes: u64,
 }
 
 impl SimPool {
@@ -160,8 +355,11 @@ impl SimPool {
             sims: BTreeMap::new(),
             events,
             frames,
+            rig: None,
+            quarantined: BTreeMap::new(),
             rejects: Rejects::default(),
             lost_episodes: 0,
+            discarded_episodes: 0,
         })
     }
 
@@ -177,22 +375,152 @@ impl SimPool {
         self.sims.is_empty()
     }
 
-    async fn on_event(
+    /// Simulators this pool stopped using, by id.
+    pub fn quarantined(&self) -> Vec<Quarantined> {
+        self.quarantined.values().cloned().collect()
+    }
+
+    /// A simulator whose cameras are `cameras` and whose action count most of those agree
+    /// on (ties: the lowest id): the one a new dataset takes its action spec from.
+    pub fn majority_info(&self, cameras: &[String]) -> Option<SimInfo> {
+        let infos: Vec<&SimInfo> = self.sims.values().map(|s| &s.info).collect();
+        majority_info(&infos, cameras).cloned()
+    }
+
+    /// [`Self::majority_info`], waiting up to `timeout` for a simulator with those cameras.
+    pub async fn wait_for_rig(
         &mut self,
-        ev: DiscoveryEvent,
-        active: &mut BTreeMap<String, Active>,
-        queue: &mut VecDeque<EpisodeJob>,
-    ) -> Result<()> {
+        cameras: &[String],
+        timeout: Duration,
+    ) -> Result<Option<SimInfo>> {
+        let deadline = Instant::now() + timeout;
+        let mut jobs = Jobs::default();
+        loop {
+            if let Some(i) = self.majority_info(cameras) {
+                return Ok(Some(i));
+            }
+            match tokio::time::timeout_at(deadline, self.events.recv()).await {
+                Ok(Some(ev)) => self.on_event(ev, &mut jobs).await?,
+                Ok(None) | Err(_) => return Ok(None),
+            }
+        }
+    }
+
+    /// From now on only simulators with this rig are used; those present without it are
+    /// quarantined.
+    pub fn require_rig(&mut self, rig: RigNeeds) {
+        let bad: Vec<(String, String)> = self
+            .sims
+            .iter()
+            .filter_map(|(id, s)| rig.mismatch(&s.info).map(|r| (id.clone(), r)))
+            .collect();
+        self.rig = Some(rig);
+        for (id, reason) in bad {
+            self.quarantine(&id, QuarantineKind::RigMismatch, reason, None);
+        }
+    }
+
+    /// Stops using `sim` for the rest of the run (one log line); its running job, if any, is
+    /// queued again.
+    fn quarantine(
+        &mut self,
+        sim: &str,
+        kind: QuarantineKind,
+        reason: String,
+        jobs: Option<&mut Jobs>,
+    ) {
+        let simulator = self
+            .sims
+            .remove(sim)
+            .map(|h| h.info.simulator)
+            .unwrap_or_default();
+        if let Some(jobs) = jobs {
+            jobs.requeue(sim);
+        }
+        self.record_quarantine(sim, simulator, kind, reason);
+    }
+
+    fn record_quarantine(
+        &mut self,
+        sim: &str,
+        simulator: String,
+        kind: QuarantineKind,
+        reason: String,
+    ) {
+        tracing::warn!(sim, simulator, ?kind, "simulator quarantined: {reason}");
+        self.quarantined.insert(
+            sim.to_string(),
+            Quarantined {
+                sim_id: sim.to_string(),
+                simulator,
+                family: self.family,
+                kind,
+                reason,
+            },
+        );
+    }
+
+    /// Why `info` can serve no job of this pool, if it cannot.
+    fn incapable(&self, info: &SimInfo) -> Option<(QuarantineKind, String)> {
+        if info.camera_index(POLICY_CAMERA).is_none() {
+            return Some((
+                QuarantineKind::Incapable,
+                format!("it has no camera named {POLICY_CAMERA:?}, which every policy drives from"),
+            ));
+        }
+        let rig = self.rig.as_ref()?;
+        rig.mismatch(info).map(|r| (QuarantineKind::RigMismatch, r))
+    }
+
+    /// The simulator's own theme for a job's theme, and the cameras the job needs: `Err` says
+    /// why it cannot run the job.
+    fn can_serve(&self, info: &SimInfo, job: &EpisodeJob) -> std::result::Result<String, String> {
+        let themes = &info.episode.themes;
+        let theme = if themes.is_empty() || themes.contains(&job.theme) {
+            Some(job.theme.clone())
+        } else {
+            self.cfg
+                .theme_map
+                .get(&job.theme)
+                .filter(|t| themes.contains(t))
+                .cloned()
+        };
+        let theme = theme.ok_or_else(|| {
+            format!(
+                "it knows no theme {:?} (its themes: {themes:?}; sims.theme_map maps one onto another)",
+                job.theme
+            )
+        })?;
+        if let Some(cams) = &job.cameras {
+            if let Some(c) = cams.iter().find(|c| info.camera_index(c).is_none()) {
+                return Err(format!("it has no camera {c:?}"));
+            }
+        }
+        Ok(theme)
+    }
+
+    async fn on_event(&mut self, ev: DiscoveryEvent, jobs: &mut Jobs) -> Result<()> {
         match ev {
             DiscoveryEvent::Joined(info) => {
                 if info.family != self.family {
                     return Ok(());
                 }
                 let id = NodeId::new(info.sim_id.clone())?;
-                let Some(center) = info.camera_index(POLICY_CAMERA) else {
-                    tracing::warn!(sim = %id, "simulator has no camera named center; ignoring it");
+                if let Some(q) = self.quarantined.get(id.as_str()) {
+                    if q.kind != QuarantineKind::Unresponsive {
+                        tracing::debug!(sim = %id, "quarantined simulator joined again; still not used");
+                        return Ok(());
+                    }
+                    tracing::info!(sim = %id, "unresponsive simulator joined again; using it");
+                    self.quarantined.remove(id.as_str());
+                }
+                if let Some((kind, reason)) = self.incapable(&info) {
+                    self.sims.remove(id.as_str());
+                    self.record_quarantine(id.as_str(), info.simulator.clone(), kind, reason);
                     return Ok(());
-                };
+                }
+                // `incapable` checked that the camera is there.
+                let center = info.camera_index(POLICY_CAMERA).unwrap_or(0);
                 let actions = pubsub::publisher(
                     &self.session,
                     self.ks.sim(&id, SimKey::Action),
@@ -207,6 +535,9 @@ impl SimPool {
                         info: *info,
                         actions,
                         center,
+                        strikes: 0,
+                        retry_at: None,
+                        cannot_serve: BTreeSet::new(),
                     },
                 );
             }
@@ -214,36 +545,36 @@ impl SimPool {
                 if self.sims.remove(id.as_str()).is_some() {
                     tracing::warn!(sim = %id, "simulator left");
                 }
-                if let Some(a) = active.remove(id.as_str()) {
+                if let Some(job) = jobs.requeue(id.as_str()) {
                     self.lost_episodes += 1;
-                    tracing::warn!(sim = %id, job = a.job.key, "episode lost with its simulator; queued again");
-                    queue.push_front(a.job);
+                    tracing::warn!(sim = %id, job, "episode lost with its simulator; queued again");
                 }
             }
         }
         Ok(())
     }
 
-    /// Waits until at least `n` simulators are present (or `timeout` passed); returns how many.
+    /// Waits until at least `n` usable simulators are present (or `timeout` passed); returns
+    /// how many.
     pub async fn wait_for(&mut self, n: usize, timeout: Duration) -> Result<usize> {
-        let deadline = tokio::time::Instant::now() + timeout;
-        let (mut a, mut q) = (BTreeMap::new(), VecDeque::new());
+        let deadline = Instant::now() + timeout;
+        let mut jobs = Jobs::default();
         while self.sims.len() < n {
             match tokio::time::timeout_at(deadline, self.events.recv()).await {
-                Ok(Some(ev)) => self.on_event(ev, &mut a, &mut q).await?,
+                Ok(Some(ev)) => self.on_event(ev, &mut jobs).await?,
                 Ok(None) | Err(_) => break,
             }
         }
         Ok(self.sims.len())
     }
 
-    async fn start(&self, sim: &str, job: &EpisodeJob) -> Result<u64> {
+    async fn start(&self, sim: &str, job: &EpisodeJob, theme: String) -> Result<u64> {
         let id = NodeId::new(sim)?;
         let req = ControlRequest {
             version: SCHEMA_VERSION,
             command: ControlCommand::Reset(ResetRequest {
                 seed: job.seed,
-                theme: Some(job.theme.clone()),
+                theme: Some(theme),
                 driver: Some(job.driver),
                 speed: None,
                 max_steps: Some(job.max_steps),
@@ -262,83 +593,218 @@ impl SimPool {
         Ok(reply.episode)
     }
 
+    /// Gives every idle simulator the first queued job it can run; the resets go out
+    /// concurrently, so a simulator that does not answer delays nobody else.
+    async fn assign(&mut self, jobs: &mut Jobs) {
+        let now = Instant::now();
+        let idle: Vec<String> = self
+            .sims
+            .iter()
+            .filter(|(id, h)| !jobs.active.contains_key(*id) && h.retry_at.is_none_or(|t| t <= now))
+            .map(|(id, _)| id.clone())
+            .collect();
+        let mut picks: Vec<(String, EpisodeJob, String)> = Vec::new();
+        for sim in idle {
+            let Some(h) = self.sims.get(&sim) else {
+                continue;
+            };
+            let mut chosen = None;
+            let mut refusals = Vec::new();
+            for (i, job) in jobs.queue.iter().enumerate() {
+                match self.can_serve(&h.info, job) {
+                    Ok(theme) => {
+                        chosen = Some((i, theme));
+                        break;
+                    }
+                    Err(why) => refusals.push((job.key.clone(), why)),
+                }
+            }
+            if let Some(h) = self.sims.get_mut(&sim) {
+                for (key, why) in refusals {
+                    if h.cannot_serve.insert(key.clone()) {
+                        tracing::info!(sim, job = key, "simulator cannot run this job: {why}");
+                    }
+                }
+            }
+            if let Some(job) = chosen.and_then(|(i, theme)| Some((jobs.queue.remove(i)?, theme))) {
+                picks.push((sim, job.0, job.1));
+            }
+        }
+        if picks.is_empty() {
+            return;
+        }
+        let results = futures::future::join_all(
+            picks
+                .iter()
+                .map(|(sim, job, theme)| self.start(sim, job, theme.clone())),
+        )
+        .await;
+        // Jobs that could not start go back to the front, in their order.
+        let mut failed = Vec::new();
+        for ((sim, job, _), r) in picks.into_iter().zip(results) {
+            match r {
+                Ok(episode) => {
+                    jobs.active.insert(sim, Active::new(job, episode));
+                }
+                Err(e) => {
+                    self.reset_failed(&sim, &job.key, e);
+                    failed.push(job);
+                }
+            }
+        }
+        for job in failed.into_iter().rev() {
+            jobs.queue.push_front(job);
+        }
+    }
+
+    /// A reset the simulator refused (it should accept what its `SimInfo` declares) ends its
+    /// part in the run; one left unanswered is retried with exponential backoff, up to
+    /// `max_strikes` in a row.
+    fn reset_failed(&mut self, sim: &str, job: &str, e: LearnerError) {
+        if matches!(e, LearnerError::Bridge(bridge::BridgeError::Remote { .. })) {
+            let reason = format!("it refused the reset of {job}: {e}");
+            self.quarantine(sim, QuarantineKind::Incapable, reason, None);
+            return;
+        }
+        let max = self.cfg.max_strikes;
+        let Some(h) = self.sims.get_mut(sim) else {
+            return;
+        };
+        h.strikes += 1;
+        if h.strikes >= max {
+            let reason = format!("{} resets in a row failed, the last: {e}", h.strikes);
+            self.quarantine(sim, QuarantineKind::Unresponsive, reason, None);
+            return;
+        }
+        let backoff = Duration::from_millis(250 << h.strikes.min(5));
+        h.retry_at = Some(Instant::now() + backoff);
+        tracing::warn!(
+            sim,
+            job,
+            strikes = h.strikes,
+            "reset failed: {e}; retrying in {backoff:?}"
+        );
+    }
+
+    /// Throws `sim`'s running episode away (queued again) and counts a strike against it.
+    fn fail_episode(&mut self, sim: &str, reason: &str, jobs: &mut Jobs) {
+        let Some(job) = jobs.requeue(sim) else {
+            return;
+        };
+        self.discarded_episodes += 1;
+        let max = self.cfg.max_strikes;
+        let Some(h) = self.sims.get_mut(sim) else {
+            return;
+        };
+        h.strikes += 1;
+        tracing::warn!(
+            sim,
+            job,
+            strikes = h.strikes,
+            "episode discarded and queued again: {reason}"
+        );
+        if h.strikes >= max {
+            let reason = format!(
+                "{} episodes in a row failed validation, the last: {reason}",
+                h.strikes
+            );
+            self.quarantine(sim, QuarantineKind::Invalid, reason, None);
+        }
+    }
+
+    /// Quarantines every running simulator that sent nothing for `stall_timeout`.
+    fn check_stalls(&mut self, jobs: &mut Jobs) {
+        let stall = self.cfg.stall_timeout;
+        let stalled: Vec<String> = jobs
+            .active
+            .iter()
+            .filter(|(_, a)| a.last_frame.elapsed() >= stall)
+            .map(|(s, _)| s.clone())
+            .collect();
+        for sim in stalled {
+            self.lost_episodes += 1;
+            let reason = format!("no frame for {stall:?} while running an episode");
+            self.quarantine(&sim, QuarantineKind::Unresponsive, reason, Some(jobs));
+        }
+    }
+
+    /// When the loop must wake even if nothing arrives: a stall deadline, a backoff's end.
+    fn next_wake(&self, jobs: &Jobs, idle_deadline: Instant) -> Instant {
+        let stalls = jobs
+            .active
+            .values()
+            .map(|a| a.last_frame + self.cfg.stall_timeout);
+        let retries = self.sims.values().filter_map(|h| h.retry_at);
+        stalls
+            .chain(retries)
+            .filter(|t| *t > Instant::now())
+            .fold(idle_deadline, Instant::min)
+    }
+
+    /// Why the queued jobs cannot run, for the error that ends a run with no usable simulator.
+    fn why_stuck(&self, jobs: &Jobs) -> String {
+        let mut parts = vec![format!(
+            "{} episodes left, {} usable simulators",
+            jobs.queue.len(),
+            self.sims.len()
+        )];
+        if let Some(job) = jobs.queue.front() {
+            for (id, h) in &self.sims {
+                if let Err(why) = self.can_serve(&h.info, job) {
+                    parts.push(format!("{id} cannot run {}: {why}", job.key));
+                }
+            }
+        }
+        for q in self.quarantined.values() {
+            parts.push(format!("{} quarantined: {}", q.sim_id, q.reason));
+        }
+        parts.join("; ")
+    }
+
     /// Runs every job on the simulators present (and any that join), `actor` driving the
-    /// policy and mixed jobs, `sink` seeing every bundle. Returns one outcome per job.
+    /// policy and mixed jobs, `sink` seeing every accepted bundle. Returns one outcome per job.
     pub async fn run_jobs(
         &mut self,
         jobs: Vec<EpisodeJob>,
         mut actor: Option<&mut dyn Actor>,
         sink: &mut FrameSink<'_>,
     ) -> Result<Vec<EpisodeOutcome>> {
-        let mut queue: VecDeque<EpisodeJob> = jobs.into();
-        let mut active: BTreeMap<String, Active> = BTreeMap::new();
-        let mut outcomes = Vec::new();
-        let limits = Limits::default();
+        let mut jobs = Jobs {
+            queue: jobs.into(),
+            ..Default::default()
+        };
         let started = std::time::Instant::now();
         let (mut frames_seen, mut infer_s, mut batches) = (0u64, 0f64, 0u64);
+        // Moved on whenever an episode starts or a frame is accepted: with nothing running
+        // for `join_timeout`, no simulator can do the work that is left.
+        let mut progress_at = Instant::now();
         loop {
-            // Give every idle simulator a job.
-            let idle: Vec<String> = self
-                .sims
-                .keys()
-                .filter(|k| !active.contains_key(*k))
-                .cloned()
-                .collect();
-            for sim in idle {
-                let Some(job) = queue.pop_front() else { break };
-                match self.start(&sim, &job).await {
-                    Ok(episode) => {
-                        active.insert(
-                            sim,
-                            Active {
-                                job,
-                                episode,
-                                cte_sum: 0.0,
-                                cte_n: 0,
-                                fallback: 0,
-                                traj: Vec::new(),
-                                last_step: None,
-                            },
-                        );
-                    }
-                    Err(e) => {
-                        tracing::warn!(sim, job = job.key, "reset failed: {e}");
-                        queue.push_front(job);
-                        if matches!(e, LearnerError::Bridge(bridge::BridgeError::Remote { .. })) {
-                            return Err(e);
-                        }
-                    }
-                }
+            let before = jobs.active.len();
+            self.assign(&mut jobs).await;
+            if jobs.active.len() > before {
+                progress_at = Instant::now();
             }
-            if active.is_empty() && queue.is_empty() {
+            if jobs.active.is_empty() && jobs.queue.is_empty() {
                 break;
             }
-            let wait = if active.is_empty() {
-                self.cfg.join_timeout
-            } else {
-                self.cfg.stall_timeout
-            };
+            let idle_deadline = progress_at + self.cfg.join_timeout;
+            if jobs.active.is_empty() && Instant::now() >= idle_deadline {
+                return Err(self.stuck_error(&jobs));
+            }
+            let wake = self.next_wake(&jobs, idle_deadline);
             let mut received = Vec::new();
             tokio::select! {
                 ev = self.events.recv() => match ev {
-                    Some(ev) => { self.on_event(ev, &mut active, &mut queue).await?; continue; }
+                    Some(ev) => { self.on_event(ev, &mut jobs).await?; continue; }
                     None => return Err(LearnerError::Other("discovery stopped".into())),
                 },
                 r = self.frames.rx.recv() => match r {
                     Some(r) => received.push(r),
                     None => return Err(LearnerError::Other("frame subscription closed".into())),
                 },
-                _ = tokio::time::sleep(wait) => {
-                    if active.is_empty() {
-                        return Err(LearnerError::Other(format!("no {} simulator joined within {:?}", self.family, wait)));
-                    }
+                _ = tokio::time::sleep_until(wake) => {
                     // Liveliness normally reports a dead simulator first; this catches a hung one.
-                    for (sim, a) in std::mem::take(&mut active) {
-                        tracing::warn!(sim, job = a.job.key, "no frame for {:?}; dropping the simulator", wait);
-                        self.sims.remove(&sim);
-                        self.lost_episodes += 1;
-                        queue.push_front(a.job);
-                    }
+                    self.check_stalls(&mut jobs);
                     continue;
                 }
             }
@@ -348,164 +814,33 @@ impl SimPool {
             }
             // Lockstep simulators answer our actions at about the same time: wait a moment for
             // the others, so one inference serves them all instead of one call per frame.
-            if actor.is_some() && received.len() < active.len() {
-                let until = tokio::time::Instant::now() + self.cfg.batch_window;
-                while received.len() < active.len() {
+            if actor.is_some() && received.len() < jobs.active.len() {
+                let until = Instant::now() + self.cfg.batch_window;
+                while received.len() < jobs.active.len() {
                     match tokio::time::timeout_at(until, self.frames.rx.recv()).await {
                         Ok(Some(r)) => received.push(r),
                         _ => break,
                     }
                 }
             }
-
-            struct Pending {
-                sim: String,
-                episode: u64,
-                step: u64,
-                image: Option<Vec<u8>>,
-                size: (usize, usize),
-            }
-            let mut pending: Vec<Pending> = Vec::new();
             frames_seen += received.len() as u64;
+            let mut pending: Vec<Pending> = Vec::new();
             for r in &received {
-                let Some(ParsedKey::Sim(from, SimKey::Frames)) = self.ks.parse(&r.key) else {
-                    self.rejects.unknown_key(&r.key);
-                    continue;
-                };
-                let (Some(handle), Some(act)) =
-                    (self.sims.get(from.as_str()), active.get_mut(from.as_str()))
-                else {
-                    continue;
-                };
                 let bytes = r.bytes();
-                let b = match codec::decode_frame_bundle(
-                    &bytes,
-                    Some(from.as_str()),
-                    Some(handle.info.cameras.len()),
-                    &limits,
-                ) {
-                    Ok(b) if !b.images[handle.center].is_empty() => b,
-                    Ok(_) => {
-                        // Its simulator left out the one camera every job renders.
-                        let e = codec::WireError::BadShape("the center image is empty".into());
-                        self.rejects.record(&r.key, &e);
-                        continue;
-                    }
-                    Err(e) => {
-                        self.rejects.record(&r.key, &e);
-                        continue;
-                    }
-                };
-                if b.episode != act.episode || act.last_step.is_some_and(|s| b.step <= s) {
-                    continue;
-                }
-                act.last_step = Some(b.step);
-                sink(&b, &handle.info, &act.job)?;
-                let s = &b.state;
-                if b.step > 0 && !s.intervening {
-                    // Distance to the reference path: 3-D for flying vehicles, as the
-                    // 2.5 m takeover rule measures it (vertical_error is 0 on the ground).
-                    act.cte_sum += s.cross_track_error.hypot(s.vertical_error) as f64;
-                    act.cte_n += 1;
-                }
-                if b.driver == Driver::Fallback {
-                    act.fallback += 1;
-                }
-                if b.step % self.cfg.trajectory_stride == 0 || b.done {
-                    // The reference point lies `cte` to the vehicle's left (cte > 0: right of path).
-                    let (sy, cy) = s.yaw.sin_cos();
-                    act.traj.push(TrajPoint {
-                        x: s.position[0],
-                        y: s.position[1],
-                        ref_x: s.position[0] - sy * s.cross_track_error,
-                        ref_y: s.position[1] + cy * s.cross_track_error,
-                        intervening: s.intervening,
-                    });
-                }
-                if b.done {
-                    let Some(a) = active.remove(from.as_str()) else {
-                        continue;
-                    };
-                    let takeover = handle.info.episode.takeover_s as f64;
-                    let elapsed = b.sim_time.max(1e-9);
-                    outcomes.push(EpisodeOutcome {
-                        key: a.job.key.clone(),
-                        sim_id: from.to_string(),
-                        seed: a.job.seed,
-                        steps: b.step,
-                        sim_time_s: b.sim_time,
-                        interventions: s.interventions,
-                        mean_cte_m: if a.cte_n > 0 {
-                            a.cte_sum / a.cte_n as f64
-                        } else {
-                            0.0
-                        },
-                        autonomy_pct: crate::evaluation::autonomy_pct(
-                            s.interventions as f64 * takeover,
-                            elapsed,
-                        ),
-                        fallback_steps: a.fallback,
-                        takeover_s: takeover,
-                        trajectory: a.traj,
-                    });
-                    continue;
-                }
-                let needs_policy = !matches!(act.job.driver, DriverMode::Expert);
-                pending.push(Pending {
-                    sim: from.to_string(),
-                    episode: b.episode,
-                    step: b.step,
-                    image: needs_policy.then(|| b.images[handle.center].to_vec()),
-                    size: (b.image.width as usize, b.image.height as usize),
-                });
-            }
-
-            // One batched inference per image size (simulators may render different sizes).
-            let mut values: Vec<Vec<f32>> = vec![Vec::new(); pending.len()];
-            if let Some(actor) = actor.as_deref_mut() {
-                let mut sizes: Vec<(usize, usize)> = pending
-                    .iter()
-                    .filter(|p| p.image.is_some())
-                    .map(|p| p.size)
-                    .collect();
-                sizes.sort_unstable();
-                sizes.dedup();
-                for size in sizes {
-                    let idx: Vec<usize> = (0..pending.len())
-                        .filter(|&i| pending[i].image.is_some() && pending[i].size == size)
-                        .collect();
-                    let imgs: Vec<&[u8]> = idx
-                        .iter()
-                        .filter_map(|&i| pending[i].image.as_deref())
-                        .collect();
-                    let t = std::time::Instant::now();
-                    let out = tokio::task::block_in_place(|| actor.act(&imgs, size.0, size.1))?;
-                    infer_s += t.elapsed().as_secs_f64();
-                    batches += 1;
-                    for (k, i) in idx.into_iter().enumerate() {
-                        values[i] = out[k].clone();
-                    }
+                if let Some(p) = self.on_frame(&r.key, &bytes, &mut jobs, sink)? {
+                    progress_at = Instant::now();
+                    pending.push(p);
                 }
             }
-            for (p, v) in pending.iter().zip(values) {
-                let Some(handle) = self.sims.get(&p.sim) else {
-                    continue;
-                };
-                let a = Action {
-                    version: SCHEMA_VERSION,
-                    sim_id: p.sim.clone(),
-                    episode: p.episode,
-                    step: p.step,
-                    values: v,
-                };
-                if let Err(e) = handle.actions.put(codec::encode(&a)).await {
-                    tracing::warn!(sim = p.sim, "action publish failed: {e}");
-                }
-            }
+            // A simulator that went quiet is noticed even while the others keep sending.
+            self.check_stalls(&mut jobs);
+            let t = std::time::Instant::now();
+            batches += self.answer(pending, actor.as_deref_mut()).await?;
+            infer_s += t.elapsed().as_secs_f64();
         }
         let secs = started.elapsed().as_secs_f64();
         tracing::debug!(
-            episodes = outcomes.len(),
+            episodes = jobs.outcomes.len(),
             frames = frames_seen,
             frames_per_s = frames_seen as f64 / secs.max(1e-9),
             inference_s = infer_s,
@@ -516,13 +851,363 @@ impl SimPool {
         if dropped > 0 {
             tracing::warn!(dropped, "frames dropped because the learner fell behind");
         }
-        Ok(outcomes)
+        Ok(jobs.outcomes)
+    }
+
+    fn stuck_error(&self, jobs: &Jobs) -> LearnerError {
+        let wait = self.cfg.join_timeout;
+        LearnerError::Other(if self.sims.is_empty() && self.quarantined.is_empty() {
+            format!("no {} simulator joined within {wait:?}", self.family)
+        } else {
+            format!(
+                "no {} simulator could run the remaining episodes within {wait:?}: {}",
+                self.family,
+                self.why_stuck(jobs)
+            )
+        })
+    }
+
+    /// Handles one received frame; returns the action it needs, if any.
+    fn on_frame(
+        &mut self,
+        key: &str,
+        bytes: &[u8],
+        jobs: &mut Jobs,
+        sink: &mut FrameSink<'_>,
+    ) -> Result<Option<Pending>> {
+        let Some(ParsedKey::Sim(from, SimKey::Frames)) = self.ks.parse(key) else {
+            self.rejects.unknown_key(key);
+            return Ok(None);
+        };
+        let sim = from.as_str();
+        let (Some(h), Some(a)) = (self.sims.get(sim), jobs.active.get(sim)) else {
+            return Ok(None);
+        };
+        let frame = match judge(bytes, &h.info, h.center, a) {
+            Verdict::Ignore => return Ok(None),
+            Verdict::Reject(e) => {
+                self.rejects.record(key, &e);
+                return Ok(None);
+            }
+            Verdict::Fail(reason, e) => {
+                if let Some(e) = e {
+                    self.rejects.record(key, &e);
+                }
+                self.fail_episode(sim, &reason, jobs);
+                return Ok(None);
+            }
+            Verdict::Accept(f) => f,
+        };
+        let (Some(h), Some(a)) = (self.sims.get_mut(sim), jobs.active.get_mut(sim)) else {
+            return Ok(None);
+        };
+        let b = &frame.bundle;
+        a.last_step = Some(b.step);
+        a.last_frame = Instant::now();
+        sink(&frame, &h.info, &a.job)?;
+        let s = &b.state;
+        if b.step > 0 && !s.intervening {
+            // Distance to the reference path: 3-D for flying vehicles, as the 2.5 m takeover
+            // rule measures it (vertical_error is 0 on the ground).
+            a.cte_sum += s.cross_track_error.hypot(s.vertical_error) as f64;
+            a.cte_n += 1;
+        }
+        if b.driver == Driver::Fallback {
+            a.fallback += 1;
+        }
+        if b.step % self.cfg.trajectory_stride == 0 || b.done {
+            // The reference point lies `cte` to the vehicle's left (cte > 0: right of path).
+            let (sy, cy) = s.yaw.sin_cos();
+            a.traj.push(TrajPoint {
+                x: s.position[0],
+                y: s.position[1],
+                ref_x: s.position[0] - sy * s.cross_track_error,
+                ref_y: s.position[1] + cy * s.cross_track_error,
+                intervening: s.intervening,
+            });
+        }
+        if !b.done {
+            let needs_policy = !matches!(a.job.driver, DriverMode::Expert);
+            return Ok(Some(Pending {
+                sim: sim.to_string(),
+                episode: b.episode,
+                step: b.step,
+                image: needs_policy.then(|| frame.rgb[h.center].to_vec()),
+                size: (b.image.width as usize, b.image.height as usize),
+            }));
+        }
+        h.strikes = 0;
+        let takeover = h.info.episode.takeover_s as f64;
+        if let Some(a) = jobs.active.remove(sim) {
+            jobs.outcomes.push(EpisodeOutcome {
+                key: a.job.key,
+                sim_id: sim.to_string(),
+                seed: a.job.seed,
+                steps: b.step,
+                sim_time_s: b.sim_time,
+                interventions: s.interventions,
+                mean_cte_m: if a.cte_n > 0 {
+                    a.cte_sum / a.cte_n as f64
+                } else {
+                    0.0
+                },
+                autonomy_pct: crate::evaluation::autonomy_pct(
+                    s.interventions as f64 * takeover,
+                    b.sim_time.max(1e-9),
+                ),
+                fallback_steps: a.fallback,
+                takeover_s: takeover,
+                trajectory: a.traj,
+            });
+        }
+        Ok(None)
+    }
+
+    /// Answers every pending bundle, with one batched inference per image size (simulators
+    /// may render different sizes); returns the number of inference batches.
+    async fn answer(
+        &mut self,
+        pending: Vec<Pending>,
+        actor: Option<&mut (dyn Actor + '_)>,
+    ) -> Result<u64> {
+        let mut values: Vec<Vec<f32>> = vec![Vec::new(); pending.len()];
+        let mut batches = 0;
+        if let Some(actor) = actor {
+            let mut sizes: Vec<(usize, usize)> = pending
+                .iter()
+                .filter(|p| p.image.is_some())
+                .map(|p| p.size)
+                .collect();
+            sizes.sort_unstable();
+            sizes.dedup();
+            for size in sizes {
+                let idx: Vec<usize> = (0..pending.len())
+                    .filter(|&i| pending[i].image.is_some() && pending[i].size == size)
+                    .collect();
+                let imgs: Vec<&[u8]> = idx
+                    .iter()
+                    .filter_map(|&i| pending[i].image.as_deref())
+                    .collect();
+                let out = tokio::task::block_in_place(|| actor.act(&imgs, size.0, size.1))?;
+                batches += 1;
+                for (k, i) in idx.into_iter().enumerate() {
+                    values[i] = out[k].clone();
+                }
+            }
+        }
+        for (p, v) in pending.iter().zip(values) {
+            let Some(handle) = self.sims.get(&p.sim) else {
+                continue;
+            };
+            let a = Action {
+                version: SCHEMA_VERSION,
+                sim_id: p.sim.clone(),
+                episode: p.episode,
+                step: p.step,
+                values: v,
+            };
+            if let Err(e) = handle.actions.put(codec::encode(&a)).await {
+                tracing::warn!(sim = p.sim, "action publish failed: {e}");
+            }
+        }
+        Ok(batches)
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::dataset::tests::sim_info;
+
+    fn info() -> SimInfo {
+        sim_info("g0", &["left", "center", "right"], &[0.1, 0.0, -0.1])
+    }
+
+    fn job(max_steps: u32) -> EpisodeJob {
+        EpisodeJob {
+            key: "collect/route-1".into(),
+            seed: 1,
+            theme: "rural".into(),
+            driver: DriverMode::Expert,
+            max_steps,
+            cameras: None,
+        }
+    }
+
+    /// A valid bundle of step `step` of episode 5, for `info()`, that `edit` may spoil.
+    fn bundle_bytes(step: u64, edit: impl FnOnce(&mut FrameBundle<'_>)) -> Vec<u8> {
+        let img = vec![9u8; info().image.rgb8_len()];
+        encode_bundle(step, info().image, &[&img, &img, &img], edit)
+    }
+
+    fn encode_bundle(
+        step: u64,
+        image: ImageSpec,
+        imgs: &[&[u8]],
+        edit: impl FnOnce(&mut FrameBundle<'_>),
+    ) -> Vec<u8> {
+        let mut b = FrameBundle {
+            version: SCHEMA_VERSION,
+            sim_id: Cow::Borrowed("g0"),
+            episode: 5,
+            step,
+            sim_time: step as f64 * 0.1,
+            image,
+            images: imgs.iter().map(|i| serde_bytes::Bytes::new(i)).collect(),
+            expert_action: vec![0.25],
+            applied_action: if step == 0 { vec![] } else { vec![0.1] },
+            driver: Driver::Expert,
+            state: VehicleState {
+                progress: 0.5,
+                ..Default::default()
+            },
+            done: false,
+        };
+        edit(&mut b);
+        codec::encode(&b)
+    }
+
+    fn verdict(bytes: &[u8], last_step: Option<u64>, max_steps: u32) -> &'static str {
+        let mut a = Active::new(job(max_steps), 5);
+        a.last_step = last_step;
+        match judge(bytes, &info(), 1, &a) {
+            Verdict::Ignore => "ignore",
+            Verdict::Reject(_) => "reject",
+            Verdict::Fail(..) => "fail",
+            Verdict::Accept(_) => "accept",
+        }
+    }
+
+    #[test]
+    fn bundles_in_step_order_are_accepted_and_others_are_not() {
+        assert_eq!(verdict(&bundle_bytes(0, |_| ()), None, 10), "accept");
+        assert_eq!(verdict(&bundle_bytes(4, |_| ()), Some(3), 10), "accept");
+        // A duplicate or an older step, or another episode: ignored, the episode goes on.
+        assert_eq!(verdict(&bundle_bytes(3, |_| ()), Some(3), 10), "ignore");
+        assert_eq!(verdict(&bundle_bytes(2, |_| ()), Some(3), 10), "ignore");
+        assert_eq!(
+            verdict(&bundle_bytes(4, |b| b.episode = 4), Some(3), 10),
+            "ignore"
+        );
+        // A gap: the episode cannot be kept whole.
+        assert_eq!(verdict(&bundle_bytes(6, |_| ()), Some(3), 10), "fail");
+        assert_eq!(verdict(&bundle_bytes(1, |_| ()), None, 10), "fail");
+        // A step no episode of this job has (the forged 2^63): rejected alone, and it does not
+        // move the expected step.
+        assert_eq!(
+            verdict(&bundle_bytes(1 << 63, |_| ()), Some(3), 10),
+            "reject"
+        );
+        assert_eq!(verdict(&bundle_bytes(11, |_| ()), Some(3), 10), "reject");
+    }
+
+    #[test]
+    fn an_episode_ends_only_where_it_can() {
+        let done = |b: &mut FrameBundle<'_>| b.done = true;
+        assert_eq!(verdict(&bundle_bytes(10, done), Some(9), 10), "accept");
+        // A forged early `done` (the route half done, steps left): not a finished episode.
+        assert_eq!(verdict(&bundle_bytes(6, done), Some(5), 10), "fail");
+        // The route is complete before max_steps: a real end.
+        let finished = |b: &mut FrameBundle<'_>| {
+            b.done = true;
+            b.state.progress = 1.0;
+        };
+        assert_eq!(verdict(&bundle_bytes(6, finished), Some(5), 10), "accept");
+    }
+
+    #[test]
+    fn bundles_that_contradict_the_sim_info_fail_their_episode() {
+        let cases: Vec<(&str, Vec<u8>)> = vec![
+            (
+                "two expert values for one action",
+                bundle_bytes(0, |b| b.expert_action = vec![0.1, 0.2]),
+            ),
+            (
+                "an extreme expert value",
+                bundle_bytes(0, |b| b.expert_action = vec![3e38]),
+            ),
+            ("a 1x1 image where 16x8 is declared", {
+                let px = [1u8; 3];
+                let one = ImageSpec {
+                    width: 1,
+                    height: 1,
+                    ..info().image
+                };
+                encode_bundle(0, one, &[&px, &px, &px], |_| ())
+            }),
+            (
+                "png declared, rgb8 declared in SimInfo",
+                bundle_bytes(0, |b| b.image.encoding = ImageEncoding::Png),
+            ),
+            (
+                "progress beyond the route",
+                bundle_bytes(0, |b| b.state.progress = 7.0),
+            ),
+            ("the center camera left out", {
+                let img = vec![9u8; info().image.rgb8_len()];
+                encode_bundle(0, info().image, &[&img, &[], &img], |_| ())
+            }),
+            ("not CBOR", vec![0xff, 0x00, 0x13]),
+        ];
+        for (what, bytes) in cases {
+            assert_eq!(verdict(&bytes, None, 10), "fail", "{what}");
+        }
+    }
+
+    #[test]
+    fn png_images_are_decoded_and_garbage_fails() {
+        let mut i = info();
+        i.image.encoding = ImageEncoding::Png;
+        let (w, h) = (i.image.width, i.image.height);
+        let mut png = Vec::new();
+        let pixels: Vec<u8> = (0..w * h * 3).map(|k| (k % 251) as u8).collect();
+        image::RgbImage::from_raw(w, h, pixels.clone())
+            .unwrap()
+            .write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
+            .unwrap();
+        let garbage = vec![0x89u8, b'P', b'N', b'G', 1, 2, 3, 4];
+        for (imgs, want) in [(&png, "accept"), (&garbage, "fail")] {
+            let bytes = encode_bundle(0, i.image, &[imgs, imgs, imgs], |_| ());
+            let a = Active::new(job(10), 5);
+            match judge(&bytes, &i, 1, &a) {
+                Verdict::Accept(f) => {
+                    assert_eq!(want, "accept");
+                    assert!(f.rgb.iter().all(|c| c.as_ref() == pixels.as_slice()));
+                }
+                Verdict::Fail(..) => assert_eq!(want, "fail"),
+                _ => panic!("neither accepted nor failed"),
+            }
+        }
+    }
+
+    #[test]
+    fn a_dataset_rig_is_decided_by_cameras_then_by_most_simulators() {
+        let rig = RigNeeds {
+            cameras: vec!["left".into(), "center".into(), "right".into()],
+            n_actions: 1,
+        };
+        assert_eq!(rig.mismatch(&info()), None);
+        let two = sim_info("a-fake", &["center", "right"], &[0.0, -0.1]);
+        assert!(rig.mismatch(&two).unwrap().contains("cameras"));
+        let mut more = info();
+        more.actions.push(more.actions[0].clone());
+        for c in &mut more.cameras {
+            c.label_correction.push(0.0);
+        }
+        assert!(rig.mismatch(&more).unwrap().contains("2 actions"));
+
+        // A fake with another rig, or a lone simulator with more actions, sorting first
+        // decides nothing.
+        more.sim_id = "a-more".into();
+        let (g0, g1) = (
+            info(),
+            sim_info("g1", &["left", "center", "right"], &[0.1, 0.0, -0.1]),
+        );
+        let infos = [&two, &more, &g0, &g1];
+        let got = majority_info(&infos, &rig.cameras).unwrap();
+        assert_eq!((got.sim_id.as_str(), got.actions.len()), ("g0", 1));
+        assert!(majority_info(&[&two], &rig.cameras).is_none());
+    }
 
     #[test]
     fn outcomes_recorded_before_takeover_s_still_load() {

@@ -252,6 +252,7 @@ mod tests {
             config: ExperimentConfig::default(),
             rows,
             param_changes: Vec::new(),
+            quarantined: Vec::new(),
         }
     }
 

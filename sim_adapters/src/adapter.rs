@@ -211,6 +211,23 @@ impl Adapter {
     }
 
     /// The description served on `info`, from the simulator and the current parameters.
+    /// The expert's action, clamped to the declared ranges and finite, as the Python adapter
+    /// does: learners reject bundles whose expert contradicts the `SimInfo`, and a NaN must
+    /// never go out.
+    fn expert(&mut self) -> Vec<f32> {
+        let raw = self.sim.expert_action();
+        raw.iter()
+            .zip(&self.actions)
+            .map(|(v, s)| {
+                if v.is_finite() {
+                    v.clamp(s.min, s.max)
+                } else {
+                    0.0
+                }
+            })
+            .collect()
+    }
+
     pub fn info(&self) -> SimInfo {
         SimInfo {
             version: SCHEMA_VERSION,
@@ -430,7 +447,7 @@ impl Adapter {
                     Ok(q) = info_q.recv_async() => { reply_ok(&q, &info_key, codec::encode(&self.info())).await; }
                     Ok(q) = control_q.recv_async() => {
                         if let Control::Started(r) = self.handle_control(&q, &control_key, &limits, None).await {
-                            pending_expert = self.sim.expert_action();
+                            pending_expert = self.expert();
                             self.publish_frame(&frames, &r, &pending_expert, false).await;
                             running = Some(*r);
                         }
@@ -477,7 +494,7 @@ impl Adapter {
                 Control::Stopped => continue,
                 Control::Started(r) => {
                     // A reset replaced the running episode.
-                    pending_expert = self.sim.expert_action();
+                    pending_expert = self.expert();
                     self.publish_frame(&frames, &r, &pending_expert, false)
                         .await;
                     running = Some(*r);
@@ -532,7 +549,7 @@ impl Adapter {
             }
 
             let done = self.sim.finished() || run.step >= run.ep.max_steps as u64;
-            pending_expert = self.sim.expert_action();
+            pending_expert = self.expert();
             self.publish_frame(&frames, &run, &pending_expert, done)
                 .await;
             if !done {

@@ -1,0 +1,277 @@
+//! Simulators that misbehave on purpose, over a real Zenoh session, for the fault tests: each
+//! speaks the protocol well enough to be discovered and given episodes, then breaks one rule.
+
+use bridge::codec;
+use bridge::discovery;
+use bridge::pubsub::{self, Stream};
+use bridge::query::reply_ok;
+use bridge::wire::*;
+use bridge::{KeySpace, NodeId, Role, SimKey};
+use std::borrow::Cow;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+use zenoh::Session;
+
+/// The rule a rogue breaks.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Fault {
+    /// Declares PNG images and sends bytes that are not PNG.
+    PngGarbage,
+    /// An expert action of 3e38 for a steering range of [-1, 1].
+    ExtremeExpert,
+    /// Two expert values for its one declared action.
+    ExpertLength,
+    /// `done` at step 5 of a longer episode, the route barely started.
+    ForgedDone,
+    /// 1×1 images while its `SimInfo` declares the rig's size.
+    TinyImage,
+    /// Valid bundles, but a rig of two cameras.
+    WrongRig,
+    /// Never answers a reset.
+    SilentControl,
+}
+
+/// A ground simulator description like the built-in one's (3 cameras, one steering action).
+pub fn ground_info(id: &str, fault: Fault, width: u32, height: u32) -> SimInfo {
+    let mut cams: Vec<(&str, f32, f32)> = vec![
+        ("left", 0.25, 0.0158),
+        ("center", 0.0, 0.0),
+        ("right", -0.25, -0.0158),
+    ];
+    if fault == Fault::WrongRig {
+        cams.remove(0);
+    }
+    SimInfo {
+        version: SCHEMA_VERSION,
+        sim_id: id.into(),
+        family: Family::Ground,
+        simulator: format!("rogue-{fault:?}"),
+        cameras: cams
+            .into_iter()
+            .map(|(name, y, c)| CameraInfo {
+                name: name.into(),
+                pose: Pose {
+                    position: [1.2, y, 1.4],
+                    yaw: 0.0,
+                    pitch: 0.105,
+                    roll: 0.0,
+                },
+                hfov_deg: 65.0,
+                label_correction: vec![c],
+            })
+            .collect(),
+        image: ImageSpec {
+            width,
+            height,
+            encoding: if fault == Fault::PngGarbage {
+                ImageEncoding::Png
+            } else {
+                ImageEncoding::Rgb8
+            },
+        },
+        actions: vec![ActionSpec {
+            name: "steering".into(),
+            unit: "normalized".into(),
+            min: -1.0,
+            max: 1.0,
+        }],
+        episode: EpisodeInfo {
+            dt: 0.1,
+            max_steps: 1000,
+            lockstep: false,
+            action_deadline_ms: 200,
+            takeover_s: 6.0,
+            themes: vec!["rural".into(), "urban".into()],
+        },
+    }
+}
+
+/// A running rogue; it stops when dropped (its tasks end with the session's declarations).
+pub struct Rogue {
+    tasks: Vec<tokio::task::JoinHandle<()>>,
+    _token: zenoh::liveliness::LivelinessToken,
+    /// Resets it received.
+    pub resets: Arc<AtomicU64>,
+}
+
+impl Drop for Rogue {
+    fn drop(&mut self) {
+        for t in &self.tasks {
+            t.abort();
+        }
+    }
+}
+
+/// One bundle of step `step` that breaks `fault` where it should.
+fn bundle_bytes(info: &SimInfo, fault: Fault, episode: u64, step: u64, done: bool) -> Vec<u8> {
+    let n = info.cameras.len();
+    let (w, h) = match fault {
+        Fault::TinyImage => (1, 1),
+        _ => (info.image.width, info.image.height),
+    };
+    let img: Vec<u8> = match fault {
+        Fault::PngGarbage => vec![0x89, b'P', b'N', b'G', 0, 1, 2, 3, 4, 5],
+        _ => (0..(w * h * 3) as usize)
+            .map(|k| ((k as u64 * 31 + step * 7) % 251) as u8)
+            .collect(),
+    };
+    let b = FrameBundle {
+        version: SCHEMA_VERSION,
+        sim_id: Cow::Borrowed(&info.sim_id),
+        episode,
+        step,
+        sim_time: step as f64 * 0.1,
+        image: ImageSpec {
+            width: w,
+            height: h,
+            encoding: info.image.encoding,
+        },
+        images: vec![serde_bytes::Bytes::new(&img); n],
+        expert_action: match fault {
+            Fault::ExtremeExpert => vec![3e38],
+            Fault::ExpertLength => vec![0.1, 0.2],
+            _ => vec![0.05],
+        },
+        applied_action: if step == 0 { vec![] } else { vec![0.05] },
+        driver: Driver::Expert,
+        state: VehicleState {
+            position: [step as f32, 0.0, 0.0],
+            speed: 8.0,
+            progress: (step as f32 / 1000.0).min(1.0),
+            ..Default::default()
+        },
+        done,
+    };
+    codec::encode(&b)
+}
+
+/// Starts a rogue simulator `id` on `session`: info and control queryables, a frame
+/// publisher, then its liveliness token, as a real simulator declares them.
+pub async fn start(session: &Session, ks: &KeySpace, id: &str, fault: Fault) -> Rogue {
+    let node = NodeId::new(id).unwrap();
+    let info = ground_info(id, fault, 96, 32);
+    let info_q = session
+        .declare_queryable(ks.sim(&node, SimKey::Info))
+        .await
+        .unwrap();
+    let control_q = session
+        .declare_queryable(ks.sim(&node, SimKey::Control))
+        .await
+        .unwrap();
+    let frames = pubsub::publisher(session, ks.sim(&node, SimKey::Frames), Stream::Frames)
+        .await
+        .unwrap();
+    let resets = Arc::new(AtomicU64::new(0));
+    let mut tasks = Vec::new();
+    let info_key = ks.sim(&node, SimKey::Info);
+    let i2 = info.clone();
+    tasks.push(tokio::spawn(async move {
+        while let Ok(q) = info_q.recv_async().await {
+            reply_ok(&q, &info_key, codec::encode(&i2)).await;
+        }
+    }));
+    let control_key = ks.sim(&node, SimKey::Control);
+    let r2 = resets.clone();
+    let running: Arc<Mutex<Option<tokio::task::JoinHandle<()>>>> = Arc::default();
+    let frames = Arc::new(frames);
+    tasks.push(tokio::spawn(async move {
+        // Held, unanswered, by the silent rogue: the learner's deadline must expire.
+        let mut held = Vec::new();
+        while let Ok(q) = control_q.recv_async().await {
+            let episode = r2.fetch_add(1, Ordering::SeqCst) + 1;
+            if fault == Fault::SilentControl {
+                held.push(q);
+                continue;
+            }
+            let Some(bytes) = q.payload().map(|p| p.to_bytes().into_owned()) else {
+                continue;
+            };
+            let Ok(req) = codec::decode_control_request(&bytes, &Default::default()) else {
+                continue;
+            };
+            let ControlCommand::Reset(reset) = req.command else {
+                continue;
+            };
+            let reply = ControlReply {
+                version: SCHEMA_VERSION,
+                episode,
+            };
+            reply_ok(&q, &control_key, codec::encode(&reply)).await;
+            let max = reset.max_steps.unwrap_or(100) as u64;
+            let (info, frames) = (info.clone(), frames.clone());
+            // A reset replaces the running episode, as in a real simulator.
+            let task = tokio::spawn(async move {
+                for step in 0..=max {
+                    let done = step == max || (fault == Fault::ForgedDone && step == 5);
+                    let b = bundle_bytes(&info, fault, episode, step, done);
+                    let _ = frames.put(b).await;
+                    if done {
+                        break;
+                    }
+                    tokio::time::sleep(Duration::from_millis(5)).await;
+                }
+            });
+            if let Some(old) = running.lock().unwrap().replace(task) {
+                old.abort();
+            }
+        }
+    }));
+    let token = discovery::announce(session, ks, Role::Sim, &node)
+        .await
+        .unwrap();
+    Rogue {
+        tasks,
+        _token: token,
+        resets,
+    }
+}
+
+/// Liveliness tokens of simulators that do not exist (no info queryable behind them).
+pub async fn bogus_tokens(
+    session: &Session,
+    ks: &KeySpace,
+    n: usize,
+) -> Vec<zenoh::liveliness::LivelinessToken> {
+    let mut v = Vec::new();
+    for k in 0..n {
+        let id = NodeId::new(format!("bogus-{k}")).unwrap();
+        v.push(
+            discovery::announce(session, ks, Role::Sim, &id)
+                .await
+                .unwrap(),
+        );
+    }
+    v
+}
+
+/// Forges, on simulator `victim`'s own frame key, a bundle of its running episode with step
+/// 2^63; returns once it sent one (after seeing a real frame of `victim`).
+pub async fn forge_far_step(session: &Session, ks: &KeySpace, victim: &str) {
+    let node = NodeId::new(victim).unwrap();
+    let mut sub = pubsub::subscribe_bounded(session, ks.sim(&node, SimKey::Frames), 64)
+        .await
+        .unwrap();
+    let publisher = pubsub::publisher(session, ks.sim(&node, SimKey::Frames), Stream::Frames)
+        .await
+        .unwrap();
+    loop {
+        let Some(r) = sub.rx.recv().await else {
+            return;
+        };
+        let bytes = r.bytes();
+        let Ok(b) = codec::decode_frame_bundle(&bytes, Some(victim), None, &Default::default())
+        else {
+            continue;
+        };
+        if b.step < 3 || b.done {
+            continue;
+        }
+        let forged = FrameBundle {
+            step: 1 << 63,
+            ..b.clone()
+        };
+        let _ = publisher.put(codec::encode(&forged)).await;
+        return;
+    }
+}
