@@ -663,6 +663,25 @@ mod tests {
     }
 
     #[test]
+    fn a_reset_naming_millions_of_cameras_is_refused_without_allocating_them() {
+        let lim = Limits::default();
+        let reset = |n: usize| ControlRequest {
+            version: SCHEMA_VERSION,
+            command: ControlCommand::Reset(ResetRequest {
+                seed: 1,
+                cameras: Some(vec![String::new(); n]),
+                ..Default::default()
+            }),
+        };
+        let ok = reset(MAX_CAMERA_NAMES);
+        assert_eq!(decode_control_request(&encode(&ok), &lim).unwrap(), ok);
+        // 3 M one-byte names: 3 MB of CBOR that would become 72 MB of `String`s.
+        let err = decode_control_request(&encode(&reset(3_000_000)), &lim).unwrap_err();
+        assert_eq!(err.kind(), RejectKind::Malformed);
+        assert!(err.to_string().contains("more than 64 names"), "{err}");
+    }
+
+    #[test]
     fn param_values_are_bare_cbor() {
         assert_eq!(encode(&ParamValue::Bool(true)), vec![0xf5]);
         assert_eq!(encode(&ParamValue::Int(3)), vec![0x03]);

@@ -6,7 +6,7 @@
 //! rather than buffered without limit.
 
 use crate::error::BridgeError;
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::sync::Arc;
 use tokio::sync::mpsc;
 use zenoh::bytes::ZBytes;
@@ -67,12 +67,23 @@ pub async fn wait_matching(publisher: &Publisher<'_>, timeout: std::time::Durati
     }
 }
 
-/// A received sample: its key and its payload bytes.
+/// A received sample: its key and its payload bytes. While it lives, its bytes count against
+/// its queue's byte budget.
 #[derive(Debug)]
 pub struct Received {
     pub key: String,
     pub payload: ZBytes,
+    queued: Arc<AtomicUsize>,
 }
+
+impl Drop for Received {
+    fn drop(&mut self) {
+        self.queued.fetch_sub(self.payload.len(), Ordering::Relaxed);
+    }
+}
+
+/// Bytes one queue may hold in samples not yet consumed (or still held by the consumer).
+pub const QUEUE_BYTES: usize = 8 * crate::codec::DEFAULT_MAX_MESSAGE;
 
 impl Received {
     /// The payload as one contiguous slice (copies only when Zenoh delivered it in pieces).
@@ -81,7 +92,9 @@ impl Received {
     }
 }
 
-/// A subscriber feeding a bounded queue; samples that find it full are dropped and counted.
+/// A subscriber feeding a queue bounded in samples and in bytes ([`QUEUE_BYTES`]); samples
+/// that find it full, and samples over the protocol's message cap, are dropped and counted
+/// before they are queued.
 pub struct BoundedSubscriber {
     pub rx: mpsc::Receiver<Received>,
     dropped: Arc<AtomicU64>,
@@ -108,14 +121,22 @@ pub async fn subscribe_bounded(
     let (tx, rx) = mpsc::channel(capacity.max(1));
     let dropped = Arc::new(AtomicU64::new(0));
     let d = dropped.clone();
+    let queued = Arc::new(AtomicUsize::new(0));
     let sub = session
         .declare_subscriber(key)
         .callback(move |sample| {
+            let len = sample.payload().len();
+            let held = queued.fetch_add(len, Ordering::Relaxed);
+            // Counted first, so the drop below gives the bytes back whatever happens.
             let r = Received {
                 key: sample.key_expr().as_str().to_string(),
                 payload: sample.payload().clone(),
+                queued: queued.clone(),
             };
-            if tx.try_send(r).is_err() {
+            if len > crate::codec::DEFAULT_MAX_MESSAGE
+                || held + len > QUEUE_BYTES
+                || tx.try_send(r).is_err()
+            {
                 d.fetch_add(1, Ordering::Relaxed);
             }
         })

@@ -10,6 +10,12 @@ use zenoh::{Config, Session};
 /// Port of the default one-machine rendezvous (see [`ZenohArgs::open`]).
 pub const RENDEZVOUS_PORT: u16 = 7447;
 
+/// Zenoh's limit on a reassembled message.
+const MAX_MESSAGE_KEY: &str = "transport/link/rx/max_message_size";
+const ZENOH_DEFAULT_MAX_MESSAGE: &str = "1073741824";
+/// The protocol's cap ([`crate::codec::DEFAULT_MAX_MESSAGE`]) and room for Zenoh's headers.
+pub const ZENOH_MAX_MESSAGE: usize = crate::codec::DEFAULT_MAX_MESSAGE + (1 << 20);
+
 /// Zenoh flags every subcommand takes.
 #[derive(clap::Args, Clone, Debug, Default, PartialEq)]
 pub struct ZenohArgs {
@@ -133,6 +139,17 @@ impl ZenohArgs {
                     "connect/timeout_ms",
                     &format!("{{ router: -1, peer: -1, client: {CLIENT_CONNECT_TIMEOUT_MS} }}"),
                 )
+                .map_err(cfg_err)?;
+        }
+        // Zenoh reassembles messages up to 1 GiB by default, so a peer could make every node
+        // buffer far more than the protocol's cap before the codec sees a byte. Unless the
+        // user chose a limit, reassembly stops just above the cap.
+        if config
+            .get_json(MAX_MESSAGE_KEY)
+            .is_ok_and(|v| v == ZENOH_DEFAULT_MAX_MESSAGE)
+        {
+            config
+                .insert_json5(MAX_MESSAGE_KEY, &ZENOH_MAX_MESSAGE.to_string())
                 .map_err(cfg_err)?;
         }
         for kv in &self.cfg {
@@ -291,6 +308,19 @@ mod tests {
             "false"
         );
         assert_eq!(cli.z.key_space().unwrap().prefix(), "lab/v1");
+        // Reassembly stops just above the protocol's cap, unless the user says otherwise.
+        assert_eq!(
+            c.get_json(MAX_MESSAGE_KEY).unwrap(),
+            ZENOH_MAX_MESSAGE.to_string()
+        );
+        let own = ZenohArgs {
+            cfg: vec![format!("{MAX_MESSAGE_KEY}:1000000")],
+            ..Default::default()
+        };
+        assert_eq!(
+            own.to_config().unwrap().get_json(MAX_MESSAGE_KEY).unwrap(),
+            "1000000"
+        );
         // The flags survive a trip through to_args, so child processes join the same network.
         let again = Cli::parse_from(std::iter::once("x".to_string()).chain(cli.z.to_args()));
         assert_eq!(again.z, cli.z);

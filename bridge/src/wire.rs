@@ -244,8 +244,55 @@ pub struct ResetRequest {
     /// Cameras to render in this episode, by name; the others' images are empty in its
     /// bundles. Every camera when absent. A learner that drives from one camera asks for that
     /// one and the simulator renders 3–5× less; a simulator may ignore it and send them all.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(
+        default,
+        skip_serializing_if = "Option::is_none",
+        deserialize_with = "bounded_names"
+    )]
     pub cameras: Option<Vec<String>>,
+}
+
+/// Most camera names a reset may list. Each name costs a `String` (24 bytes) for one CBOR
+/// byte, so an unbounded list would let a 30 MiB request allocate 700 MiB; the decoder stops
+/// at the bound instead.
+pub const MAX_CAMERA_NAMES: usize = 64;
+
+fn bounded_names<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Option<Vec<String>>, D::Error> {
+    struct Names;
+    impl<'de> serde::de::Visitor<'de> for Names {
+        type Value = Option<Vec<String>>;
+        fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+            write!(
+                f,
+                "null or a list of at most {MAX_CAMERA_NAMES} camera names"
+            )
+        }
+        fn visit_none<E: serde::de::Error>(self) -> Result<Self::Value, E> {
+            Ok(None)
+        }
+        fn visit_unit<E: serde::de::Error>(self) -> Result<Self::Value, E> {
+            Ok(None)
+        }
+        fn visit_some<D2: serde::Deserializer<'de>>(self, d: D2) -> Result<Self::Value, D2::Error> {
+            d.deserialize_seq(self)
+        }
+        fn visit_seq<A: serde::de::SeqAccess<'de>>(
+            self,
+            mut seq: A,
+        ) -> Result<Self::Value, A::Error> {
+            let mut out = Vec::new();
+            while let Some(name) = seq.next_element::<String>()? {
+                if out.len() == MAX_CAMERA_NAMES {
+                    return Err(serde::de::Error::custom(format!(
+                        "cameras: more than {MAX_CAMERA_NAMES} names"
+                    )));
+                }
+                out.push(name);
+            }
+            Ok(Some(out))
+        }
+    }
+    d.deserialize_option(Names)
 }
 
 /// What a control query asks for.

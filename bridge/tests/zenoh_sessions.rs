@@ -370,3 +370,50 @@ async fn client_started_before_its_router_joins_when_it_appears() {
     assert!(impatient.open().await.is_err());
     assert!(t0.elapsed() < Duration::from_secs(5));
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn queues_are_bounded_in_bytes_and_oversized_samples_never_queue() {
+    let (a, b, ks) = pair(&unique_prefix("bytes")).await;
+    let id = NodeId::new("g0").unwrap();
+    let mut sub = pubsub::subscribe_bounded(&b, ks.sim(&id, SimKey::Frames), 1024)
+        .await
+        .unwrap();
+    // A blocking publisher, so every sample reaches the subscriber and only it can drop.
+    let p = pubsub::publisher(&a, ks.sim(&id, SimKey::Frames), Stream::Actions)
+        .await
+        .unwrap();
+    assert!(pubsub::wait_matching(&p, Duration::from_secs(5)).await);
+    let big = vec![7u8; 30 << 20];
+    let fit = pubsub::QUEUE_BYTES / big.len();
+    for _ in 0..=fit {
+        p.put(big.clone()).await.unwrap();
+    }
+    p.put(vec![1u8; codec::DEFAULT_MAX_MESSAGE + 1000])
+        .await
+        .unwrap();
+    p.put(vec![2u8; 10]).await.unwrap();
+    let t0 = std::time::Instant::now();
+    while sub.rx.len() < fit + 1 {
+        assert!(
+            t0.elapsed() < Duration::from_secs(60),
+            "samples did not arrive"
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    // The one big sample over the byte budget and the one over the message cap were dropped.
+    assert_eq!(sub.dropped(), 2);
+    let mut sizes = Vec::new();
+    while let Ok(r) = sub.rx.try_recv() {
+        sizes.push(r.payload.len());
+    }
+    assert_eq!(sizes.len(), fit + 1);
+    assert!(sizes[..fit].iter().all(|&n| n == big.len()) && sizes[fit] == 10);
+    // Consumed samples give their bytes back.
+    p.put(big.clone()).await.unwrap();
+    let r = tokio::time::timeout(Duration::from_secs(30), sub.rx.recv())
+        .await
+        .unwrap()
+        .unwrap();
+    assert_eq!(r.payload.len(), big.len());
+    assert_eq!(sub.dropped(), 2);
+}
