@@ -642,7 +642,11 @@ impl Experiment {
                         .evaluate(&mut pool, &mut policy, &key, &themes.policy)
                         .await?;
                     let row = EvalRow::from_outcomes(family, name, seed, it, &outcomes, train_s);
-                    tracing::info!(family = %family, setup = name, seed, iteration = it, cte = row.mean_cte_m, interventions = row.interventions, autonomy = row.autonomy_pct, "evaluated");
+                    let (fallback, steps) = row.fallback_steps();
+                    tracing::info!(family = %family, setup = name, seed, iteration = it, cte = row.mean_cte_m, interventions = row.interventions, autonomy = row.autonomy_pct, fallback, steps, "evaluated");
+                    if fallback > 0 {
+                        tracing::warn!(family = %family, setup = name, seed, iteration = it, "{fallback} of {steps} held-out steps were driven by the expert because the action missed the deadline");
+                    }
                     self.state.rows.insert(key, row);
                     self.save_state()?;
                     last_policy = Some(policy);

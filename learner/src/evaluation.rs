@@ -40,6 +40,13 @@ impl EvalRow {
         }
     }
 
+    /// Steps of the held-out episodes the expert drove because the policy's action missed
+    /// the simulator's deadline, and all steps.
+    pub fn fallback_steps(&self) -> (u64, u64) {
+        let fallback = self.episodes.iter().map(|e| e.fallback_steps).sum();
+        (fallback, self.episodes.iter().map(|e| e.steps).sum())
+    }
+
     pub fn from_outcomes(
         family: Family,
         setup: &str,

@@ -101,6 +101,18 @@ pub fn write_report(
                 pm(a.cte, 2)
             );
         }
+        let (fallback, steps) = results
+            .rows
+            .iter()
+            .filter(|r| r.family == *family)
+            .map(|r| r.fallback_steps())
+            .fold((0, 0), |(f, s), (a, b)| (f + a, s + b));
+        let _ = writeln!(
+            md,
+            "\nActions that missed their simulator's deadline (the expert drove those steps instead): {fallback} of {steps} \
+             held-out steps, every setup and iteration.{}",
+            if fallback > 0 { " **These rows partly measure the expert.**" } else { "" }
+        );
         paired_section(&mut md, &stats, *family);
         let its: Vec<u32> = {
             let mut v: Vec<u32> = agg.iter().map(|a| a.iteration).collect();
@@ -629,4 +641,39 @@ pub fn plot_reconstructions(
         .batch_images(&spread, &[c], model.device())
         .select(1, 0);
     Ok(Some(crate::losses::reconstruction_ratio(model, &x)))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::simpool::{QuarantineKind, Quarantined};
+    use crate::statistics::tests::{results, row};
+
+    #[test]
+    fn the_report_says_how_many_steps_the_expert_drove_and_who_was_quarantined() {
+        let mut late = row("equivariant", 0, &[0.2, 0.3]);
+        late.episodes[1].fallback_steps = 4;
+        let mut r = results(vec![row("center", 0, &[0.4, 0.5]), late]);
+        r.config.families = vec![Family::Ground];
+        r.quarantined.push(Quarantined {
+            sim_id: "rogue-1".into(),
+            simulator: "fake".into(),
+            family: Family::Ground,
+            kind: QuarantineKind::Invalid,
+            reason: "3 episodes in a row failed validation".into(),
+        });
+        let dir = tempfile::tempdir().unwrap();
+        let md = write_report(dir.path(), &r, &[], &[]).unwrap();
+        assert!(md.contains("4 of 40 held-out steps"), "{md}");
+        assert!(
+            md.contains("**These rows partly measure the expert.**"),
+            "{md}"
+        );
+        assert!(
+            md.contains("| `rogue-1` | fake | ground | Invalid: 3 episodes"),
+            "{md}"
+        );
+        let json = std::fs::read_to_string(dir.path().join("results.json")).unwrap();
+        assert!(json.contains("\"kind\": \"invalid\""), "{json}");
+    }
 }

@@ -219,13 +219,14 @@ pub fn compute(results: &Results, resamples: usize, seed: u64) -> Statistics {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::evaluation::EvalRow;
     use crate::experiment::ExperimentConfig;
     use crate::simpool::EpisodeOutcome;
 
-    fn row(setup: &str, seed: u64, ctes: &[f64]) -> EvalRow {
+    /// A ground row of `setup`, one 10-step episode per value of `ctes`.
+    pub(crate) fn row(setup: &str, seed: u64, ctes: &[f64]) -> EvalRow {
         let eps: Vec<EpisodeOutcome> = ctes
             .iter()
             .enumerate()
@@ -246,7 +247,7 @@ mod tests {
         EvalRow::from_outcomes(Family::Ground, setup, seed, 0, &eps, 0.0)
     }
 
-    fn results(rows: Vec<EvalRow>) -> Results {
+    pub(crate) fn results(rows: Vec<EvalRow>) -> Results {
         Results {
             name: "t".into(),
             config: ExperimentConfig::default(),
