@@ -367,6 +367,37 @@ mod tests {
     }
 
     #[test]
+    fn the_shift_form_rewards_no_collapse_of_the_cameras() {
+        let _g = crate::fixture::torch_lock();
+        tch::manual_seed(5);
+        let m = RepresentationModel::new(&small_cfg(), 3, Device::Cpu).unwrap();
+        let x = batch(&m, 4);
+        let w = LossWeights {
+            eq_form: EqForm::Shift,
+            ..Default::default()
+        };
+        // Identity maps (their initialisation) leave each pair's whole shift unexplained: 1
+        // per pair, whatever the encoder does, so the encoder gains nothing by making the
+        // cameras' embeddings alike.
+        let pairs = m.pairs().len() as f64;
+        let eq = representation_losses(&m, &x, &w).eq.double_value(&[]);
+        assert!((eq - pairs).abs() < 1e-4 * pairs, "{eq} for {pairs} pairs");
+        let t = representation_losses(&m, &x, &w);
+        t.eq.backward();
+        let encoder_grad: f64 = m
+            .encoder
+            .parameters()
+            .iter()
+            .filter(|p| p.grad().defined())
+            .map(|p| p.grad().square().sum(Kind::Double).double_value(&[]))
+            .sum();
+        assert!(encoder_grad < 1e-12, "{encoder_grad}");
+        // The spread form, by contrast, is lowered by pulling every camera's embedding together.
+        let spread = representation_losses(&m, &x, &LossWeights::default()).eq;
+        assert!(spread.double_value(&[]) > 0.0);
+    }
+
+    #[test]
     fn reconstruction_ratio_by_hand() {
         let _g = crate::fixture::torch_lock();
         tch::manual_seed(4);
