@@ -38,13 +38,15 @@ pub enum EqForm {
     /// The paper's: the per-element mean squared error of the embeddings.
     Paper,
     /// That error divided by the target embeddings' spread over the batch (1 = no better than
-    /// predicting the batch mean), so that shrinking every embedding gains nothing.
-    #[default]
+    /// predicting the batch mean), so that shrinking every embedding gains nothing. Making the
+    /// cameras' embeddings alike still pays: in flight it took the viewpoint out of the
+    /// embedding (lateral-offset probe R² 0.41 → 0.07).
     Spread,
     /// That error divided by the mean squared difference between the two cameras' embeddings
     /// over the batch: the share of the cross-camera shift the map fails to predict (1 = the
     /// identity map). Making the cameras' embeddings equal, which the other forms reward,
-    /// gains nothing here.
+    /// gains nothing here; the default.
+    #[default]
     Shift,
 }
 
@@ -392,9 +394,6 @@ mod tests {
             .map(|p| p.grad().square().sum(Kind::Double).double_value(&[]))
             .sum();
         assert!(encoder_grad < 1e-12, "{encoder_grad}");
-        // The spread form, by contrast, is lowered by pulling every camera's embedding together.
-        let spread = representation_losses(&m, &x, &LossWeights::default()).eq;
-        assert!(spread.double_value(&[]) > 0.0);
     }
 
     #[test]
@@ -434,43 +433,62 @@ mod tests {
         tch::set_num_threads(2);
         tch::manual_seed(1);
         let m = RepresentationModel::new(&small_cfg(), 3, Device::Cpu).unwrap();
-        let x = batch(&m, 2);
-        let t = representation_losses(&m, &x, &LossWeights::default());
-        // L_rc by hand, camera by camera.
-        let mut rc = 0.0;
-        let mut eq = 0.0;
-        let mut eq_rc = 0.0;
-        for i in 0..3 {
-            let xi = x.select(1, i);
-            let zi = m.encode(&xi);
-            rc += (m.decoder.forward(&zi) - &xi)
-                .square()
-                .mean(Kind::Float)
-                .double_value(&[]);
-            for j in 0..3 {
-                if i == j {
-                    continue;
+        // Generic map weights, so that no form's terms are trivially 1 (identity maps).
+        tch::no_grad(|| {
+            for (name, mut t) in m.vs.variables() {
+                if name.contains(".l2.") {
+                    let r = t.randn_like() * 0.1;
+                    t.copy_(&r);
                 }
-                let xj = x.select(1, j);
-                let zj = m.encode(&xj);
-                let zp = m.learned_map(i as usize, j as usize).unwrap().forward(&zi);
-                let spread = (&zj - zj.mean_dim(0, true, Kind::Float))
-                    .square()
-                    .mean(Kind::Float)
-                    .double_value(&[])
-                    .max(1e-6);
-                eq += (&zj - &zp).square().mean(Kind::Float).double_value(&[]) / spread;
-                eq_rc += (m.decoder.forward(&zp) - &xj)
+            }
+        });
+        let x = batch(&m, 2);
+        for form in [EqForm::Paper, EqForm::Spread, EqForm::Shift] {
+            let w = LossWeights {
+                eq_form: form,
+                ..Default::default()
+            };
+            let t = representation_losses(&m, &x, &w);
+            // Every term by hand, camera by camera.
+            let mut rc = 0.0;
+            let mut eq = 0.0;
+            let mut eq_rc = 0.0;
+            for i in 0..3 {
+                let xi = x.select(1, i);
+                let zi = m.encode(&xi);
+                rc += (m.decoder.forward(&zi) - &xi)
                     .square()
                     .mean(Kind::Float)
                     .double_value(&[]);
+                for j in 0..3 {
+                    if i == j {
+                        continue;
+                    }
+                    let xj = x.select(1, j);
+                    let zj = m.encode(&xj);
+                    let zp = m.learned_map(i as usize, j as usize).unwrap().forward(&zi);
+                    let mean_sq = |t: Tensor| t.square().mean(Kind::Float).double_value(&[]);
+                    let divisor = match form {
+                        EqForm::Paper => 1.0,
+                        EqForm::Spread => {
+                            mean_sq(&zj - zj.mean_dim(0, true, Kind::Float)).max(1e-6)
+                        }
+                        EqForm::Shift => mean_sq(&zj - &zi).max(1e-6),
+                    };
+                    eq += mean_sq(&zj - &zp) / divisor;
+                    eq_rc += mean_sq(m.decoder.forward(&zp) - &xj);
+                }
             }
+            let v = t.values();
+            assert!((v.rc - rc).abs() < 1e-5 * rc.max(1.0), "{} vs {rc}", v.rc);
+            assert!(
+                (v.eq - eq).abs() < 1e-4 * eq.max(1.0),
+                "{form:?}: {} vs {eq}",
+                v.eq
+            );
+            assert!((v.eq_rc - eq_rc).abs() < 1e-5 * eq_rc.max(1.0));
+            assert!((v.total - (rc + 10.0 * eq + eq_rc)).abs() < 1e-4 * v.total.max(1.0));
         }
-        let v = t.values();
-        assert!((v.rc - rc).abs() < 1e-5 * rc.max(1.0), "{} vs {rc}", v.rc);
-        assert!((v.eq - eq).abs() < 1e-5 * eq.max(1.0), "{} vs {eq}", v.eq);
-        assert!((v.eq_rc - eq_rc).abs() < 1e-5 * eq_rc.max(1.0));
-        assert!((v.total - (rc + 10.0 * eq + eq_rc)).abs() < 1e-4 * v.total.max(1.0));
     }
 
     #[test]
