@@ -1,6 +1,7 @@
 //! A learner with two healthy simulators and a crowd of bad ones: rogues that break one rule
 //! each (garbage PNG, extreme or wrong-length expert actions, a forged `done`, tiny images,
-//! another rig sorting first, a reset never answered), liveliness tokens with nobody behind
+//! another rig sorting first, a reset never answered, themes the run does not use), liveliness
+//! tokens with nobody behind
 //! them, and a forged far-ahead step on a healthy simulator's own key. The run must complete
 //! with exactly the healthy simulators' episodes stored, every dataset verifying clean, and
 //! every rogue quarantined and named in the report.
@@ -50,7 +51,7 @@ stall_timeout_s = 10.0
     p
 }
 
-const ROGUES: [(&str, Fault, &str); 7] = [
+const ROGUES: [(&str, Fault, &str); 8] = [
     ("a-rig", Fault::WrongRig, "rig-mismatch"),
     ("b-png", Fault::PngGarbage, "invalid"),
     ("c-extreme", Fault::ExtremeExpert, "invalid"),
@@ -58,6 +59,7 @@ const ROGUES: [(&str, Fault, &str); 7] = [
     ("e-done", Fault::ForgedDone, "invalid"),
     ("f-tiny", Fault::TinyImage, "invalid"),
     ("g-silent", Fault::SilentControl, "unresponsive"),
+    ("i-day", Fault::OtherThemes, "incapable"),
 ];
 
 #[test]
@@ -113,6 +115,11 @@ fn bad_simulators_are_quarantined_and_the_run_completes_with_clean_data() {
         serde_json::from_str(&std::fs::read_to_string(run_dir.join("results.json")).unwrap())
             .unwrap();
     let q = r["quarantined"].as_array().unwrap();
+    let day = q.iter().find(|x| x["sim_id"] == "i-day");
+    assert!(
+        day.is_some_and(|x| x["reason"].as_str().unwrap().contains("no theme")),
+        "{q:?}"
+    );
     for (id, _, kind) in ROGUES {
         assert!(
             q.iter().any(|x| x["sim_id"] == id && x["kind"] == kind),

@@ -30,6 +30,9 @@ pub enum Fault {
     WrongRig,
     /// Never answers a reset.
     SilentControl,
+    /// A valid simulator whose only theme is `day` (as highway-env's): it can run no episode
+    /// of a rural/urban run.
+    OtherThemes,
 }
 
 /// A ground simulator description like the built-in one's (3 cameras, one steering action).
@@ -82,7 +85,11 @@ pub fn ground_info(id: &str, fault: Fault, width: u32, height: u32) -> SimInfo {
             lockstep: false,
             action_deadline_ms: 200,
             takeover_s: 6.0,
-            themes: vec!["rural".into(), "urban".into()],
+            themes: if fault == Fault::OtherThemes {
+                vec!["day".into()]
+            } else {
+                vec!["rural".into(), "urban".into()]
+            },
         },
     }
 }

@@ -320,13 +320,16 @@ impl Experiment {
         out
     }
 
-    /// Keeps the pool's quarantined simulators in `state.json` (for the report).
+    /// Keeps the pool's view of its simulators in `state.json` (for the report): what it says
+    /// now about a simulator replaces what was recorded before; simulators it does not know
+    /// (an earlier invocation's) keep their records.
     fn record_quarantines(&mut self, pool: &SimPool) {
-        for q in pool.quarantined() {
-            let known = &mut self.state.quarantined;
-            known.retain(|k| !(k.sim_id == q.sim_id && k.family == q.family));
-            known.push(q);
-        }
+        let known = pool.known_ids();
+        let family = pool.family();
+        self.state
+            .quarantined
+            .retain(|q| q.family != family || !known.contains(&q.sim_id));
+        self.state.quarantined.extend(pool.quarantined());
     }
 
     /// Opens (or creates) a dataset of `family`. Its cameras come from the config; its action

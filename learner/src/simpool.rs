@@ -192,8 +192,10 @@ struct SimHandle {
     strikes: u32,
     /// No reset before this instant (backoff after a failure).
     retry_at: Option<Instant>,
-    /// Jobs it was found unable to run (logged once each).
+    /// Why it could not run some jobs (each reason logged once).
     cannot_serve: BTreeSet<String>,
+    /// Whether it ever started an episode in this pool.
+    used: bool,
 }
 
 struct Active {
@@ -371,13 +373,41 @@ impl SimPool {
         self.sims.len()
     }
 
+    pub fn family(&self) -> Family {
+        self.family
+    }
+
     pub fn is_empty(&self) -> bool {
         self.sims.is_empty()
     }
 
-    /// Simulators this pool stopped using, by id.
+    /// Every simulator this pool knows of: present, or quarantined.
+    pub fn known_ids(&self) -> BTreeSet<String> {
+        self.sims
+            .keys()
+            .chain(self.quarantined.keys())
+            .cloned()
+            .collect()
+    }
+
+    /// Simulators this pool stopped using, by id, and those present that could run none of
+    /// the episodes they were offered.
     pub fn quarantined(&self) -> Vec<Quarantined> {
-        self.quarantined.values().cloned().collect()
+        let idle = self
+            .sims
+            .iter()
+            .filter(|(_, h)| !h.used)
+            .filter_map(|(id, h)| {
+                let why = h.cannot_serve.iter().next()?;
+                Some(Quarantined {
+                    sim_id: id.clone(),
+                    simulator: h.info.simulator.clone(),
+                    family: self.family,
+                    kind: QuarantineKind::Incapable,
+                    reason: format!("ran no episode: {why}"),
+                })
+            });
+        self.quarantined.values().cloned().chain(idle).collect()
     }
 
     /// A simulator whose cameras are `cameras` and whose action count most of those agree
@@ -538,6 +568,7 @@ impl SimPool {
                         strikes: 0,
                         retry_at: None,
                         cannot_serve: BTreeSet::new(),
+                        used: false,
                     },
                 );
             }
@@ -616,13 +647,13 @@ impl SimPool {
                         chosen = Some((i, theme));
                         break;
                     }
-                    Err(why) => refusals.push((job.key.clone(), why)),
+                    Err(why) => refusals.push(why),
                 }
             }
             if let Some(h) = self.sims.get_mut(&sim) {
-                for (key, why) in refusals {
-                    if h.cannot_serve.insert(key.clone()) {
-                        tracing::info!(sim, job = key, "simulator cannot run this job: {why}");
+                for why in refusals {
+                    if h.cannot_serve.insert(why.clone()) {
+                        tracing::warn!(sim, "simulator cannot run some episodes: {why}");
                     }
                 }
             }
@@ -644,6 +675,9 @@ impl SimPool {
         for ((sim, job, _), r) in picks.into_iter().zip(results) {
             match r {
                 Ok(episode) => {
+                    if let Some(h) = self.sims.get_mut(&sim) {
+                        h.used = true;
+                    }
                     jobs.active.insert(sim, Active::new(job, episode));
                 }
                 Err(e) => {
