@@ -464,11 +464,13 @@ mod tests {
         };
         let m = RepresentationModel::new(&cfg, 3, Device::Cpu).unwrap();
         let x = Tensor::rand([4, 3, 3, 32, 96], (Kind::Float, Device::Cpu));
+        // The spread form: at the maps' identity initialisation the shift form gives the
+        // encoder no gradient at all (see losses' tests), which would leave nothing to scale.
         let w = LossWeights {
             rc: 1.0,
             eq: 1.0,
             eq_rc: 0.0,
-            ..LossWeights::default()
+            eq_form: crate::losses::EqForm::Spread,
         };
         let g1 = gradient_shares(&m, &x, &w);
         assert!(g1.norms[0] > 0.0 && g1.norms[1] > 0.0 && g1.norms[2] == 0.0);
