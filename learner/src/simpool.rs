@@ -700,22 +700,19 @@ impl SimPool {
             self.quarantine(sim, QuarantineKind::Incapable, reason, None);
             return;
         }
-        let max = self.cfg.max_strikes;
-        let Some(h) = self.sims.get_mut(sim) else {
+        let Some(strikes) = self.strike(sim, QuarantineKind::Unresponsive, |n| {
+            format!("{n} resets in a row failed, the last: {e}")
+        }) else {
             return;
         };
-        h.strikes += 1;
-        if h.strikes >= max {
-            let reason = format!("{} resets in a row failed, the last: {e}", h.strikes);
-            self.quarantine(sim, QuarantineKind::Unresponsive, reason, None);
-            return;
+        let backoff = Duration::from_millis(250 << strikes.min(5));
+        if let Some(h) = self.sims.get_mut(sim) {
+            h.retry_at = Some(Instant::now() + backoff);
         }
-        let backoff = Duration::from_millis(250 << h.strikes.min(5));
-        h.retry_at = Some(Instant::now() + backoff);
         tracing::warn!(
             sim,
             job,
-            strikes = h.strikes,
+            strikes,
             "reset failed: {e}; retrying in {backoff:?}"
         );
     }
@@ -726,24 +723,28 @@ impl SimPool {
             return;
         };
         self.discarded_episodes += 1;
-        let max = self.cfg.max_strikes;
-        let Some(h) = self.sims.get_mut(sim) else {
-            return;
-        };
+        tracing::warn!(sim, job, "episode discarded and queued again: {reason}");
+        self.strike(sim, QuarantineKind::Invalid, |n| {
+            format!("{n} episodes in a row failed validation, the last: {reason}")
+        });
+    }
+
+    /// Counts a failure against `sim`; at `max_strikes` in a row it is quarantined as `kind`
+    /// with the reason `why(strikes)`. Returns the strikes while it is still in use.
+    fn strike(
+        &mut self,
+        sim: &str,
+        kind: QuarantineKind,
+        why: impl FnOnce(u32) -> String,
+    ) -> Option<u32> {
+        let h = self.sims.get_mut(sim)?;
         h.strikes += 1;
-        tracing::warn!(
-            sim,
-            job,
-            strikes = h.strikes,
-            "episode discarded and queued again: {reason}"
-        );
-        if h.strikes >= max {
-            let reason = format!(
-                "{} episodes in a row failed validation, the last: {reason}",
-                h.strikes
-            );
-            self.quarantine(sim, QuarantineKind::Invalid, reason, None);
+        let n = h.strikes;
+        if n >= self.cfg.max_strikes {
+            self.quarantine(sim, kind, why(n), None);
+            return None;
         }
+        Some(n)
     }
 
     /// Quarantines every running simulator that sent nothing for `stall_timeout`.
