@@ -288,24 +288,6 @@ fn resume_learner(tmp: &Path, config: &Path, run_dir: &Path, flags: &[String]) -
     std::fs::read_to_string(&log).unwrap()
 }
 
-/// Samples in a dataset directory, through the learner's own loader.
-fn count_samples(dir: &Path) -> usize {
-    let out = std::process::Command::new(bin())
-        .args(["dataset", "info", &dir.display().to_string()])
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let text = String::from_utf8_lossy(&out.stdout);
-    text.lines()
-        .find_map(|l| l.strip_prefix("samples: "))
-        .and_then(|n| n.trim().parse().ok())
-        .unwrap_or_else(|| panic!("no sample count in {text}"))
-}
-
 /// SIGKILL between an episode's commit and the learner's record of it in `state.json`: the
 /// resumed learner finds the episode in the dataset (its chunk carries the job key) and does not
 /// collect it again. Three routes on two simulators, so the kill lands while the third runs.
@@ -379,15 +361,7 @@ fn learner_killed_between_commit_and_state_never_duplicates_an_episode() {
     }
     for d in std::fs::read_dir(run_dir.join("data")).unwrap() {
         let d = d.unwrap().path();
-        let out = std::process::Command::new(bin())
-            .args(["dataset", "verify", &d.display().to_string()])
-            .output()
-            .unwrap();
-        assert!(
-            out.status.success(),
-            "{}: {}",
-            d.display(),
-            String::from_utf8_lossy(&out.stdout)
-        );
+        let (ok, stdout) = dataset_cmd("verify", &d);
+        assert!(ok, "{}: {stdout}", d.display());
     }
 }

@@ -145,13 +145,9 @@ fn bad_simulators_are_quarantined_and_the_run_completes_with_clean_data() {
     // Every dataset verifies clean and holds whole episodes of the healthy simulators only.
     for entry in std::fs::read_dir(run_dir.join("data")).unwrap() {
         let dir = entry.unwrap().path();
-        let out = std::process::Command::new(bin())
-            .args(["dataset", "verify", &dir.display().to_string()])
-            .output()
-            .unwrap();
-        let stdout = String::from_utf8_lossy(&out.stdout);
+        let (ok, stdout) = dataset_cmd("verify", &dir);
         assert!(
-            out.status.success() && stdout.contains("clean"),
+            ok && stdout.contains("clean"),
             "{}: {stdout}",
             dir.display()
         );
@@ -166,15 +162,7 @@ fn bad_simulators_are_quarantined_and_the_run_completes_with_clean_data() {
     }
     for theme in ["urban", "rural"] {
         let dir = run_dir.join("data").join(format!("ground-{theme}"));
-        let out = std::process::Command::new(bin())
-            .args(["dataset", "info", &dir.display().to_string()])
-            .output()
-            .unwrap();
-        let stdout = String::from_utf8_lossy(&out.stdout);
         // 3 routes × 41 bundles (steps 0..=40).
-        assert!(
-            stdout.lines().any(|l| l == "samples: 123"),
-            "{theme}: {stdout}"
-        );
+        assert_eq!(count_samples(&dir), 123, "{theme}");
     }
 }

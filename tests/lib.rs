@@ -128,6 +128,28 @@ pub fn client_flags(prefix: &str, port: u16) -> Vec<String> {
     client_args(prefix, port).to_args()
 }
 
+/// Runs `equibridge dataset OP DIR`; returns whether it succeeded and its stdout.
+pub fn dataset_cmd(op: &str, dir: &std::path::Path) -> (bool, String) {
+    let out = Command::new(bin())
+        .args(["dataset", op, &dir.display().to_string()])
+        .output()
+        .unwrap_or_else(|e| panic!("equibridge dataset {op}: {e}"));
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+    )
+}
+
+/// Samples in a dataset directory, through the learner's own loader.
+pub fn count_samples(dir: &std::path::Path) -> usize {
+    let (ok, text) = dataset_cmd("info", dir);
+    assert!(ok, "dataset info {} failed", dir.display());
+    text.lines()
+        .find_map(|l| l.strip_prefix("samples: "))
+        .and_then(|n| n.trim().parse().ok())
+        .unwrap_or_else(|| panic!("no sample count in {text}"))
+}
+
 /// Starts `equibridge sim` serving `count` simulators of `family` with small images.
 pub fn start_sims(
     family: &str,

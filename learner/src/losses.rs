@@ -427,13 +427,8 @@ mod tests {
         assert!(reconstruction_ratio(&m, &same).is_finite());
     }
 
-    #[test]
-    fn terms_match_hand_computation() {
-        let _g = crate::fixture::torch_lock();
-        tch::set_num_threads(2);
-        tch::manual_seed(1);
-        let m = RepresentationModel::new(&small_cfg(), 3, Device::Cpu).unwrap();
-        // Generic map weights, so that no form's terms are trivially 1 (identity maps).
+    /// Random output layers for the residual maps, as after some training.
+    fn generic_maps(m: &RepresentationModel) {
         tch::no_grad(|| {
             for (name, mut t) in m.vs.variables() {
                 if name.contains(".l2.") {
@@ -442,6 +437,16 @@ mod tests {
                 }
             }
         });
+    }
+
+    #[test]
+    fn terms_match_hand_computation() {
+        let _g = crate::fixture::torch_lock();
+        tch::set_num_threads(2);
+        tch::manual_seed(1);
+        let m = RepresentationModel::new(&small_cfg(), 3, Device::Cpu).unwrap();
+        // Generic map weights, so that no form's terms are trivially 1 (identity maps).
+        generic_maps(&m);
         let x = batch(&m, 2);
         for form in [EqForm::Paper, EqForm::Spread, EqForm::Shift] {
             let w = LossWeights {
@@ -499,14 +504,7 @@ mod tests {
         let m = RepresentationModel::new(&small_cfg(), 3, Device::Cpu).unwrap();
         // Residual maps start as the identity (zero output layer), which blocks gradient to
         // their first layer; give them generic weights, as after some training.
-        tch::no_grad(|| {
-            for (name, mut t) in m.vs.variables() {
-                if name.contains(".l2.") {
-                    let r = t.randn_like() * 0.1;
-                    t.copy_(&r);
-                }
-            }
-        });
+        generic_maps(&m);
         let x = batch(&m, 2);
         let w = LossWeights::default();
         let all: Vec<String> = {
