@@ -252,8 +252,9 @@ pub async fn bogus_tokens(
     v
 }
 
-/// Forges, on simulator `victim`'s own frame key, a bundle of its running episode with step
-/// 2^63; returns once it sent one (after seeing a real frame of `victim`).
+/// Forges, on simulator `victim`'s own frame key, bundles of its running episode with step
+/// 2^63: one after each of `victim`'s next 20 mid-episode frames, so that one reaches the
+/// learner while that episode still runs (frames are droppable, episodes end).
 pub async fn forge_far_step(session: &Session, ks: &KeySpace, victim: &str) {
     let node = NodeId::new(victim).unwrap();
     let mut sub = pubsub::subscribe_bounded(session, ks.sim(&node, SimKey::Frames), 64)
@@ -262,6 +263,7 @@ pub async fn forge_far_step(session: &Session, ks: &KeySpace, victim: &str) {
     let publisher = pubsub::publisher(session, ks.sim(&node, SimKey::Frames), Stream::Frames)
         .await
         .unwrap();
+    let mut sent = 0;
     loop {
         let Some(r) = sub.rx.recv().await else {
             return;
@@ -279,6 +281,9 @@ pub async fn forge_far_step(session: &Session, ks: &KeySpace, victim: &str) {
             ..b.clone()
         };
         let _ = publisher.put(codec::encode(&forged)).await;
-        return;
+        sent += 1;
+        if sent == 20 {
+            return;
+        }
     }
 }
