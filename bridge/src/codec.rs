@@ -346,7 +346,14 @@ pub fn decode_sim_info(
     }
     for a in &info.actions {
         check_finite(&[a.min, a.max], "action range")?;
+        if a.min > a.max {
+            return Err(WireError::BadShape(format!(
+                "action {:?} has min {} above max {}",
+                a.name, a.min, a.max
+            )));
+        }
     }
+    check_finite(&[info.episode.takeover_s], "episode.takeover_s")?;
     if !(info.episode.dt.is_finite() && info.episode.dt > 0.0) {
         return Err(WireError::BadShape("episode.dt must be positive".into()));
     }
@@ -363,12 +370,17 @@ pub fn decode_control_request(bytes: &[u8], limits: &Limits) -> Result<ControlRe
         if let Some(DriverMode::Mixed { beta }) = reset.driver {
             check_finite(&[beta], "beta")?;
         }
+        if let Some(m) = reset.max_steps.filter(|m| *m > MAX_EPISODE_STEPS) {
+            return Err(WireError::BadShape(format!(
+                "reset.max_steps {m} over the cap of {MAX_EPISODE_STEPS}"
+            )));
+        }
     }
     Ok(r)
 }
 
 /// Decodes the messages that need no cross-checks (`ControlReply`, `ParamRequest`,
-/// `ParamReply`, `ErrorReply`).
+/// `ParamReply`, `ErrorReply`, `SimStats`).
 pub fn decode_plain<T: DeserializeOwned + Plain>(
     bytes: &[u8],
     limits: &Limits,
@@ -395,6 +407,7 @@ impl Plain for ParamRequest {
     }
 }
 impl Plain for ParamReply {}
+impl Plain for SimStats {}
 
 #[cfg(test)]
 mod tests {
@@ -402,49 +415,7 @@ mod tests {
     use proptest::prelude::*;
     use std::borrow::Cow;
 
-    pub(crate) fn sample_info() -> SimInfo {
-        SimInfo {
-            version: SCHEMA_VERSION,
-            sim_id: "g0".into(),
-            family: Family::Ground,
-            simulator: "test".into(),
-            cameras: ["left", "center", "right"]
-                .iter()
-                .zip([0.25f32, 0.0, -0.25])
-                .zip([0.05f32, 0.0, -0.05])
-                .map(|((n, y), c)| CameraInfo {
-                    name: n.to_string(),
-                    pose: Pose {
-                        position: [0.0, y, 1.4],
-                        yaw: 0.0,
-                        pitch: 0.1,
-                        roll: 0.0,
-                    },
-                    hfov_deg: 60.0,
-                    label_correction: vec![c],
-                })
-                .collect(),
-            image: ImageSpec {
-                width: 4,
-                height: 2,
-                encoding: ImageEncoding::Rgb8,
-            },
-            actions: vec![ActionSpec {
-                name: "steering".into(),
-                unit: "normalized".into(),
-                min: -1.0,
-                max: 1.0,
-            }],
-            episode: EpisodeInfo {
-                dt: 0.1,
-                max_steps: 100,
-                lockstep: true,
-                action_deadline_ms: 200,
-                takeover_s: 6.0,
-                themes: vec!["rural".into(), "urban".into()],
-            },
-        }
-    }
+    use crate::fuzz::sample_info;
 
     fn bundle<'a>(imgs: &'a [Vec<u8>], w: u32, h: u32) -> FrameBundle<'a> {
         FrameBundle {

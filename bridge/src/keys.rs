@@ -5,6 +5,7 @@
 //! {prefix}/sim/{sim_id}/frames      pub/sub    FrameBundle
 //! {prefix}/sim/{sim_id}/action      pub/sub    Action
 //! {prefix}/sim/{sim_id}/control     queryable  ControlRequest -> ControlReply
+//! {prefix}/sim/{sim_id}/stats       queryable  SimStats (counters)
 //! {prefix}/alive/{role}/{id}        liveliness token
 //! {prefix}/params/{node_id}/{name}  queryable  ParamRequest -> ParamReply
 //! ```
@@ -112,6 +113,7 @@ pub enum SimKey {
     Frames,
     Action,
     Control,
+    Stats,
 }
 
 impl SimKey {
@@ -121,6 +123,7 @@ impl SimKey {
             SimKey::Frames => "frames",
             SimKey::Action => "action",
             SimKey::Control => "control",
+            SimKey::Stats => "stats",
         }
     }
 }
@@ -219,6 +222,7 @@ impl KeySpace {
                     "frames" => SimKey::Frames,
                     "action" => SimKey::Action,
                     "control" => SimKey::Control,
+                    "stats" => SimKey::Stats,
                     _ => return None,
                 };
                 Some(ParsedKey::Sim(NodeId::new(*id).ok()?, k))
@@ -261,6 +265,7 @@ mod tests {
             SimKey::Frames,
             SimKey::Action,
             SimKey::Control,
+            SimKey::Stats,
         ] {
             assert_eq!(
                 ks.parse(&ks.sim(&id, k)),

@@ -7,6 +7,7 @@ pub mod bench;
 pub mod codec;
 pub mod discovery;
 pub mod error;
+pub mod fuzz;
 pub mod keys;
 pub mod params;
 pub mod pubsub;

@@ -118,6 +118,17 @@ pub async fn subscribe_bounded(
     key: String,
     capacity: usize,
 ) -> Result<BoundedSubscriber, BridgeError> {
+    subscribe_counted(session, key, capacity, None).await
+}
+
+/// As [`subscribe_bounded`], and samples over the message cap are also recorded in `rejects`
+/// as `oversized` (they never reach a decoder, so nothing else would count them).
+pub async fn subscribe_counted(
+    session: &Session,
+    key: String,
+    capacity: usize,
+    rejects: Option<Arc<crate::rejects::Rejects>>,
+) -> Result<BoundedSubscriber, BridgeError> {
     let (tx, rx) = mpsc::channel(capacity.max(1));
     let dropped = Arc::new(AtomicU64::new(0));
     let d = dropped.clone();
@@ -133,10 +144,16 @@ pub async fn subscribe_bounded(
                 payload: sample.payload().clone(),
                 queued: queued.clone(),
             };
-            if len > crate::codec::DEFAULT_MAX_MESSAGE
-                || held + len > QUEUE_BYTES
-                || tx.try_send(r).is_err()
-            {
+            let cap = crate::codec::DEFAULT_MAX_MESSAGE;
+            if len > cap {
+                if let Some(rj) = &rejects {
+                    rj.record(
+                        sample.key_expr().as_str(),
+                        &crate::codec::WireError::Oversized { size: len, cap },
+                    );
+                }
+            }
+            if len > cap || held + len > QUEUE_BYTES || tx.try_send(r).is_err() {
                 d.fetch_add(1, Ordering::Relaxed);
             }
         })

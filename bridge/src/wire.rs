@@ -252,6 +252,10 @@ pub struct ResetRequest {
     pub cameras: Option<Vec<String>>,
 }
 
+/// Longest episode a reset may ask for, steps (also the `max_steps` parameter's bound): a
+/// learner keeps at most one episode per simulator in memory.
+pub const MAX_EPISODE_STEPS: u32 = 10_000_000;
+
 /// Most camera names a reset may list. Each name costs a `String` (24 bytes) for one CBOR
 /// byte, so an unbounded list would let a 30 MiB request allocate 700 MiB; the decoder stops
 /// at the bound instead.
@@ -318,6 +322,24 @@ pub struct ControlReply {
     pub version: u16,
     /// The episode started (reset) or stopped.
     pub episode: u64,
+}
+
+/// `…/sim/{id}/stats` reply: what the simulator counted since it started, so a late or
+/// rejected action is visible from outside (a learner, a test, `equibridge sim-stats`).
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
+pub struct SimStats {
+    pub version: u16,
+    pub sim_id: String,
+    /// Bundles published.
+    pub frames: u64,
+    /// Episodes started.
+    pub episodes: u64,
+    /// Lockstep steps whose action missed the deadline (the expert drove them).
+    pub late_actions: u64,
+    /// Valid actions for another episode or step, ignored.
+    pub stale_actions: u64,
+    /// Rejected messages by kind (`malformed`, `non_finite`, …); kinds with none are absent.
+    pub rejects: std::collections::BTreeMap<String, u64>,
 }
 
 /// A typed parameter value. Encoded as the bare CBOR value (bool, integer, float or text).

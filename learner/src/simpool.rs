@@ -19,6 +19,7 @@ use bridge::wire::*;
 use serde::{Deserialize, Serialize};
 use std::borrow::Cow;
 use std::collections::{BTreeMap, BTreeSet, VecDeque};
+use std::sync::Arc;
 use std::time::Duration;
 use tokio::time::Instant;
 use zenoh::pubsub::Publisher;
@@ -331,7 +332,7 @@ pub struct SimPool {
     frames: BoundedSubscriber,
     rig: Option<RigNeeds>,
     quarantined: BTreeMap<String, Quarantined>,
-    pub rejects: Rejects,
+    pub rejects: Arc<Rejects>,
     /// Simulators that left while running an episode.
     pub lost_episodes: u64,
     /// Episodes thrown away because a bundle failed validation.
@@ -347,7 +348,14 @@ impl SimPool {
     ) -> Result<Self> {
         // Lockstep bounds the frames in flight to one per simulator; the queue leaves room for
         // hundreds of simulators before anything is dropped (and counted).
-        let frames = pubsub::subscribe_bounded(session, ks.all_sims(SimKey::Frames), 1024).await?;
+        let rejects = Arc::new(Rejects::default());
+        let frames = pubsub::subscribe_counted(
+            session,
+            ks.all_sims(SimKey::Frames),
+            1024,
+            Some(rejects.clone()),
+        )
+        .await?;
         let events = discovery::watch_sims(session, ks, Duration::from_secs(3)).await?;
         Ok(SimPool {
             session: session.clone(),
@@ -359,7 +367,7 @@ impl SimPool {
             frames,
             rig: None,
             quarantined: BTreeMap::new(),
-            rejects: Rejects::default(),
+            rejects,
             lost_episodes: 0,
             discarded_episodes: 0,
         })

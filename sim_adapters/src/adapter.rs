@@ -74,7 +74,36 @@ pub struct AdapterStats {
     pub late_actions: AtomicU64,
     pub stale_actions: AtomicU64,
     pub interventions: AtomicU64,
-    pub rejects: Rejects,
+    pub rejects: Arc<Rejects>,
+}
+
+impl AdapterStats {
+    /// The counters as the `…/stats` queryable replies them.
+    pub fn snapshot(&self, sim_id: &str) -> SimStats {
+        SimStats {
+            version: SCHEMA_VERSION,
+            sim_id: sim_id.to_string(),
+            frames: self.frames.load(Ordering::Relaxed),
+            episodes: self.episodes.load(Ordering::Relaxed),
+            late_actions: self.late_actions.load(Ordering::Relaxed),
+            stale_actions: self.stale_actions.load(Ordering::Relaxed),
+            rejects: self
+                .rejects
+                .summary()
+                .into_iter()
+                .map(|(k, n)| (k.to_string(), n))
+                .collect(),
+        }
+    }
+}
+
+/// Ends a task when the adapter's run ends, however it ends.
+struct AbortOnDrop(tokio::task::JoinHandle<()>);
+
+impl Drop for AbortOnDrop {
+    fn drop(&mut self) {
+        self.0.abort();
+    }
 }
 
 /// Who drives the current episode.
@@ -176,7 +205,7 @@ impl Adapter {
             "max_steps",
             cfg.max_steps as i64,
             1,
-            10_000_000,
+            MAX_EPISODE_STEPS as i64,
             "default episode length, steps",
         )?;
         params.register_float(
@@ -418,15 +447,32 @@ impl Adapter {
             .declare_queryable(ks.sim(&id, SimKey::Control))
             .await
             .map_err(BridgeError::zenoh)?;
-        let mut actions: BoundedSubscriber = pubsub::subscribe_bounded(
+        let mut actions: BoundedSubscriber = pubsub::subscribe_counted(
             &self.session,
             ks.sim(&id, SimKey::Action),
             self.cfg.action_queue,
+            Some(self.stats.rejects.clone()),
         )
         .await?;
         let frames =
             pubsub::publisher(&self.session, ks.sim(&id, SimKey::Frames), Stream::Frames).await?;
         let _params = params::serve(&self.session, &ks, &id, self.params.clone()).await?;
+        // Counters are atomics: served by their own task, they answer even mid-step.
+        let stats_q = self
+            .session
+            .declare_queryable(ks.sim(&id, SimKey::Stats))
+            .await
+            .map_err(BridgeError::zenoh)?;
+        let (stats, stats_key, stats_id) = (
+            self.stats.clone(),
+            ks.sim(&id, SimKey::Stats),
+            id.to_string(),
+        );
+        let _stats_task = AbortOnDrop(tokio::spawn(async move {
+            while let Ok(q) = stats_q.recv_async().await {
+                reply_ok(&q, &stats_key, codec::encode(&stats.snapshot(&stats_id))).await;
+            }
+        }));
         // The token comes last, so whoever sees it can already query everything above.
         let _token = bridge::discovery::announce(&self.session, &ks, Role::Sim, &id).await?;
         tracing::info!(%id, family = %self.sim.family(), simulator = self.sim.name(), "simulator ready");

@@ -107,6 +107,11 @@ class SimClient:
     def fetch_info(self, timeout: float = 5.0) -> dict:
         return query_one(self.session, f"{self._base}/info", timeout=timeout)
 
+    def stats(self, timeout: float = 5.0) -> dict:
+        """The simulator's counters (`SimStats`): frames, episodes, late and stale actions,
+        rejects by kind."""
+        return query_one(self.session, f"{self._base}/stats", timeout=timeout)
+
     def control(self, command: Any, timeout: float = 10.0) -> dict:
         return query_one(self.session, f"{self._base}/control",
                          encode({"version": SCHEMA_VERSION, "command": command}), timeout)

@@ -18,6 +18,7 @@ from __future__ import annotations
 import abc
 import argparse
 import collections
+import io
 import json
 import logging
 import math
@@ -127,15 +128,37 @@ def _is_num(v: Any) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool)
 
 
+MAX_NESTING = 128  # arrays and maps, the message's own map included (as the Rust decoder)
+MAX_CAMERA_NAMES = 64
+MAX_EPISODE_STEPS = 10_000_000
+
+
+def _nesting_ok(msg: Any) -> bool:
+    """Whether `msg` nests at most MAX_NESTING containers deep (iterative: no recursion limit)."""
+    stack = [(msg, 1)]
+    while stack:
+        v, d = stack.pop()
+        if isinstance(v, (list, dict)):
+            if d > MAX_NESTING:
+                return False
+            stack.extend((x, d + 1) for x in (v.values() if isinstance(v, dict) else v))
+    return True
+
+
 def _decode_versioned(payload: bytes, max_message: int = DEFAULT_MAX_MESSAGE) -> dict:
     """Size cap, CBOR well-formedness, then the version (checked before any field so that a newer
     schema is reported as such rather than as whatever field mismatch it causes)."""
     if len(payload) > max_message:
         raise WireError("oversized", f"message of {len(payload)} bytes is over the {max_message}-byte cap")
     try:
-        msg = cbor2.loads(payload)
+        stream = io.BytesIO(payload)
+        msg = cbor2.CBORDecoder(stream).decode()
     except Exception as e:  # cbor2 raises several exception types for garbage; all mean malformed
         raise WireError("malformed", f"not CBOR: {e}") from None
+    if stream.tell() != len(payload):
+        raise WireError("malformed", f"{len(payload) - stream.tell()} bytes after the message")
+    if not _nesting_ok(msg):
+        raise WireError("malformed", f"nested deeper than {MAX_NESTING} arrays and maps")
     if not isinstance(msg, dict):
         raise WireError("malformed", f"expected a map, got {type(msg).__name__}")
     version = msg.get("version")
@@ -259,12 +282,16 @@ def decode_control_request(payload: bytes) -> ResetRequest | str:
     max_steps = r.get("max_steps")
     if max_steps is not None and not (_is_uint(max_steps) and max_steps < 2**32):
         raise WireError("malformed", f"reset.max_steps must be an unsigned integer, got {max_steps!r}")
+    if max_steps is not None and max_steps > MAX_EPISODE_STEPS:
+        raise WireError("bad_shape", f"reset.max_steps {max_steps} over the cap of {MAX_EPISODE_STEPS}")
     noise_seed = r.get("noise_seed")
     if noise_seed is not None and not _is_uint(noise_seed):
         raise WireError("malformed", f"reset.noise_seed must be an unsigned integer, got {noise_seed!r}")
     cameras = r.get("cameras")
     if cameras is not None and not (isinstance(cameras, list) and all(isinstance(c, str) for c in cameras)):
         raise WireError("malformed", f"reset.cameras must be a list of camera names, got {cameras!r}")
+    if cameras is not None and len(cameras) > MAX_CAMERA_NAMES:
+        raise WireError("malformed", f"reset.cameras: more than {MAX_CAMERA_NAMES} names")
     return ResetRequest(seed=seed, theme=theme, driver=driver,
                         speed=None if speed is None else float(speed), max_steps=max_steps,
                         noise_seed=noise_seed, cameras=cameras)
@@ -738,6 +765,20 @@ class Adapter:
         except Exception:
             log.exception("info reply failed")
 
+    def stats_message(self) -> dict:
+        """The `…/stats` reply: counters since start (kinds with no reject are absent)."""
+        st = self.stats
+        return {"version": SCHEMA_VERSION, "sim_id": self.cfg.id, "frames": st.frames,
+                "episodes": st.episodes, "late_actions": st.late_actions,
+                "stale_actions": st.stale_actions,
+                "rejects": {k: n for k, n in st.rejects.summary().items() if n > 0}}
+
+    def _on_stats(self, query: Any) -> None:
+        try:
+            query.reply(self.key("stats"), encode(self.stats_message()))
+        except Exception:
+            log.exception("stats reply failed")
+
     def _on_control(self, query: Any) -> None:
         with self._cond:
             self._controls.append(query)
@@ -921,6 +962,7 @@ class Adapter:
         s = self.session
         info_q = s.declare_queryable(self.key("info"), self._on_info)
         control_q = s.declare_queryable(self.key("control"), self._on_control)
+        stats_q = s.declare_queryable(self.key("stats"), self._on_stats)
         action_sub = s.declare_subscriber(self.key("action"), self._on_action)
         frames = s.declare_publisher(self.key("frames"), congestion_control=zenoh.CongestionControl.DROP,
                                      priority=zenoh.Priority.DATA)
@@ -932,7 +974,7 @@ class Adapter:
         try:
             self._loop(frames)
         finally:
-            for d in (token, params_q, frames, action_sub, control_q, info_q):
+            for d in (token, params_q, frames, action_sub, stats_q, control_q, info_q):
                 try:
                     d.undeclare()
                 except Exception as e:

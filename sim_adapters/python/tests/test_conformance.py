@@ -3,8 +3,10 @@ real subprocess driven over real Zenoh (loopback TCP, no multicast)."""
 
 from __future__ import annotations
 
+import json
 import math
 import time
+from pathlib import Path
 
 import cbor2
 import pytest
@@ -195,40 +197,69 @@ def test_control_bad_arguments_are_bad_request(sim: Harness) -> None:
     c.stop()
 
 
+CORPUS = Path(__file__).resolve().parents[3] / "bridge" / "corpus"
+# Reject kinds an action decoder reaches whatever the simulator's action count.
+COUNT_FREE = ("malformed", "unknown_version", "id_mismatch", "non_finite", "oversized")
+
+
+def corpus(decoder: str, sim_id: str) -> list[tuple[dict, bytes]]:
+    """The shared malformed corpus (bridge/corpus) for `decoder`, addressed to `sim_id`: the
+    cases are written for simulator "g0", whose id is re-encoded as this one's."""
+    out = []
+    for case in json.loads((CORPUS / "manifest.json").read_text()):
+        if case["decoder"] != decoder:
+            continue
+        data = (CORPUS / f"{case['name']}.cbor").read_bytes()
+        data = data.replace(b"\x62g0", cbor2.dumps(sim_id))
+        if case.get("pad_to"):
+            data = data.ljust(case["pad_to"], b"\0")
+        out.append((case, data))
+    return out
+
+
 def test_malformed_actions_are_rejected_and_the_sim_goes_on(sim: Harness) -> None:
     c = sim.client
     n = len(c.info["actions"])
     ep = c.reset(6, driver="policy", max_steps=10)
     c.next_frame(ep, 0)
-
-    def action(**over) -> bytes:
-        m = {"version": SCHEMA_VERSION, "sim_id": sim.sim_id, "episode": ep, "step": 0, "values": [0.01] * n}
-        m.update(over)
-        return cbor2.dumps(m)
-
-    bad = [
-        b"\x00\x01garbage\xff",                        # malformed
-        cbor2.dumps([1, 2, 3]),                        # malformed (not a map)
-        action(values="left"),                         # malformed (mistyped)
-        action(version=2),                             # unknown_version
-        action(sim_id="someone-else"),                 # id_mismatch
-        action(values=[float("nan")] * n),             # non_finite
-        action(values=[float("inf")] * n),             # non_finite
-        action(values=[0.01] * (n + 2)),               # bad_shape
-        b"\xa0" + b"\x00" * (33 * 1024 * 1024),        # oversized
-    ]
-    for b in bad:
-        c.send_raw(b)
+    before = c.stats()
+    cases = corpus("action", sim.sim_id)
+    for _, data in cases:
+        c.send_raw(data)
+    wrong_length = cbor2.dumps({"version": SCHEMA_VERSION, "sim_id": sim.sim_id, "episode": ep, "step": 0,
+                                "values": [0.01] * (n + 2)})
+    c.send_raw(wrong_length)
     good = mid_action(c.info, 0.3)
     c.send_action(ep, 0, good)
     f = c.next_frame(ep, 1, timeout=10)
     assert f["driver"] == "policy" and close(f["applied_action"], good)
     c.send_action(ep, 1, good)
     assert c.next_frame(ep, 2)["driver"] == "policy"
-    if sim.is_python:
-        log = sim.log_text()
-        for kind in ("malformed", "unknown_version", "id_mismatch", "non_finite", "bad_shape", "oversized"):
-            assert f"kind={kind}" in log, kind
+    after = c.stats()
+    assert after["sim_id"] == sim.sim_id and after["frames"] >= before["frames"] + 2
+    delta = {k: after["rejects"].get(k, 0) - before["rejects"].get(k, 0) for k in after["rejects"]}
+    for kind in COUNT_FREE:
+        want = sum(1 for case, _ in cases if case["expect"] == kind)
+        assert delta.get(kind, 0) == want, (kind, delta)
+    assert delta.get("bad_shape", 0) >= 1, delta
+    c.stop()
+
+
+def test_malformed_control_requests_get_bad_request_and_are_counted(sim: Harness) -> None:
+    c = sim.client
+    before = c.stats()
+    cases = [(case, data) for case, data in corpus("control", sim.sim_id) if case["expect"] != "ok"]
+    for case, data in cases:
+        with pytest.raises(QueryError) as e:
+            c.control_raw(data)
+        assert e.value.code == "bad_request", (case["name"], e.value)
+    after = c.stats()
+    for kind in {case["expect"] for case, _ in cases}:
+        want = sum(1 for case, _ in cases if case["expect"] == kind)
+        got = after["rejects"].get(kind, 0) - before["rejects"].get(kind, 0)
+        assert got == want, (kind, got, want)
+    ep = c.reset(1, max_steps=3)  # still serving
+    c.next_frame(ep, 0)
     c.stop()
 
 

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import json
 import math
+from pathlib import Path
 
 import cbor2
 import pytest
@@ -104,3 +106,38 @@ def test_clients_keep_trying_their_router_unless_told_otherwise() -> None:
     assert json.loads(default.get_json("connect/timeout_ms"))["client"] == CLIENT_CONNECT_TIMEOUT_MS
     chosen = zenoh_config(p.parse_args(["-m", "client", "--cfg", "connect/timeout_ms:0"]))
     assert json.loads(chosen.get_json("connect/timeout_ms")) == 0
+
+
+# --- the malformed corpus shared with the Rust decoders (bridge/corpus) ---------------------
+
+CORPUS = Path(__file__).resolve().parents[3] / "bridge" / "corpus"
+
+
+def corpus_cases(*decoders: str) -> list[tuple[dict, bytes]]:
+    """`(case, message)` for the cases of `decoders`, padded as the manifest says."""
+    manifest = json.loads((CORPUS / "manifest.json").read_text())
+    out = []
+    for case in manifest:
+        if case["decoder"] in decoders:
+            data = (CORPUS / f"{case['name']}.cbor").read_bytes()
+            if case.get("pad_to"):
+                data = data.ljust(case["pad_to"], b"\0")
+            out.append((case, data))
+    return out
+
+
+def python_verdict(decoder: str, data: bytes) -> str:
+    try:
+        if decoder == "action":
+            decode_action(data, "g0", 1)
+        else:
+            decode_control_request(data)
+    except WireError as e:
+        return e.kind
+    return "ok"
+
+
+@pytest.mark.parametrize("case,data", corpus_cases("action", "control"),
+                         ids=lambda x: x["name"] if isinstance(x, dict) else "")
+def test_python_decoders_agree_with_the_corpus(case: dict, data: bytes) -> None:
+    assert python_verdict(case["decoder"], data) == case["expect"], case["why"]
