@@ -119,26 +119,55 @@ fn sample_reset() -> ControlRequest {
     }
 }
 
-/// Valid messages of every type a node decodes: the starting points of mutation.
-pub fn seeds() -> Vec<Vec<u8>> {
+/// Valid messages a simulator described by `info` decodes (an action, a reset, a stop, a
+/// parameter set): the starting points for fuzzing that simulator.
+pub fn seeds_for(info: &SimInfo) -> Vec<Vec<u8>> {
+    let mid = info.actions.iter().map(|a| 0.5 * (a.min + a.max)).collect();
+    let reset = ControlRequest {
+        version: SCHEMA_VERSION,
+        command: ControlCommand::Reset(ResetRequest {
+            seed: 11,
+            theme: info.episode.themes.first().cloned(),
+            driver: Some(DriverMode::Mixed { beta: 0.5 }),
+            speed: None,
+            max_steps: Some(300),
+            noise_seed: None,
+            cameras: info.cameras.first().map(|c| vec![c.name.clone()]),
+        }),
+    };
     vec![
-        codec::encode(&sample_bundle()),
-        codec::encode(&sample_action()),
-        codec::encode(&sample_reset()),
+        codec::encode(&Action {
+            version: SCHEMA_VERSION,
+            sim_id: info.sim_id.clone(),
+            episode: 3,
+            step: 7,
+            values: mid,
+        }),
+        codec::encode(&reset),
         codec::encode(&ControlRequest {
             version: SCHEMA_VERSION,
             command: ControlCommand::Stop,
         }),
-        codec::encode(&sample_info()),
         codec::encode(&ParamRequest {
             version: SCHEMA_VERSION,
             value: Some(ParamValue::Float(4.5)),
         }),
+    ]
+}
+
+/// Valid messages of every type a node decodes: the starting points of mutation.
+pub fn seeds() -> Vec<Vec<u8>> {
+    let mut v = vec![
+        codec::encode(&sample_bundle()),
+        codec::encode(&sample_info()),
         codec::encode(&ControlReply {
             version: SCHEMA_VERSION,
             episode: 4,
         }),
-    ]
+        codec::encode(&sample_reset()),
+    ];
+    v.extend(seeds_for(&sample_info()));
+    v
 }
 
 /// CBOR initial bytes that change what follows: 8-byte lengths, indefinite containers,
@@ -442,16 +471,28 @@ pub struct Campaign {
 const MAX_FAILURES: usize = 32;
 
 impl Campaign {
+    /// A campaign over [`seeds`], judged against [`sample_info`].
     pub fn new(seed: u64) -> Self {
+        Self::with_seeds(seed, seeds(), sample_info())
+    }
+
+    /// A campaign over `seeds`, bundles judged against `info`.
+    pub fn with_seeds(seed: u64, seeds: Vec<Vec<u8>>, info: SimInfo) -> Self {
+        assert!(!seeds.is_empty(), "a campaign needs at least one seed");
         Campaign {
             mutator: Mutator::new(seed),
-            seeds: seeds(),
-            info: sample_info(),
+            seeds,
+            info,
             accepted: [0; Decoder::ALL.len()],
             rejected: [0; RejectKind::ALL.len()],
             messages: 0,
             failures: Vec::new(),
         }
+    }
+
+    /// A number from the campaign's generator (for choosing where a message goes).
+    pub fn pick(&mut self, n: usize) -> usize {
+        self.mutator.rng.gen_range(0..n.max(1))
     }
 
     /// The next hostile message (also usable on a real Zenoh key).
@@ -1080,10 +1121,11 @@ mod tests {
         let seeds = seeds();
         let ok = |d: Decoder, i: usize| d.check(&seeds[i], &sample_info()).is_ok();
         assert!(ok(Decoder::FrameBundle, 0));
-        assert!(ok(Decoder::Action, 1));
-        assert!(ok(Decoder::Control, 2) && ok(Decoder::Control, 3));
-        assert!(ok(Decoder::SimInfo, 4));
-        assert!(ok(Decoder::ParamRequest, 5));
+        assert!(ok(Decoder::SimInfo, 1));
+        assert!(ok(Decoder::Control, 3));
+        assert!(ok(Decoder::Action, 4));
+        assert!(ok(Decoder::Control, 5) && ok(Decoder::Control, 6));
+        assert!(ok(Decoder::ParamRequest, 7));
     }
 
     #[test]

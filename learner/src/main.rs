@@ -1,5 +1,6 @@
 //! `equibridge`: the command line. Every subcommand takes the shared Zenoh flags.
 
+mod cli_fuzz;
 mod cli_run;
 mod cli_sim;
 
@@ -48,6 +49,11 @@ enum Command {
     Params {
         #[command(subcommand)]
         op: ParamsCommand,
+    },
+    /// Mutated messages against the decoders, or against a running simulator.
+    Fuzz {
+        #[command(subcommand)]
+        what: cli_fuzz::FuzzCommand,
     },
 }
 
@@ -169,6 +175,7 @@ fn run_cli() -> Result<()> {
             Command::Sim(args) => cli_sim::run(args).await,
             Command::Bench { what } => bench(what).await,
             Command::Params { op } => params_cmd(op).await,
+            Command::Fuzz { what } => cli_fuzz::run(what).await,
             Command::Dataset {
                 op:
                     DatasetCommand::Representation {

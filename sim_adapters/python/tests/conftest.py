@@ -84,6 +84,7 @@ class Harness:
     session: zenoh.Session
     client: SimClient
     log_path: Path
+    port: int
 
     @property
     def is_python(self) -> bool:
@@ -118,7 +119,7 @@ def start(case: str) -> Harness:
         proc.kill()
         session.close()
         raise
-    return Harness(case, CASES[case], sim_id, prefix, proc, session, client, log_path)
+    return Harness(case, CASES[case], sim_id, prefix, proc, session, client, log_path, port)
 
 
 def stop(h: Harness) -> None:

@@ -5,13 +5,14 @@ from __future__ import annotations
 
 import json
 import math
+import subprocess
 import time
 from pathlib import Path
 
 import cbor2
 import pytest
 
-from conftest import CASES, HEIGHT, WIDTH, Harness, start, stop
+from conftest import BIN, CASES, HEIGHT, WIDTH, Harness, start, stop
 from equibridge_adapters.client import QueryError, discover
 from equibridge_adapters.protocol import SCHEMA_VERSION, encode
 
@@ -326,6 +327,21 @@ def test_leaving_the_course_triggers_an_intervention(sim: Harness) -> None:
     finally:
         c.set_param("takeover_s", 6.0)
         c.stop()
+
+
+def test_survives_a_mutation_fuzz_campaign(sim: Harness) -> None:
+    """`equibridge fuzz sim`: mutated actions, control and parameter queries (bridge::fuzz), then
+    a clean episode; every query must be answered. Parameters it set are restored after."""
+    params = {p["name"]: p["value"] for p in sim.client.params("*")}
+    cmd = [BIN, "fuzz", "sim", "--id", sim.sim_id, "--count", "5000", "--seed", "11",
+           "--pid", str(sim.proc.pid), "-m", "client", "-e", f"tcp/127.0.0.1:{sim.port}",
+           "--no-multicast-scouting", "--prefix", sim.prefix]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "0 unanswered" in r.stdout and "clean 5-step policy episode: ok" in r.stdout, r.stdout
+    assert sim.proc.poll() is None, "the simulator died"
+    for name, value in params.items():
+        sim.client.set_param(name, value)
 
 
 @pytest.mark.parametrize("case", list(CASES))
