@@ -1,10 +1,11 @@
 //! A learner with two healthy simulators and a crowd of bad ones: rogues that break one rule
 //! each (garbage PNG, extreme or wrong-length expert actions, a forged `done`, tiny images,
-//! another rig sorting first, a reset never answered, themes the run does not use), liveliness
-//! tokens with nobody behind
-//! them, and a forged far-ahead step on a healthy simulator's own key. The run must complete
-//! with exactly the healthy simulators' episodes stored, every dataset verifying clean, and
-//! every rogue quarantined and named in the report.
+//! another rig sorting first, a reset never answered, themes the run does not use, bundles
+//! mutated by the fuzzer, 48 MiB bundles), liveliness tokens with nobody behind them, a
+//! forged far-ahead step on one healthy simulator's own key and 20,000 on the other's. The run
+//! must complete with exactly the healthy simulators' episodes stored, every dataset verifying
+//! clean, every rogue quarantined and named in the report, and the learner's peak memory
+//! within the frame queue's byte bound of the same run without the rogues.
 
 use bridge::KeySpace;
 use equibridge_e2e::rogue::{self, Fault};
@@ -51,7 +52,7 @@ stall_timeout_s = 10.0
     p
 }
 
-const ROGUES: [(&str, Fault, &str); 8] = [
+const ROGUES: [(&str, Fault, &str); 10] = [
     ("a-rig", Fault::WrongRig, "rig-mismatch"),
     ("b-png", Fault::PngGarbage, "invalid"),
     ("c-extreme", Fault::ExtremeExpert, "invalid"),
@@ -60,17 +61,13 @@ const ROGUES: [(&str, Fault, &str); 8] = [
     ("f-tiny", Fault::TinyImage, "invalid"),
     ("g-silent", Fault::SilentControl, "unresponsive"),
     ("i-day", Fault::OtherThemes, "incapable"),
+    ("j-mutant", Fault::Mutant, "invalid"),
+    ("k-oversized", Fault::Oversized, "unresponsive"),
 ];
 
-#[test]
-fn bad_simulators_are_quarantined_and_the_run_completes_with_clean_data() {
-    let tmp = tempfile::tempdir().unwrap();
-    let prefix = prefix("faults");
-    let port = free_port();
-    let config = config(tmp.path());
-    let run_dir = tmp.path().join("run");
-    let log = tmp.path().join("learner.log");
-    let mut learner = Proc::start(
+/// A learner process on its own router port, logging to `log`.
+fn learner(prefix: &str, port: u16, config: &Path, run_dir: &Path, log: &Path) -> Proc {
+    let p = Proc::start(
         "learner",
         &[
             "learn".to_string(),
@@ -80,11 +77,37 @@ fn bad_simulators_are_quarantined_and_the_run_completes_with_clean_data() {
             run_dir.display().to_string(),
         ]
         .into_iter()
-        .chain(router_flags(&prefix, port))
+        .chain(router_flags(prefix, port))
         .collect::<Vec<_>>(),
-        Some(&log),
+        Some(log),
     );
     wait_port(port, Duration::from_secs(30));
+    p
+}
+
+#[test]
+fn bad_simulators_are_quarantined_and_the_run_completes_with_clean_data() {
+    let tmp = tempfile::tempdir().unwrap();
+    let config = config(tmp.path());
+
+    // The same run with the two healthy simulators alone: its peak memory is the baseline.
+    let base_mb = {
+        let prefix = prefix("faults-base");
+        let port = free_port();
+        let log = tmp.path().join("base.log");
+        let mut l = learner(&prefix, port, &config, &tmp.path().join("base"), &log);
+        let _sims = start_sims("ground", "h", 2, &client_flags(&prefix, port), None);
+        let ok = l.wait(Duration::from_secs(300));
+        let text = std::fs::read_to_string(&log).unwrap_or_default();
+        assert_eq!(ok, Some(true), "baseline learner failed:\n{text}");
+        l.peak_mb
+    };
+
+    let prefix = prefix("faults");
+    let port = free_port();
+    let run_dir = tmp.path().join("run");
+    let log = tmp.path().join("learner.log");
+    let mut learner = learner(&prefix, port, &config, &run_dir, &log);
     let rt = tokio::runtime::Runtime::new().unwrap();
     let ks = KeySpace::new(&prefix).unwrap();
     let session = rt.block_on(client_args(&prefix, port).open()).unwrap();
@@ -99,17 +122,31 @@ fn bad_simulators_are_quarantined_and_the_run_completes_with_clean_data() {
     let _tokens = rt.block_on(rogue::bogus_tokens(&session, &ks, 20));
     let _healthy = start_sims("ground", "h", 2, &client_flags(&prefix, port), None);
     rt.block_on(async {
-        tokio::time::timeout(
-            Duration::from_secs(120),
-            rogue::forge_far_step(&session, &ks, "h-0"),
-        )
+        tokio::time::timeout(Duration::from_secs(120), async {
+            tokio::join!(
+                rogue::forge_far_step(&session, &ks, "h-0"),
+                rogue::flood_far_steps(&session, &ks, "h-1", 20_000),
+            )
+        })
         .await
-        .expect("a frame of h-0 to forge from");
+        .expect("frames of h-0 and h-1 to forge from");
     });
 
     let ok = learner.wait(Duration::from_secs(500));
     let text = std::fs::read_to_string(&log).unwrap_or_default();
     assert_eq!(ok, Some(true), "learner failed:\n{text}");
+    // Bounded memory: 20,000 forged frames and 48 MiB bundles may cost at most what the frame
+    // queue is allowed to hold (pubsub::QUEUE_BYTES); before the bounds they cost 0.6–1.2 GB.
+    let queue_mb = bridge::pubsub::QUEUE_BYTES as f64 / (1 << 20) as f64;
+    eprintln!(
+        "learner peak RSS: {:.0} MB with the rogues, {base_mb:.0} MB without",
+        learner.peak_mb
+    );
+    assert!(
+        learner.peak_mb < base_mb + queue_mb,
+        "peak RSS {:.0} MB against {base_mb:.0} MB without the rogues",
+        learner.peak_mb
+    );
 
     let r: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(run_dir.join("results.json")).unwrap())

@@ -44,6 +44,8 @@ pub fn free_port() -> u16 {
 pub struct Proc {
     pub child: Child,
     pub name: String,
+    /// Peak resident memory seen by [`Proc::wait`], MB (Linux `VmHWM`).
+    pub peak_mb: f64,
 }
 
 impl Proc {
@@ -66,6 +68,7 @@ impl Proc {
         Proc {
             child,
             name: name.to_string(),
+            peak_mb: 0.0,
         }
     }
 
@@ -79,6 +82,9 @@ impl Proc {
     pub fn wait(&mut self, timeout: Duration) -> Option<bool> {
         let t0 = Instant::now();
         while t0.elapsed() < timeout {
+            if let Some(mb) = peak_rss_mb(self.child.id()) {
+                self.peak_mb = self.peak_mb.max(mb);
+            }
             if let Ok(Some(st)) = self.child.try_wait() {
                 return Some(st.success());
             }
@@ -86,6 +92,19 @@ impl Proc {
         }
         None
     }
+}
+
+/// The peak resident memory of a running process, MB (`VmHWM` in `/proc/PID/status`).
+pub fn peak_rss_mb(pid: u32) -> Option<f64> {
+    let text = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
+    let kb: f64 = text
+        .lines()
+        .find(|l| l.starts_with("VmHWM:"))?
+        .split_whitespace()
+        .nth(1)?
+        .parse()
+        .ok()?;
+    Some(kb / 1024.0)
 }
 
 impl Drop for Proc {

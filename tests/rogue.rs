@@ -33,6 +33,10 @@ pub enum Fault {
     /// A valid simulator whose only theme is `day` (as highway-env's): it can run no episode
     /// of a rural/urban run.
     OtherThemes,
+    /// Every bundle run through the fuzzer's mutator (`bridge::fuzz`) before it is sent.
+    Mutant,
+    /// Bundles of 48 MiB, over the protocol's 32 MiB cap (Zenoh drops them on arrival).
+    Oversized,
 }
 
 /// A ground simulator description like the built-in one's (3 cameras, one steering action).
@@ -209,9 +213,21 @@ pub async fn start(session: &Session, ks: &KeySpace, id: &str, fault: Fault) -> 
             let (info, frames) = (info.clone(), frames.clone());
             // A reset replaces the running episode, as in a real simulator.
             let task = tokio::spawn(async move {
+                if fault == Fault::Oversized {
+                    for _ in 0..8 {
+                        let _ = frames.put(vec![0xa0; 48 << 20]).await;
+                        tokio::time::sleep(Duration::from_millis(100)).await;
+                    }
+                    return;
+                }
+                // Seeded per episode, so the mutants are the same on every run.
+                let mut mutator = bridge::fuzz::Mutator::new(episode);
                 for step in 0..=max {
                     let done = step == max || (fault == Fault::ForgedDone && step == 5);
-                    let b = bundle_bytes(&info, fault, episode, step, done);
+                    let mut b = bundle_bytes(&info, fault, episode, step, done);
+                    if fault == Fault::Mutant {
+                        b = mutator.mutate(&b, &[]);
+                    }
                     let _ = frames.put(b).await;
                     if done {
                         break;
@@ -285,5 +301,39 @@ pub async fn forge_far_step(session: &Session, ks: &KeySpace, victim: &str) {
         if sent == 20 {
             return;
         }
+    }
+}
+
+/// Floods simulator `victim`'s frame key, once it sends a mid-episode frame, with `n` copies
+/// of it whose steps rise from 2^32 (beyond any episode's end): a learner must reject them all
+/// and hold none of them.
+pub async fn flood_far_steps(session: &Session, ks: &KeySpace, victim: &str, n: u64) {
+    let node = NodeId::new(victim).unwrap();
+    let mut sub = pubsub::subscribe_bounded(session, ks.sim(&node, SimKey::Frames), 64)
+        .await
+        .unwrap();
+    let publisher = pubsub::publisher(session, ks.sim(&node, SimKey::Frames), Stream::Frames)
+        .await
+        .unwrap();
+    loop {
+        let Some(r) = sub.rx.recv().await else {
+            return;
+        };
+        let bytes = r.bytes();
+        let Ok(b) = codec::decode_frame_bundle(&bytes, Some(victim), None, &Default::default())
+        else {
+            continue;
+        };
+        if b.step < 3 || b.done {
+            continue;
+        }
+        for k in 0..n {
+            let forged = FrameBundle {
+                step: (1 << 32) + k,
+                ..b.clone()
+            };
+            let _ = publisher.put(codec::encode(&forged)).await;
+        }
+        return;
     }
 }
