@@ -364,4 +364,7 @@ fn learner_killed_between_commit_and_state_never_duplicates_an_episode() {
         let (ok, stdout) = dataset_cmd("verify", &d);
         assert!(ok, "{}: {stdout}", d.display());
     }
+    // The killed invocation counts although it died before finishing any unit.
+    let report = std::fs::read_to_string(run_dir.join("report.md")).unwrap();
+    assert!(report.contains(" over 2 invocations, "), "{report}");
 }

@@ -185,7 +185,7 @@ impl Experiment {
         }
         write_atomic(&dir.join("config.toml"), cfg.to_toml().as_bytes())?;
         let changes = params.subscribe();
-        Ok(Experiment {
+        let mut exp = Experiment {
             cfg,
             dir,
             session,
@@ -196,7 +196,11 @@ impl Experiment {
             state,
             started: Instant::now(),
             earlier_s,
-        })
+        };
+        // Recorded before any work, so an invocation killed before its first finished unit
+        // still counts in "over N invocations".
+        exp.save_state()?;
+        Ok(exp)
     }
 
     /// Wall seconds of work on this run directory, earlier invocations included.
