@@ -59,7 +59,7 @@ async fn ground_sim_over_zenoh() {
     let prefix = prefix("simproc");
     let port = free_port();
     let mut flags = zenoh_flags(&prefix, Some(port), &[]);
-    flags.extend(["--deadline-ms".into(), "300".into()]);
+    flags.extend(["--action-deadline-ms".into(), "300".into()]);
     let mut sim = start_sims("ground", "g0", 1, &flags, None);
     let s = ZenohArgs::loopback(&prefix, None, &[port])
         .open()

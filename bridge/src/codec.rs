@@ -146,7 +146,17 @@ fn decode_versioned<'a, T: Deserialize<'a>>(
     limits: &Limits,
 ) -> Result<T, WireError> {
     check_prelude(bytes, limits)?;
-    serde_cbor::from_slice(bytes).map_err(|e| WireError::Malformed(e.to_string()))
+    serde_cbor::from_slice(bytes).map_err(|e| WireError::Malformed(with_path::<T>(bytes, e)))
+}
+
+/// The decode error with the path of the offending field (`command.reset.seed: invalid type
+/// …`), found by decoding once more with path tracking: only failed messages pay for it.
+fn with_path<'a, T: Deserialize<'a>>(bytes: &'a [u8], e: serde_cbor::Error) -> String {
+    let mut de = serde_cbor::Deserializer::from_slice(bytes);
+    match serde_path_to_error::deserialize::<_, T>(&mut de) {
+        Err(pe) if pe.path().iter().next().is_some() => format!("{}: {e}", pe.path()),
+        _ => e.to_string(),
+    }
 }
 
 fn check_id(expected: Option<&str>, found: &str) -> Result<(), WireError> {
@@ -436,6 +446,16 @@ mod tests {
             state: VehicleState::default(),
             done: false,
         }
+    }
+
+    #[test]
+    fn type_errors_name_the_field() {
+        let (_, bytes) = crate::fuzz::corpus()
+            .into_iter()
+            .find(|(c, _)| c.name == "control-seed-text")
+            .unwrap();
+        let e = decode_control_request(&bytes, &Limits::default()).unwrap_err();
+        assert!(e.to_string().contains("command.reset.seed"), "{e}");
     }
 
     #[test]

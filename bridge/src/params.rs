@@ -379,6 +379,13 @@ async fn handle_query(
     match request {
         None => {
             // A wildcard read that matches nothing of this node stays silent: other nodes answer.
+            // A concrete one names this node, so silence would read as "nobody there".
+            if matching.is_empty() && !query.key_expr().as_str().contains('*') {
+                let name = query.key_expr().as_str().rsplit('/').next().unwrap_or("");
+                let e = ParamError::Unknown(name.into());
+                reply_error(query, e.code(), format!("{node}: {e}")).await;
+                return;
+            }
             for (name, key) in matching {
                 if let Some(r) = store.reply_for(node, &name) {
                     reply_ok(query, &key, codec::encode(&r)).await;

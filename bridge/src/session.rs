@@ -48,6 +48,38 @@ pub struct ZenohArgs {
     pub prefix: String,
 }
 
+/// File paths a Zenoh configuration may hold, resolved against the configuration file's
+/// folder when relative (Zenoh itself reads them relative to the working directory, so a
+/// config would work only from the folder it was written for).
+const PATH_KEYS: [&str; 6] = [
+    "transport/link/tls/root_ca_certificate",
+    "transport/link/tls/listen_private_key",
+    "transport/link/tls/listen_certificate",
+    "transport/link/tls/connect_private_key",
+    "transport/link/tls/connect_certificate",
+    "transport/auth/usrpwd/dictionary_file",
+];
+
+fn resolve_paths(config: &mut Config, base: &std::path::Path) -> Result<(), String> {
+    for key in PATH_KEYS {
+        let Ok(json) = config.get_json(key) else {
+            continue;
+        };
+        let Ok(serde_json::Value::String(p)) = serde_json::from_str(&json) else {
+            continue;
+        };
+        let path = std::path::Path::new(&p);
+        if path.is_relative() {
+            let full = base.join(path);
+            let v = serde_json::to_string(&full.to_string_lossy()).map_err(|e| e.to_string())?;
+            config
+                .insert_json5(key, &v)
+                .map_err(|e| format!("{key}: {e}"))?;
+        }
+    }
+    Ok(())
+}
+
 fn json_list(items: &[String]) -> String {
     serde_json::to_string(items).unwrap_or_else(|_| "[]".to_string())
 }
@@ -103,10 +135,16 @@ impl ZenohArgs {
     pub fn to_config(&self) -> Result<Config, BridgeError> {
         let cfg_err = |e: zenoh::Error| BridgeError::Config(e.to_string());
         let mut config = match &self.config {
-            Some(path) => Config::from_file(path)
-                .map_err(|e| BridgeError::Config(format!("{}: {e}", path.display())))?,
+            Some(path) => {
+                let mut c = Config::from_file(path)
+                    .map_err(|e| BridgeError::Config(format!("{}: {e}", path.display())))?;
+                resolve_paths(&mut c, path.parent().unwrap_or(std::path::Path::new(".")))
+                    .map_err(|e| BridgeError::Config(format!("{}: {e}", path.display())))?;
+                c
+            }
             None => Config::default(),
         };
+        self.rewrite_acl_prefix(&mut config)?;
         if let Some(mode) = &self.mode {
             config
                 .insert_json5("mode", &format!("{mode:?}"))
@@ -163,6 +201,35 @@ impl ZenohArgs {
         Ok(config)
     }
 
+    /// Access-control rules are written for the default prefix: a node started with another
+    /// `--prefix` applies them to its own key space instead (as users expect of one flag).
+    fn rewrite_acl_prefix(&self, config: &mut Config) -> Result<(), BridgeError> {
+        let prefix = self.prefix.trim_end_matches('/');
+        if prefix == DEFAULT_PREFIX {
+            return Ok(());
+        }
+        let Ok(rules) = config.get_json("access_control/rules") else {
+            return Ok(());
+        };
+        let mut rules: serde_json::Value = serde_json::from_str(&rules)
+            .map_err(|e| BridgeError::Config(format!("access_control/rules: {e}")))?;
+        let Some(list) = rules.as_array_mut() else {
+            return Ok(());
+        };
+        for rule in list {
+            if let Some(keys) = rule.get_mut("key_exprs").and_then(|k| k.as_array_mut()) {
+                for k in keys {
+                    if let Some(rest) = k.as_str().and_then(|t| t.strip_prefix(DEFAULT_PREFIX)) {
+                        *k = serde_json::Value::String(format!("{prefix}{rest}"));
+                    }
+                }
+            }
+        }
+        config
+            .insert_json5("access_control/rules", &rules.to_string())
+            .map_err(|e| BridgeError::Config(format!("access_control/rules: {e}")))
+    }
+
     /// Whether the user said anything about where this node listens or connects.
     fn has_topology(&self) -> bool {
         self.config.is_some()
@@ -182,7 +249,22 @@ impl ZenohArgs {
     pub async fn open(&self) -> Result<Session, BridgeError> {
         let config = self.to_config()?;
         if self.has_topology() {
-            return zenoh::open(config).await.map_err(BridgeError::zenoh);
+            let secured = [
+                "transport/link/tls/root_ca_certificate",
+                "transport/auth/usrpwd/user",
+            ]
+            .iter()
+            .any(|k| config.get_json(k).is_ok_and(|v| v != "null"));
+            return zenoh::open(config).await.map_err(|e| {
+                // Zenoh reports a refused certificate or password as a connect timeout.
+                if secured {
+                    BridgeError::Zenoh(format!(
+                        "{e} (with TLS or a user/password: does the router's certificate name the host or address you connect to (scripts/certs), and are this user and password in its users file?)"
+                    ))
+                } else {
+                    BridgeError::zenoh(e)
+                }
+            });
         }
         let rendezvous = format!("tcp/127.0.0.1:{RENDEZVOUS_PORT}");
         let mut first = config.clone();

@@ -49,8 +49,13 @@ pub struct ServeArgs {
     pub width: Option<u32>,
     #[arg(long)]
     pub height: Option<u32>,
-    /// Lockstep action deadline, ms.
-    #[arg(long, default_value_t = 1000)]
+    /// Lockstep action deadline, ms (the `action_deadline_ms` parameter; the same flag as the
+    /// Python adapters').
+    #[arg(
+        long = "action-deadline-ms",
+        alias = "deadline-ms",
+        default_value_t = 1000
+    )]
     pub deadline_ms: u64,
     /// Run in real time with the latest action instead of lockstep.
     #[arg(long)]

@@ -50,6 +50,12 @@ enum Command {
         #[command(subcommand)]
         op: ParamsCommand,
     },
+    /// A Zenoh router and nothing else, for simulators and learners on several machines
+    /// (listens on tcp/[::]:7447, every interface, unless -l, -c or --cfg say otherwise).
+    Router {
+        #[command(flatten)]
+        zenoh: ZenohArgs,
+    },
     /// Mutated messages against the decoders, or against a running simulator.
     Fuzz {
         #[command(subcommand)]
@@ -176,6 +182,7 @@ fn run_cli() -> Result<()> {
             Command::Bench { what } => bench(what).await,
             Command::Params { op } => params_cmd(op).await,
             Command::Fuzz { what } => cli_fuzz::run(what).await,
+            Command::Router { zenoh } => router(zenoh).await,
             Command::Dataset {
                 op:
                     DatasetCommand::Representation {
@@ -305,6 +312,27 @@ async fn bench(what: BenchCommand) -> Result<()> {
             println!("{report}");
         }
     }
+    Ok(())
+}
+
+/// Zenoh's own router defaults apply (listening on `tcp/[::]:7447`, every interface) unless
+/// the flags or the file say otherwise.
+async fn router(mut z: ZenohArgs) -> Result<()> {
+    if z.mode.is_none() {
+        z.mode = Some("router".into());
+    }
+    let listen = z
+        .to_config()?
+        .get_json("listen/endpoints")
+        .unwrap_or_default();
+    let session = z.open().await.context("starting the router")?;
+    tracing::info!(zid = %session.zid(), listen, prefix = %z.prefix, "router ready");
+    println!("router {} listening on {listen}", session.zid());
+    cli_sim::shutdown_signal().await;
+    session
+        .close()
+        .await
+        .map_err(|e| anyhow::anyhow!("closing the router: {e}"))?;
     Ok(())
 }
 

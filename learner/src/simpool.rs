@@ -766,7 +766,9 @@ impl SimPool {
             .collect();
         for sim in stalled {
             self.lost_episodes += 1;
-            let reason = format!("no frame for {stall:?} while running an episode");
+            let reason = format!(
+                "no frame for {stall:?} while running an episode (is it alive, and does access control let its frames reach this learner?)"
+            );
             self.quarantine(&sim, QuarantineKind::Unresponsive, reason, Some(jobs));
         }
     }

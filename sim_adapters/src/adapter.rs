@@ -125,7 +125,14 @@ struct Running {
     rng: ChaCha8Rng,
     /// Per camera: rendered and sent in this episode (ResetRequest::cameras).
     wanted: Vec<bool>,
+    /// Lockstep steps in a row whose action missed the deadline.
+    late_in_a_row: u32,
 }
+
+/// Late actions in a row after which a simulator says, once per episode, that nobody seems
+/// to answer: Zenoh reports a matching subscriber even when access control drops every
+/// message, so this is where a misconfigured ACL or a vanished learner becomes visible.
+pub const LATE_IN_A_ROW_WARNING: u32 = 10;
 
 /// What a control query did to the episode.
 enum Control {
@@ -384,6 +391,7 @@ impl Adapter {
             driver: Driver::Expert,
             rng: ChaCha8Rng::seed_from_u64(noise_seed ^ 0x5eed_d1ce),
             wanted,
+            late_in_a_row: 0,
         })
     }
 
@@ -549,6 +557,17 @@ impl Adapter {
             }
             if lockstep && got.is_none() {
                 self.stats.late_actions.fetch_add(1, Ordering::Relaxed);
+                run.late_in_a_row += 1;
+                if run.late_in_a_row == LATE_IN_A_ROW_WARNING {
+                    tracing::warn!(
+                        %id,
+                        episode = run.ep.id,
+                        step = run.step,
+                        "no action for {LATE_IN_A_ROW_WARNING} steps in a row (the expert drives): is a learner there, and does access control let its actions reach this simulator?"
+                    );
+                }
+            } else {
+                run.late_in_a_row = 0;
             }
 
             // Choose the applied action.

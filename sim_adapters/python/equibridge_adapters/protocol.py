@@ -128,6 +128,7 @@ def _is_num(v: Any) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool)
 
 
+LATE_IN_A_ROW_WARNING = 10  # late lockstep actions in a row before a simulator says so
 MAX_NESTING = 128  # arrays and maps, the message's own map included (as the Rust decoder)
 MAX_CAMERA_NAMES = 64
 MAX_EPISODE_STEPS = 10_000_000
@@ -440,7 +441,12 @@ def serve_params(session: Any, prefix: str, node: str, store: ParamStore) -> Any
                         query.reply_err(error_reply("bad_request", f"{node}: non-finite number in value"))
                         return
             if not has_value:
-                # A wildcard read matching nothing here stays silent: other nodes answer.
+                # A wildcard read matching nothing here stays silent: other nodes answer. A
+                # concrete one names this node, so silence would read as "nobody there".
+                if not matching and "*" not in str(qke):
+                    name = str(qke).rsplit("/", 1)[-1]
+                    query.reply_err(error_reply("unknown_param", f"{node}: no parameter {name!r}"))
+                    return
                 for name, key in matching:
                     r = store.reply_for(node, name)
                     if r is not None:
@@ -693,6 +699,7 @@ class _Running:
     applied: list[float] = field(default_factory=list)
     driver: str = "expert"
     wanted: list[bool] | None = None  # per camera: sent in this episode (None: all)
+    late_in_a_row: int = 0  # lockstep steps in a row whose action missed the deadline
 
 
 class Adapter:
@@ -1040,6 +1047,14 @@ class Adapter:
                 continue
             if lockstep and got is None:
                 self.stats.late_actions += 1
+                run.late_in_a_row += 1
+                if run.late_in_a_row == LATE_IN_A_ROW_WARNING:
+                    # Zenoh reports a match even when access control drops every message.
+                    log.warning("no action for %d steps in a row of episode %d (the expert drives): is a "
+                                "learner there, and does access control let its actions reach this "
+                                "simulator?", LATE_IN_A_ROW_WARNING, run.episode)
+            else:
+                run.late_in_a_row = 0
 
             expert = pending_expert
             action, driver = self._choose(run, expert, got)

@@ -290,6 +290,10 @@ def test_params_get_set_and_invalid_sets(sim: Harness) -> None:
         with pytest.raises(QueryError) as e:
             c.set_param("*", 1)
         assert e.value.code == "bad_request"
+        # A read of a parameter the node does not have is answered, not met with silence.
+        with pytest.raises(QueryError) as e:
+            c.params("no_such_param")
+        assert e.value.code == "unknown_param" and "no_such_param" in e.value.message
         # Rig settings apply at the next reset.
         c.set_param("width", 64)
         c.set_param("height", 24)
