@@ -497,6 +497,12 @@ def add_zenoh_args(p: argparse.ArgumentParser) -> None:
                    help="key-space prefix shared by every node of an experiment (env EQUIBRIDGE_PREFIX)")
 
 
+CONFIG_PATH_KEYS = (
+    "transport/link/tls/root_ca_certificate", "transport/link/tls/listen_private_key",
+    "transport/link/tls/listen_certificate", "transport/link/tls/connect_private_key",
+    "transport/link/tls/connect_certificate", "transport/auth/usrpwd/dictionary_file",
+)
+
 CLIENT_CONNECT_TIMEOUT_MS = 10_000
 """How long a client keeps trying to reach its router at start (Zenoh's default is one try)."""
 
@@ -510,6 +516,16 @@ def zenoh_config(args: argparse.Namespace) -> Any:
             config = zenoh.Config.from_file(args.config)
         except Exception as e:
             raise ValueError(f"{args.config}: {e}") from e
+        # As on the Rust side: relative certificate and users-file paths are relative to the
+        # config file, not to wherever the node happens to start.
+        base = os.path.dirname(os.path.abspath(args.config))
+        for key in CONFIG_PATH_KEYS:
+            try:
+                value = json.loads(config.get_json(key))
+            except Exception:
+                continue
+            if isinstance(value, str) and not os.path.isabs(value):
+                config.insert_json5(key, json.dumps(os.path.join(base, value)))
     else:
         config = zenoh.Config()
     if args.mode:
