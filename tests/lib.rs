@@ -51,7 +51,17 @@ pub struct Proc {
 impl Proc {
     /// Starts `equibridge ARGS`, logging to `log` (or inheriting stderr).
     pub fn start(name: &str, args: &[String], log: Option<&std::path::Path>) -> Proc {
-        let mut cmd = Command::new(bin());
+        Proc::start_program(name, &bin().display().to_string(), args, log)
+    }
+
+    /// Starts any program (e.g. `ip netns exec NS equibridge …`), logging as [`Proc::start`].
+    pub fn start_program(
+        name: &str,
+        program: &str,
+        args: &[String],
+        log: Option<&std::path::Path>,
+    ) -> Proc {
+        let mut cmd = Command::new(program);
         cmd.args(args).stdin(Stdio::null());
         match log {
             Some(p) => {
