@@ -296,7 +296,9 @@ fn learner_killed_between_commit_and_state_never_duplicates_an_episode() {
     let tmp = tempfile::tempdir().unwrap();
     let prefix = prefix("exactly-once");
     let port = free_port();
-    let config = tiny_config(tmp.path(), 60);
+    // Episodes long enough (401 bundles, about one second) that the kill, polled every 20 ms,
+    // lands while the third route still runs.
+    let config = tiny_config(tmp.path(), 400);
     let text = std::fs::read_to_string(&config)
         .unwrap()
         .replace("routes = [1, 2]\n", "routes = [1, 2, 3]\n")
@@ -330,11 +332,14 @@ fn learner_killed_between_commit_and_state_never_duplicates_an_episode() {
         &learner_args(&config, &run_dir, &flags),
         Some(&log1),
     );
-    wait_until(
-        "the first committed episode",
-        Duration::from_secs(300),
-        || chunks(&urban) >= 1,
-    );
+    let t0 = Instant::now();
+    while chunks(&urban) < 1 {
+        assert!(
+            t0.elapsed() < Duration::from_secs(300),
+            "no committed episode"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
     first.kill();
     let state = std::fs::read_to_string(run_dir.join("state.json")).unwrap_or_default();
     assert!(
@@ -352,12 +357,12 @@ fn learner_killed_between_commit_and_state_never_duplicates_an_episode() {
         log2.contains("episodes already committed by an earlier invocation"),
         "{log2}"
     );
-    // Exactly one chunk per route, each a whole episode of 61 bundles, and `dataset verify`
+    // Exactly one chunk per route, each a whole episode of 401 bundles, and `dataset verify`
     // finds nothing wrong with any dataset of the run.
     for theme in ["urban", "rural"] {
         let d = run_dir.join("data").join(format!("ground-{theme}"));
         assert_eq!(chunks(&d), 3, "{theme}: chunks");
-        assert_eq!(count_samples(&d), 3 * 61, "{theme}: samples");
+        assert_eq!(count_samples(&d), 3 * 401, "{theme}: samples");
     }
     for d in std::fs::read_dir(run_dir.join("data")).unwrap() {
         let d = d.unwrap().path();

@@ -155,7 +155,7 @@ fn bad_simulators_are_quarantined_and_the_run_completes_with_clean_data() {
     let day = q.iter().find(|x| x["sim_id"] == "i-day");
     assert!(
         day.is_some_and(|x| x["reason"].as_str().unwrap().contains("no theme")),
-        "{q:?}"
+        "{q:?}\n{text}"
     );
     for (id, _, kind) in ROGUES {
         assert!(
@@ -176,8 +176,12 @@ fn bad_simulators_are_quarantined_and_the_run_completes_with_clean_data() {
             "{id} not in the report"
         );
     }
-    // The forged step was rejected, not taken as h-0's position in its episode.
-    assert!(text.contains("beyond the episode's"), "{text}");
+    // The forged steps reached the learner and were rejected, not taken as h-0's or h-1's
+    // position in their episodes (the datasets below are exact).
+    assert!(
+        text.contains("with a step beyond their episode's end rejected"),
+        "{text}"
+    );
 
     // Every dataset verifies clean and holds whole episodes of the healthy simulators only.
     for entry in std::fs::read_dir(run_dir.join("data")).unwrap() {

@@ -320,9 +320,21 @@ fn router_learner_and_simulators_on_separate_hosts_over_tls_and_access_control()
             .is_some_and(|s| s.starts_with("refused")),
         "{as_sim}"
     );
+    let as_tool = probe("tool");
+    assert!(
+        as_tool["set"]
+            .as_str()
+            .is_some_and(|s| s.starts_with("refused")),
+        "{as_tool}"
+    );
+    assert!(
+        as_tool["read"].is_number(),
+        "a tool could not read a parameter: {as_tool}"
+    );
     let as_learner = probe("learner");
     assert_eq!(as_learner["set"], 9.5, "{as_learner}");
-    // Exactly the learner-user's 20 foreign-id actions reached the simulator.
+    // Exactly the learner-user's 20 foreign-id actions reached the simulator (not the sim's,
+    // not the tool's).
     assert_eq!(
         as_learner["stats"]["rejects"]["id_mismatch"], 20,
         "{as_learner}"

@@ -29,11 +29,15 @@ def main() -> None:
     for step in range(20):
         pub.put(cbor2.dumps({"version": 1, "sim_id": "not-" + sim, "episode": 1, "step": step, "values": [0.0]}))
     try:
-        r = query_one(session, f"{prefix}/params/{sim}/speed",
+        r = query_one(session, f"{prefix}/params/{sim}/speed/set",
                       protocol.encode({"version": 1, "value": 9.5}), timeout=3.0)
         out["set"] = r["value"]
     except QueryError as e:
         out["set"] = f"refused: {e.code}"
+    try:
+        out["read"] = query_one(session, f"{prefix}/params/{sim}/speed", timeout=3.0)["value"]
+    except QueryError as e:
+        out["read"] = f"refused: {e.code}"
     time.sleep(1.0)
     try:
         out["stats"] = query_one(session, f"{prefix}/sim/{sim}/stats", timeout=3.0)

@@ -101,6 +101,7 @@ pub fn ground_info(id: &str, fault: Fault, width: u32, height: u32) -> SimInfo {
 /// A running rogue; it stops when dropped (its tasks end with the session's declarations).
 pub struct Rogue {
     tasks: Vec<tokio::task::JoinHandle<()>>,
+    _actions: pubsub::BoundedSubscriber,
     _token: zenoh::liveliness::LivelinessToken,
     /// Resets it received.
     pub resets: Arc<AtomicU64>,
@@ -171,6 +172,11 @@ pub async fn start(session: &Session, ks: &KeySpace, id: &str, fault: Fault) -> 
         .await
         .unwrap();
     let frames = pubsub::publisher(session, ks.sim(&node, SimKey::Frames), Stream::Frames)
+        .await
+        .unwrap();
+    // Declared as the protocol asks (the learner waits for it before a first reset); the
+    // actions themselves are ignored: each rogue breaks one rule, not this one.
+    let actions = pubsub::subscribe_bounded(session, ks.sim(&node, SimKey::Action), 64)
         .await
         .unwrap();
     let resets = Arc::new(AtomicU64::new(0));
@@ -245,6 +251,7 @@ pub async fn start(session: &Session, ks: &KeySpace, id: &str, fault: Fault) -> 
         .unwrap();
     Rogue {
         tasks,
+        _actions: actions,
         _token: token,
         resets,
     }

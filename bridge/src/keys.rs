@@ -7,7 +7,8 @@
 //! {prefix}/sim/{sim_id}/control     queryable  ControlRequest -> ControlReply
 //! {prefix}/sim/{sim_id}/stats       queryable  SimStats (counters)
 //! {prefix}/alive/{role}/{id}        liveliness token
-//! {prefix}/params/{node_id}/{name}  queryable  ParamRequest -> ParamReply
+//! {prefix}/params/{node_id}/{name}  queryable  read: no payload -> ParamReply
+//! {prefix}/params/{node_id}/{name}/set  queryable  ParamRequest -> ParamReply
 //! ```
 
 use std::fmt;
@@ -134,6 +135,8 @@ pub enum ParsedKey {
     Sim(NodeId, SimKey),
     Alive(Role, NodeId),
     Param(NodeId, String),
+    /// A parameter's set key (`…/params/{node}/{name}/set`).
+    ParamSet(NodeId, String),
 }
 
 /// The key space under one prefix.
@@ -192,6 +195,18 @@ impl KeySpace {
         Ok(format!("{}/params/{}/{}", self.prefix, node, name))
     }
 
+    /// `{prefix}/params/{node}/{name}/set`: where a set goes. Reads and sets have keys of their
+    /// own so that access control (which sees keys, not payloads) can allow one and not the
+    /// other.
+    pub fn param_set(&self, node: &NodeId, name: &str) -> Result<String, KeyError> {
+        Ok(format!("{}/set", self.param(node, name)?))
+    }
+
+    /// `{prefix}/params/{node}/*/set`: the set keys of one node.
+    pub fn node_param_sets(&self, node: &NodeId) -> String {
+        format!("{}/params/{}/*/set", self.prefix, node)
+    }
+
     /// `{prefix}/params/{node}/*`: all parameters of one node.
     pub fn node_params(&self, node: &NodeId) -> String {
         format!("{}/params/{}/*", self.prefix, node)
@@ -233,6 +248,13 @@ impl KeySpace {
             ["params", node, name] => {
                 check_param_name(name).ok()?;
                 Some(ParsedKey::Param(NodeId::new(*node).ok()?, name.to_string()))
+            }
+            ["params", node, name, "set"] => {
+                check_param_name(name).ok()?;
+                Some(ParsedKey::ParamSet(
+                    NodeId::new(*node).ok()?,
+                    name.to_string(),
+                ))
             }
             _ => None,
         }
@@ -280,6 +302,10 @@ mod tests {
         assert_eq!(
             ks.parse(&ks.param(&id, "loss.lambda2").unwrap()),
             Some(ParsedKey::Param(id.clone(), "loss.lambda2".into()))
+        );
+        assert_eq!(
+            ks.parse(&ks.param_set(&id, "speed").unwrap()),
+            Some(ParsedKey::ParamSet(id.clone(), "speed".into()))
         );
         assert_eq!(ks.parse("lab/x/v1/sim/g1/unknown"), None);
         assert_eq!(ks.parse("other/sim/g1/info"), None);

@@ -325,22 +325,31 @@ impl Drop for ParamServer {
     }
 }
 
-/// Starts serving `store` for `node`.
+/// Starts serving `store` for `node`: reads on `…/params/{node}/*`, sets on
+/// `…/params/{node}/*/set`.
 pub async fn serve(
     session: &Session,
     ks: &KeySpace,
     node: &NodeId,
     store: ParamStore,
 ) -> Result<ParamServer, BridgeError> {
-    let queryable = session
+    let reads = session
         .declare_queryable(ks.node_params(node))
+        .await
+        .map_err(BridgeError::zenoh)?;
+    let sets = session
+        .declare_queryable(ks.node_param_sets(node))
         .await
         .map_err(BridgeError::zenoh)?;
     let ks = ks.clone();
     let node = node.clone();
     let task = tokio::spawn(async move {
-        while let Ok(query) = queryable.recv_async().await {
-            handle_query(&ks, &node, &store, &query).await;
+        loop {
+            tokio::select! {
+                Ok(q) = reads.recv_async() => handle_query(&ks, &node, &store, &q, false).await,
+                Ok(q) = sets.recv_async() => handle_query(&ks, &node, &store, &q, true).await,
+                else => break,
+            }
         }
     });
     Ok(ParamServer { task })
@@ -351,7 +360,15 @@ async fn handle_query(
     node: &NodeId,
     store: &ParamStore,
     query: &zenoh::query::Query,
+    is_set: bool,
 ) {
+    // The parameter part of the key: `…/{name}` for a read, `…/{name}/set` for a set.
+    let query_key = query.key_expr().as_str();
+    let name_key = if is_set {
+        query_key.strip_suffix("/set").unwrap_or(query_key)
+    } else {
+        query_key
+    };
     let mut matching = Vec::new();
     for name in store.names() {
         // Names were validated at registration, so their keys are valid key expressions.
@@ -361,7 +378,7 @@ async fn handle_query(
         let Ok(ke) = KeyExpr::try_from(key.clone()) else {
             continue;
         };
-        if ke.intersects(query.key_expr()) {
+        if KeyExpr::try_from(name_key).is_ok_and(|q| ke.intersects(&q)) {
             matching.push((name, key));
         }
     }
@@ -376,12 +393,25 @@ async fn handle_query(
             }
         },
     };
+    if is_set && request.is_none() {
+        reply_error(query, "bad_request", "a set needs a value").await;
+        return;
+    }
+    if !is_set && request.is_some() {
+        reply_error(
+            query,
+            "bad_request",
+            format!("{node}: a set goes to {name_key}/set (reads and sets have keys of their own, so that access control can tell them apart)"),
+        )
+        .await;
+        return;
+    }
     match request {
         None => {
             // A wildcard read that matches nothing of this node stays silent: other nodes answer.
             // A concrete one names this node, so silence would read as "nobody there".
-            if matching.is_empty() && !query.key_expr().as_str().contains('*') {
-                let name = query.key_expr().as_str().rsplit('/').next().unwrap_or("");
+            if matching.is_empty() && !name_key.contains('*') {
+                let name = name_key.rsplit('/').next().unwrap_or("");
                 let e = ParamError::Unknown(name.into());
                 reply_error(query, e.code(), format!("{node}: {e}")).await;
                 return;
@@ -393,10 +423,10 @@ async fn handle_query(
             }
         }
         Some(value) => {
-            let concrete = !query.key_expr().as_str().contains('*');
+            let concrete = !name_key.contains('*');
             match (matching.len(), concrete) {
                 (0, true) => {
-                    let name = query.key_expr().as_str().rsplit('/').next().unwrap_or("");
+                    let name = name_key.rsplit('/').next().unwrap_or("");
                     let e = ParamError::Unknown(name.into());
                     reply_error(query, e.code(), format!("{node}: {e}")).await;
                 }
@@ -407,7 +437,8 @@ async fn handle_query(
                         Ok(_) => {
                             tracing::info!(%node, name, "parameter set over Zenoh");
                             if let Some(r) = store.reply_for(node, name) {
-                                reply_ok(query, key, codec::encode(&r)).await;
+                                // A reply's key must match the query's: the set key.
+                                reply_ok(query, &format!("{key}/set"), codec::encode(&r)).await;
                             }
                         }
                         Err(e) => reply_error(query, e.code(), format!("{node}: {e}")).await,
@@ -455,7 +486,7 @@ pub async fn set(
     value: ParamValue,
     timeout: Duration,
 ) -> Result<ParamReply, BridgeError> {
-    let key = ks.param(node, name)?;
+    let key = ks.param_set(node, name)?;
     let req = ParamRequest {
         version: SCHEMA_VERSION,
         value: Some(value),

@@ -1,7 +1,7 @@
 //! The shipped `configs/zenoh/secure-router.json5` and `secure-client.json5`, as they are
 //! (over TCP instead of TLS, and with this test's prefix, which the router applies to the
-//! rules): every legitimate flow passes on both of its halves, and a simulator can neither
-//! drive another simulator nor set its parameters.
+//! rules): every legitimate flow passes on both of its halves, a simulator can neither drive
+//! another simulator nor set its parameters, and a tool reads parameters but cannot set them.
 
 use bridge::params::{self, ParamStore};
 use bridge::pubsub::{self, Stream};
@@ -159,7 +159,11 @@ async fn secure_configs_let_every_flow_through_and_block_the_rest() {
     )
     .await;
     assert!(refused.is_err(), "a simulator controlled another");
-    // Tools may not set parameters unless the config grants it.
+    // Tools read parameters, but may not set them unless the config grants it.
+    let read = params::get(&tool, &ks.param(&g0, "speed").unwrap(), t)
+        .await
+        .expect("a tool reads a parameter");
+    assert_eq!(read[0].value, ParamValue::Float(12.0));
     let refused = params::set(&tool, &ks, &g0, "speed", ParamValue::Float(40.0), t).await;
     assert!(refused.is_err(), "a tool set a parameter");
     assert_eq!(store.get_f64("speed"), Some(12.0));

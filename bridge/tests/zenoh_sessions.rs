@@ -251,6 +251,19 @@ async fn parameters_get_set_and_invalid_set() {
         "{err}"
     );
     assert_eq!(params::get(&user, &key, t).await.unwrap().len(), 1);
+    // A value sent to the read key is refused: sets have their own key, for access control.
+    let req = ParamRequest {
+        version: SCHEMA_VERSION,
+        value: Some(ParamValue::Float(0.5)),
+    };
+    let err = query::query_one(&user, &key, Some(codec::encode(&req)), t)
+        .await
+        .unwrap_err();
+    assert!(
+        matches!(err, BridgeError::Remote { ref code, ref message, .. } if code == "bad_request" && message.contains("/set")),
+        "{err}"
+    );
+    assert_eq!(store.get_f64("lr"), Some(3e-4));
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -188,7 +188,11 @@ async fn sim(
                 let name = names
                     .get(c.pick(names.len()))
                     .map_or("speed", String::as_str);
-                ks.param(&node, name)?
+                if c.pick(2) == 0 {
+                    ks.param(&node, name)?
+                } else {
+                    ks.param_set(&node, name)?
+                }
             }
         };
         let s = session.clone();

@@ -16,6 +16,7 @@ use bridge::pubsub::{self, BoundedSubscriber, Stream};
 use bridge::query::query_one;
 use bridge::rejects::Rejects;
 use bridge::wire::*;
+use futures::stream::{FuturesUnordered, StreamExt};
 use serde::{Deserialize, Serialize};
 use std::borrow::Cow;
 use std::collections::{BTreeMap, BTreeSet, VecDeque};
@@ -185,6 +186,11 @@ pub struct Quarantined {
     pub reason: String,
 }
 
+/// How long a joined simulator's first reset waits for its action subscriber to match.
+const ROUTE_WAIT: Duration = Duration::from_secs(3);
+/// How often that match is polled.
+const ROUTE_POLL: Duration = Duration::from_millis(10);
+
 struct SimHandle {
     info: SimInfo,
     actions: Publisher<'static>,
@@ -193,10 +199,16 @@ struct SimHandle {
     strikes: u32,
     /// No reset before this instant (backoff after a failure).
     retry_at: Option<Instant>,
+    /// Joined, but its action subscriber not yet matched: no reset before a match or this
+    /// instant, whichever comes first (actions published before routes exist are lost). Polled,
+    /// never awaited, so a simulator that never subscribes delays nobody else.
+    routes_until: Option<Instant>,
     /// Why it could not run some jobs (each reason logged once).
     cannot_serve: BTreeSet<String>,
     /// Whether it ever started an episode in this pool.
     used: bool,
+    /// Its last strike: what kind of failure, and the reason.
+    last_failure: Option<(QuarantineKind, String)>,
 }
 
 struct Active {
@@ -238,9 +250,15 @@ struct Pending {
 #[derive(Default)]
 struct Jobs {
     queue: VecDeque<EpisodeJob>,
+    /// Jobs whose reset is in flight, by simulator.
+    starting: BTreeMap<String, EpisodeJob>,
     active: BTreeMap<String, Active>,
     outcomes: Vec<EpisodeOutcome>,
 }
+
+/// A reset query in flight: the simulator and what its reply said (the new episode).
+type ResetFuture =
+    std::pin::Pin<Box<dyn std::future::Future<Output = (String, Result<u64>)> + Send>>;
 
 impl Jobs {
     /// Puts a running job back at the front of the queue (its simulator left or failed).
@@ -337,6 +355,9 @@ pub struct SimPool {
     pub lost_episodes: u64,
     /// Episodes thrown away because a bundle failed validation.
     pub discarded_episodes: u64,
+    /// Bundles rejected alone because their step lies beyond their episode's end (forged, or
+    /// a simulator that does not stop); counted apart because the reject log is rate-limited.
+    pub beyond_end: u64,
 }
 
 impl SimPool {
@@ -370,6 +391,7 @@ impl SimPool {
             rejects,
             lost_episodes: 0,
             discarded_episodes: 0,
+            beyond_end: 0,
         })
     }
 
@@ -398,20 +420,25 @@ impl SimPool {
             .collect()
     }
 
-    /// Simulators this pool stopped using, by id, and those present that could run none of
-    /// the episodes they were offered.
+    /// Simulators this pool stopped using, by id, and those present that ran no episode:
+    /// because they could run none they were offered, or because every try failed (the run
+    /// ended before they reached `max_strikes`).
     pub fn quarantined(&self) -> Vec<Quarantined> {
         let idle = self
             .sims
             .iter()
             .filter(|(_, h)| !h.used)
             .filter_map(|(id, h)| {
-                let why = h.cannot_serve.iter().next()?;
+                let (kind, why) = match (h.cannot_serve.iter().next(), &h.last_failure) {
+                    (Some(why), _) => (QuarantineKind::Incapable, why.clone()),
+                    (None, Some((kind, why))) => (*kind, why.clone()),
+                    (None, None) => return None,
+                };
                 Some(Quarantined {
                     sim_id: id.clone(),
                     simulator: h.info.simulator.clone(),
                     family: self.family,
-                    kind: QuarantineKind::Incapable,
+                    kind,
                     reason: format!("ran no episode: {why}"),
                 })
             });
@@ -565,7 +592,6 @@ impl SimPool {
                     Stream::Actions,
                 )
                 .await?;
-                pubsub::wait_matching(&actions, Duration::from_secs(3)).await;
                 tracing::info!(sim = %id, simulator = info.simulator, "simulator joined");
                 self.sims.insert(
                     info.sim_id.clone(),
@@ -575,8 +601,10 @@ impl SimPool {
                         center,
                         strikes: 0,
                         retry_at: None,
+                        routes_until: Some(Instant::now() + ROUTE_WAIT),
                         cannot_serve: BTreeSet::new(),
                         used: false,
+                        last_failure: None,
                     },
                 );
             }
@@ -607,8 +635,9 @@ impl SimPool {
         Ok(self.sims.len())
     }
 
-    async fn start(&self, sim: &str, job: &EpisodeJob, theme: String) -> Result<u64> {
-        let id = NodeId::new(sim)?;
+    /// The reset of `sim` for `job`, as an owned future: the scheduling loop polls it with
+    /// everything else, so a simulator that never answers holds up no other.
+    fn reset_future(&self, sim: &str, job: &EpisodeJob, theme: String) -> ResetFuture {
         let req = ControlRequest {
             version: SCHEMA_VERSION,
             command: ControlCommand::Reset(ResetRequest {
@@ -621,25 +650,96 @@ impl SimPool {
                 cameras: job.cameras.clone(),
             }),
         };
-        let bytes = query_one(
-            &self.session,
-            &self.ks.sim(&id, SimKey::Control),
-            Some(codec::encode(&req)),
+        let (session, timeout, sim) = (
+            self.session.clone(),
             self.cfg.control_timeout,
-        )
-        .await?;
-        let reply: ControlReply = codec::decode_plain(&bytes, &Limits::default())?;
-        Ok(reply.episode)
+            sim.to_string(),
+        );
+        let key = NodeId::new(sim.as_str()).map(|id| self.ks.sim(&id, SimKey::Control));
+        Box::pin(async move {
+            let r = async {
+                let bytes = query_one(&session, &key?, Some(codec::encode(&req)), timeout).await?;
+                let reply: ControlReply = codec::decode_plain(&bytes, &Limits::default())?;
+                Ok(reply.episode)
+            }
+            .await;
+            (sim, r)
+        })
     }
 
-    /// Gives every idle simulator the first queued job it can run; the resets go out
-    /// concurrently, so a simulator that does not answer delays nobody else.
-    async fn assign(&mut self, jobs: &mut Jobs) {
+    /// A reset's reply came: the job runs, or goes back to the front of the queue. Returns
+    /// whether it runs.
+    fn reset_done(&mut self, sim: &str, r: Result<u64>, jobs: &mut Jobs) -> bool {
+        let Some(job) = jobs.starting.remove(sim) else {
+            return false;
+        };
+        match (r, self.sims.get_mut(sim)) {
+            (Ok(episode), Some(h)) => {
+                h.used = true;
+                jobs.active
+                    .insert(sim.to_string(), Active::new(job, episode));
+                true
+            }
+            // It left or was quarantined meanwhile.
+            (Ok(_), None) => {
+                jobs.queue.push_front(job);
+                false
+            }
+            (Err(e), _) => {
+                let key = job.key.clone();
+                jobs.queue.push_front(job);
+                self.reset_failed(sim, &key, e);
+                false
+            }
+        }
+    }
+
+    /// Gives every idle simulator the first queued job it can run; the resets join `resets`,
+    /// polled by the scheduling loop with the frames, so a simulator that does not answer
+    /// delays nobody else.
+    async fn assign(&mut self, jobs: &mut Jobs, resets: &mut FuturesUnordered<ResetFuture>) {
         let now = Instant::now();
+        for h in self.sims.values_mut() {
+            if let Some(until) = h.routes_until {
+                let matched = h
+                    .actions
+                    .matching_status()
+                    .await
+                    .is_ok_and(|m| m.matching());
+                if matched || now >= until {
+                    h.routes_until = None;
+                }
+            }
+        }
+        // What each simulator that has run nothing cannot do, busy or not (one log line per
+        // reason), so the report can say why a simulator ran no episode.
+        let refusals: Vec<(String, String)> = self
+            .sims
+            .iter()
+            .filter(|(_, h)| !h.used)
+            .flat_map(|(id, h)| {
+                jobs.queue
+                    .iter()
+                    .filter_map(|job| self.can_serve(&h.info, job).err())
+                    .map(move |why| (id.clone(), why))
+            })
+            .collect();
+        for (sim, why) in refusals {
+            if let Some(h) = self.sims.get_mut(&sim) {
+                if h.cannot_serve.insert(why.clone()) {
+                    tracing::warn!(sim, "simulator cannot run some episodes: {why}");
+                }
+            }
+        }
         let idle: Vec<String> = self
             .sims
             .iter()
-            .filter(|(id, h)| !jobs.active.contains_key(*id) && h.retry_at.is_none_or(|t| t <= now))
+            .filter(|(id, h)| {
+                !jobs.active.contains_key(*id)
+                    && !jobs.starting.contains_key(*id)
+                    && h.retry_at.is_none_or(|t| t <= now)
+                    && h.routes_until.is_none()
+            })
             .map(|(id, _)| id.clone())
             .collect();
         let mut picks: Vec<(String, EpisodeJob, String)> = Vec::new();
@@ -647,55 +747,18 @@ impl SimPool {
             let Some(h) = self.sims.get(&sim) else {
                 continue;
             };
-            let mut chosen = None;
-            let mut refusals = Vec::new();
-            for (i, job) in jobs.queue.iter().enumerate() {
-                match self.can_serve(&h.info, job) {
-                    Ok(theme) => {
-                        chosen = Some((i, theme));
-                        break;
-                    }
-                    Err(why) => refusals.push(why),
-                }
-            }
-            if let Some(h) = self.sims.get_mut(&sim) {
-                for why in refusals {
-                    if h.cannot_serve.insert(why.clone()) {
-                        tracing::warn!(sim, "simulator cannot run some episodes: {why}");
-                    }
-                }
-            }
+            let chosen = jobs
+                .queue
+                .iter()
+                .enumerate()
+                .find_map(|(i, job)| self.can_serve(&h.info, job).ok().map(|theme| (i, theme)));
             if let Some(job) = chosen.and_then(|(i, theme)| Some((jobs.queue.remove(i)?, theme))) {
                 picks.push((sim, job.0, job.1));
             }
         }
-        if picks.is_empty() {
-            return;
-        }
-        let results = futures::future::join_all(
-            picks
-                .iter()
-                .map(|(sim, job, theme)| self.start(sim, job, theme.clone())),
-        )
-        .await;
-        // Jobs that could not start go back to the front, in their order.
-        let mut failed = Vec::new();
-        for ((sim, job, _), r) in picks.into_iter().zip(results) {
-            match r {
-                Ok(episode) => {
-                    if let Some(h) = self.sims.get_mut(&sim) {
-                        h.used = true;
-                    }
-                    jobs.active.insert(sim, Active::new(job, episode));
-                }
-                Err(e) => {
-                    self.reset_failed(&sim, &job.key, e);
-                    failed.push(job);
-                }
-            }
-        }
-        for job in failed.into_iter().rev() {
-            jobs.queue.push_front(job);
+        for (sim, job, theme) in picks {
+            resets.push(self.reset_future(&sim, &job, theme));
+            jobs.starting.insert(sim, job);
         }
     }
 
@@ -748,10 +811,12 @@ impl SimPool {
         let h = self.sims.get_mut(sim)?;
         h.strikes += 1;
         let n = h.strikes;
+        let reason = why(n);
         if n >= self.cfg.max_strikes {
-            self.quarantine(sim, kind, why(n), None);
+            self.quarantine(sim, kind, reason, None);
             return None;
         }
+        h.last_failure = Some((kind, reason));
         Some(n)
     }
 
@@ -780,8 +845,15 @@ impl SimPool {
             .values()
             .map(|a| a.last_frame + self.cfg.stall_timeout);
         let retries = self.sims.values().filter_map(|h| h.retry_at);
+        // Matching is polled: wake soon while a simulator waits for its routes.
+        let routes = self
+            .sims
+            .values()
+            .filter(|h| h.routes_until.is_some())
+            .map(|_| Instant::now() + ROUTE_POLL);
         stalls
             .chain(retries)
+            .chain(routes)
             .filter(|t| *t > Instant::now())
             .fold(idle_deadline, Instant::min)
     }
@@ -823,22 +895,34 @@ impl SimPool {
         // Moved on whenever an episode starts or a frame is accepted: with nothing running
         // for `join_timeout`, no simulator can do the work that is left.
         let mut progress_at = Instant::now();
+        let mut resets: FuturesUnordered<ResetFuture> = FuturesUnordered::new();
+        let mut early: BTreeMap<String, Vec<pubsub::Received>> = BTreeMap::new();
         loop {
-            let before = jobs.active.len();
-            self.assign(&mut jobs).await;
-            if jobs.active.len() > before {
+            let before = jobs.active.len() + jobs.starting.len();
+            self.assign(&mut jobs, &mut resets).await;
+            if jobs.active.len() + jobs.starting.len() > before {
                 progress_at = Instant::now();
             }
-            if jobs.active.is_empty() && jobs.queue.is_empty() {
+            if jobs.active.is_empty() && jobs.starting.is_empty() && jobs.queue.is_empty() {
                 break;
             }
             let idle_deadline = progress_at + self.cfg.join_timeout;
-            if jobs.active.is_empty() && Instant::now() >= idle_deadline {
+            if jobs.active.is_empty() && jobs.starting.is_empty() && Instant::now() >= idle_deadline
+            {
                 return Err(self.stuck_error(&jobs));
             }
             let wake = self.next_wake(&jobs, idle_deadline);
             let mut received = Vec::new();
             tokio::select! {
+                // Replies first: a simulator publishes step 0 right after its reply.
+                biased;
+                Some((sim, r)) = resets.next(), if !resets.is_empty() => {
+                    let frames = early.remove(&sim).unwrap_or_default();
+                    if !self.reset_done(&sim, r, &mut jobs) || frames.is_empty() {
+                        continue;
+                    }
+                    received.extend(frames);
+                },
                 ev = self.events.recv() => match ev {
                     Some(ev) => { self.on_event(ev, &mut jobs).await?; continue; }
                     None => return Err(LearnerError::Other("discovery stopped".into())),
@@ -865,6 +949,31 @@ impl SimPool {
                     match tokio::time::timeout_at(until, self.frames.rx.recv()).await {
                         Ok(Some(r)) => received.push(r),
                         _ => break,
+                    }
+                }
+            }
+            // Frames of a simulator whose reset reply has not been read yet wait for it.
+            let starting_sim = |r: &pubsub::Received| match self.ks.parse(&r.key) {
+                Some(ParsedKey::Sim(from, SimKey::Frames)) => jobs
+                    .starting
+                    .contains_key(from.as_str())
+                    .then(|| from.to_string()),
+                _ => None,
+            };
+            let (waiting, received): (Vec<_>, Vec<_>) = received
+                .into_iter()
+                .partition(|r| starting_sim(r).is_some());
+            for r in waiting {
+                if let Some(sim) = starting_sim(&r) {
+                    // Step 0 can overtake the reply, and a free-running simulator sends on
+                    // without waiting: keep up to one episode's bundles, never more.
+                    let cap = jobs
+                        .starting
+                        .get(&sim)
+                        .map_or(0, |j| j.max_steps as usize + 1);
+                    let kept = early.entry(sim).or_default();
+                    if kept.len() < cap {
+                        kept.push(r);
                     }
                 }
             }
@@ -895,6 +1004,12 @@ impl SimPool {
         let dropped = self.frames.dropped();
         if dropped > 0 {
             tracing::warn!(dropped, "frames dropped because the learner fell behind");
+        }
+        if self.beyond_end > 0 {
+            tracing::warn!(
+                total = self.beyond_end,
+                "bundles with a step beyond their episode's end rejected so far (forged, or a simulator that does not stop)"
+            );
         }
         Ok(jobs.outcomes)
     }
@@ -931,6 +1046,7 @@ impl SimPool {
         let frame = match judge(bytes, &h.info, h.center, a) {
             Verdict::Ignore => return Ok(None),
             Verdict::Reject(e) => {
+                self.beyond_end += 1;
                 self.rejects.record(key, &e);
                 return Ok(None);
             }

@@ -160,7 +160,7 @@ class SimClient:
         return out
 
     def set_param(self, name: str, value: Any) -> dict:
-        return query_one(self.session, f"{self.prefix}/params/{self.sim_id}/{name}",
+        return query_one(self.session, f"{self.prefix}/params/{self.sim_id}/{name}/set",
                          encode({"version": SCHEMA_VERSION, "value": value}))
 
     def close(self) -> None:

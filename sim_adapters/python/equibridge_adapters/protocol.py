@@ -409,17 +409,31 @@ class ParamStore:
                     "kind": kind, "description": p.description}
 
 
+class _ParamQueryables:
+    """The two queryables of a node's parameters; `undeclare()` ends both."""
+
+    def __init__(self, reads: Any, sets: Any) -> None:
+        self._q = (reads, sets)
+
+    def undeclare(self) -> None:
+        for q in self._q:
+            q.undeclare()
+
+
 def serve_params(session: Any, prefix: str, node: str, store: ParamStore) -> Any:
-    """Declares the `{prefix}/params/{node}/*` queryable and returns it (keep it alive)."""
+    """Declares the `{prefix}/params/{node}/*` (reads) and `…/*/set` (sets) queryables and
+    returns them (keep them alive). Sets have keys of their own so that access control, which
+    sees keys and not payloads, can allow reads without sets."""
     import zenoh
 
-    def handle(query: Any) -> None:
+    def handle(query: Any, is_set: bool) -> None:
         try:
-            qke = query.key_expr
+            qke = str(query.key_expr)
+            name_key = qke[: -len("/set")] if is_set and qke.endswith("/set") else qke
             matching = []
             for name in store.names():
                 key = f"{prefix}/params/{node}/{name}"
-                if zenoh.KeyExpr(key).intersects(qke):
+                if zenoh.KeyExpr(key).intersects(zenoh.KeyExpr(name_key)):
                     matching.append((name, key))
             payload = query.payload
             raw = payload.to_bytes() if payload is not None else b""
@@ -440,11 +454,19 @@ def serve_params(session: Any, prefix: str, node: str, store: ParamStore) -> Any
                     if isinstance(value, float) and not math.isfinite(value):
                         query.reply_err(error_reply("bad_request", f"{node}: non-finite number in value"))
                         return
+            if is_set and not has_value:
+                query.reply_err(error_reply("bad_request", f"{node}: a set needs a value"))
+                return
+            if not is_set and has_value:
+                query.reply_err(error_reply("bad_request", f"{node}: a set goes to {name_key}/set (reads and "
+                                                           "sets have keys of their own, so that access "
+                                                           "control can tell them apart)"))
+                return
             if not has_value:
                 # A wildcard read matching nothing here stays silent: other nodes answer. A
                 # concrete one names this node, so silence would read as "nobody there".
-                if not matching and "*" not in str(qke):
-                    name = str(qke).rsplit("/", 1)[-1]
+                if not matching and "*" not in name_key:
+                    name = name_key.rsplit("/", 1)[-1]
                     query.reply_err(error_reply("unknown_param", f"{node}: no parameter {name!r}"))
                     return
                 for name, key in matching:
@@ -452,14 +474,14 @@ def serve_params(session: Any, prefix: str, node: str, store: ParamStore) -> Any
                     if r is not None:
                         query.reply(key, encode(r))
                 return
-            concrete = "*" not in str(qke)
+            concrete = "*" not in name_key
             if not concrete:
                 if matching:
                     query.reply_err(error_reply("bad_request", "setting a parameter needs one concrete "
                                                                "node/name, not a wildcard"))
                 return
             if not matching:
-                name = str(qke).rsplit("/", 1)[-1]
+                name = name_key.rsplit("/", 1)[-1]
                 query.reply_err(error_reply("unknown_param", f"{node}: no parameter {name!r}"))
                 return
             name, key = matching[0]
@@ -469,11 +491,13 @@ def serve_params(session: Any, prefix: str, node: str, store: ParamStore) -> Any
                 query.reply_err(error_reply(e.code, f"{node}: {e.message}"))
                 return
             log.info("parameter %s set over Zenoh to %r", name, store.get(name))
-            query.reply(key, encode(store.reply_for(node, name)))
+            query.reply(f"{key}/set", encode(store.reply_for(node, name)))
         except Exception:  # never let a query kill the Zenoh callback thread
             log.exception("params query failed")
 
-    return session.declare_queryable(f"{prefix}/params/{node}/*", handle)
+    reads = session.declare_queryable(f"{prefix}/params/{node}/*", lambda q: handle(q, False))
+    sets = session.declare_queryable(f"{prefix}/params/{node}/*/set", lambda q: handle(q, True))
+    return _ParamQueryables(reads, sets)
 
 
 # --------------------------------------------------------------------------------------------

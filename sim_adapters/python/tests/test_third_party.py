@@ -109,7 +109,7 @@ def test_an_outsider_learner_runs_an_episode(sim) -> None:
     speed = query(session, f"{prefix}/params/{sim_id}/speed")
     assert speed["node"] == sim_id and "float" in speed["kind"]
     # An integer set on a float parameter is stored and echoed as a float.
-    set_reply = query(session, f"{prefix}/params/{sim_id}/speed", cbor2.dumps({"version": VERSION, "value": 7}))
+    set_reply = query(session, f"{prefix}/params/{sim_id}/speed/set", cbor2.dumps({"version": VERSION, "value": 7}))
     assert set_reply["value"] == 7.0 and isinstance(set_reply["value"], float)
     with pytest.raises(LookupError) as e:
         query(session, f"{prefix}/params/{sim_id}/no_such")
