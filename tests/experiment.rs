@@ -86,15 +86,6 @@ fn assert_every_setup(r: &serde_json::Value) {
     }
 }
 
-/// Waits until `f` holds, polling.
-fn wait_until(what: &str, timeout: Duration, mut f: impl FnMut() -> bool) {
-    let t0 = Instant::now();
-    while !f() {
-        assert!(t0.elapsed() < timeout, "timed out waiting for {what}");
-        std::thread::sleep(Duration::from_millis(100));
-    }
-}
-
 #[test]
 fn run_over_processes_survives_a_killed_simulator_and_records_a_param_set() {
     let tmp = tempfile::tempdir().unwrap();

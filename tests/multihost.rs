@@ -156,14 +156,6 @@ fn chunks(run_dir: &Path) -> usize {
         .sum()
 }
 
-fn wait_for(what: &str, timeout: Duration, mut f: impl FnMut() -> bool) {
-    let t0 = Instant::now();
-    while !f() {
-        assert!(t0.elapsed() < timeout, "timed out waiting for {what}");
-        std::thread::sleep(Duration::from_millis(100));
-    }
-}
-
 #[test]
 fn router_learner_and_simulators_on_separate_hosts_over_tls_and_access_control() {
     if let Err(why) = available() {
@@ -270,7 +262,7 @@ fn router_learner_and_simulators_on_separate_hosts_over_tls_and_access_control()
         |name: &str| std::fs::read_to_string(logs.join(format!("{name}.log"))).unwrap_or_default();
 
     // The router goes down after the first committed episode and comes back.
-    wait_for(
+    wait_until(
         "the first committed episode",
         Duration::from_secs(240),
         || chunks(&run_dir) >= 1,
@@ -279,7 +271,7 @@ fn router_learner_and_simulators_on_separate_hosts_over_tls_and_access_control()
     std::thread::sleep(Duration::from_secs(2));
     let _router = net.start("router", &bin, &router_args, &logs.join("router2.log"));
     // Then the built-in simulator dies mid-run and another takes its id.
-    wait_for("three committed episodes", Duration::from_secs(240), || {
+    wait_until("three committed episodes", Duration::from_secs(240), || {
         chunks(&run_dir) >= 3
     });
     sim.kill();

@@ -275,10 +275,15 @@ pub async fn bogus_tokens(
     v
 }
 
-/// Forges, on simulator `victim`'s own frame key, bundles of its running episode with step
-/// 2^63: one after each of `victim`'s next 20 mid-episode frames, so that one reaches the
-/// learner while that episode still runs (frames are droppable, episodes end).
-pub async fn forge_far_step(session: &Session, ks: &KeySpace, victim: &str) {
+/// Watches simulator `victim`'s frame key and, after each of its mid-episode frames (step 3
+/// or later, not the last), publishes on the same key the messages `forge` makes of that
+/// frame, until `forge` says it is done (the second value).
+async fn forge_on(
+    session: &Session,
+    ks: &KeySpace,
+    victim: &str,
+    mut forge: impl FnMut(&FrameBundle<'_>) -> (Vec<Vec<u8>>, bool),
+) {
     let node = NodeId::new(victim).unwrap();
     let mut sub = pubsub::subscribe_bounded(session, ks.sim(&node, SimKey::Frames), 64)
         .await
@@ -286,11 +291,7 @@ pub async fn forge_far_step(session: &Session, ks: &KeySpace, victim: &str) {
     let publisher = pubsub::publisher(session, ks.sim(&node, SimKey::Frames), Stream::Frames)
         .await
         .unwrap();
-    let mut sent = 0;
-    loop {
-        let Some(r) = sub.rx.recv().await else {
-            return;
-        };
+    while let Some(r) = sub.rx.recv().await {
         let bytes = r.bytes();
         let Ok(b) = codec::decode_frame_bundle(&bytes, Some(victim), None, &Default::default())
         else {
@@ -299,48 +300,39 @@ pub async fn forge_far_step(session: &Session, ks: &KeySpace, victim: &str) {
         if b.step < 3 || b.done {
             continue;
         }
-        let forged = FrameBundle {
-            step: 1 << 63,
-            ..b.clone()
-        };
-        let _ = publisher.put(codec::encode(&forged)).await;
-        sent += 1;
-        if sent == 20 {
+        let (forged, more) = forge(&b);
+        for f in forged {
+            let _ = publisher.put(f).await;
+        }
+        if !more {
             return;
         }
     }
+}
+
+/// `b` re-encoded with another step.
+fn at_step(b: &FrameBundle<'_>, step: u64) -> Vec<u8> {
+    codec::encode(&FrameBundle { step, ..b.clone() })
+}
+
+/// Forges, on simulator `victim`'s own frame key, bundles of its running episode with step
+/// 2^63: one after each of `victim`'s next 20 mid-episode frames, so that one reaches the
+/// learner while that episode still runs (frames are droppable, episodes end).
+pub async fn forge_far_step(session: &Session, ks: &KeySpace, victim: &str) {
+    let mut sent = 0;
+    forge_on(session, ks, victim, |b| {
+        sent += 1;
+        (vec![at_step(b, 1 << 63)], sent < 20)
+    })
+    .await
 }
 
 /// Floods simulator `victim`'s frame key, once it sends a mid-episode frame, with `n` copies
 /// of it whose steps rise from 2^32 (beyond any episode's end): a learner must reject them all
 /// and hold none of them.
 pub async fn flood_far_steps(session: &Session, ks: &KeySpace, victim: &str, n: u64) {
-    let node = NodeId::new(victim).unwrap();
-    let mut sub = pubsub::subscribe_bounded(session, ks.sim(&node, SimKey::Frames), 64)
-        .await
-        .unwrap();
-    let publisher = pubsub::publisher(session, ks.sim(&node, SimKey::Frames), Stream::Frames)
-        .await
-        .unwrap();
-    loop {
-        let Some(r) = sub.rx.recv().await else {
-            return;
-        };
-        let bytes = r.bytes();
-        let Ok(b) = codec::decode_frame_bundle(&bytes, Some(victim), None, &Default::default())
-        else {
-            continue;
-        };
-        if b.step < 3 || b.done {
-            continue;
-        }
-        for k in 0..n {
-            let forged = FrameBundle {
-                step: (1 << 32) + k,
-                ..b.clone()
-            };
-            let _ = publisher.put(codec::encode(&forged)).await;
-        }
-        return;
-    }
+    forge_on(session, ks, victim, |b| {
+        ((0..n).map(|k| at_step(b, (1 << 32) + k)).collect(), false)
+    })
+    .await
 }

@@ -292,35 +292,8 @@ async fn liveliness_join_and_leave() {
     tokio::spawn(async move {
         while let Ok(q) = info_q.recv_async().await {
             let info = SimInfo {
-                version: SCHEMA_VERSION,
                 sim_id: "g7".into(),
-                family: Family::Ground,
-                simulator: "test".into(),
-                cameras: vec![CameraInfo {
-                    name: "center".into(),
-                    pose: Pose::default(),
-                    hfov_deg: 60.0,
-                    label_correction: vec![0.0],
-                }],
-                image: ImageSpec {
-                    width: 4,
-                    height: 2,
-                    encoding: ImageEncoding::Rgb8,
-                },
-                actions: vec![ActionSpec {
-                    name: "steering".into(),
-                    unit: "normalized".into(),
-                    min: -1.0,
-                    max: 1.0,
-                }],
-                episode: EpisodeInfo {
-                    dt: 0.1,
-                    max_steps: 10,
-                    lockstep: true,
-                    action_deadline_ms: 100,
-                    takeover_s: 6.0,
-                    themes: vec![],
-                },
+                ..bridge::fuzz::sample_info()
             };
             query::reply_ok(
                 &q,
