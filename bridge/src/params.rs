@@ -370,6 +370,8 @@ async fn handle_query(
         query_key
     };
     let mut matching = Vec::new();
+    // Parsed once: it came from a query key, so it is a valid key expression.
+    let wanted = KeyExpr::try_from(name_key).ok();
     for name in store.names() {
         // Names were validated at registration, so their keys are valid key expressions.
         let Ok(key) = ks.param(node, &name) else {
@@ -378,7 +380,7 @@ async fn handle_query(
         let Ok(ke) = KeyExpr::try_from(key.clone()) else {
             continue;
         };
-        if KeyExpr::try_from(name_key).is_ok_and(|q| ke.intersects(&q)) {
+        if wanted.as_ref().is_some_and(|q| ke.intersects(q)) {
             matching.push((name, key));
         }
     }

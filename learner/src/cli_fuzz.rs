@@ -4,6 +4,7 @@
 
 use anyhow::{bail, Context, Result};
 use bridge::codec::{self, Limits};
+use bridge::discovery;
 use bridge::fuzz::{self, Campaign};
 use bridge::pubsub;
 use bridge::query::{query_all, query_one, ReplyPayload};
@@ -139,14 +140,9 @@ async fn sim(
     let ks = zenoh.key_space()?;
     let node = NodeId::new(id)?;
     let session = zenoh.open().await?;
-    let info_key = ks.sim(&node, SimKey::Info);
-    let info = codec::decode_sim_info(
-        &query_one(&session, &info_key, None, Duration::from_secs(10))
-            .await
-            .with_context(|| format!("no simulator {id} answers"))?,
-        Some(id),
-        &Limits::default(),
-    )?;
+    let info = discovery::fetch_sim_info(&session, &ks, &node, Duration::from_secs(10))
+        .await
+        .with_context(|| format!("no simulator {id} answers"))?;
     let stats_key = ks.sim(&node, SimKey::Stats);
     let before = stats(&session, &stats_key).await?;
     let names: Vec<String> =
@@ -236,11 +232,7 @@ async fn sim(
     }
     // The campaign may have set parameters (image size, speed …): the episode is judged
     // against what the simulator declares now.
-    let info = codec::decode_sim_info(
-        &query_one(&session, &info_key, None, Duration::from_secs(10)).await?,
-        Some(id),
-        &Limits::default(),
-    )?;
+    let info = discovery::fetch_sim_info(&session, &ks, &node, Duration::from_secs(10)).await?;
     clean_episode(&session, &ks, &node, &info)
         .await
         .context("the simulator did not run a clean episode after the campaign")?;
