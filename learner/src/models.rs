@@ -107,8 +107,10 @@ pub struct ModelConfig {
     /// has no such layer); it fixes the scale of each embedding, but not a collapse of all
     /// embeddings towards one vector.
     pub normalize_embedding: bool,
-    /// Start the decoder's output at the training images' mean colour instead of mid-grey
-    /// (the paper does not say how its decoder is initialised). Default true.
+    /// Start the decoder's output at the training images' mean image instead of mid-grey
+    /// (the paper does not say how its decoder is initialised): its per-pixel output bias is
+    /// set to the mean image and its last layer starts at zero, so the untrained decoder draws
+    /// the mean image (error / spread 1) and learns only what differs from it. Default true.
     pub decoder_mean_init: bool,
 }
 
@@ -312,12 +314,15 @@ struct ConvT {
     output_padding: [i64; 2],
 }
 
-/// The image decoder p_φ, mirroring the encoder.
+/// The image decoder p_φ, mirroring the encoder, plus a learned per-pixel output bias (in
+/// logit space, before the sigmoid): the mean image, when initialised from data, so the
+/// convolutions only have to draw what differs from it.
 #[derive(Debug)]
 pub struct Decoder {
     fc: nn::Linear,
     start: [i64; 3],
     layers: Vec<ConvT>,
+    image_bias: Tensor,
 }
 
 impl Decoder {
@@ -356,30 +361,37 @@ impl Decoder {
                 output_padding: op,
             });
         }
+        let image_bias = p.var(
+            "image_bias",
+            &[3, cfg.height(), cfg.width()],
+            nn::Init::Const(0.0),
+        );
         Ok(Self {
             fc,
             start: [c_last, h_last, w_last],
             layers,
+            image_bias,
         })
     }
 
-    /// Sets the output layer's bias so that an embedding decoding to no feature at all yields
-    /// `rgb` (the data's mean colour, in `(0, 1)`): the sigmoid's logit of it. With a zero bias
-    /// an untrained decoder draws mid-grey, further from the images than their mean is.
-    pub fn set_output_colour(&mut self, rgb: [f64; 3]) {
-        if let Some(last) = self.layers.last_mut() {
-            let logit: Vec<f32> = rgb
-                .iter()
-                .map(|&c| {
-                    let c = c.clamp(1e-3, 1.0 - 1e-3);
-                    (c / (1.0 - c)).ln() as f32
-                })
-                .collect();
-            tch::no_grad(|| {
-                last.bs
-                    .copy_(&Tensor::from_slice(&logit).to_device(last.bs.device()))
-            });
-        }
+    /// Starts the decoder at `mean` (`[3, H, W]` in `[0, 1]`, the training images' mean):
+    /// the per-pixel bias becomes its logit and the last layer's weights and bias zero, so the
+    /// untrained decoder draws exactly the mean image whatever the embedding. Measured on the
+    /// quick ground dataset with L_rc alone: a random last layer on a mean-colour bias started
+    /// at 2.1× the images' spread and needed ~300 Adam steps just to get back to 1.
+    pub fn set_output_mean(&mut self, mean: &Tensor) {
+        let logit = mean.clamp(1e-3, 1.0 - 1e-3).logit(None);
+        tch::no_grad(|| {
+            self.image_bias.copy_(
+                &logit
+                    .to_kind(Kind::Float)
+                    .to_device(self.image_bias.device()),
+            );
+            if let Some(last) = self.layers.last_mut() {
+                let _ = last.ws.zero_();
+                let _ = last.bs.zero_();
+            }
+        });
     }
 
     /// Embeddings `[N, D]` → images `[N, 3, H, W]` in `(0, 1)`.
@@ -401,7 +413,11 @@ impl Decoder {
                 1,
                 [1, 1],
             );
-            h = if i == last { h.sigmoid() } else { h.relu() };
+            h = if i == last {
+                (h + &self.image_bias).sigmoid()
+            } else {
+                h.relu()
+            };
         }
         h
     }
@@ -808,6 +824,34 @@ mod tests {
         let vs = nn::VarStore::new(Device::Cpu);
         let p = PolicyNet::new(&vs.root(), cfg.embedding(), &cfg.policy_hidden, n_actions);
         assert_eq!(p.forward(&z).size(), vec![2 * n_cams as i64, n_actions]);
+    }
+
+    /// Started from a mean image, the decoder draws that image for any embedding, and one
+    /// Adam step moves it: the zeroed last layer still receives gradient.
+    #[test]
+    fn decoder_started_at_the_mean_image_draws_it_and_learns() {
+        let _g = crate::fixture::torch_lock();
+        tch::manual_seed(3);
+        let cfg = ModelConfig::quick();
+        let mut m = RepresentationModel::new(&cfg, 3, Device::Cpu).unwrap();
+        let (h, w) = (cfg.height(), cfg.width());
+        let mean = Tensor::rand([3, h, w], (Kind::Float, Device::Cpu)) * 0.8 + 0.1;
+        m.decoder.set_output_mean(&mean);
+        let z = Tensor::randn([4, cfg.embedding()], (Kind::Float, Device::Cpu));
+        let y = tch::no_grad(|| m.decoder.forward(&z));
+        let err = (y - mean.unsqueeze(0)).abs().max().double_value(&[]);
+        assert!(err < 1e-5, "{err}");
+        let x = Tensor::rand([4, 3, h, w], (Kind::Float, Device::Cpu));
+        let mut opt = nn::OptimizerConfig::build(nn::Adam::default(), &m.vs, 1e-3).unwrap();
+        let loss = |m: &RepresentationModel| {
+            (m.decoder.forward(&m.encode(&x)) - &x)
+                .square()
+                .mean(Kind::Float)
+        };
+        let before = loss(&m);
+        opt.backward_step(&before);
+        let after = tch::no_grad(|| loss(&m));
+        assert!(after.double_value(&[]) < before.double_value(&[]));
     }
 
     #[test]

@@ -404,7 +404,7 @@ pub fn train_representation(
 }
 
 /// A representation model as training starts it: weights drawn after `tch::manual_seed(seed)`,
-/// the decoder's output at the dataset's mean colour when `cfg.decoder_mean_init` (estimated on
+/// the decoder's output at the dataset's mean image when `cfg.decoder_mean_init` (estimated on
 /// up to 256 samples spread over the dataset, every camera).
 pub fn init_representation(
     cfg: &ModelConfig,
@@ -420,9 +420,8 @@ pub fn init_representation(
         let idx: Vec<usize> = (0..dataset.len()).step_by(step).take(256).collect();
         let cams: Vec<usize> = (0..n_cams).collect();
         let x = dataset.batch_images(&idx, &cams, device); // [B, n, 3, H, W]
-        let mean = x.mean_dim([0i64, 1, 3, 4].as_slice(), false, Kind::Double);
-        let rgb: Vec<f64> = Vec::<f64>::try_from(&mean.to_device(tch::Device::Cpu))?;
-        model.decoder.set_output_colour([rgb[0], rgb[1], rgb[2]]);
+        let mean = x.mean_dim([0i64, 1].as_slice(), false, Kind::Float);
+        model.decoder.set_output_mean(&mean);
     }
     Ok(model)
 }
