@@ -120,13 +120,19 @@ fn bad_simulators_are_quarantined_and_the_run_completes_with_clean_data() {
         v
     });
     let _tokens = rt.block_on(rogue::bogus_tokens(&session, &ks, 20));
+    let (far, flood) = rt.block_on(async {
+        (
+            rogue::Forger::new(&session, &ks, "h-0").await,
+            rogue::Forger::new(&session, &ks, "h-1").await,
+        )
+    });
+    let far = rt.spawn(far.far_step());
+    let flood = rt.spawn(flood.flood(20_000));
     let _healthy = start_sims("ground", "h", 2, &client_flags(&prefix, port), None);
     rt.block_on(async {
         tokio::time::timeout(Duration::from_secs(120), async {
-            tokio::join!(
-                rogue::forge_far_step(&session, &ks, "h-0"),
-                rogue::flood_far_steps(&session, &ks, "h-1", 20_000),
-            )
+            far.await.unwrap();
+            flood.await.unwrap();
         })
         .await
         .expect("frames of h-0 and h-1 to forge from");

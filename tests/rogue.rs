@@ -275,64 +275,76 @@ pub async fn bogus_tokens(
     v
 }
 
-/// Watches simulator `victim`'s frame key and, after each of its mid-episode frames (step 3
-/// or later, not the last), publishes on the same key the messages `forge` makes of that
-/// frame, until `forge` says it is done (the second value).
-async fn forge_on(
-    session: &Session,
-    ks: &KeySpace,
-    victim: &str,
-    mut forge: impl FnMut(&FrameBundle<'_>) -> (Vec<Vec<u8>>, bool),
-) {
-    let node = NodeId::new(victim).unwrap();
-    let mut sub = pubsub::subscribe_bounded(session, ks.sim(&node, SimKey::Frames), 64)
-        .await
-        .unwrap();
-    let publisher = pubsub::publisher(session, ks.sim(&node, SimKey::Frames), Stream::Frames)
-        .await
-        .unwrap();
-    while let Some(r) = sub.rx.recv().await {
-        let bytes = r.bytes();
-        let Ok(b) = codec::decode_frame_bundle(&bytes, Some(victim), None, &Default::default())
-        else {
-            continue;
-        };
-        if b.step < 3 || b.done {
-            continue;
-        }
-        let (forged, more) = forge(&b);
-        for f in forged {
-            let _ = publisher.put(f).await;
-        }
-        if !more {
-            return;
+/// Forges bundles on simulator `victim`'s own frame key. Made before the victim starts, so
+/// that its subscription sees the first episode; each `far_step` or `flood` is then one task
+/// of its own (a forger that shares a task with another is starved while that one works, and
+/// its forgeries arrive after their episode ended, where a learner ignores them unseen).
+pub struct Forger {
+    victim: String,
+    sub: pubsub::BoundedSubscriber,
+    publisher: zenoh::pubsub::Publisher<'static>,
+}
+
+impl Forger {
+    pub async fn new(session: &Session, ks: &KeySpace, victim: &str) -> Self {
+        let node = NodeId::new(victim).unwrap();
+        let sub = pubsub::subscribe_bounded(session, ks.sim(&node, SimKey::Frames), 64)
+            .await
+            .unwrap();
+        let publisher = pubsub::publisher(session, ks.sim(&node, SimKey::Frames), Stream::Frames)
+            .await
+            .unwrap();
+        Self {
+            victim: victim.to_string(),
+            sub,
+            publisher,
         }
     }
-}
 
-/// `b` re-encoded with another step.
-fn at_step(b: &FrameBundle<'_>, step: u64) -> Vec<u8> {
-    codec::encode(&FrameBundle { step, ..b.clone() })
-}
+    /// After each of the victim's mid-episode frames (step 3 or later, not the last), publishes
+    /// that frame again with each step `steps` gives, one at a time (encoded as it goes, so the
+    /// first forgery follows the real frame at once), until `steps` says it is done (the
+    /// second value).
+    async fn forge(mut self, mut steps: impl FnMut() -> (Vec<u64>, bool)) {
+        while let Some(r) = self.sub.rx.recv().await {
+            let bytes = r.bytes();
+            let Ok(b) =
+                codec::decode_frame_bundle(&bytes, Some(&self.victim), None, &Default::default())
+            else {
+                continue;
+            };
+            if b.step < 3 || b.done {
+                continue;
+            }
+            let (forged, more) = steps();
+            for step in forged {
+                let _ = self
+                    .publisher
+                    .put(codec::encode(&FrameBundle { step, ..b.clone() }))
+                    .await;
+            }
+            if !more {
+                return;
+            }
+        }
+    }
 
-/// Forges, on simulator `victim`'s own frame key, bundles of its running episode with step
-/// 2^63: one after each of `victim`'s next 20 mid-episode frames, so that one reaches the
-/// learner while that episode still runs (frames are droppable, episodes end).
-pub async fn forge_far_step(session: &Session, ks: &KeySpace, victim: &str) {
-    let mut sent = 0;
-    forge_on(session, ks, victim, |b| {
-        sent += 1;
-        (vec![at_step(b, 1 << 63)], sent < 20)
-    })
-    .await
-}
+    /// Bundles of the victim's running episode with step 2^63: one after each of its next 20
+    /// mid-episode frames, so that some reach the learner while that episode still runs
+    /// (frames are droppable, episodes end).
+    pub async fn far_step(self) {
+        let mut sent = 0;
+        self.forge(|| {
+            sent += 1;
+            (vec![1 << 63], sent < 20)
+        })
+        .await
+    }
 
-/// Floods simulator `victim`'s frame key, once it sends a mid-episode frame, with `n` copies
-/// of it whose steps rise from 2^32 (beyond any episode's end): a learner must reject them all
-/// and hold none of them.
-pub async fn flood_far_steps(session: &Session, ks: &KeySpace, victim: &str, n: u64) {
-    forge_on(session, ks, victim, |b| {
-        ((0..n).map(|k| at_step(b, (1 << 32) + k)).collect(), false)
-    })
-    .await
+    /// Once the victim sends a mid-episode frame, `n` copies of it whose steps rise from 2^32
+    /// (beyond any episode's end): a learner must reject them all and hold none of them.
+    pub async fn flood(self, n: u64) {
+        self.forge(|| (((1 << 32)..(1 << 32) + n).collect(), false))
+            .await
+    }
 }
