@@ -1,8 +1,11 @@
 """PyTorch reference for `equibridge bench train`: the same models (PilotNet / quick encoder,
-mirrored decoder, residual maps for every ordered camera pair, policy MLP), the same losses
-(per-element means, lambda = 1, 10, 1), the same hand-written-equivalent Adam (torch.optim.Adam)
-and batch sizes, on synthetic uint8 data. Run through scripts/bench-pytorch."""
-import argparse, time, statistics
+mirrored decoder with its per-pixel output bias, residual maps for every ordered camera pair,
+policy MLP), the same losses (per-element means; L_eq in the default shift form, each pair's
+error over the two cameras' embedding difference; lambda = 1, 10, 1 as `LossWeights::default`),
+the same Adam (torch.optim.Adam) and batch sizes, on synthetic uint8 data. With --rust-bin it
+first runs `equibridge bench train --json` with the same settings and prints both side by side
+with their ratio. Run through scripts/bench-pytorch."""
+import argparse, json, subprocess, time, statistics
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
@@ -56,12 +59,13 @@ class Decoder(nn.Module):
             op = (ht - ((hi - 1) * s + k), wt - ((wi - 1) * s + k))
             mods.append(nn.ConvTranspose2d(cin, cout, k, s, output_padding=op))
         self.deconvs = nn.ModuleList(mods)
+        self.image_bias = nn.Parameter(torch.zeros(3, h, w))
 
     def forward(self, z):
         x = F.relu(self.fc(z)).view(z.shape[0], *self.start)
         for i, m in enumerate(self.deconvs):
             x = m(x)
-            x = torch.sigmoid(x) if i == len(self.deconvs) - 1 else F.relu(x)
+            x = torch.sigmoid(x + self.image_bias) if i == len(self.deconvs) - 1 else F.relu(x)
         return x
 
 
@@ -90,7 +94,8 @@ class Repr(nn.Module):
         zc = z.view(b, n, -1)
         rc = (self.dec(z) - flat).square().view(b, n, -1).mean(dim=(0, 2)).sum()
         mapped = [m(zc[:, i]) for m, (i, _) in zip(self.maps, self.pairs)]
-        eq = sum(F.mse_loss(zp, zc[:, j]) for zp, (_, j) in zip(mapped, self.pairs))
+        eq = sum(F.mse_loss(zp, zc[:, j]) / (zc[:, j] - zc[:, i]).square().mean().clamp_min(1e-6)
+                 for zp, (i, j) in zip(mapped, self.pairs))
         p = len(self.pairs)
         dec = self.dec(torch.cat(mapped)).view(p, b, *x.shape[2:])
         tgt = x[:, [j for _, j in self.pairs]].transpose(0, 1)
@@ -170,8 +175,25 @@ def bench(name, a, dev):
             ts.append((time.perf_counter() - t) * 1e3)
         lat[batch] = statistics.median(ts)
     params = sum(p.numel() for p in model.parameters())
-    print(f"| {name} | 3x{h}x{w} | {n} | {b} | {params} | {repr_sps:.1f} | {repr_sps * n:.1f} | "
-          f"{pol_sps:.0f} | {lat[1]:.2f} | {lat[16]:.2f} |", flush=True)
+    return dict(variant=name, height=h, width=w, n_cams=n, batch=b, parameters=params,
+                repr_samples_per_s=repr_sps, policy_samples_per_s=pol_sps,
+                latency_b1_ms=lat[1], latency_b16_ms=lat[16])
+
+
+COLUMNS = [("repr samples/s", "repr_samples_per_s", "{:.1f}", True),
+           ("policy samples/s", "policy_samples_per_s", "{:.0f}", True),
+           ("act b=1 ms", "latency_b1_ms", "{:.2f}", False),
+           ("act b=16 ms", "latency_b16_ms", "{:.2f}", False)]
+
+
+def rust_rows(a):
+    cmd = [a.rust_bin, "bench", "train", "--json", "--device", a.device, "--threads", str(a.threads),
+           "--variants", a.variants, "--cameras", str(a.cams), "--batch", str(a.batch),
+           "--repr-steps", str(a.repr_steps)]
+    print("running", " ".join(cmd), flush=True)
+    out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
+    report = json.loads(out)
+    return {r["variant"]: r for r in report["rows"]}, report
 
 
 def main():
@@ -186,14 +208,32 @@ def main():
     p.add_argument("--policy-steps", type=int, default=200)
     p.add_argument("--latency-runs", type=int, default=30)
     p.add_argument("--warmup", type=int, default=2)
+    p.add_argument("--rust-bin", help="equibridge binary to run side by side (its --json output)")
     a = p.parse_args()
     torch.set_num_threads(a.threads)
     dev = torch.device(a.device)
+    rust, report = rust_rows(a) if a.rust_bin else ({}, None)
     print(f"PyTorch {torch.__version__}, device {dev}, {torch.get_num_threads()} threads")
-    print("| model | input | cams | batch | params | repr samples/s | repr images/s | policy samples/s | act b=1 ms | act b=16 ms |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
-    for name in a.variants.split(","):
-        bench(name, a, dev)
+    rows = [bench(name, a, dev) for name in a.variants.split(",")]
+    if report:
+        print(f"tch (equibridge): device {report['device']}, {report['threads']} threads; "
+              f"fp32 matmul {report['matmul_gflops']:.1f} GFLOP/s")
+    head = "| model | input | cams | batch | params (torch / tch) |"
+    for title, _, _, better_high in COLUMNS:
+        head += f" {title} torch | tch |" + (" tch / torch |" if rust else "")
+    print(head)
+    print("|" + "---|" * (head.count("|") - 1))
+    for r in rows:
+        t = rust.get(r["variant"])
+        line = (f"| {r['variant']} | 3x{r['height']}x{r['width']} | {r['n_cams']} | {r['batch']} | "
+                f"{r['parameters']} / {t['parameters'] if t else '-'} |")
+        for _, key, fmt, better_high in COLUMNS:
+            line += " " + fmt.format(r[key]) + " | " + (fmt.format(t[key]) if t else "-") + " |"
+            if rust:
+                # Ratios read "how many times PyTorch's speed": above 1 means tch is faster.
+                ratio = t[key] / r[key] if better_high else r[key] / t[key]
+                line += f" {ratio:.2f} |"
+        print(line, flush=True)
 
 
 if __name__ == "__main__":

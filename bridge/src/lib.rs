@@ -9,6 +9,7 @@ pub mod discovery;
 pub mod error;
 pub mod fuzz;
 pub mod keys;
+pub mod latency;
 pub mod params;
 pub mod pubsub;
 pub mod query;

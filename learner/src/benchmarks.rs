@@ -5,6 +5,7 @@
 //! `scripts/bench-pytorch` runs the same models and batch sizes in PyTorch for comparison.
 
 use crate::error::Result;
+use crate::flops::{self, LayerTiming};
 use crate::losses::{policy_loss, representation_losses, LossWeights};
 use crate::models::{u8_hwc_to_float, ModelConfig, RepresentationModel, Variant};
 use crate::optim::{Adam, AdamConfig};
@@ -32,6 +33,12 @@ pub struct BenchOptions {
     pub warmup: usize,
     /// torch intra-op threads (None: leave as is).
     pub threads: Option<i32>,
+    /// Also time every layer on its own (see [`crate::flops`]).
+    pub layers: bool,
+    /// Per-layer timings with activations and weights in NHWC.
+    pub channels_last: bool,
+    /// Side of the square fp32 matrix product that measures the machine's rate (0: skip).
+    pub matmul_n: i64,
 }
 
 impl Default for BenchOptions {
@@ -47,6 +54,9 @@ impl Default for BenchOptions {
             latency_runs: 30,
             warmup: 2,
             threads: None,
+            layers: false,
+            channels_last: false,
+            matmul_n: 1536,
         }
     }
 }
@@ -66,6 +76,12 @@ pub struct VariantBench {
     /// Median milliseconds per `Policy::act` call.
     pub latency_b1_ms: f64,
     pub latency_b16_ms: f64,
+    /// Counted training FLOPs per representation sample (see [`crate::flops`]).
+    pub flops_per_sample: u64,
+    /// `flops_per_sample · repr_samples_per_s`.
+    pub repr_gflops: f64,
+    /// Each layer alone, when asked for.
+    pub layers: Vec<LayerTiming>,
 }
 
 /// All figures of one run.
@@ -73,21 +89,42 @@ pub struct VariantBench {
 pub struct BenchReport {
     pub device: String,
     pub threads: i32,
+    /// fp32 matrix-product rate measured in the same run (0 when skipped).
+    pub matmul_gflops: f64,
+    pub matmul_n: i64,
     pub rows: Vec<VariantBench>,
+}
+
+impl BenchReport {
+    /// Representation training's achieved rate as a share of the matrix-product rate.
+    pub fn peak_share(&self, row: &VariantBench) -> Option<f64> {
+        (self.matmul_gflops > 0.0).then(|| row.repr_gflops / self.matmul_gflops)
+    }
 }
 
 impl fmt::Display for BenchReport {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         writeln!(f, "device {}, {} torch threads", self.device, self.threads)?;
-        writeln!(
-            f,
-            "| model | input | cams | batch | params | repr samples/s | repr images/s | policy samples/s | act b=1 ms | act b=16 ms |"
-        )?;
-        writeln!(f, "|---|---|---|---|---|---|---|---|---|---|")?;
-        for r in &self.rows {
+        if self.matmul_gflops > 0.0 {
             writeln!(
                 f,
-                "| {} | 3x{}x{} | {} | {} | {} | {:.1} | {:.1} | {:.0} | {:.2} | {:.2} |",
+                "fp32 matrix product {n}×{n}: {:.1} GFLOP/s (best of the run)",
+                self.matmul_gflops,
+                n = self.matmul_n
+            )?;
+        }
+        writeln!(
+            f,
+            "| model | input | cams | batch | params | repr samples/s | repr images/s | GFLOP/sample | repr GFLOP/s | of matmul | policy samples/s | act b=1 ms | act b=16 ms |"
+        )?;
+        writeln!(f, "|---|---|---|---|---|---|---|---|---|---|---|---|---|")?;
+        for r in &self.rows {
+            let share = self
+                .peak_share(r)
+                .map_or_else(|| "-".to_string(), |x| format!("{x:.2}"));
+            writeln!(
+                f,
+                "| {} | 3x{}x{} | {} | {} | {} | {:.1} | {:.1} | {:.3} | {:.1} | {share} | {:.0} | {:.2} | {:.2} |",
                 r.variant,
                 r.height,
                 r.width,
@@ -96,9 +133,36 @@ impl fmt::Display for BenchReport {
                 r.parameters,
                 r.repr_samples_per_s,
                 r.repr_images_per_s,
+                r.flops_per_sample as f64 / 1e9,
+                r.repr_gflops,
                 r.policy_samples_per_s,
                 r.latency_b1_ms,
                 r.latency_b16_ms
+            )?;
+        }
+        for r in self.rows.iter().filter(|r| !r.layers.is_empty()) {
+            writeln!(
+                f,
+                "\n{} layers alone, forward + backward at batch {} × uses:",
+                r.variant, r.batch
+            )?;
+            writeln!(
+                f,
+                "| layer | op | uses | MFLOP/sample | share | ms/batch | GFLOP/s |"
+            )?;
+            writeln!(f, "|---|---|---:|---:|---:|---:|---:|")?;
+            for l in &r.layers {
+                writeln!(
+                    f,
+                    "| {} | {} | {} | {:.1} | {:.3} | {:.2} | {:.1} |",
+                    l.name, l.op, l.uses, l.mflop_per_sample, l.share, l.ms_per_batch, l.gflops
+                )?;
+            }
+            let ms: f64 = r.layers.iter().map(|l| l.ms_per_batch).sum();
+            writeln!(
+                f,
+                "sum of the layers: {ms:.1} ms per batch; the whole step: {:.1} ms",
+                r.batch as f64 / r.repr_samples_per_s * 1e3
             )?;
         }
         Ok(())
@@ -194,7 +258,19 @@ pub fn bench_variant(variant: Variant, o: &BenchOptions) -> Result<VariantBench>
     };
     let l1 = lat(1)?;
     let l16 = lat(16)?;
+    let flops_per_sample: u64 = flops::representation_layers(&cfg, o.n_cams)?
+        .iter()
+        .map(flops::Layer::train_flops)
+        .sum();
+    let layers = if o.layers {
+        flops::layer_timings(&cfg, o.n_cams, o.batch, dev, 5, o.channels_last)?
+    } else {
+        Vec::new()
+    };
     Ok(VariantBench {
+        flops_per_sample,
+        repr_gflops: flops_per_sample as f64 * repr_sps / 1e9,
+        layers,
         variant,
         height: h,
         width: w,
@@ -219,9 +295,16 @@ pub fn run_benchmarks(o: &BenchOptions) -> Result<BenchReport> {
         .iter()
         .map(|&v| bench_variant(v, o))
         .collect::<Result<Vec<_>>>()?;
+    let matmul_gflops = if o.matmul_n > 0 {
+        flops::matmul_gflops(o.matmul_n, 10, o.device)
+    } else {
+        0.0
+    };
     Ok(BenchReport {
         device: format!("{:?}", o.device),
         threads: tch::get_num_threads(),
+        matmul_gflops,
+        matmul_n: o.matmul_n,
         rows,
     })
 }
@@ -241,14 +324,28 @@ mod tests {
             latency_runs: 2,
             warmup: 1,
             threads: Some(2),
+            layers: true,
+            matmul_n: 64,
             ..Default::default()
         };
         let r = run_benchmarks(&o).unwrap();
+        let row = &r.rows[0];
+        assert!(row.repr_gflops > 0.0 && r.peak_share(row).unwrap() > 0.0);
+        assert_eq!(
+            row.layers.len(),
+            flops::representation_layers(&ModelConfig::quick(), 3)
+                .unwrap()
+                .len()
+        );
         assert_eq!(r.rows.len(), 1);
         assert!(r.rows[0].repr_samples_per_s > 0.0 && r.rows[0].latency_b16_ms > 0.0);
         let s = r.to_string();
         eprintln!("{s}");
         assert!(s.contains("| quick | 3x32x96 | 3 | 4 |"), "{s}");
+        assert!(
+            s.contains("| encoder conv0 | conv 3→16 5×5/2 at 32×96 | 3 |"),
+            "{s}"
+        );
     }
 }
 

@@ -181,21 +181,23 @@ impl SimTasks {
         }
     }
 
-    /// Serves a built-in simulator of `family` with `cfg` until [`SimTasks::stop`].
+    /// Serves a built-in simulator of `family` with `cfg` until [`SimTasks::stop`]; returns
+    /// its counters.
     pub fn spawn(
         &mut self,
         session: &zenoh::Session,
         ks: &bridge::KeySpace,
         family: Family,
         cfg: AdapterConfig,
-    ) -> Result<()> {
+    ) -> Result<std::sync::Arc<sim_adapters::adapter::AdapterStats>> {
         let sim = sim_adapters::builtin(family, cfg.rig.clone());
         let adapter = Adapter::new(session.clone(), ks.clone(), sim, cfg)?;
+        let stats = adapter.stats();
         let mut stop = self.stop.subscribe();
         self.tasks.push(tokio::spawn(adapter.run(async move {
             let _ = stop.recv().await;
         })));
-        Ok(())
+        Ok(stats)
     }
 
     /// Stops every simulator and waits for it; the first error is returned.

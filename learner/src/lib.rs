@@ -15,8 +15,11 @@
 //!   noise-σ, random-map, translation-map).
 //! - [`policy`]: the deployable encoder + policy with batched inference.
 //! - [`device`]: `--device cpu|cuda|auto`.
+//! - [`alloc`]: glibc settings that stop every training step from page-faulting.
 //! - [`benchmarks`]: training and inference throughput on synthetic data.
+//! - [`flops`]: analytic FLOPs per training sample, per-layer timings, the machine's matmul rate.
 
+pub mod alloc;
 pub mod benchmarks;
 pub mod checkpoint;
 pub mod dagger;
@@ -26,6 +29,7 @@ pub mod diagnostics;
 pub mod error;
 pub mod evaluation;
 pub mod experiment;
+pub mod flops;
 pub mod losses;
 pub mod models;
 pub mod optim;

@@ -1,5 +1,6 @@
 //! `equibridge`: the command line. Every subcommand takes the shared Zenoh flags.
 
+mod cli_bench;
 mod cli_fuzz;
 mod cli_run;
 mod cli_sim;
@@ -91,7 +92,28 @@ enum BenchCommand {
         cameras: usize,
         #[arg(long, default_value_t = 5)]
         repr_steps: usize,
+        /// Training batch (the paper's 64).
+        #[arg(long, default_value_t = 64)]
+        batch: usize,
+        /// torch intra-op threads (default: libtorch's choice, one per core).
+        #[arg(long)]
+        threads: Option<i32>,
+        /// Models to measure: pilotnet, quick (comma-separated).
+        #[arg(long, value_delimiter = ',', default_value = "pilotnet,quick")]
+        variants: Vec<learner::Variant>,
+        /// Also time every layer alone (forward + backward) against its counted FLOPs.
+        #[arg(long)]
+        layers: bool,
+        /// Lay the per-layer timings' activations and weights out in NHWC.
+        #[arg(long)]
+        channels_last: bool,
+        /// Print the figures as JSON (for scripts/bench-pytorch).
+        #[arg(long)]
+        json: bool,
     },
+    /// The closed loop: N built-in simulators in lockstep, one learner answering every step
+    /// with batched policy inference; steps/s and frame → action latency.
+    Loop(cli_bench::LoopArgs),
 }
 
 #[derive(Subcommand)]
@@ -158,7 +180,14 @@ fn init_tracing() {
 
 /// Errors end the process with one message (the chain of causes on one line) and exit code
 /// 1, never with a stack trace, whatever `RUST_BACKTRACE` says.
+/// Whether `main` set the allocator to keep freed memory (see `learner::alloc`).
+static KEPT_FREED_MEMORY: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
 fn main() -> std::process::ExitCode {
+    KEPT_FREED_MEMORY.store(
+        learner::alloc::keep_freed_memory(),
+        std::sync::atomic::Ordering::Relaxed,
+    );
     match run_cli() {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {
@@ -288,6 +317,7 @@ async fn bench(what: BenchCommand) -> Result<()> {
                 println!("\n{}", bridge::bench::run(&cfg).await?);
             }
         }
+        BenchCommand::Loop(args) => cli_bench::run(args).await?,
         BenchCommand::Render { seconds } => {
             let report =
                 tokio::task::spawn_blocking(move || sim_adapters::bench_render(seconds)).await?;
@@ -297,6 +327,12 @@ async fn bench(what: BenchCommand) -> Result<()> {
             device,
             cameras,
             repr_steps,
+            batch,
+            threads,
+            variants,
+            layers,
+            channels_last,
+            json,
         } => {
             let device = learner::parse_device(&device)?;
             let opts = learner::benchmarks::BenchOptions {
@@ -304,12 +340,32 @@ async fn bench(what: BenchCommand) -> Result<()> {
                 n_cams: cameras,
                 n_actions: if cameras == 5 { 2 } else { 1 },
                 repr_steps,
+                batch,
+                threads,
+                variants,
+                layers,
+                channels_last,
                 ..Default::default()
             };
             let report =
                 tokio::task::spawn_blocking(move || learner::benchmarks::run_benchmarks(&opts))
                     .await??;
-            println!("{report}");
+            if json {
+                println!("{}", serde_json::to_string_pretty(&report)?);
+            } else {
+                println!("{report}");
+                if let Some((faults, sys)) = learner::alloc::process_faults() {
+                    let kept = KEPT_FREED_MEMORY.load(std::sync::atomic::Ordering::Relaxed);
+                    println!(
+                        "process: {faults} minor page faults, {sys:.1} s system time; allocator: {}",
+                        if kept {
+                            "freed memory kept (learner::alloc)"
+                        } else {
+                            "glibc defaults"
+                        }
+                    );
+                }
+            }
         }
     }
     Ok(())

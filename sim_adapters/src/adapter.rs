@@ -9,6 +9,7 @@
 use crate::simulator::{EpisodeConfig, RigConfig, SimError, Simulator};
 use bridge::codec::{self, Limits};
 use bridge::keys::{KeySpace, NodeId, Role, SimKey};
+use bridge::latency::LatencyHistogram;
 use bridge::params::{self, ParamStore};
 use bridge::pubsub::{self, BoundedSubscriber, Stream};
 use bridge::query::{reply_error, reply_ok};
@@ -75,6 +76,8 @@ pub struct AdapterStats {
     pub stale_actions: AtomicU64,
     pub interventions: AtomicU64,
     pub rejects: Arc<Rejects>,
+    /// From handing a frame to Zenoh to receiving the action for its step.
+    pub action_latency: LatencyHistogram,
 }
 
 impl AdapterStats {
@@ -154,6 +157,8 @@ pub struct Adapter {
     /// here instead of rebuilding them from the simulator every step.
     actions: Vec<ActionSpec>,
     next_episode: u64,
+    /// When the current step's frame went to Zenoh.
+    frame_sent: Option<std::time::Instant>,
 }
 
 fn param_f(params: &ParamStore, name: &str, default: f64) -> f64 {
@@ -235,6 +240,7 @@ impl Adapter {
             images,
             actions,
             next_episode: 1,
+            frame_sent: None,
         })
     }
 
@@ -430,6 +436,7 @@ impl Adapter {
         // A fresh buffer per frame: Zenoh takes ownership of it, so nothing is copied again.
         let mut buf = Vec::with_capacity(codec::frame_capacity_hint(&bundle));
         codec::encode_into(&bundle, &mut buf);
+        self.frame_sent = Some(std::time::Instant::now());
         match publisher.put(buf).await {
             Ok(()) => {
                 self.stats.frames.fetch_add(1, Ordering::Relaxed);
@@ -534,6 +541,9 @@ impl Adapter {
                         let bytes = a.bytes();
                         match codec::decode_action(&bytes, Some(id.as_str()), Some(n_actions), &limits) {
                             Ok(act) if act.episode == run.ep.id && act.step == run.step => {
+                                if let Some(t) = self.frame_sent.take() {
+                                    self.stats.action_latency.record(t.elapsed());
+                                }
                                 got = Some(act.values);
                                 if lockstep { break; }
                             }

@@ -1,0 +1,171 @@
+//! `equibridge bench loop`: the closed loop at full speed. N built-in simulators serve as tasks
+//! on one Zenoh session, in lockstep; one learner (a `SimPool` with an untrained policy of the
+//! chosen size, as in an evaluation) answers every step with batched inference on the center
+//! camera. Prints aggregate steps/s and each simulator's frame → action latency (from handing a
+//! frame to Zenoh to receiving the action for that step, inference included).
+
+use crate::cli_sim::{self, SimTasks};
+use anyhow::{Context, Result};
+use bridge::latency::LatencyHistogram;
+use bridge::wire::{DriverMode, Family};
+use bridge::{NodeId, ZenohArgs};
+use learner::simpool::{EpisodeJob, PoolConfig, SimPool, POLICY_CAMERA};
+use learner::{ModelConfig, Policy, Variant};
+use sim_adapters::adapter::AdapterConfig;
+use std::time::{Duration, Instant};
+
+#[derive(clap::Args)]
+pub struct LoopArgs {
+    /// Simulator counts to measure, one run each.
+    #[arg(long, value_delimiter = ',', default_value = "1,4,16")]
+    pub sims: Vec<usize>,
+    #[arg(long, default_value = "ground")]
+    pub family: Family,
+    /// Policy network (its input size is the rig's image size).
+    #[arg(long, default_value = "pilotnet")]
+    pub variant: Variant,
+    /// Episodes per simulator.
+    #[arg(long, default_value_t = 2)]
+    pub episodes: usize,
+    /// Steps per episode.
+    #[arg(long, default_value_t = 300)]
+    pub steps: u32,
+    /// cpu, cuda or auto.
+    #[arg(long, default_value = "auto")]
+    pub device: String,
+    /// torch intra-op threads (default: libtorch's choice).
+    #[arg(long)]
+    pub threads: Option<i32>,
+    #[command(flatten)]
+    pub zenoh: ZenohArgs,
+}
+
+/// Figures of one simulator count.
+struct LoopRow {
+    sims: usize,
+    steps: u64,
+    wall_s: f64,
+    p50_ms: Option<f64>,
+    p99_ms: Option<f64>,
+    late: u64,
+}
+
+pub async fn run(args: LoopArgs) -> Result<()> {
+    if let Some(t) = args.threads {
+        tch::set_num_threads(t);
+    }
+    let device = learner::parse_device(&args.device)?;
+    let model = ModelConfig {
+        variant: args.variant,
+        ..ModelConfig::default()
+    };
+    let ks = args.zenoh.key_space()?;
+    let session = args.zenoh.open().await?;
+    let mut rows = Vec::new();
+    for (round, &n) in args.sims.iter().enumerate() {
+        rows.push(
+            one_round(&args, &session, &ks, &model, device, round, n)
+                .await
+                .with_context(|| format!("{n} simulators"))?,
+        );
+    }
+    session
+        .close()
+        .await
+        .map_err(|e| anyhow::anyhow!("closing session: {e}"))?;
+    println!(
+        "closed loop: {} simulators in lockstep, {} at {}×{} on {device:?} ({} torch threads), {} episodes × {} steps per simulator",
+        args.family,
+        args.variant,
+        model.height(),
+        model.width(),
+        tch::get_num_threads(),
+        args.episodes,
+        args.steps
+    );
+    println!(
+        "| simulators | steps | wall s | steps/s | frame → action p50 ms | p99 ms | late actions |"
+    );
+    println!("|---:|---:|---:|---:|---:|---:|---:|");
+    let ms = |v: Option<f64>| v.map_or_else(|| "-".into(), |x| format!("{x:.2}"));
+    for r in rows {
+        println!(
+            "| {} | {} | {:.2} | {:.0} | {} | {} | {} |",
+            r.sims,
+            r.steps,
+            r.wall_s,
+            r.steps as f64 / r.wall_s,
+            ms(r.p50_ms),
+            ms(r.p99_ms),
+            r.late
+        );
+    }
+    Ok(())
+}
+
+async fn one_round(
+    args: &LoopArgs,
+    session: &zenoh::Session,
+    ks: &bridge::KeySpace,
+    model: &ModelConfig,
+    device: tch::Device,
+    round: usize,
+    n: usize,
+) -> Result<LoopRow> {
+    let family = args.family;
+    let mut tasks = SimTasks::new();
+    let mut stats = Vec::new();
+    for i in 0..n {
+        let id = NodeId::new(format!("bench-loop-{}-{round}-{i}", std::process::id()))?;
+        let rig = cli_sim::rig(
+            family,
+            None,
+            Some(model.width() as u32),
+            Some(model.height() as u32),
+            sim_adapters::LabelSource::Expert,
+        );
+        let mut ac = AdapterConfig::new(id, sim_adapters::default_speed(family), rig);
+        ac.max_steps = args.steps.max(1);
+        stats.push(tasks.spawn(session, ks, family, ac)?);
+    }
+    let mut pool = SimPool::new(session, ks, family, PoolConfig::default()).await?;
+    pool.wait_for(n, Duration::from_secs(30)).await?;
+    let probe = sim_adapters::builtin(family, sim_adapters::default_rig(family));
+    let n_actions = probe.actions().len() as i64;
+    let theme = probe
+        .themes()
+        .first()
+        .cloned()
+        .context("the simulator lists no theme")?;
+    let mut policy = Policy::new(model, n_actions, "bench", device)?;
+    let jobs: Vec<EpisodeJob> = (0..n * args.episodes)
+        .map(|k| EpisodeJob {
+            key: format!("bench-{k}"),
+            seed: 1000 + k as u64,
+            theme: theme.clone(),
+            driver: DriverMode::Policy,
+            max_steps: args.steps,
+            cameras: Some(vec![POLICY_CAMERA.to_string()]),
+        })
+        .collect();
+    let t = Instant::now();
+    let outcomes = pool
+        .run_jobs(jobs, Some(&mut policy), &mut |_, _, _| Ok(()))
+        .await?;
+    let wall_s = t.elapsed().as_secs_f64();
+    tasks.stop().await?;
+    let latency = LatencyHistogram::default();
+    let mut late = 0;
+    for s in &stats {
+        latency.merge(&s.action_latency);
+        late += s.late_actions.load(std::sync::atomic::Ordering::Relaxed);
+    }
+    Ok(LoopRow {
+        sims: n,
+        steps: outcomes.iter().map(|o| o.steps).sum(),
+        wall_s,
+        p50_ms: latency.quantile_ms(0.5),
+        p99_ms: latency.quantile_ms(0.99),
+        late,
+    })
+}

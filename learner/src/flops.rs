@@ -1,0 +1,447 @@
+//! Analytic FLOP count of representation training and per-layer timings (for `equibridge
+//! bench train`): what one training sample costs layer by layer, how fast each layer runs on
+//! its own, and the fp32 matrix-product rate of this machine measured in the same process, so
+//! that "how close to the hardware" is a ratio rather than a guess.
+//!
+//! Counted: the multiply-adds of every convolution, transposed convolution and linear layer
+//! (2 FLOPs each) in the forward pass, the weight gradient and the input gradient in the
+//! backward pass (the encoder's first convolution has no input gradient: its input is the
+//! image). Not counted: activations, biases, the losses and Adam, all elementwise and a few
+//! percent of the total at these sizes.
+
+use crate::error::Result;
+use crate::models::ModelConfig;
+use std::fmt;
+use std::time::Instant;
+use tch::{Device, Kind, Tensor};
+
+/// The operation of one layer, with the sizes of one application.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
+pub enum Op {
+    /// `cin → cout`, `k × k` kernel, stride `s`, input `h × w`.
+    Conv {
+        cin: i64,
+        cout: i64,
+        k: i64,
+        s: i64,
+        h: i64,
+        w: i64,
+    },
+    /// The transposed convolution that inverts a `Conv` with these sizes (input `h × w` is the
+    /// small side), with its output padding.
+    ConvT {
+        cin: i64,
+        cout: i64,
+        k: i64,
+        s: i64,
+        h: i64,
+        w: i64,
+        pad: [i64; 2],
+    },
+    /// `inputs → outputs`.
+    Linear { inputs: i64, outputs: i64 },
+}
+
+impl Op {
+    /// Multiply-adds of one application.
+    pub fn macs(&self) -> u64 {
+        let v = match *self {
+            Op::Conv {
+                cin,
+                cout,
+                k,
+                s,
+                h,
+                w,
+            } => {
+                let (ho, wo) = ((h - k) / s + 1, (w - k) / s + 1);
+                cout * ho * wo * cin * k * k
+            }
+            // Every input pixel scatters a cin → cout k×k stamp: the same work as the
+            // convolution it mirrors.
+            Op::ConvT {
+                cin, cout, k, h, w, ..
+            } => cin * h * w * cout * k * k,
+            Op::Linear { inputs, outputs } => inputs * outputs,
+        };
+        v as u64
+    }
+}
+
+impl fmt::Display for Op {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match *self {
+            Op::Conv {
+                cin,
+                cout,
+                k,
+                s,
+                h,
+                w,
+            } => {
+                write!(f, "conv {cin}→{cout} {k}×{k}/{s} at {h}×{w}")
+            }
+            Op::ConvT {
+                cin,
+                cout,
+                k,
+                s,
+                h,
+                w,
+                ..
+            } => {
+                write!(f, "deconv {cin}→{cout} {k}×{k}/{s} from {h}×{w}")
+            }
+            Op::Linear { inputs, outputs } => write!(f, "linear {inputs}→{outputs}"),
+        }
+    }
+}
+
+/// One layer of the representation model and how often a training sample runs it.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct Layer {
+    pub name: String,
+    pub op: Op,
+    /// Applications per training sample (images or embeddings through it).
+    pub uses: u64,
+    /// Whether the backward pass computes the gradient of the layer's input.
+    pub input_grad: bool,
+}
+
+impl Layer {
+    /// Forward FLOPs per training sample.
+    pub fn forward_flops(&self) -> u64 {
+        2 * self.op.macs() * self.uses
+    }
+    /// Forward, weight-gradient and (where needed) input-gradient FLOPs per training sample.
+    pub fn train_flops(&self) -> u64 {
+        self.forward_flops() * if self.input_grad { 3 } else { 2 }
+    }
+}
+
+/// The layers one representation training sample (one tuple of `n_cams` images) runs through
+/// with all three loss terms: `n` encodes, `n` decodes for L_rc, one map and one decode per
+/// ordered camera pair for L_eq and L_eq-rc.
+pub fn representation_layers(cfg: &ModelConfig, n_cams: usize) -> Result<Vec<Layer>> {
+    let n = n_cams as u64;
+    let pairs = n * n.saturating_sub(1);
+    let sizes = cfg.feature_sizes()?;
+    let convs = cfg.variant.conv_layers();
+    let mut layers = Vec::new();
+    let mut cin = 3;
+    for (i, &(c, k, s)) in convs.iter().enumerate() {
+        let (h, w) = sizes[i];
+        layers.push(Layer {
+            name: format!("encoder conv{i}"),
+            op: Op::Conv {
+                cin,
+                cout: c,
+                k,
+                s,
+                h,
+                w,
+            },
+            uses: n,
+            input_grad: i > 0,
+        });
+        cin = c;
+    }
+    let flat = cfg.flat_dim()?;
+    let d = cfg.embedding();
+    layers.push(Layer {
+        name: "encoder embed".into(),
+        op: Op::Linear {
+            inputs: flat,
+            outputs: d,
+        },
+        uses: n,
+        input_grad: true,
+    });
+    let hidden = cfg.map_hidden_dim();
+    for (name, op) in [
+        (
+            "map l1",
+            Op::Linear {
+                inputs: d,
+                outputs: hidden,
+            },
+        ),
+        (
+            "map l2",
+            Op::Linear {
+                inputs: hidden,
+                outputs: d,
+            },
+        ),
+    ] {
+        layers.push(Layer {
+            name: name.into(),
+            op,
+            uses: pairs,
+            input_grad: true,
+        });
+    }
+    let decodes = n + pairs;
+    layers.push(Layer {
+        name: "decoder fc".into(),
+        op: Op::Linear {
+            inputs: d,
+            outputs: flat,
+        },
+        uses: decodes,
+        input_grad: true,
+    });
+    for (l, idx) in (0..convs.len()).rev().enumerate() {
+        let (c, k, s) = convs[idx];
+        let cout = if idx == 0 { 3 } else { convs[idx - 1].0 };
+        let (h, w) = sizes[idx + 1];
+        let (ht, wt) = sizes[idx];
+        layers.push(Layer {
+            name: format!("decoder deconv{l}"),
+            op: Op::ConvT {
+                cin: c,
+                cout,
+                k,
+                s,
+                h,
+                w,
+                pad: [ht - ((h - 1) * s + k), wt - ((w - 1) * s + k)],
+            },
+            uses: decodes,
+            input_grad: true,
+        });
+    }
+    Ok(layers)
+}
+
+/// One layer timed on its own: forward and backward at the batch it sees in training.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct LayerTiming {
+    pub name: String,
+    pub op: String,
+    pub uses: u64,
+    /// Training MFLOP per sample in this layer.
+    pub mflop_per_sample: f64,
+    /// Share of the sample's counted FLOPs.
+    pub share: f64,
+    /// Milliseconds for one training batch's worth of this layer (forward + backward).
+    pub ms_per_batch: f64,
+    pub gflops: f64,
+}
+
+fn sync(device: Device) {
+    if let Device::Cuda(i) = device {
+        tch::Cuda::synchronize(i as i64);
+    }
+}
+
+/// Median seconds of `f` over `reps` runs after `warmup`.
+fn time_median(warmup: usize, reps: usize, mut f: impl FnMut(), device: Device) -> f64 {
+    for _ in 0..warmup {
+        f();
+    }
+    sync(device);
+    let mut v: Vec<f64> = (0..reps.max(1))
+        .map(|_| {
+            let t = Instant::now();
+            f();
+            sync(device);
+            t.elapsed().as_secs_f64()
+        })
+        .collect();
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+/// Forward + backward of `layer` alone on `batch · uses` inputs; also the layout used:
+/// `channels_last` puts the activations and weights of convolutions in NHWC.
+pub fn time_layer(
+    layer: &Layer,
+    batch: usize,
+    device: Device,
+    reps: usize,
+    channels_last: bool,
+) -> f64 {
+    let m = batch as i64 * layer.uses as i64;
+    let opts = (Kind::Float, device);
+    let nhwc = |t: Tensor| {
+        if channels_last {
+            t.permute([0, 2, 3, 1]).contiguous().permute([0, 3, 1, 2])
+        } else {
+            t
+        }
+    };
+    let step: Box<dyn FnMut()> = match layer.op {
+        Op::Conv {
+            cin,
+            cout,
+            k,
+            s,
+            h,
+            w,
+        } => {
+            let x = nhwc(Tensor::rand([m, cin, h, w], opts)).set_requires_grad(layer.input_grad);
+            let wt = nhwc(Tensor::randn([cout, cin, k, k], opts) * 0.05).set_requires_grad(true);
+            let b = Tensor::zeros([cout], opts).set_requires_grad(true);
+            Box::new(move || {
+                let y = x.conv2d(&wt, Some(&b), [s, s], [0, 0], [1, 1], 1);
+                y.sum(Kind::Float).backward();
+            })
+        }
+        Op::ConvT {
+            cin,
+            cout,
+            k,
+            s,
+            h,
+            w,
+            pad,
+        } => {
+            let x = nhwc(Tensor::rand([m, cin, h, w], opts)).set_requires_grad(true);
+            let wt = nhwc(Tensor::randn([cin, cout, k, k], opts) * 0.05).set_requires_grad(true);
+            let b = Tensor::zeros([cout], opts).set_requires_grad(true);
+            Box::new(move || {
+                let y = x.conv_transpose2d(&wt, Some(&b), [s, s], [0, 0], pad, 1, [1, 1]);
+                y.sum(Kind::Float).backward();
+            })
+        }
+        Op::Linear { inputs, outputs } => {
+            let x = Tensor::rand([m, inputs], opts).set_requires_grad(true);
+            let wt = (Tensor::randn([outputs, inputs], opts) * 0.05).set_requires_grad(true);
+            Box::new(move || {
+                x.linear::<Tensor>(&wt, None).sum(Kind::Float).backward();
+            })
+        }
+    };
+    time_median(1, reps, step, device)
+}
+
+/// Per-layer table for one model and camera count.
+pub fn layer_timings(
+    cfg: &ModelConfig,
+    n_cams: usize,
+    batch: usize,
+    device: Device,
+    reps: usize,
+    channels_last: bool,
+) -> Result<Vec<LayerTiming>> {
+    let layers = representation_layers(cfg, n_cams)?;
+    let total: u64 = layers.iter().map(Layer::train_flops).sum();
+    Ok(layers
+        .iter()
+        .map(|l| {
+            let s = time_layer(l, batch, device, reps, channels_last);
+            let flops = l.train_flops() as f64 * batch as f64;
+            LayerTiming {
+                name: l.name.clone(),
+                op: l.op.to_string(),
+                uses: l.uses,
+                mflop_per_sample: l.train_flops() as f64 / 1e6,
+                share: l.train_flops() as f64 / total as f64,
+                ms_per_batch: s * 1e3,
+                gflops: flops / s / 1e9,
+            }
+        })
+        .collect())
+}
+
+/// fp32 matrix-product rate: the best of `reps` `n × n` products, GFLOP/s.
+pub fn matmul_gflops(n: i64, reps: usize, device: Device) -> f64 {
+    let a = Tensor::randn([n, n], (Kind::Float, device));
+    let b = Tensor::randn([n, n], (Kind::Float, device));
+    let _ = a.mm(&b);
+    sync(device);
+    let best = (0..reps.max(1))
+        .map(|_| {
+            let t = Instant::now();
+            let _ = a.mm(&b);
+            sync(device);
+            t.elapsed().as_secs_f64()
+        })
+        .fold(f64::INFINITY, f64::min);
+    2.0 * (n as f64).powi(3) / best / 1e9
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::models::Variant;
+
+    #[test]
+    fn pilotnet_counts_match_the_hand_computed_ones() {
+        let cfg = ModelConfig::pilotnet();
+        let layers = representation_layers(&cfg, 3).unwrap();
+        // conv0: 24 maps of 31×98, each 3·5·5 multiply-adds per pixel.
+        assert_eq!(layers[0].op.macs(), 24 * 31 * 98 * 3 * 25);
+        assert!(!layers[0].input_grad && layers[1].input_grad);
+        assert_eq!(layers[0].uses, 3);
+        // Flattened 64×1×18 = 1152 → 128.
+        assert_eq!(
+            layers[5].op,
+            Op::Linear {
+                inputs: 1152,
+                outputs: 128
+            }
+        );
+        // 3 cameras: 3 own decodes + 6 through the maps.
+        let dec: Vec<_> = layers
+            .iter()
+            .filter(|l| l.name.starts_with("decoder"))
+            .collect();
+        assert!(dec.iter().all(|l| l.uses == 9));
+        // Each transposed convolution costs what the convolution it mirrors does.
+        let enc_macs: u64 = layers[..5].iter().map(|l| l.op.macs()).sum();
+        let dec_macs: u64 = dec[1..].iter().map(|l| l.op.macs()).sum();
+        assert_eq!(enc_macs, dec_macs);
+        assert!(layers
+            .iter()
+            .filter(|l| l.name.starts_with("map"))
+            .all(|l| l.uses == 6));
+    }
+
+    #[test]
+    fn transposed_sizes_rebuild_the_input_image() {
+        let _g = crate::fixture::torch_lock();
+        for cfg in [ModelConfig::pilotnet(), ModelConfig::quick()] {
+            let layers = representation_layers(&cfg, 2).unwrap();
+            let Some(Layer {
+                op:
+                    Op::ConvT {
+                        cin,
+                        cout,
+                        k,
+                        s,
+                        h,
+                        w,
+                        pad,
+                    },
+                ..
+            }) = layers.last()
+            else {
+                panic!("last layer is a transposed convolution");
+            };
+            let x = Tensor::zeros([1, *cin, *h, *w], (Kind::Float, Device::Cpu));
+            let wt = Tensor::zeros([*cin, *cout, *k, *k], (Kind::Float, Device::Cpu));
+            let y = x.conv_transpose2d(&wt, None::<Tensor>, [*s, *s], [0, 0], *pad, 1, [1, 1]);
+            assert_eq!(y.size(), vec![1, 3, cfg.height(), cfg.width()]);
+        }
+    }
+
+    #[test]
+    fn timings_and_matmul_rate_are_measured() {
+        let _g = crate::fixture::torch_lock();
+        let cfg = ModelConfig {
+            variant: Variant::Quick,
+            ..ModelConfig::default()
+        };
+        for cl in [false, true] {
+            let t = layer_timings(&cfg, 2, 2, Device::Cpu, 1, cl).unwrap();
+            assert!(t
+                .iter()
+                .all(|l| l.ms_per_batch > 0.0 && l.gflops.is_finite()));
+            let share: f64 = t.iter().map(|l| l.share).sum();
+            assert!((share - 1.0).abs() < 1e-9);
+        }
+        assert!(matmul_gflops(64, 2, Device::Cpu) > 0.0);
+    }
+}

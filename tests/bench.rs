@@ -1,0 +1,110 @@
+//! The benchmark commands end to end: `bench loop` drives real simulators over a real Zenoh
+//! session and reports every row; `bench train` shows the allocator settings of
+//! `learner::alloc` at work (page faults with and without them).
+
+use equibridge_e2e::{bin, prefix};
+use std::process::Command;
+
+fn run(args: &[&str], env: &[(&str, &str)]) -> String {
+    let out = Command::new(bin())
+        .args(args)
+        .envs(env.iter().copied())
+        .output()
+        .expect("start equibridge");
+    let text = String::from_utf8_lossy(&out.stdout).to_string();
+    assert!(
+        out.status.success(),
+        "{args:?}: {}\n{text}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    text
+}
+
+/// Table rows of `| a | b | … |` lines that start with a number.
+fn rows(text: &str) -> Vec<Vec<String>> {
+    text.lines()
+        .filter(|l| l.starts_with("| ") && l[2..].starts_with(|c: char| c.is_ascii_digit()))
+        .map(|l| {
+            l.trim_matches('|')
+                .split('|')
+                .map(|c| c.trim().to_string())
+                .collect()
+        })
+        .collect()
+}
+
+#[test]
+fn bench_loop_runs_every_simulator_count() {
+    let p = prefix("bench-loop");
+    let out = run(
+        &[
+            "bench",
+            "loop",
+            "--sims",
+            "1,3",
+            "--variant",
+            "quick",
+            "--episodes",
+            "2",
+            "--steps",
+            "25",
+            "--device",
+            "cpu",
+            "--no-multicast-scouting",
+            "--prefix",
+            &p,
+        ],
+        &[],
+    );
+    let rows = rows(&out);
+    assert_eq!(rows.len(), 2, "{out}");
+    for (row, sims) in rows.iter().zip([1u64, 3]) {
+        assert_eq!(row[0].parse::<u64>().unwrap(), sims, "{out}");
+        // Every episode runs its 25 steps (the routes are far longer).
+        assert_eq!(row[1].parse::<u64>().unwrap(), sims * 2 * 25, "{out}");
+        let p50: f64 = row[4].parse().unwrap_or_else(|_| panic!("p50 in {out}"));
+        let p99: f64 = row[5].parse().unwrap_or_else(|_| panic!("p99 in {out}"));
+        assert!(p50 > 0.0 && p99 >= p50, "{out}");
+    }
+}
+
+#[test]
+fn training_keeps_freed_memory_instead_of_faulting_it_in_again() {
+    let faults = |env: &[(&str, &str)]| -> (i64, String) {
+        let out = run(
+            &[
+                "bench",
+                "train",
+                "--device",
+                "cpu",
+                "--variants",
+                "pilotnet",
+                "--repr-steps",
+                "3",
+                "--threads",
+                "2",
+            ],
+            env,
+        );
+        let line = out
+            .lines()
+            .find(|l| l.starts_with("process: "))
+            .unwrap_or_else(|| panic!("no process line in {out}"))
+            .to_string();
+        let n = line["process: ".len()..]
+            .split_whitespace()
+            .next()
+            .and_then(|n| n.parse().ok())
+            .unwrap_or_else(|| panic!("{line}"));
+        (n, line)
+    };
+    let (kept, kept_line) = faults(&[]);
+    let (default, default_line) = faults(&[("EQUIBRIDGE_MALLOC", "default")]);
+    assert!(kept_line.contains("freed memory kept"), "{kept_line}");
+    assert!(default_line.contains("glibc defaults"), "{default_line}");
+    // Measured: about 0.45 M against 6.4 M for the full benchmark.
+    assert!(
+        kept * 3 < default,
+        "kept: {kept_line}\ndefault: {default_line}"
+    );
+}
