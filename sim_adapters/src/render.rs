@@ -224,6 +224,15 @@ impl Prim {
         }
     }
 
+    /// Lowest point.
+    fn bottom(&self) -> f32 {
+        match self.shape {
+            Shape::Box { centre, half, .. } => centre.z - half.z,
+            Shape::Cylinder { z0, .. } | Shape::Cone { z0, .. } => z0,
+            Shape::Sphere { centre, radius } => centre.z - radius,
+        }
+    }
+
     /// Horizontal bounds and top.
     fn bounds(&self) -> (Vec2, Vec2, f32) {
         match self.shape {
@@ -419,6 +428,11 @@ struct Grid {
     /// Bounding circle and top of each primitive (cx, cy, r, ztop), tested before the exact
     /// intersection because most candidates are misses.
     bound: Vec<[f32; 4]>,
+    /// Bottom of each primitive; each cell lists its items lowest first, so a ray that stays
+    /// below an item along the whole cell stops reading the cell there. In flight the trail runs
+    /// through the cells every forward ray walks, at the camera's height, while most rays
+    /// descend to the ground beneath it: 44 candidates per ray read before, in both themes.
+    bottom: Vec<f32>,
 }
 
 impl Grid {
@@ -477,6 +491,12 @@ impl Grid {
                 }
             }
         }
+        // Lowest first, so a walk stops reading a cell at the first item above the ray.
+        let bottoms: Vec<f32> = prims.iter().map(Prim::bottom).collect();
+        for c in 0..ncell {
+            items[start[c] as usize..start[c + 1] as usize]
+                .sort_by(|&p, &q| bottoms[p as usize].total_cmp(&bottoms[q as usize]));
+        }
         let bound = bounds
             .iter()
             .map(|(a, b, z)| {
@@ -485,6 +505,7 @@ impl Grid {
             })
             .collect();
         Grid {
+            bottom: bottoms,
             x0: lo.x,
             y0: lo.y,
             cs,
@@ -612,13 +633,17 @@ impl Grid {
                 }
             }
             let (a, b) = (self.start[c] as usize, self.start[c + 1] as usize);
-            let z_low = if d.z > 0.0 {
-                z_in
+            let z_out = o.z + d.z * exit.min(best);
+            let (z_low, z_high) = if d.z > 0.0 {
+                (z_in, z_out)
             } else {
-                o.z + d.z * exit.min(best)
+                (z_out, z_in)
             };
             if a != b && z_low <= self.top[c] {
                 for &k in &self.items[a..b] {
+                    if z_high < self.bottom[k as usize] {
+                        break;
+                    }
                     let [cx, cy, r, ztop] = self.bound[k as usize];
                     let wx = cx - o.x;
                     let wy = cy - o.y;
@@ -1323,6 +1348,90 @@ mod tests {
                 (None, None) => {}
                 other => panic!("ray {k}: {other:?}"),
             }
+        }
+    }
+
+    /// Where the walk spends its time in the simulators' own frames: `cargo test --release -p
+    /// equibridge-sim ray_statistics -- --ignored --nocapture`.
+    #[test]
+    #[ignore]
+    fn ray_statistics() {
+        use crate::simulator::{EpisodeConfig, Simulator};
+        for (family, theme) in [
+            (bridge::wire::Family::Ground, "rural"),
+            (bridge::wire::Family::Ground, "urban"),
+            (bridge::wire::Family::Flying, "park"),
+            (bridge::wire::Family::Flying, "city"),
+        ] {
+            let rig = crate::default_rig(family);
+            let (scene, cams, pose): (Scene, Vec<Camera>, VehiclePose) = match family {
+                bridge::wire::Family::Flying => {
+                    let mut f = crate::FlyingSim::new(rig);
+                    f.reset(&EpisodeConfig {
+                        seed: 1,
+                        theme: theme.into(),
+                        speed: 8.0,
+                        noise_seed: 1,
+                    })
+                    .unwrap();
+                    for _ in 0..40 {
+                        let a = f.expert_action();
+                        f.step(&a);
+                    }
+                    (
+                        f.scene().clone(),
+                        f.render_cameras().to_vec(),
+                        f.vehicle_pose(),
+                    )
+                }
+                _ => {
+                    let mut g = crate::GroundSim::new(rig);
+                    g.reset(&EpisodeConfig {
+                        seed: 1,
+                        theme: theme.into(),
+                        speed: 8.0,
+                        noise_seed: 1,
+                    })
+                    .unwrap();
+                    for _ in 0..40 {
+                        let a = g.expert_action();
+                        g.step(&a);
+                    }
+                    (
+                        g.scene().clone(),
+                        g.render_cameras().to_vec(),
+                        g.vehicle_pose(),
+                    )
+                }
+            };
+            let cam = &cams[0];
+            let o = cam.origin(&pose);
+            let (s, c) = pose.yaw.sin_cos();
+            let (mut steps, mut rays, mut hits, mut sky) = (0u64, 0u64, 0u64, 0u64);
+            for b in &cam.dirs {
+                let d = Vec3::new(c * b.x - s * b.y, s * b.x + c * b.y, b.z);
+                let t_ground = if d.z < -1e-6 {
+                    -o.z / d.z
+                } else {
+                    f32::INFINITY
+                };
+                let (h, n) = scene.grid.walk(
+                    &scene.prims,
+                    o,
+                    d,
+                    t_ground.min(0.85 * scene.atmosphere.fog_far),
+                );
+                steps += n as u64;
+                rays += 1;
+                hits += h.is_some() as u64;
+                sky += (d.z >= 0.0) as u64;
+            }
+            println!(
+                "{theme}: {} prims, grid {}x{} cells of {} m; per ray: {:.1} steps; {:.0}% hit a prim, {:.0}% look up",
+                scene.prims.len(), scene.grid.nx, scene.grid.ny, scene.grid.cs,
+                steps as f64 / rays as f64,
+                100.0 * hits as f64 / rays as f64, 100.0 * sky as f64 / rays as f64
+            );
         }
     }
 

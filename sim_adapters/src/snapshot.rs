@@ -85,6 +85,19 @@ pub fn write_rig_snapshot(
     rig: &RigConfig,
     scale: u32,
 ) -> Result<(), SnapshotError> {
+    rig_snapshot(family, theme, seed, progress, rig, scale)?.save(path)?;
+    Ok(())
+}
+
+/// [`write_rig_snapshot`]'s picture, in memory.
+pub fn rig_snapshot(
+    family: Family,
+    theme: &str,
+    seed: u64,
+    progress: f32,
+    rig: &RigConfig,
+    scale: u32,
+) -> Result<image::RgbImage, SnapshotError> {
     let speed = crate::rig::default_speed(family);
     let cfg = EpisodeConfig {
         seed,
@@ -111,8 +124,7 @@ pub fn write_rig_snapshot(
     let mut out = vec![Vec::new(); names.len()];
     sim.render(&mut out);
     let spec = sim.image_spec();
-    compose_rig(&out, &names, spec.width, spec.height, scale).save(path)?;
-    Ok(())
+    Ok(compose_rig(&out, &names, spec.width, spec.height, scale))
 }
 
 #[cfg(test)]
@@ -144,6 +156,57 @@ mod tests {
             )
             .expect("snapshot");
         }
+    }
+
+    /// Frames rendered now against frames stored in `sim_adapters/golden/` (re-bless with
+    /// `EQUIBRIDGE_BLESS=1` after a deliberate change of the scenes): a renderer made faster
+    /// must draw the same pictures. The docs' four views plus one more route per family, far
+    /// along it. Tolerance: mean difference under 0.5 of a level, 99.5 % of the channel values
+    /// within 8 levels (exact ties between primitives may resolve another way).
+    #[test]
+    fn frames_match_the_stored_ones() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("golden");
+        let bless = std::env::var("EQUIBRIDGE_BLESS").is_ok_and(|v| v == "1");
+        let mut failures = Vec::new();
+        for (family, theme, seed, progress) in [
+            (Family::Ground, "rural", 1u64, 0.1f32),
+            (Family::Ground, "urban", 1, 0.1),
+            (Family::Flying, "park", 1, 0.05),
+            (Family::Flying, "city", 1, 0.05),
+            (Family::Ground, "rural", 23, 0.6),
+            (Family::Flying, "park", 23, 0.6),
+        ] {
+            let file = dir.join(format!("{family}-{theme}-{seed}.png"));
+            let now = rig_snapshot(family, theme, seed, progress, &default_rig(family), 1)
+                .expect("snapshot");
+            if bless {
+                std::fs::create_dir_all(&dir).expect("golden folder");
+                now.save(&file).expect("write golden frame");
+                continue;
+            }
+            let stored = image::open(&file)
+                .unwrap_or_else(|e| {
+                    panic!("{}: {e} (bless with EQUIBRIDGE_BLESS=1)", file.display())
+                })
+                .to_rgb8();
+            assert_eq!(stored.dimensions(), now.dimensions(), "{}", file.display());
+            let diffs: Vec<u32> = stored
+                .as_raw()
+                .iter()
+                .zip(now.as_raw())
+                .map(|(&a, &b)| (a as i32 - b as i32).unsigned_abs())
+                .collect();
+            let mean = diffs.iter().sum::<u32>() as f64 / diffs.len() as f64;
+            let far = diffs.iter().filter(|&&d| d > 8).count() as f64 / diffs.len() as f64;
+            if mean >= 0.5 || far > 0.005 {
+                failures.push(format!(
+                    "{}: mean difference {mean:.3}, {:.2} % beyond 8 levels",
+                    file.display(),
+                    far * 100.0
+                ));
+            }
+        }
+        assert!(failures.is_empty(), "{}", failures.join("\n"));
     }
 
     #[test]
