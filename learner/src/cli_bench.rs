@@ -36,6 +36,10 @@ pub struct LoopArgs {
     /// torch intra-op threads (default: libtorch's choice).
     #[arg(long)]
     pub threads: Option<i32>,
+    /// How long the learner waits for more simulators' frames before running inference on
+    /// the batch it has (the run's `PoolConfig::batch_window`).
+    #[arg(long, default_value_t = 3.0)]
+    pub batch_window_ms: f64,
     #[command(flatten)]
     pub zenoh: ZenohArgs,
 }
@@ -74,14 +78,15 @@ pub async fn run(args: LoopArgs) -> Result<()> {
         .await
         .map_err(|e| anyhow::anyhow!("closing session: {e}"))?;
     println!(
-        "closed loop: {} simulators in lockstep, {} at {}×{} on {device:?} ({} torch threads), {} episodes × {} steps per simulator",
+        "closed loop: {} simulators in lockstep, {} at {}×{} on {device:?} ({} torch threads), {} episodes × {} steps per simulator, batch window {} ms",
         args.family,
         args.variant,
         model.height(),
         model.width(),
         tch::get_num_threads(),
         args.episodes,
-        args.steps
+        args.steps,
+        args.batch_window_ms
     );
     println!(
         "| simulators | steps | wall s | steps/s | frame → action p50 ms | p99 ms | late actions |"
@@ -128,7 +133,11 @@ async fn one_round(
         ac.max_steps = args.steps.max(1);
         stats.push(tasks.spawn(session, ks, family, ac)?);
     }
-    let mut pool = SimPool::new(session, ks, family, PoolConfig::default()).await?;
+    let pool_cfg = PoolConfig {
+        batch_window: Duration::from_secs_f64(args.batch_window_ms.max(0.0) * 1e-3),
+        ..PoolConfig::default()
+    };
+    let mut pool = SimPool::new(session, ks, family, pool_cfg).await?;
     pool.wait_for(n, Duration::from_secs(30)).await?;
     let probe = sim_adapters::builtin(family, sim_adapters::default_rig(family));
     let n_actions = probe.actions().len() as i64;
