@@ -1364,20 +1364,24 @@ mod tests {
             (bridge::wire::Family::Flying, "city"),
         ] {
             let rig = crate::default_rig(family);
+            // Forty expert steps into route 1, where the docs' snapshots also look.
+            let drive = |sim: &mut dyn Simulator| {
+                let cfg = EpisodeConfig {
+                    seed: 1,
+                    theme: theme.into(),
+                    speed: 8.0,
+                    noise_seed: 1,
+                };
+                sim.reset(&cfg).expect("a built-in theme");
+                for _ in 0..40 {
+                    let a = sim.expert_action();
+                    sim.step(&a);
+                }
+            };
             let (scene, cams, pose): (Scene, Vec<Camera>, VehiclePose) = match family {
                 bridge::wire::Family::Flying => {
                     let mut f = crate::FlyingSim::new(rig);
-                    f.reset(&EpisodeConfig {
-                        seed: 1,
-                        theme: theme.into(),
-                        speed: 8.0,
-                        noise_seed: 1,
-                    })
-                    .unwrap();
-                    for _ in 0..40 {
-                        let a = f.expert_action();
-                        f.step(&a);
-                    }
+                    drive(&mut f);
                     (
                         f.scene().clone(),
                         f.render_cameras().to_vec(),
@@ -1386,17 +1390,7 @@ mod tests {
                 }
                 _ => {
                     let mut g = crate::GroundSim::new(rig);
-                    g.reset(&EpisodeConfig {
-                        seed: 1,
-                        theme: theme.into(),
-                        speed: 8.0,
-                        noise_seed: 1,
-                    })
-                    .unwrap();
-                    for _ in 0..40 {
-                        let a = g.expert_action();
-                        g.step(&a);
-                    }
+                    drive(&mut g);
                     (
                         g.scene().clone(),
                         g.render_cameras().to_vec(),
