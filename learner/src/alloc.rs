@@ -9,13 +9,19 @@
 /// Environment variable that leaves glibc's defaults alone when set to `default`.
 pub const ENV: &str = "EQUIBRIDGE_MALLOC";
 
+static APPLIED: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
 /// Keeps freed memory in the process for reuse (glibc only; elsewhere a no-op). Call first
 /// thing in `main`, before any thread starts. Returns whether the settings were applied.
 pub fn keep_freed_memory() -> bool {
-    if std::env::var(ENV).is_ok_and(|v| v == "default") {
-        return false;
-    }
-    apply()
+    let applied = !std::env::var(ENV).is_ok_and(|v| v == "default") && apply();
+    APPLIED.store(applied, std::sync::atomic::Ordering::Relaxed);
+    applied
+}
+
+/// Whether [`keep_freed_memory`] applied its settings in this process.
+pub fn keeps_freed_memory() -> bool {
+    APPLIED.load(std::sync::atomic::Ordering::Relaxed)
 }
 
 #[cfg(all(target_os = "linux", target_env = "gnu"))]

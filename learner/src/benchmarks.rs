@@ -5,7 +5,7 @@
 //! `scripts/bench-pytorch` runs the same models and batch sizes in PyTorch for comparison.
 
 use crate::error::Result;
-use crate::flops::{self, LayerTiming};
+use crate::flops::{self, sync, LayerTiming};
 use crate::losses::{policy_loss, representation_losses, LossWeights};
 use crate::models::{u8_hwc_to_float, ModelConfig, RepresentationModel, Variant};
 use crate::optim::{Adam, AdamConfig};
@@ -172,12 +172,6 @@ impl fmt::Display for BenchReport {
 fn random_bytes(n: usize, seed: u64) -> Vec<u8> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     (0..n).map(|_| rng.gen()).collect()
-}
-
-fn sync(device: Device) {
-    if let Device::Cuda(i) = device {
-        tch::Cuda::synchronize(i as i64);
-    }
 }
 
 fn median(mut v: Vec<f64>) -> f64 {

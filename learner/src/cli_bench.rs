@@ -139,10 +139,16 @@ async fn one_round(
     };
     let mut pool = SimPool::new(session, ks, family, pool_cfg).await?;
     pool.wait_for(n, Duration::from_secs(30)).await?;
-    let probe = sim_adapters::builtin(family, sim_adapters::default_rig(family));
-    let n_actions = probe.actions().len() as i64;
-    let theme = probe
-        .themes()
+    // What the simulators declared: the pool fetched every SimInfo when they joined.
+    let info = pool
+        .sim_infos()
+        .into_iter()
+        .next()
+        .context("no simulator joined")?;
+    let n_actions = info.actions.len() as i64;
+    let theme = info
+        .episode
+        .themes
         .first()
         .cloned()
         .context("the simulator lists no theme")?;

@@ -10,7 +10,7 @@
 //! percent of the total at these sizes.
 
 use crate::error::Result;
-use crate::models::ModelConfig;
+use crate::models::{ConvGeom, ModelConfig};
 use std::fmt;
 use std::time::Instant;
 use tch::{Device, Kind, Tensor};
@@ -18,50 +18,27 @@ use tch::{Device, Kind, Tensor};
 /// The operation of one layer, with the sizes of one application.
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
 pub enum Op {
-    /// `cin → cout`, `k × k` kernel, stride `s`, input `h × w`.
-    Conv {
-        cin: i64,
-        cout: i64,
-        k: i64,
-        s: i64,
-        h: i64,
-        w: i64,
-    },
-    /// The transposed convolution that inverts a `Conv` with these sizes (input `h × w` is the
-    /// small side), with its output padding.
-    ConvT {
-        cin: i64,
-        cout: i64,
-        k: i64,
-        s: i64,
-        h: i64,
-        w: i64,
-        pad: [i64; 2],
-    },
+    Conv(ConvGeom),
+    /// The transposed convolution that inverts this convolution: from its output size back to
+    /// its input size, `cout → cin` channels.
+    ConvT(ConvGeom),
     /// `inputs → outputs`.
-    Linear { inputs: i64, outputs: i64 },
+    Linear {
+        inputs: i64,
+        outputs: i64,
+    },
 }
 
 impl Op {
     /// Multiply-adds of one application.
     pub fn macs(&self) -> u64 {
         let v = match *self {
-            Op::Conv {
-                cin,
-                cout,
-                k,
-                s,
-                h,
-                w,
-            } => {
-                let (ho, wo) = ((h - k) / s + 1, (w - k) / s + 1);
-                cout * ho * wo * cin * k * k
+            // A transposed convolution scatters a k×k stamp from every input pixel: the same
+            // work as the convolution it mirrors.
+            Op::Conv(g) | Op::ConvT(g) => {
+                let (ho, wo) = g.out_size();
+                g.cout * ho * wo * g.cin * g.k * g.k
             }
-            // Every input pixel scatters a cin → cout k×k stamp: the same work as the
-            // convolution it mirrors.
-            Op::ConvT {
-                cin, cout, k, h, w, ..
-            } => cin * h * w * cout * k * k,
             Op::Linear { inputs, outputs } => inputs * outputs,
         };
         v as u64
@@ -71,26 +48,26 @@ impl Op {
 impl fmt::Display for Op {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match *self {
-            Op::Conv {
+            Op::Conv(ConvGeom {
                 cin,
                 cout,
                 k,
                 s,
                 h,
                 w,
-            } => {
+            }) => {
                 write!(f, "conv {cin}→{cout} {k}×{k}/{s} at {h}×{w}")
             }
-            Op::ConvT {
-                cin,
-                cout,
-                k,
-                s,
-                h,
-                w,
-                ..
-            } => {
-                write!(f, "deconv {cin}→{cout} {k}×{k}/{s} from {h}×{w}")
+            Op::ConvT(g) => {
+                let (h, w) = g.out_size();
+                write!(
+                    f,
+                    "deconv {}→{} {k}×{k}/{s} from {h}×{w}",
+                    g.cout,
+                    g.cin,
+                    k = g.k,
+                    s = g.s
+                )
             }
             Op::Linear { inputs, outputs } => write!(f, "linear {inputs}→{outputs}"),
         }
@@ -125,27 +102,17 @@ impl Layer {
 pub fn representation_layers(cfg: &ModelConfig, n_cams: usize) -> Result<Vec<Layer>> {
     let n = n_cams as u64;
     let pairs = n * n.saturating_sub(1);
-    let sizes = cfg.feature_sizes()?;
-    let convs = cfg.variant.conv_layers();
-    let mut layers = Vec::new();
-    let mut cin = 3;
-    for (i, &(c, k, s)) in convs.iter().enumerate() {
-        let (h, w) = sizes[i];
-        layers.push(Layer {
+    let convs = cfg.encoder_convs()?;
+    let mut layers: Vec<Layer> = convs
+        .iter()
+        .enumerate()
+        .map(|(i, &g)| Layer {
             name: format!("encoder conv{i}"),
-            op: Op::Conv {
-                cin,
-                cout: c,
-                k,
-                s,
-                h,
-                w,
-            },
+            op: Op::Conv(g),
             uses: n,
             input_grad: i > 0,
-        });
-        cin = c;
-    }
+        })
+        .collect();
     let flat = cfg.flat_dim()?;
     let d = cfg.embedding();
     layers.push(Layer {
@@ -191,22 +158,10 @@ pub fn representation_layers(cfg: &ModelConfig, n_cams: usize) -> Result<Vec<Lay
         uses: decodes,
         input_grad: true,
     });
-    for (l, idx) in (0..convs.len()).rev().enumerate() {
-        let (c, k, s) = convs[idx];
-        let cout = if idx == 0 { 3 } else { convs[idx - 1].0 };
-        let (h, w) = sizes[idx + 1];
-        let (ht, wt) = sizes[idx];
+    for (l, &g) in convs.iter().rev().enumerate() {
         layers.push(Layer {
             name: format!("decoder deconv{l}"),
-            op: Op::ConvT {
-                cin: c,
-                cout,
-                k,
-                s,
-                h,
-                w,
-                pad: [ht - ((h - 1) * s + k), wt - ((w - 1) * s + k)],
-            },
+            op: Op::ConvT(g),
             uses: decodes,
             input_grad: true,
         });
@@ -229,7 +184,8 @@ pub struct LayerTiming {
     pub gflops: f64,
 }
 
-fn sync(device: Device) {
+/// Waits for queued CUDA work, so that timings cover it (nothing to wait for on the CPU).
+pub(crate) fn sync(device: Device) {
     if let Device::Cuda(i) = device {
         tch::Cuda::synchronize(i as i64);
     }
@@ -272,14 +228,14 @@ pub fn time_layer(
         }
     };
     let step: Box<dyn FnMut()> = match layer.op {
-        Op::Conv {
+        Op::Conv(ConvGeom {
             cin,
             cout,
             k,
             s,
             h,
             w,
-        } => {
+        }) => {
             let x = nhwc(Tensor::rand([m, cin, h, w], opts)).set_requires_grad(layer.input_grad);
             let wt = nhwc(Tensor::randn([cout, cin, k, k], opts) * 0.05).set_requires_grad(true);
             let b = Tensor::zeros([cout], opts).set_requires_grad(true);
@@ -288,18 +244,13 @@ pub fn time_layer(
                 y.sum(Kind::Float).backward();
             })
         }
-        Op::ConvT {
-            cin,
-            cout,
-            k,
-            s,
-            h,
-            w,
-            pad,
-        } => {
-            let x = nhwc(Tensor::rand([m, cin, h, w], opts)).set_requires_grad(true);
-            let wt = nhwc(Tensor::randn([cin, cout, k, k], opts) * 0.05).set_requires_grad(true);
-            let b = Tensor::zeros([cout], opts).set_requires_grad(true);
+        Op::ConvT(g) => {
+            let (h, w) = g.out_size();
+            let x = nhwc(Tensor::rand([m, g.cout, h, w], opts)).set_requires_grad(true);
+            let wt =
+                nhwc(Tensor::randn([g.cout, g.cin, g.k, g.k], opts) * 0.05).set_requires_grad(true);
+            let b = Tensor::zeros([g.cin], opts).set_requires_grad(true);
+            let (s, pad) = (g.s, g.transposed_padding());
             Box::new(move || {
                 let y = x.conv_transpose2d(&wt, Some(&b), [s, s], [0, 0], pad, 1, [1, 1]);
                 y.sum(Kind::Float).backward();
@@ -405,24 +356,16 @@ mod tests {
         for cfg in [ModelConfig::pilotnet(), ModelConfig::quick()] {
             let layers = representation_layers(&cfg, 2).unwrap();
             let Some(Layer {
-                op:
-                    Op::ConvT {
-                        cin,
-                        cout,
-                        k,
-                        s,
-                        h,
-                        w,
-                        pad,
-                    },
-                ..
+                op: Op::ConvT(g), ..
             }) = layers.last()
             else {
                 panic!("last layer is a transposed convolution");
             };
-            let x = Tensor::zeros([1, *cin, *h, *w], (Kind::Float, Device::Cpu));
-            let wt = Tensor::zeros([*cin, *cout, *k, *k], (Kind::Float, Device::Cpu));
-            let y = x.conv_transpose2d(&wt, None::<Tensor>, [*s, *s], [0, 0], *pad, 1, [1, 1]);
+            let (h, w) = g.out_size();
+            let x = Tensor::zeros([1, g.cout, h, w], (Kind::Float, Device::Cpu));
+            let wt = Tensor::zeros([g.cout, g.cin, g.k, g.k], (Kind::Float, Device::Cpu));
+            let pad = g.transposed_padding();
+            let y = x.conv_transpose2d(&wt, None::<Tensor>, [g.s, g.s], [0, 0], pad, 1, [1, 1]);
             assert_eq!(y.size(), vec![1, 3, cfg.height(), cfg.width()]);
         }
     }

@@ -180,14 +180,8 @@ fn init_tracing() {
 
 /// Errors end the process with one message (the chain of causes on one line) and exit code
 /// 1, never with a stack trace, whatever `RUST_BACKTRACE` says.
-/// Whether `main` set the allocator to keep freed memory (see `learner::alloc`).
-static KEPT_FREED_MEMORY: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
-
 fn main() -> std::process::ExitCode {
-    KEPT_FREED_MEMORY.store(
-        learner::alloc::keep_freed_memory(),
-        std::sync::atomic::Ordering::Relaxed,
-    );
+    learner::alloc::keep_freed_memory();
     match run_cli() {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {
@@ -355,7 +349,7 @@ async fn bench(what: BenchCommand) -> Result<()> {
             } else {
                 println!("{report}");
                 if let Some((faults, sys)) = learner::alloc::process_faults() {
-                    let kept = KEPT_FREED_MEMORY.load(std::sync::atomic::Ordering::Relaxed);
+                    let kept = learner::alloc::keeps_freed_memory();
                     println!(
                         "process: {faults} minor page faults, {sys:.1} s system time; allocator: {}",
                         if kept {

@@ -174,6 +174,30 @@ impl ModelConfig {
         }
         Ok(sizes)
     }
+    /// The encoder's convolutions in order, each with the size it sees; the decoder inverts
+    /// them in reverse order.
+    pub fn encoder_convs(&self) -> Result<Vec<ConvGeom>> {
+        let sizes = self.feature_sizes()?;
+        let mut cin = 3;
+        Ok(self
+            .variant
+            .conv_layers()
+            .iter()
+            .zip(&sizes)
+            .map(|(&(cout, k, s), &(h, w))| {
+                let g = ConvGeom {
+                    cin,
+                    cout,
+                    k,
+                    s,
+                    h,
+                    w,
+                };
+                cin = cout;
+                g
+            })
+            .collect())
+    }
     /// Channels × height × width of the flattened conv output (1152 for PilotNet at 66×200).
     pub fn flat_dim(&self) -> Result<i64> {
         let (h, w) = *self.feature_sizes()?.last().expect("non-empty");
@@ -198,6 +222,37 @@ impl ModelConfig {
     /// Bytes of one H×W×3 image at the model's input size.
     pub fn image_bytes(&self) -> usize {
         (self.height() * self.width() * 3) as usize
+    }
+}
+
+/// One unpadded convolution: `cin → cout`, `k × k` kernel, stride `s`, on an `h × w` input.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+pub struct ConvGeom {
+    pub cin: i64,
+    pub cout: i64,
+    pub k: i64,
+    pub s: i64,
+    pub h: i64,
+    pub w: i64,
+}
+
+impl ConvGeom {
+    /// Output `(h, w)`.
+    pub fn out_size(&self) -> (i64, i64) {
+        (
+            (self.h - self.k) / self.s + 1,
+            (self.w - self.k) / self.s + 1,
+        )
+    }
+    /// Output padding of the transposed convolution that maps this one's output back to
+    /// exactly its input size. The convolution floors `(h - k) / s`, so the remainder is in
+    /// `[0, s)`: always a valid padding.
+    pub fn transposed_padding(&self) -> [i64; 2] {
+        let (ho, wo) = self.out_size();
+        [
+            self.h - ((ho - 1) * self.s + self.k),
+            self.w - ((wo - 1) * self.s + self.k),
+        ]
     }
 }
 
@@ -327,40 +382,37 @@ pub struct Decoder {
 
 impl Decoder {
     pub fn new(p: &nn::Path, cfg: &ModelConfig) -> Result<Self> {
-        let sizes = cfg.feature_sizes()?;
-        let convs = cfg.variant.conv_layers();
-        let (h_last, w_last) = *sizes.last().expect("non-empty");
-        let c_last = convs.last().expect("non-empty").0;
+        let convs = cfg.encoder_convs()?;
+        let last = convs.last().expect("every variant has convolutions");
+        let (h_last, w_last) = last.out_size();
+        let c_last = last.cout;
         let fc = nn::linear(
             p / "fc",
             cfg.embedding(),
             c_last * h_last * w_last,
             Default::default(),
         );
-        let mut layers = Vec::new();
         // Layer l of the decoder inverts encoder conv (n-1-l).
-        for (l, idx) in (0..convs.len()).rev().enumerate() {
-            let (cin, k, s) = convs[idx];
-            let cout = if idx == 0 { 3 } else { convs[idx - 1].0 };
-            let (hi, wi) = sizes[idx + 1];
-            let (ht, wt) = sizes[idx];
-            let op = [ht - ((hi - 1) * s + k), wt - ((wi - 1) * s + k)];
-            // The encoder floors (h - k) / s, so the remainder is in [0, s): a valid padding.
-            debug_assert!(op.iter().all(|&o| (0..s.max(1)).contains(&o)));
-            let q = p / format!("deconv{l}");
-            let ws = q.var(
-                "weight",
-                &[cin, cout, k, k],
-                nn::init::DEFAULT_KAIMING_UNIFORM,
-            );
-            let bs = q.var("bias", &[cout], nn::Init::Const(0.0));
-            layers.push(ConvT {
-                ws,
-                bs,
-                stride: s,
-                output_padding: op,
-            });
-        }
+        let layers = convs
+            .iter()
+            .rev()
+            .enumerate()
+            .map(|(l, g)| {
+                let q = p / format!("deconv{l}");
+                let ws = q.var(
+                    "weight",
+                    &[g.cout, g.cin, g.k, g.k],
+                    nn::init::DEFAULT_KAIMING_UNIFORM,
+                );
+                let bs = q.var("bias", &[g.cin], nn::Init::Const(0.0));
+                ConvT {
+                    ws,
+                    bs,
+                    stride: g.s,
+                    output_padding: g.transposed_padding(),
+                }
+            })
+            .collect();
         let image_bias = p.var(
             "image_bias",
             &[3, cfg.height(), cfg.width()],

@@ -1012,10 +1012,9 @@ impl Scene {
         c.lerp(self.atmosphere.horizon, f)
     }
 
-    /// Colour seen along the unit ray `o + t·d`.
+    /// Where the ray `o + t·d` meets the ground, and how far primitives are looked for.
     #[inline]
-    pub fn trace(&self, o: Vec3, d: Vec3) -> Vec3 {
-        let far = self.atmosphere.fog_far;
+    fn ground_and_limit(&self, o: Vec3, d: Vec3) -> (f32, f32) {
         let t_ground = if d.z < -1e-6 {
             -o.z / d.z
         } else {
@@ -1023,7 +1022,14 @@ impl Scene {
         };
         // Objects beyond 85% of the fog distance are over 94% fog: not tracing them there saves
         // a sixth of the grid walk and is invisible in 8-bit colour next to the fogged ground.
-        let t_lim = t_ground.min(0.85 * far);
+        (t_ground, t_ground.min(0.85 * self.atmosphere.fog_far))
+    }
+
+    /// Colour seen along the unit ray `o + t·d`.
+    #[inline]
+    pub fn trace(&self, o: Vec3, d: Vec3) -> Vec3 {
+        let far = self.atmosphere.fog_far;
+        let (t_ground, t_lim) = self.ground_and_limit(o, d);
         if let Some((t, n, k)) = self.grid.trace(&self.prims, o, d, t_lim) {
             let p = o + d * t;
             self.fog(self.shade_prim(k, p, n), t)
@@ -1404,17 +1410,8 @@ mod tests {
             let (mut steps, mut rays, mut hits, mut sky) = (0u64, 0u64, 0u64, 0u64);
             for b in &cam.dirs {
                 let d = Vec3::new(c * b.x - s * b.y, s * b.x + c * b.y, b.z);
-                let t_ground = if d.z < -1e-6 {
-                    -o.z / d.z
-                } else {
-                    f32::INFINITY
-                };
-                let (h, n) = scene.grid.walk(
-                    &scene.prims,
-                    o,
-                    d,
-                    t_ground.min(0.85 * scene.atmosphere.fog_far),
-                );
+                let (_, t_lim) = scene.ground_and_limit(o, d);
+                let (h, n) = scene.grid.walk(&scene.prims, o, d, t_lim);
                 steps += n as u64;
                 rays += 1;
                 hits += h.is_some() as u64;
