@@ -36,6 +36,42 @@ impl std::fmt::Display for Family {
     }
 }
 
+/// Where a simulator's label corrections come from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum LabelSource {
+    /// The simulator's own expert: its action for a vehicle standing where that camera is (on
+    /// a straight stretch, heading along the path, at the family's default speed), less its
+    /// action on the path. Consistent with the rig's offsets and with what the expert does.
+    #[default]
+    Expert,
+    /// The paper's constants, fitted to its own vehicles and rigs: ground steering ±0.05;
+    /// flying δyaw ±0.03 rad, δz ±0.5 m.
+    Paper,
+}
+
+impl LabelSource {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            LabelSource::Expert => "expert",
+            LabelSource::Paper => "paper",
+        }
+    }
+}
+
+impl std::str::FromStr for LabelSource {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "expert" => Ok(LabelSource::Expert),
+            "paper" => Ok(LabelSource::Paper),
+            o => Err(format!(
+                "unknown label source {o:?} (expected expert or paper)"
+            )),
+        }
+    }
+}
+
 impl std::str::FromStr for Family {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, Self::Err> {

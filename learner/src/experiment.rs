@@ -111,7 +111,7 @@ pub struct SimsConfig {
     pub camera_offset: Option<f32>,
     /// Label corrections the embedded simulators declare: `expert` (each simulator's expert
     /// response to a camera's displacement) or `paper` (the paper's constants).
-    pub labels: sim_adapters::LabelSource,
+    pub labels: bridge::wire::LabelSource,
     pub deadline_ms: u64,
     /// How long to wait for simulators to appear, s.
     pub discovery_timeout_s: f64,
@@ -161,7 +161,7 @@ impl Default for SimsConfig {
         SimsConfig {
             per_family: 2,
             camera_offset: None,
-            labels: sim_adapters::LabelSource::Expert,
+            labels: bridge::wire::LabelSource::Expert,
             deadline_ms: 5000,
             discovery_timeout_s: 30.0,
             stall_timeout_s: 20.0,

@@ -1,5 +1,6 @@
 //! The `Simulator` trait: everything the adapter loop needs from a simulator, and nothing of Zenoh.
 
+pub use bridge::wire::LabelSource;
 use bridge::wire::{ActionSpec, CameraInfo, Family, ImageSpec, VehicleState};
 
 /// Why a simulator refused a request.
@@ -9,6 +10,9 @@ pub enum SimError {
     UnknownTheme(String, Vec<String>),
     #[error("invalid setting {name}: {reason}")]
     InvalidSetting { name: String, reason: String },
+    /// The simulator could not advance; the adapter ends the episode.
+    #[error("step failed: {0}")]
+    StepFailed(String),
 }
 
 /// Settings of one episode, already validated against the simulator's ranges by the caller
@@ -36,39 +40,33 @@ pub struct RigConfig {
     pub labels: LabelSource,
 }
 
-/// Where a simulator's label corrections come from.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum LabelSource {
-    /// The simulator's own expert: its action for a vehicle standing where that camera is (on
-    /// a straight stretch, heading along the path, at the family's default speed), less its
-    /// action on the path. Consistent with the rig's offsets and with what the expert does.
-    #[default]
-    Expert,
-    /// The paper's constants, fitted to its own vehicles and rigs: ground steering ±0.05;
-    /// flying δyaw ±0.03 rad, δz ±0.5 m.
-    Paper,
-}
-
-impl LabelSource {
-    pub fn as_str(self) -> &'static str {
-        match self {
-            LabelSource::Expert => "expert",
-            LabelSource::Paper => "paper",
+impl RigConfig {
+    /// Checks a rig before a simulator rebuilds its cameras from it.
+    pub fn validate(&self) -> Result<(), SimError> {
+        let rig = self;
+        let bad = |name: &str, reason: String| SimError::InvalidSetting {
+            name: name.into(),
+            reason,
+        };
+        if !(rig.camera_offset.is_finite() && (0.0..=3.0).contains(&rig.camera_offset)) {
+            return Err(bad(
+                "camera_offset",
+                format!("{} is not within [0, 3] m", rig.camera_offset),
+            ));
         }
-    }
-}
-
-impl std::str::FromStr for LabelSource {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
-        match s {
-            "expert" => Ok(LabelSource::Expert),
-            "paper" => Ok(LabelSource::Paper),
-            o => Err(format!(
-                "unknown label source {o:?} (expected expert or paper)"
-            )),
+        if !(8..=4096).contains(&rig.width) {
+            return Err(bad(
+                "width",
+                format!("{} is not within [8, 4096]", rig.width),
+            ));
         }
+        if !(8..=4096).contains(&rig.height) {
+            return Err(bad(
+                "height",
+                format!("{} is not within [8, 4096]", rig.height),
+            ));
+        }
+        Ok(())
     }
 }
 
@@ -88,8 +86,9 @@ pub trait Simulator: Send {
     fn configure_rig(&mut self, rig: &RigConfig) -> Result<(), SimError>;
     /// Start a new episode on the route given by `cfg.seed`, at the route's start.
     fn reset(&mut self, cfg: &EpisodeConfig) -> Result<(), SimError>;
-    /// Advance one `dt` applying `action` (already clamped to the action ranges).
-    fn step(&mut self, action: &[f32]);
+    /// Advance one `dt` applying `action` (already clamped to the action ranges). An error
+    /// ends the episode (its last frame says `done`); the simulator must accept a reset next.
+    fn step(&mut self, action: &[f32]) -> Result<(), SimError>;
     /// Render every camera as raw RGB8 into `out` (one buffer per camera, resized as needed).
     fn render(&self, out: &mut [Vec<u8>]);
     /// Render only the cameras where `wanted` is true (the others' buffers are left as they

@@ -2,8 +2,8 @@
 //! on one thread and on every thread of the global rayon pool.
 
 use crate::rig::default_rig;
-use crate::simulator::{EpisodeConfig, Simulator};
 use bridge::wire::Family;
+use sim::{EpisodeConfig, Simulator};
 use std::time::{Duration, Instant};
 
 /// CPU time of the calling thread, nanoseconds, where Linux exposes it: lets single-thread
@@ -75,7 +75,9 @@ fn measure(sim: &mut dyn Simulator, budget: Duration) -> f64 {
     let mut frames = 0usize;
     while spent < budget {
         let a = sim.expert_action();
-        sim.step(&a);
+        if sim.step(&a).is_err() {
+            break;
+        }
         let t = Instant::now();
         sim.render(&mut out);
         spent += t.elapsed();
@@ -151,7 +153,7 @@ mod tests {
         assert!(r.to_string().contains("| flying | city |"));
     }
 
-    /// Prints the figures: `cargo test --release -p equibridge-sim bench_print -- --ignored --nocapture`.
+    /// Prints the figures: `cargo test --release -p equibridge-worlds bench_print -- --ignored --nocapture`.
     #[test]
     #[ignore]
     fn bench_print() {
@@ -164,7 +166,7 @@ mod workload {
     use super::*;
 
     /// A fixed workload for instruction counting (`perf stat`), immune to a busy machine:
-    /// `EQB_CASE=flying-city cargo test --release -p equibridge-sim workload -- --ignored`.
+    /// `EQB_CASE=flying-city cargo test --release -p equibridge-worlds workload -- --ignored`.
     #[test]
     #[ignore]
     fn fixed_render_workload() {
@@ -190,7 +192,7 @@ mod workload {
             let c0 = thread_cpu_ns().unwrap_or(0);
             for _ in 0..frames {
                 let a = sim.expert_action();
-                sim.step(&a);
+                sim.step(&a).unwrap();
                 sim.render(&mut out);
             }
             thread_cpu_ns().unwrap_or(0) - c0

@@ -1,11 +1,6 @@
-//! The simulator side of equibridge: the [`Simulator`] trait, the adapter loop that serves any
-//! simulator over the bridge, and the built-in ground and flying simulators with their
-//! software ray-casting renderer.
-
-pub mod simulator;
-
-pub use simulator::{EpisodeConfig, LabelSource, RigConfig, SimError, Simulator};
-pub mod adapter;
+//! The built-in worlds of equibridge: seeded roads ([`ground::GroundSim`]) and trails
+//! ([`flying::FlyingSim`]) with their scenery, drawn by a software ray caster ([`render`]),
+//! each a [`sim::Simulator`] that the SDK's adapter loop serves over the bridge.
 
 pub mod bench;
 pub mod flying;
@@ -15,6 +10,7 @@ pub mod rig;
 pub mod scenery;
 pub mod snapshot;
 pub mod track;
+mod vehicle;
 
 pub use bench::{bench_render, BenchReport, BenchRow};
 pub use flying::FlyingSim;

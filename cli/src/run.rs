@@ -1,7 +1,7 @@
 //! `equibridge run` / `equibridge learn`: the whole experiment, with embedded simulators
 //! started in-process (still talking only Zenoh to the learner) unless `--external`.
 
-use crate::cli_sim;
+use crate::serve;
 use anyhow::{Context, Result};
 use bridge::wire::Family;
 use bridge::{NodeId, ZenohArgs};
@@ -10,7 +10,7 @@ use learner::dagger::{learner_params, representation_name, representation_path, 
 use learner::experiment::ExperimentConfig;
 use learner::models::RepresentationModel;
 use learner::{report, Dataset};
-use sim_adapters::adapter::AdapterConfig;
+use sim::AdapterConfig;
 use std::path::PathBuf;
 use std::time::Duration;
 
@@ -47,19 +47,19 @@ pub async fn run(args: RunArgs, external: bool) -> Result<()> {
     let t0 = std::time::Instant::now();
 
     // Embedded simulators: their own tasks on this session, reached only through Zenoh keys.
-    let mut sims = cli_sim::SimTasks::new();
+    let mut sims = serve::SimTasks::new();
     if !external {
         for &family in &cfg.families {
             for i in 0..cfg.sims.per_family {
                 let id = NodeId::new(format!("emb-{family}-{i}"))?;
-                let rig = cli_sim::rig(
+                let rig = serve::rig(
                     family,
                     cfg.sims.camera_offset,
                     Some(cfg.model.width() as u32),
                     Some(cfg.model.height() as u32),
                     cfg.sims.labels,
                 );
-                let mut ac = AdapterConfig::new(id, sim_adapters::default_speed(family), rig);
+                let mut ac = AdapterConfig::new(id, worlds::default_speed(family), rig);
                 ac.action_deadline = Duration::from_millis(cfg.sims.deadline_ms);
                 sims.spawn(&session, &ks, family, ac)?;
             }

@@ -1,16 +1,16 @@
 //! `FlyingSim`: a vehicle at constant forward speed steered by per-step yaw and altitude changes
 //! along a 3-D trail with gates, with five cameras and a trail-tracking expert.
 
-use crate::ground::{build_cameras, gaussian, track_curvature};
 use crate::render::{render_rig, render_rig_some, Camera, Scene, VehiclePose};
-use crate::rig::{default_rig, validate_rig};
+use crate::rig::default_rig;
 use crate::scenery::{flying_scene, Theme};
-use crate::simulator::{EpisodeConfig, LabelSource, RigConfig, SimError, Simulator};
 use crate::track::{wrap_angle, Projection, Trail3};
+use crate::vehicle::{build_cameras, gaussian, track_curvature};
 use bridge::wire::{ActionSpec, CameraInfo, Family, ImageEncoding, ImageSpec, Pose, VehicleState};
 use glam::{Vec2, Vec3};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
+use sim::{EpisodeConfig, LabelSource, RigConfig, SimError, Simulator};
 
 /// Default forward speed, m/s.
 pub const DEFAULT_SPEED: f32 = 10.0;
@@ -113,7 +113,7 @@ pub struct FlyingSim {
 impl FlyingSim {
     /// A simulator on trail 0, theme park. An invalid `rig` falls back to [`default_rig`].
     pub fn new(rig: RigConfig) -> Self {
-        let rig = if validate_rig(&rig).is_ok() {
+        let rig = if rig.validate().is_ok() {
             rig
         } else {
             default_rig(Family::Flying)
@@ -253,7 +253,7 @@ impl Simulator for FlyingSim {
     }
 
     fn configure_rig(&mut self, rig: &RigConfig) -> Result<(), SimError> {
-        validate_rig(rig)?;
+        rig.validate()?;
         self.rig = rig.clone();
         self.infos = flying_cameras(rig);
         self.cams = build_cameras(&self.infos, rig);
@@ -284,7 +284,7 @@ impl Simulator for FlyingSim {
         Ok(())
     }
 
-    fn step(&mut self, action: &[f32]) {
+    fn step(&mut self, action: &[f32]) -> Result<(), SimError> {
         let get = |i: usize, lim: f32| {
             action
                 .get(i)
@@ -313,6 +313,7 @@ impl Simulator for FlyingSim {
         self.proj = p.project_near(xy, self.proj.segment, 24);
         self.travelled += p.ds(self.last_s, self.proj.s);
         self.last_s = self.proj.s;
+        Ok(())
     }
 
     fn render(&self, out: &mut [Vec<u8>]) {
@@ -386,7 +387,7 @@ mod tests {
                 let (mut n, mut sum, mut off) = (0usize, 0.0f32, 0usize);
                 while !sim.finished() && n < 5000 {
                     let a = sim.expert_action();
-                    sim.step(&a);
+                    sim.step(&a).unwrap();
                     n += 1;
                     sum += sim.distance_3d();
                     off += sim.off_course() as usize;
@@ -420,7 +421,7 @@ mod tests {
                 for _ in 0..250 {
                     sim.render(&mut out);
                     assert!(out.iter().all(|o| o.len() == 96 * 32 * 3));
-                    sim.step(&a);
+                    sim.step(&a).unwrap();
                     a = sim.expert_action();
                 }
             }
@@ -433,14 +434,14 @@ mod tests {
         sim.reset(&cfg(6, "city")).expect("valid config");
         let mut pushed = 0;
         while !sim.off_course() && pushed < 50 {
-            sim.step(&[MAX_DYAW, -0.3]);
+            sim.step(&[MAX_DYAW, -0.3]).unwrap();
             pushed += 1;
         }
         assert!(sim.off_course());
         let mut back = false;
         for _ in 0..60 {
             let a = sim.expert_action();
-            sim.step(&a);
+            sim.step(&a).unwrap();
             back |= sim.distance_3d() < 1.0;
         }
         assert!(back, "not back within 6 s: {}", sim.distance_3d());
@@ -527,7 +528,7 @@ mod tests {
             sim.reset(&cfg(3, "city")).expect("valid config");
             for _ in 0..15 {
                 let a = sim.expert_action();
-                sim.step(&a);
+                sim.step(&a).unwrap();
             }
             let mut out = vec![Vec::new(); 5];
             sim.render(&mut out);

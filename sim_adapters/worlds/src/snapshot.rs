@@ -5,8 +5,8 @@
 
 use crate::flying::FlyingSim;
 use crate::ground::GroundSim;
-use crate::simulator::{EpisodeConfig, RigConfig, SimError, Simulator};
 use bridge::wire::Family;
+use sim::{EpisodeConfig, RigConfig, SimError, Simulator};
 use std::path::Path;
 
 #[derive(Debug, thiserror::Error)]
@@ -132,7 +132,7 @@ mod tests {
     use super::*;
     use crate::rig::default_rig;
 
-    /// Regenerates the pictures in `docs/`: `cargo test --release -p equibridge-sim -- --ignored`.
+    /// Regenerates the pictures in `docs/`: `cargo test --release -p equibridge-worlds -- --ignored`.
     #[test]
     #[ignore]
     fn write_docs_snapshots() {
@@ -158,7 +158,7 @@ mod tests {
         }
     }
 
-    /// Frames rendered now against frames stored in `sim_adapters/golden/` (re-bless with
+    /// Frames rendered now against frames stored in `sim_adapters/worlds/golden/` (re-bless with
     /// `EQUIBRIDGE_BLESS=1` after a deliberate change of the scenes): a renderer made faster
     /// must draw the same pictures. The docs' four views plus one more route per family, far
     /// along it. Tolerance: mean difference under 0.5 of a level, 99.5 % of the channel values

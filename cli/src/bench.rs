@@ -1,18 +1,112 @@
-//! `equibridge bench loop`: the closed loop at full speed. N built-in simulators serve as tasks
+//! The learner's benchmarks: `bench train` (training and inference throughput against the
+//! FLOPs counted) and `bench loop`, the closed loop at full speed. N built-in simulators serve as tasks
 //! on one Zenoh session, in lockstep; one learner (a `SimPool` with an untrained policy of the
 //! chosen size, as in an evaluation) answers every step with batched inference on the center
 //! camera. Prints aggregate steps/s and each simulator's frame → action latency (from handing a
 //! frame to Zenoh to receiving the action for that step, inference included).
 
-use crate::cli_sim::{self, SimTasks};
+use crate::serve::{self, SimTasks};
 use anyhow::{Context, Result};
 use bridge::latency::LatencyHistogram;
 use bridge::wire::{DriverMode, Family};
 use bridge::{NodeId, ZenohArgs};
 use learner::simpool::{EpisodeJob, PoolConfig, SimPool, POLICY_CAMERA};
 use learner::{ModelConfig, Policy, Variant};
-use sim_adapters::adapter::AdapterConfig;
+use sim::AdapterConfig;
 use std::time::{Duration, Instant};
+
+/// Benchmarks: print figures, assert nothing.
+#[derive(clap::Subcommand)]
+pub enum BenchCommand {
+    #[command(flatten)]
+    Host(crate::host::HostBench),
+    /// Representation and policy learning throughput, inference latency.
+    Train {
+        /// cpu, cuda or auto.
+        #[arg(long, default_value = "auto")]
+        device: String,
+        /// Cameras per sample (3 ground, 5 flying).
+        #[arg(long, default_value_t = 3)]
+        cameras: usize,
+        #[arg(long, default_value_t = 5)]
+        repr_steps: usize,
+        /// Training batch (the paper's 64).
+        #[arg(long, default_value_t = 64)]
+        batch: usize,
+        /// torch intra-op threads (default: libtorch's choice, one per core).
+        #[arg(long)]
+        threads: Option<i32>,
+        /// Models to measure: pilotnet, quick (comma-separated).
+        #[arg(long, value_delimiter = ',', default_value = "pilotnet,quick")]
+        variants: Vec<learner::Variant>,
+        /// Also time every layer alone (forward + backward) against its counted FLOPs.
+        #[arg(long)]
+        layers: bool,
+        /// Lay the per-layer timings' activations and weights out in NHWC.
+        #[arg(long)]
+        channels_last: bool,
+        /// Print the figures as JSON (for scripts/bench-pytorch).
+        #[arg(long)]
+        json: bool,
+    },
+    /// The closed loop: N built-in simulators in lockstep, one learner answering every step
+    /// with batched policy inference; steps/s and frame → action latency.
+    Loop(LoopArgs),
+}
+
+impl BenchCommand {
+    pub async fn run(self) -> Result<()> {
+        match self {
+            BenchCommand::Host(h) => h.run().await?,
+            BenchCommand::Loop(args) => run(args).await?,
+            BenchCommand::Train {
+                device,
+                cameras,
+                repr_steps,
+                batch,
+                threads,
+                variants,
+                layers,
+                channels_last,
+                json,
+            } => {
+                let device = learner::parse_device(&device)?;
+                let opts = learner::benchmarks::BenchOptions {
+                    device,
+                    n_cams: cameras,
+                    n_actions: if cameras == 5 { 2 } else { 1 },
+                    repr_steps,
+                    batch,
+                    threads,
+                    variants,
+                    layers,
+                    channels_last,
+                    ..Default::default()
+                };
+                let report =
+                    tokio::task::spawn_blocking(move || learner::benchmarks::run_benchmarks(&opts))
+                        .await??;
+                if json {
+                    println!("{}", serde_json::to_string_pretty(&report)?);
+                } else {
+                    println!("{report}");
+                    if let Some((faults, sys)) = learner::alloc::process_faults() {
+                        let kept = learner::alloc::keeps_freed_memory();
+                        println!(
+                        "process: {faults} minor page faults, {sys:.1} s system time; allocator: {}",
+                        if kept {
+                            "freed memory kept (learner::alloc)"
+                        } else {
+                            "glibc defaults"
+                        }
+                    );
+                    }
+                }
+            }
+        }
+        Ok(())
+    }
+}
 
 #[derive(clap::Args)]
 pub struct LoopArgs {
@@ -122,14 +216,14 @@ async fn one_round(
     let mut stats = Vec::new();
     for i in 0..n {
         let id = NodeId::new(format!("bench-loop-{}-{round}-{i}", std::process::id()))?;
-        let rig = cli_sim::rig(
+        let rig = serve::rig(
             family,
             None,
             Some(model.width() as u32),
             Some(model.height() as u32),
-            sim_adapters::LabelSource::Expert,
+            sim::LabelSource::Expert,
         );
-        let mut ac = AdapterConfig::new(id, sim_adapters::default_speed(family), rig);
+        let mut ac = AdapterConfig::new(id, worlds::default_speed(family), rig);
         ac.max_steps = args.steps.max(1);
         stats.push(tasks.spawn(session, ks, family, ac)?);
     }

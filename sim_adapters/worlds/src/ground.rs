@@ -2,14 +2,15 @@
 //! three forward cameras and a lane-centre tracking expert.
 
 use crate::render::{render_rig, render_rig_some, Camera, Scene, VehiclePose};
-use crate::rig::{default_rig, validate_rig};
+use crate::rig::default_rig;
 use crate::scenery::{ground_scene, Theme};
-use crate::simulator::{EpisodeConfig, LabelSource, RigConfig, SimError, Simulator};
 use crate::track::{wrap_angle, Projection, RoadTrack, LANE_WIDTH};
+use crate::vehicle::{build_cameras, gaussian, track_curvature};
 use bridge::wire::{ActionSpec, CameraInfo, Family, ImageEncoding, ImageSpec, Pose, VehicleState};
 use glam::Vec2;
-use rand::{Rng, SeedableRng};
+use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
+use sim::{EpisodeConfig, LabelSource, RigConfig, SimError, Simulator};
 
 /// Default forward speed, m/s.
 pub const DEFAULT_SPEED: f32 = 8.0;
@@ -65,38 +66,6 @@ pub fn ground_cameras(rig: &RigConfig) -> Vec<CameraInfo> {
         .collect()
 }
 
-pub(crate) fn build_cameras(infos: &[CameraInfo], rig: &RigConfig) -> Vec<Camera> {
-    infos
-        .iter()
-        .map(|c| Camera::new(c.pose, c.hfov_deg, rig.width, rig.height))
-        .collect()
-}
-
-/// Standard normal sample (Box–Muller), from our own seeded generator.
-pub(crate) fn gaussian(rng: &mut ChaCha8Rng) -> f32 {
-    let u1: f32 = rng.gen_range(f32::EPSILON..1.0);
-    let u2: f32 = rng.gen_range(0.0..1.0);
-    (-2.0 * u1.ln()).sqrt() * (std::f32::consts::TAU * u2).cos()
-}
-
-/// Heading-loop path tracker shared by both families: curvature command (1/m, + = left) that
-/// steers the heading error towards `atan(k_e·e)` on top of the path's own curvature. Linearised,
-/// the lateral error obeys e'' + 2ζω e' + ω² e = 0 with ω ≈ 0.9 rad/s, ζ ≈ 1.1 at any speed; the
-/// atan keeps the approach angle bounded when the vehicle is far off.
-pub(crate) fn track_curvature(
-    speed: f32,
-    lateral: f32,
-    heading_error: f32,
-    path_curvature: f32,
-) -> f32 {
-    let v = speed.max(0.5);
-    let k_psi = 2.0 / v;
-    let omega = 0.9f32;
-    let k_e = omega * omega / (v * v * k_psi);
-    let desired = (k_e * lateral).atan();
-    path_curvature + k_psi * (desired - wrap_angle(heading_error))
-}
-
 /// The built-in ground simulator.
 pub struct GroundSim {
     rig: RigConfig,
@@ -119,7 +88,7 @@ pub struct GroundSim {
 impl GroundSim {
     /// A simulator on route 0, theme rural. An invalid `rig` falls back to [`default_rig`].
     pub fn new(rig: RigConfig) -> Self {
-        let rig = if validate_rig(&rig).is_ok() {
+        let rig = if rig.validate().is_ok() {
             rig
         } else {
             default_rig(Family::Ground)
@@ -244,7 +213,7 @@ impl Simulator for GroundSim {
     }
 
     fn configure_rig(&mut self, rig: &RigConfig) -> Result<(), SimError> {
-        validate_rig(rig)?;
+        rig.validate()?;
         self.rig = rig.clone();
         self.infos = ground_cameras(rig);
         self.cams = build_cameras(&self.infos, rig);
@@ -275,7 +244,7 @@ impl Simulator for GroundSim {
         Ok(())
     }
 
-    fn step(&mut self, action: &[f32]) {
+    fn step(&mut self, action: &[f32]) -> Result<(), SimError> {
         let steer = action
             .first()
             .copied()
@@ -290,6 +259,7 @@ impl Simulator for GroundSim {
         self.pos += Vec2::new(mid.cos(), mid.sin()) * (v * DT);
         self.yaw = wrap_angle(self.yaw + dyaw);
         self.update_projection();
+        Ok(())
     }
 
     fn render(&self, out: &mut [Vec<u8>]) {
@@ -352,7 +322,7 @@ mod tests {
                 let (mut n, mut sum, mut off) = (0usize, 0.0f32, 0usize);
                 while !sim.finished() && n < 5000 {
                     let a = sim.expert_action();
-                    sim.step(&a);
+                    sim.step(&a).unwrap();
                     n += 1;
                     sum += sim.state().cross_track_error.abs();
                     off += sim.off_course() as usize;
@@ -370,18 +340,18 @@ mod tests {
         let mut sim = GroundSim::new(default_rig(Family::Ground));
         sim.reset(&cfg(5, "rural")).expect("valid config");
         for _ in 0..30 {
-            sim.step(&[0.0]);
+            sim.step(&[0.0]).unwrap();
         }
         let mut pushed = 0;
         while !sim.off_course() && pushed < 50 {
-            sim.step(&[1.0]);
+            sim.step(&[1.0]).unwrap();
             pushed += 1;
         }
         assert!(sim.off_course(), "steering right never left the lane");
         let mut back = None;
         for k in 0..60 {
             let a = sim.expert_action();
-            sim.step(&a);
+            sim.step(&a).unwrap();
             if back.is_none() && sim.state().cross_track_error.abs() < 0.5 {
                 back = Some(k);
             }
@@ -457,7 +427,7 @@ mod tests {
             let mut sim = GroundSim::new(default_rig(Family::Ground));
             sim.reset(&cfg(7, "urban")).expect("valid config");
             for k in 0..20 {
-                sim.step(&[0.1 * (k as f32).sin()]);
+                sim.step(&[0.1 * (k as f32).sin()]).unwrap();
             }
             let mut out = vec![Vec::new(); 3];
             sim.render(&mut out);

@@ -2,8 +2,8 @@
 
 use crate::flying::FlyingSim;
 use crate::ground::GroundSim;
-use crate::simulator::{LabelSource, RigConfig, SimError, Simulator};
 use bridge::wire::Family;
+use sim::{LabelSource, RigConfig, Simulator};
 
 /// Default rig of a family: 66×200 images (PilotNet's input); side cameras 0.25 m (ground) or
 /// 0.5 m (flying, matching its ±0.5 m vertical offsets) from the centre.
@@ -17,40 +17,6 @@ pub fn default_rig(family: Family) -> RigConfig {
         height: 66,
         labels: LabelSource::Expert,
     }
-}
-
-impl RigConfig {
-    /// Same as [`default_rig`].
-    pub fn default_for(family: Family) -> RigConfig {
-        default_rig(family)
-    }
-}
-
-/// Check a rig before rebuilding cameras from it.
-pub(crate) fn validate_rig(rig: &RigConfig) -> Result<(), SimError> {
-    let bad = |name: &str, reason: String| SimError::InvalidSetting {
-        name: name.into(),
-        reason,
-    };
-    if !(rig.camera_offset.is_finite() && (0.0..=3.0).contains(&rig.camera_offset)) {
-        return Err(bad(
-            "camera_offset",
-            format!("{} is not within [0, 3] m", rig.camera_offset),
-        ));
-    }
-    if !(8..=4096).contains(&rig.width) {
-        return Err(bad(
-            "width",
-            format!("{} is not within [8, 4096]", rig.width),
-        ));
-    }
-    if !(8..=4096).contains(&rig.height) {
-        return Err(bad(
-            "height",
-            format!("{} is not within [8, 4096]", rig.height),
-        ));
-    }
-    Ok(())
 }
 
 /// Default forward speed of a family, m/s.

@@ -1358,11 +1358,11 @@ mod tests {
     }
 
     /// Where the walk spends its time in the simulators' own frames: `cargo test --release -p
-    /// equibridge-sim ray_statistics -- --ignored --nocapture`.
+    /// equibridge-worlds ray_statistics -- --ignored --nocapture`.
     #[test]
     #[ignore]
     fn ray_statistics() {
-        use crate::simulator::{EpisodeConfig, Simulator};
+        use sim::{EpisodeConfig, Simulator};
         for (family, theme) in [
             (bridge::wire::Family::Ground, "rural"),
             (bridge::wire::Family::Ground, "urban"),
@@ -1381,7 +1381,7 @@ mod tests {
                 sim.reset(&cfg).expect("a built-in theme");
                 for _ in 0..40 {
                     let a = sim.expert_action();
-                    sim.step(&a);
+                    sim.step(&a).unwrap();
                 }
             };
             let (scene, cams, pose): (Scene, Vec<Camera>, VehiclePose) = match family {

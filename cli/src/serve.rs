@@ -1,13 +1,14 @@
-//! `equibridge sim`: serve N built-in simulators from this process, or write a rig snapshot.
+//! `equibridge sim` (and `equibridge-sim sim`): serve N built-in simulators from this process, or write a rig snapshot.
 
 use anyhow::{Context, Result};
 use bridge::wire::Family;
 use bridge::{NodeId, ZenohArgs};
 use clap::{Args, Subcommand};
-use sim_adapters::adapter::{Adapter, AdapterConfig};
-use sim_adapters::{default_rig, default_speed, LabelSource, RigConfig};
+use sim::{Adapter, AdapterConfig};
+use sim::{LabelSource, RigConfig};
 use std::path::PathBuf;
 use std::time::Duration;
+use worlds::{default_rig, default_speed};
 
 #[derive(Args)]
 #[command(args_conflicts_with_subcommands = true)]
@@ -114,10 +115,8 @@ pub async fn run(args: SimArgs) -> Result<()> {
                 Family::Flying => "park".into(),
             });
             let r = rig(s.family, None, s.width, s.height, LabelSource::Expert);
-            sim_adapters::write_rig_snapshot(
-                &s.out, s.family, &theme, s.seed, s.progress, &r, s.scale,
-            )
-            .with_context(|| format!("writing {}", s.out.display()))?;
+            worlds::write_rig_snapshot(&s.out, s.family, &theme, s.seed, s.progress, &r, s.scale)
+                .with_context(|| format!("writing {}", s.out.display()))?;
             println!("{}", s.out.display());
             Ok(())
         }
@@ -170,7 +169,7 @@ pub async fn serve(args: ServeArgs) -> Result<()> {
 /// embedded simulators both use it.
 pub struct SimTasks {
     stop: tokio::sync::broadcast::Sender<()>,
-    tasks: Vec<tokio::task::JoinHandle<Result<(), sim_adapters::adapter::AdapterError>>>,
+    tasks: Vec<tokio::task::JoinHandle<Result<(), sim::AdapterError>>>,
 }
 
 impl SimTasks {
@@ -189,8 +188,8 @@ impl SimTasks {
         ks: &bridge::KeySpace,
         family: Family,
         cfg: AdapterConfig,
-    ) -> Result<std::sync::Arc<sim_adapters::adapter::AdapterStats>> {
-        let sim = sim_adapters::builtin(family, cfg.rig.clone());
+    ) -> Result<std::sync::Arc<sim::AdapterStats>> {
+        let sim = worlds::builtin(family, cfg.rig.clone());
         let adapter = Adapter::new(session.clone(), ks.clone(), sim, cfg)?;
         let stats = adapter.stats();
         let mut stop = self.stop.subscribe();

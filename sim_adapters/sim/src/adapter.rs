@@ -6,6 +6,7 @@
 //! simulator's "off course" into interventions with an expert takeover of `takeover_s`
 //! simulated seconds, and exposes its settings as live parameters.
 
+use crate::episode::{sanitize_expert, AfterStep, EpisodeCore, Timeliness, LATE_IN_A_ROW_WARNING};
 use crate::simulator::{EpisodeConfig, RigConfig, SimError, Simulator};
 use bridge::codec::{self, Limits};
 use bridge::keys::{KeySpace, NodeId, Role, SimKey};
@@ -16,8 +17,6 @@ use bridge::query::{reply_error, reply_ok};
 use bridge::rejects::Rejects;
 use bridge::wire::*;
 use bridge::BridgeError;
-use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
 use std::borrow::Cow;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
@@ -109,33 +108,12 @@ impl Drop for AbortOnDrop {
     }
 }
 
-/// Who drives the current episode.
-#[derive(Clone, Copy, Debug)]
-struct Episode {
-    id: u64,
-    mode: DriverMode,
-    max_steps: u32,
-}
-
+/// The running episode: its core and which cameras it renders.
 struct Running {
-    ep: Episode,
-    step: u64,
-    sim_time: f64,
-    interventions: u32,
-    takeover_until: Option<f64>,
-    applied: Vec<f32>,
-    driver: Driver,
-    rng: ChaCha8Rng,
+    core: EpisodeCore,
     /// Per camera: rendered and sent in this episode (ResetRequest::cameras).
     wanted: Vec<bool>,
-    /// Lockstep steps in a row whose action missed the deadline.
-    late_in_a_row: u32,
 }
-
-/// Late actions in a row after which a simulator says, once per episode, that nobody seems
-/// to answer: Zenoh reports a matching subscriber even when access control drops every
-/// message, so this is where a misconfigured ACL or a vanished learner becomes visible.
-pub const LATE_IN_A_ROW_WARNING: u32 = 10;
 
 /// What a control query did to the episode.
 enum Control {
@@ -252,24 +230,12 @@ impl Adapter {
         self.params.clone()
     }
 
-    /// The description served on `info`, from the simulator and the current parameters.
-    /// The expert's action, clamped to the declared ranges and finite, as the Python adapter
-    /// does: learners reject bundles whose expert contradicts the `SimInfo`, and a NaN must
-    /// never go out.
+    /// The expert's action as it may go out (see [`sanitize_expert`]).
     fn expert(&mut self) -> Vec<f32> {
-        let raw = self.sim.expert_action();
-        raw.iter()
-            .zip(&self.actions)
-            .map(|(v, s)| {
-                if v.is_finite() {
-                    v.clamp(s.min, s.max)
-                } else {
-                    0.0
-                }
-            })
-            .collect()
+        sanitize_expert(&self.sim.expert_action(), &self.actions)
     }
 
+    /// The description served on `info`, from the simulator and the current parameters.
     pub fn info(&self) -> SimInfo {
         SimInfo {
             version: SCHEMA_VERSION,
@@ -384,20 +350,8 @@ impl Adapter {
         self.next_episode += 1;
         self.stats.episodes.fetch_add(1, Ordering::Relaxed);
         Ok(Running {
-            ep: Episode {
-                id,
-                mode,
-                max_steps,
-            },
-            step: 0,
-            sim_time: 0.0,
-            interventions: 0,
-            takeover_until: None,
-            applied: Vec::new(),
-            driver: Driver::Expert,
-            rng: ChaCha8Rng::seed_from_u64(noise_seed ^ 0x5eed_d1ce),
+            core: EpisodeCore::new(id, mode, max_steps, noise_seed),
             wanted,
-            late_in_a_row: 0,
         })
     }
 
@@ -412,14 +366,15 @@ impl Adapter {
         let images = &mut self.images;
         tokio::task::block_in_place(|| sim.render_some(images, &run.wanted));
         let mut state = self.sim.state();
-        state.intervening = run.takeover_until.is_some();
-        state.interventions = run.interventions;
+        let core = &run.core;
+        state.intervening = core.intervening();
+        state.interventions = core.interventions;
         let bundle = FrameBundle {
             version: SCHEMA_VERSION,
             sim_id: Cow::Borrowed(self.cfg.id.as_str()),
-            episode: run.ep.id,
-            step: run.step,
-            sim_time: run.sim_time,
+            episode: core.id,
+            step: core.step,
+            sim_time: core.sim_time,
             image: self.sim.image_spec(),
             images: self
                 .images
@@ -428,8 +383,8 @@ impl Adapter {
                 .map(|(v, &w)| serde_bytes::Bytes::new(if w { v } else { &[] }))
                 .collect(),
             expert_action: expert.to_vec(),
-            applied_action: run.applied.clone(),
-            driver: run.driver,
+            applied_action: core.applied.clone(),
+            driver: core.driver,
             state,
             done,
         };
@@ -445,200 +400,229 @@ impl Adapter {
         }
     }
 
+    /// Declares the node's queryables, subscriber and publisher, its live parameters and
+    /// counters, and last its liveliness token. (The future owns clones of what it needs: the adapter itself is not `Sync`.)
+    fn declare(
+        &self,
+    ) -> impl std::future::Future<Output = Result<Endpoints, AdapterError>> + Send + 'static {
+        let (session, ks, id) = (self.session.clone(), self.ks.clone(), self.cfg.id.clone());
+        let (stats, store, queue) = (
+            self.stats.clone(),
+            self.params.clone(),
+            self.cfg.action_queue,
+        );
+        async move {
+            let queryable = |what: SimKey| {
+                let (session, key) = (session.clone(), ks.sim(&id, what));
+                async move {
+                    session
+                        .declare_queryable(key)
+                        .await
+                        .map_err(BridgeError::zenoh)
+                }
+            };
+            let info = queryable(SimKey::Info).await?;
+            let control = queryable(SimKey::Control).await?;
+            let actions = pubsub::subscribe_counted(
+                &session,
+                ks.sim(&id, SimKey::Action),
+                queue,
+                Some(stats.rejects.clone()),
+            )
+            .await?;
+            let frames =
+                pubsub::publisher(&session, ks.sim(&id, SimKey::Frames), Stream::Frames).await?;
+            let params = params::serve(&session, &ks, &id, store).await?;
+            // Counters are atomics: served by their own task, they answer even mid-step.
+            let stats_q = queryable(SimKey::Stats).await?;
+            let (stats_key, stats_id) = (ks.sim(&id, SimKey::Stats), id.to_string());
+            let stats_task = AbortOnDrop(tokio::spawn(async move {
+                while let Ok(q) = stats_q.recv_async().await {
+                    reply_ok(&q, &stats_key, codec::encode(&stats.snapshot(&stats_id))).await;
+                }
+            }));
+            // The token comes last, so whoever sees it can already query everything above.
+            let token = bridge::discovery::announce(&session, &ks, Role::Sim, &id).await?;
+            Ok(Endpoints {
+                info,
+                control,
+                actions,
+                frames,
+                info_key: ks.sim(&id, SimKey::Info),
+                control_key: ks.sim(&id, SimKey::Control),
+                _params: params,
+                _stats_task: stats_task,
+                _token: token,
+            })
+        }
+    }
+
     /// Serves until `shutdown` resolves.
     pub async fn run(
         mut self,
         shutdown: impl std::future::Future<Output = ()>,
     ) -> Result<(), AdapterError> {
-        let ks = self.ks.clone();
-        let id = self.cfg.id.clone();
-        let info_q = self
-            .session
-            .declare_queryable(ks.sim(&id, SimKey::Info))
-            .await
-            .map_err(BridgeError::zenoh)?;
-        let control_q = self
-            .session
-            .declare_queryable(ks.sim(&id, SimKey::Control))
-            .await
-            .map_err(BridgeError::zenoh)?;
-        let mut actions: BoundedSubscriber = pubsub::subscribe_counted(
-            &self.session,
-            ks.sim(&id, SimKey::Action),
-            self.cfg.action_queue,
-            Some(self.stats.rejects.clone()),
-        )
-        .await?;
-        let frames =
-            pubsub::publisher(&self.session, ks.sim(&id, SimKey::Frames), Stream::Frames).await?;
-        let _params = params::serve(&self.session, &ks, &id, self.params.clone()).await?;
-        // Counters are atomics: served by their own task, they answer even mid-step.
-        let stats_q = self
-            .session
-            .declare_queryable(ks.sim(&id, SimKey::Stats))
-            .await
-            .map_err(BridgeError::zenoh)?;
-        let (stats, stats_key, stats_id) = (
-            self.stats.clone(),
-            ks.sim(&id, SimKey::Stats),
-            id.to_string(),
-        );
-        let _stats_task = AbortOnDrop(tokio::spawn(async move {
-            while let Ok(q) = stats_q.recv_async().await {
-                reply_ok(&q, &stats_key, codec::encode(&stats.snapshot(&stats_id))).await;
-            }
-        }));
-        // The token comes last, so whoever sees it can already query everything above.
-        let _token = bridge::discovery::announce(&self.session, &ks, Role::Sim, &id).await?;
-        tracing::info!(%id, family = %self.sim.family(), simulator = self.sim.name(), "simulator ready");
-
+        let mut ep = self.declare().await?;
+        tracing::info!(id = %self.cfg.id, family = %self.sim.family(), simulator = self.sim.name(), "simulator ready");
         let limits = Limits::default();
-        let n_actions = self.actions.len();
-        let info_key = ks.sim(&id, SimKey::Info);
-        let control_key = ks.sim(&id, SimKey::Control);
         let mut running: Option<Running> = None;
-        let mut pending_expert: Vec<f32> = Vec::new();
+        // The expert's action for the frame just published: the one the next step may apply.
+        let mut expert: Vec<f32> = Vec::new();
+        // The learner's action for the running step, once it came.
+        let mut got: Option<Vec<f32>> = None;
+        let mut deadline: Option<tokio::time::Instant> = None;
         tokio::pin!(shutdown);
 
         loop {
-            let Some(mut run) = running.take() else {
-                // Idle: serve queries until a reset.
-                tokio::select! {
-                    _ = &mut shutdown => break,
-                    Ok(q) = info_q.recv_async() => { reply_ok(&q, &info_key, codec::encode(&self.info())).await; }
-                    Ok(q) = control_q.recv_async() => {
-                        if let Control::Started(r) = self.handle_control(&q, &control_key, &limits, None).await {
-                            pending_expert = self.expert();
-                            self.publish_frame(&frames, &r, &pending_expert, false).await;
+            let lockstep = self.params.get_bool("lockstep").unwrap_or(true);
+            if running.is_some() && deadline.is_none() {
+                // Wait for this step's action (lockstep) or take the latest one (free-running).
+                let wait = if lockstep {
+                    self.deadline()
+                } else {
+                    Duration::from_secs_f32(self.sim.dt())
+                };
+                deadline = Some(tokio::time::Instant::now() + wait);
+            }
+            let event = tokio::select! {
+                _ = &mut shutdown => Event::Shutdown,
+                _ = sleep_until(deadline) => Event::StepDue,
+                Ok(q) = ep.info.recv_async() => Event::Info(q),
+                Ok(q) = ep.control.recv_async() => Event::Control(q),
+                Some(a) = ep.actions.rx.recv() => Event::Action(a),
+            };
+            match event {
+                Event::Shutdown => break,
+                Event::Info(q) => reply_ok(&q, &ep.info_key, codec::encode(&self.info())).await,
+                Event::Control(q) => {
+                    let current = running.as_ref().map(|r| r.core.id);
+                    match self
+                        .handle_control(&q, &ep.control_key, &limits, current)
+                        .await
+                    {
+                        Control::Nothing => continue,
+                        Control::Stopped => running = None,
+                        Control::Started(r) => {
+                            // A reset may replace the running episode.
+                            expert = self.expert();
+                            self.publish_frame(&ep.frames, &r, &expert, false).await;
                             running = Some(*r);
                         }
                     }
-                    Some(a) = actions.rx.recv() => self.note_unexpected_action(&a, &limits, n_actions),
+                    got = None;
+                    deadline = None;
                 }
-                continue;
-            };
-
-            // Wait for this step's action (lockstep) or take the latest one (free-running).
-            let lockstep = self.params.get_bool("lockstep").unwrap_or(true);
-            let wait = if lockstep {
-                self.deadline()
-            } else {
-                Duration::from_secs_f32(self.sim.dt())
-            };
-            let deadline = tokio::time::Instant::now() + wait;
-            let mut got: Option<Vec<f32>> = None;
-            let mut control = Control::Nothing;
-            loop {
-                tokio::select! {
-                    _ = &mut shutdown => return Ok(()),
-                    _ = tokio::time::sleep_until(deadline) => break,
-                    Ok(q) = info_q.recv_async() => { reply_ok(&q, &info_key, codec::encode(&self.info())).await; }
-                    Ok(q) = control_q.recv_async() => {
-                        control = self.handle_control(&q, &control_key, &limits, Some(run.ep.id)).await;
-                        if !matches!(control, Control::Nothing) { break; }
-                    }
-                    Some(a) = actions.rx.recv() => {
-                        let bytes = a.bytes();
-                        match codec::decode_action(&bytes, Some(id.as_str()), Some(n_actions), &limits) {
-                            Ok(act) if act.episode == run.ep.id && act.step == run.step => {
-                                if let Some(t) = self.frame_sent.take() {
-                                    self.stats.action_latency.record(t.elapsed());
-                                }
-                                got = Some(act.values);
-                                if lockstep { break; }
-                            }
-                            Ok(_) => { self.stats.stale_actions.fetch_add(1, Ordering::Relaxed); }
-                            Err(e) => self.stats.rejects.record(&a.key, &e),
-                        }
+                Event::Action(a) => {
+                    let step_due = self.take_action(&a, running.as_ref(), &limits, &mut got);
+                    if step_due && lockstep {
+                        deadline = Some(tokio::time::Instant::now());
                     }
                 }
-            }
-            match control {
-                Control::Nothing => {}
-                Control::Stopped => continue,
-                Control::Started(r) => {
-                    // A reset replaced the running episode.
-                    pending_expert = self.expert();
-                    self.publish_frame(&frames, &r, &pending_expert, false)
+                Event::StepDue => {
+                    deadline = None;
+                    let Some(mut run) = running.take() else {
+                        continue;
+                    };
+                    let done = self
+                        .step(&mut run, &ep.frames, &mut expert, got.take(), lockstep)
                         .await;
-                    running = Some(*r);
-                    continue;
-                }
-            }
-            if lockstep && got.is_none() {
-                self.stats.late_actions.fetch_add(1, Ordering::Relaxed);
-                run.late_in_a_row += 1;
-                if run.late_in_a_row == LATE_IN_A_ROW_WARNING {
-                    tracing::warn!(
-                        %id,
-                        episode = run.ep.id,
-                        step = run.step,
-                        "no action for {LATE_IN_A_ROW_WARNING} steps in a row (the expert drives): is a learner there, and does access control let its actions reach this simulator?"
-                    );
-                }
-            } else {
-                run.late_in_a_row = 0;
-            }
-
-            // Choose the applied action.
-            let expert = std::mem::take(&mut pending_expert);
-            let (action, driver) = if run.takeover_until.is_some() {
-                (expert.clone(), Driver::Takeover)
-            } else {
-                match (run.ep.mode, got) {
-                    (DriverMode::Expert, _) => (expert.clone(), Driver::Expert),
-                    (_, None) => (expert.clone(), Driver::Fallback),
-                    (_, Some(v)) if v.is_empty() => (expert.clone(), Driver::Expert),
-                    (DriverMode::Policy, Some(v)) => (v, Driver::Policy),
-                    (DriverMode::Mixed { beta }, Some(v)) => {
-                        if run.rng.gen::<f32>() < beta {
-                            (expert.clone(), Driver::Expert)
-                        } else {
-                            (v, Driver::Policy)
-                        }
+                    if !done {
+                        running = Some(run);
                     }
                 }
-            };
-            let action: Vec<f32> = action
-                .iter()
-                .zip(&self.actions)
-                .map(|(v, s)| v.clamp(s.min, s.max))
-                .collect();
-            tokio::task::block_in_place(|| self.sim.step(&action));
-            run.step += 1;
-            run.sim_time += self.sim.dt() as f64;
-            run.applied = action;
-            run.driver = driver;
-
-            // Interventions: leaving the course hands control to the expert for takeover_s.
-            match run.takeover_until {
-                Some(t) if run.sim_time >= t => run.takeover_until = None,
-                Some(_) => {}
-                None if self.sim.off_course() => {
-                    run.interventions += 1;
-                    self.stats.interventions.fetch_add(1, Ordering::Relaxed);
-                    run.takeover_until = Some(run.sim_time + self.takeover_s() as f64);
-                    tracing::debug!(id = %id, episode = run.ep.id, step = run.step, "intervention");
-                }
-                None => {}
-            }
-
-            let done = self.sim.finished() || run.step >= run.ep.max_steps as u64;
-            pending_expert = self.expert();
-            self.publish_frame(&frames, &run, &pending_expert, done)
-                .await;
-            if !done {
-                running = Some(run);
             }
         }
         tracing::info!(
-            %id,
+            id = %self.cfg.id,
             frames = self.stats.frames.load(Ordering::Relaxed),
             late = self.stats.late_actions.load(Ordering::Relaxed),
             rejects = self.stats.rejects.total(),
             "simulator stopped"
         );
         Ok(())
+    }
+
+    /// Reads an action sample: the running step's action is kept in `got` (true: the step
+    /// may go now), others are counted stale, bad bytes counted as rejects.
+    fn take_action(
+        &mut self,
+        a: &pubsub::Received,
+        run: Option<&Running>,
+        limits: &Limits,
+        got: &mut Option<Vec<f32>>,
+    ) -> bool {
+        let bytes = a.bytes();
+        let id = Some(self.cfg.id.as_str());
+        match codec::decode_action(&bytes, id, Some(self.actions.len()), limits) {
+            Ok(act) => match run {
+                Some(r) if act.episode == r.core.id && act.step == r.core.step => {
+                    if let Some(t) = self.frame_sent.take() {
+                        self.stats.action_latency.record(t.elapsed());
+                    }
+                    *got = Some(act.values);
+                    true
+                }
+                _ => {
+                    self.stats.stale_actions.fetch_add(1, Ordering::Relaxed);
+                    false
+                }
+            },
+            Err(e) => {
+                self.stats.rejects.record(&a.key, &e);
+                false
+            }
+        }
+    }
+
+    /// One step of the running episode: the core chooses the action, the simulator applies
+    /// it, the core decides takeover and end, the frame goes out. Returns whether it ended.
+    async fn step(
+        &mut self,
+        run: &mut Running,
+        frames: &zenoh::pubsub::Publisher<'_>,
+        expert: &mut Vec<f32>,
+        got: Option<Vec<f32>>,
+        lockstep: bool,
+    ) -> bool {
+        let (id, episode, step) = (&self.cfg.id, run.core.id, run.core.step);
+        match run.core.note_action(lockstep, got.is_some()) {
+            Timeliness::OnTime => {}
+            Timeliness::Late => {
+                self.stats.late_actions.fetch_add(1, Ordering::Relaxed);
+            }
+            Timeliness::LateWarn => {
+                self.stats.late_actions.fetch_add(1, Ordering::Relaxed);
+                tracing::warn!(
+                    %id, episode, step,
+                    "no action for {LATE_IN_A_ROW_WARNING} steps in a row (the expert drives): is a learner there, and does access control let its actions reach this simulator?"
+                );
+            }
+        }
+        let (action, driver) = run.core.choose(expert, got, &self.actions);
+        let sim = &mut self.sim;
+        let outcome = match tokio::task::block_in_place(|| sim.step(&action)) {
+            Ok(()) => {
+                let after = AfterStep {
+                    dt: f64::from(self.sim.dt()),
+                    off_course: self.sim.off_course(),
+                    finished: self.sim.finished(),
+                };
+                let takeover_s = param_f(&self.params, "takeover_s", 6.0);
+                let o = run.core.stepped(action, driver, after, takeover_s);
+                if o.intervened {
+                    self.stats.interventions.fetch_add(1, Ordering::Relaxed);
+                    tracing::debug!(%id, episode, step, "intervention");
+                }
+                *expert = self.expert();
+                o
+            }
+            Err(e) => {
+                tracing::error!(%id, episode, step, "simulator step failed, ending the episode: {e}");
+                run.core.step_failed()
+            }
+        };
+        self.publish_frame(frames, run, expert, outcome.done).await;
+        outcome.done
     }
 
     /// Answers a control query; a reset that succeeds returns the new episode.
@@ -664,10 +648,10 @@ impl Adapter {
         match req.command {
             ControlCommand::Reset(r) => match self.start_episode(&r) {
                 Ok(run) => {
-                    tracing::debug!(id = %self.cfg.id, episode = run.ep.id, seed = r.seed, "episode started");
+                    tracing::debug!(id = %self.cfg.id, episode = run.core.id, seed = r.seed, "episode started");
                     let reply = ControlReply {
                         version: SCHEMA_VERSION,
-                        episode: run.ep.id,
+                        episode: run.core.id,
                     };
                     reply_ok(q, key, codec::encode(&reply)).await;
                     Control::Started(Box::new(run))
@@ -687,23 +671,35 @@ impl Adapter {
             }
         }
     }
+}
 
-    fn note_unexpected_action(
-        &self,
-        a: &bridge::pubsub::Received,
-        limits: &Limits,
-        n_actions: usize,
-    ) {
-        match codec::decode_action(
-            &a.bytes(),
-            Some(self.cfg.id.as_str()),
-            Some(n_actions),
-            limits,
-        ) {
-            Ok(_) => {
-                self.stats.stale_actions.fetch_add(1, Ordering::Relaxed);
-            }
-            Err(e) => self.stats.rejects.record(&a.key, &e),
-        }
+/// The node's declarations, alive while it serves.
+struct Endpoints {
+    info: zenoh::query::Queryable<zenoh::handlers::FifoChannelHandler<Query>>,
+    control: zenoh::query::Queryable<zenoh::handlers::FifoChannelHandler<Query>>,
+    actions: BoundedSubscriber,
+    frames: zenoh::pubsub::Publisher<'static>,
+    info_key: String,
+    control_key: String,
+    _params: params::ParamServer,
+    _stats_task: AbortOnDrop,
+    _token: zenoh::liveliness::LivelinessToken,
+}
+
+/// What the loop wakes up for.
+enum Event {
+    Shutdown,
+    /// The running step's action came (lockstep) or its wait is over.
+    StepDue,
+    Info(Query),
+    Control(Query),
+    Action(pubsub::Received),
+}
+
+/// Sleeps until `deadline`, or forever without one.
+async fn sleep_until(deadline: Option<tokio::time::Instant>) {
+    match deadline {
+        Some(d) => tokio::time::sleep_until(d).await,
+        None => std::future::pending().await,
     }
 }
