@@ -22,6 +22,17 @@ pub fn bin() -> PathBuf {
     p
 }
 
+/// The simulator host's `equibridge-sim`: `$EQUIBRIDGE_SIM_HOST_BIN` (scripts/test builds it
+/// without the learner feature, so without libtorch), else the workspace's release build.
+pub fn sim_host_bin() -> PathBuf {
+    if let Ok(p) = std::env::var("EQUIBRIDGE_SIM_HOST_BIN") {
+        return PathBuf::from(p);
+    }
+    let p = root().join("target/release/equibridge-sim");
+    assert!(p.exists(), "{} is missing: run scripts/test", p.display());
+    p
+}
+
 /// The repository root.
 pub fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
@@ -196,6 +207,18 @@ pub fn start_sims(
     flags: &[String],
     log: Option<&std::path::Path>,
 ) -> Proc {
+    start_sims_with(&bin(), family, id, count, flags, log)
+}
+
+/// [`start_sims`] with another binary that has the `sim` command (e.g. [`sim_host_bin`]).
+pub fn start_sims_with(
+    program: &std::path::Path,
+    family: &str,
+    id: &str,
+    count: usize,
+    flags: &[String],
+    log: Option<&std::path::Path>,
+) -> Proc {
     let mut args: Vec<String> = [
         "sim",
         "--family",
@@ -213,5 +236,10 @@ pub fn start_sims(
     .map(|s| s.to_string())
     .collect();
     args.extend_from_slice(flags);
-    Proc::start(&format!("sim {id}"), &args, log)
+    Proc::start_program(
+        &format!("sim {id}"),
+        &program.display().to_string(),
+        &args,
+        log,
+    )
 }

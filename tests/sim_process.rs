@@ -245,9 +245,20 @@ async fn ground_sim_over_zenoh() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn flying_expert_episode_runs_to_done() {
+    flying_expert_episode(&bin()).await;
+}
+
+/// The simulator host's binary, built without libtorch, serves the same episode.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_sim_host_binary_serves_an_episode() {
+    flying_expert_episode(&sim_host_bin()).await;
+}
+
+async fn flying_expert_episode(program: &std::path::Path) {
     let prefix = prefix("flyproc");
     let port = free_port();
-    let mut sim = start_sims(
+    let mut sim = start_sims_with(
+        program,
         "flying",
         "f0",
         1,

@@ -10,7 +10,7 @@ use anyhow::{Context, Result};
 use bridge::latency::LatencyHistogram;
 use bridge::wire::{DriverMode, Family};
 use bridge::{NodeId, ZenohArgs};
-use learner::simpool::{EpisodeJob, PoolConfig, SimPool, POLICY_CAMERA};
+use learner::rollout::simpool::{EpisodeJob, PoolConfig, SimPool, POLICY_CAMERA};
 use learner::{ModelConfig, Policy, Variant};
 use sim::AdapterConfig;
 use std::time::{Duration, Instant};
@@ -71,7 +71,7 @@ impl BenchCommand {
                 json,
             } => {
                 let device = learner::parse_device(&device)?;
-                let opts = learner::benchmarks::BenchOptions {
+                let opts = learner::bench::BenchOptions {
                     device,
                     n_cams: cameras,
                     n_actions: if cameras == 5 { 2 } else { 1 },
@@ -84,7 +84,7 @@ impl BenchCommand {
                     ..Default::default()
                 };
                 let report =
-                    tokio::task::spawn_blocking(move || learner::benchmarks::run_benchmarks(&opts))
+                    tokio::task::spawn_blocking(move || learner::bench::run_benchmarks(&opts))
                         .await??;
                 if json {
                     println!("{}", serde_json::to_string_pretty(&report)?);

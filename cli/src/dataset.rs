@@ -80,7 +80,7 @@ fn representation_cmd(
     out: &std::path::Path,
     seed: u64,
 ) -> Result<()> {
-    let cfg = learner::experiment::ExperimentConfig::load(config, set)?;
+    let cfg = learner::experiment::config::ExperimentConfig::load(config, set)?;
     if cfg.threads > 0 {
         tch::set_num_threads(cfg.threads);
     }
@@ -98,10 +98,12 @@ fn representation_cmd(
         .next()
         .map(|m| m.theme.clone())
         .context("the dataset is empty")?;
-    learner::dagger::train_representation_stage(&cfg, out, device, family, &theme, seed, &data)?;
+    learner::experiment::train_representation_stage(
+        &cfg, out, device, family, &theme, seed, &data,
+    )?;
     println!(
         "{}",
-        learner::dagger::representation_path(out, family, &theme, seed).display()
+        learner::experiment::representation_path(out, family, &theme, seed).display()
     );
     Ok(())
 }

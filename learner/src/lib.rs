@@ -1,55 +1,39 @@
 //! equibridge learner core: the method of "Augmenting Imitation Experience via Equivariant
-//! Representations" on top of tch (libtorch).
+//! Representations" on top of tch (libtorch), grouped by stage in the order data flows:
 //!
-//! - [`models`]: PilotNet encoder, mirrored decoder, equivariant maps M_{i→j}, random and
-//!   translation baseline maps, policy MLP (pilotnet and quick variants).
-//! - [`losses`]: L_rc, L_eq, L_eq-rc (per-element means) and the policy loss.
-//! - [`dataset`]: crash-safe, chunked, memory-mapped multi-camera dataset; image resizing.
-//! - [`optim`]: Adam on VarStore tensors with saveable state.
-//! - [`checkpoint`]: atomic checkpoints (weights, optimizer, counters) for exact resume.
-//! - [`training`]: representation learning and policy learning loops.
-//! - [`statistics`]: paired comparisons of the setups with hierarchical bootstrap intervals.
-//! - [`diagnostics`]: what the representation learns and keeps (gradient shares per loss term,
-//!   viewpoint probe, decoder error, learned maps against the translation map).
-//! - [`setups`]: policy training data for every setup (center, equivariant, all-cameras,
-//!   noise-σ, random-map, translation-map).
-//! - [`policy`]: the deployable encoder + policy with batched inference.
-//! - [`device`]: `--device cpu|cuda|auto`.
+//! - [`data`]: the crash-safe, chunked, memory-mapped multi-camera dataset; image resizing.
+//! - [`model`]: PilotNet encoder, mirrored decoder, equivariant maps M_{i→j}, random and
+//!   translation baseline maps, policy MLP (pilotnet and quick variants); the losses (L_rc,
+//!   L_eq, L_eq-rc, policy); the deployable encoder + policy with batched inference; devices.
+//! - [`train`]: representation learning, map fitting and policy learning loops; Adam with
+//!   saveable state; atomic checkpoints for exact resume; the policy data of every setup
+//!   (center, equivariant, all-cameras, noise-σ, random-map, translation-map).
+//! - [`rollout`]: the simulator pool over Zenoh (discovery, scheduling, judging bundles,
+//!   quarantine, batched actions) and the evaluation rows.
+//! - [`experiment`]: the TOML config and the experiment driver (collection, representations,
+//!   policies, DAgger, evaluation; resume state; live parameters).
+//! - [`report`]: paired statistics with hierarchical bootstrap intervals, representation
+//!   diagnostics (gradient shares, probes, decoder error, maps), the markdown report and plots.
+//! - [`bench`]: training and inference throughput, analytic FLOPs, the machine's matmul rate.
 //! - [`alloc`]: glibc settings that stop every training step from page-faulting.
-//! - [`benchmarks`]: training and inference throughput on synthetic data.
-//! - [`flops`]: analytic FLOPs per training sample, per-layer timings, the machine's matmul rate.
 
 pub mod alloc;
-pub mod benchmarks;
-pub mod checkpoint;
-pub mod dagger;
-pub mod dataset;
-pub mod device;
-pub mod diagnostics;
+pub mod bench;
+pub mod data;
 pub mod error;
-pub mod evaluation;
 pub mod experiment;
-pub mod flops;
-pub mod losses;
-pub mod models;
-pub mod optim;
-pub mod policy;
+pub mod model;
 pub mod report;
-pub mod setups;
-pub mod simpool;
-pub mod statistics;
-pub mod training;
+pub mod rollout;
+pub mod train;
 
-#[cfg(test)]
-pub(crate) mod fixture;
-
-pub use dataset::{resize_rgb8, Dataset, DatasetSpec, Sample, SampleMeta};
-pub use device::{parse_device, DeviceChoice};
+pub use data::dataset::{resize_rgb8, Dataset, DatasetSpec, Sample, SampleMeta};
 pub use error::{LearnerError, Result};
-pub use losses::{LossValues, LossWeights};
-pub use models::{ModelConfig, RepresentationModel, Variant};
-pub use policy::Policy;
-pub use setups::{Setup, SetupConfig};
-pub use training::{
+pub use model::device::{parse_device, DeviceChoice};
+pub use model::losses::{LossValues, LossWeights};
+pub use model::policy::Policy;
+pub use model::{ModelConfig, RepresentationModel, Variant};
+pub use train::setups::{Setup, SetupConfig};
+pub use train::{
     train_policy, train_representation, PolicyTrainConfig, RepresentationTrainConfig, TrainConfig,
 };

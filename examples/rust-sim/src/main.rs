@@ -65,6 +65,7 @@ impl Simulator for Corridor {
                 // +K·o (right). Derived from the expert, as the protocol asks.
                 label_correction: vec![match self.rig.labels {
                     LabelSource::Expert => -K_EXPERT * dy,
+                    LabelSource::Paper if dy == 0.0 => 0.0,
                     LabelSource::Paper => -0.05 * dy.signum(),
                 }],
             })

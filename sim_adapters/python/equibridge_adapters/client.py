@@ -13,7 +13,7 @@ from typing import Any
 
 import zenoh
 
-from .protocol import (SCHEMA_VERSION, WireError, decode_frame_bundle, encode, _decode_versioned)
+from .protocol import SCHEMA_VERSION, WireError, _decode_versioned, decode_frame_bundle, encode
 
 
 class QueryError(Exception):

@@ -64,7 +64,7 @@ class Loop:
         lateral_left = float(np.dot(p - q, left))
         return Projection(s=float(self.cum[i] + t[i] * self.seg_len[i]), lateral=-lateral_left, heading=h, point=q)
 
-    def offset(self, right: float) -> "Loop":
+    def offset(self, right: float) -> Loop:
         """The loop shifted `right` metres to the right of the direction of travel."""
         tangent = self.nxt - np.roll(self.pts, 1, axis=0)
         tangent /= np.maximum(np.linalg.norm(tangent, axis=1, keepdims=True), 1e-12)

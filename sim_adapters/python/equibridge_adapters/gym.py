@@ -83,7 +83,7 @@ class BridgeEnv(gymnasium.Env):
         imgs = [np.frombuffer(b, np.uint8).reshape(self.h, self.w, 3) for b in bundle["images"]]
         if self._obs_kind == "box":
             return np.stack(imgs)
-        return {c: img.copy() for c, img in zip(self.camera_names, imgs)}
+        return {c: img.copy() for c, img in zip(self.camera_names, imgs, strict=True)}
 
     @staticmethod
     def _info(bundle: dict) -> dict:

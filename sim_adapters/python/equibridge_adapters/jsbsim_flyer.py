@@ -29,7 +29,7 @@ import contextlib
 import math
 import os
 import sys
-from typing import Iterator, Sequence
+from collections.abc import Iterator, Sequence
 
 import numpy as np
 
@@ -198,7 +198,7 @@ class JsbsimFlyer(Simulator):
         self.reset(0, THEMES[0], DEFAULT_SPEED, 0)
 
     @staticmethod
-    def _new_fdm() -> "jsbsim.FGFDMExec":
+    def _new_fdm() -> jsbsim.FGFDMExec:
         """A fresh JSBSim instance: run_ic alone leaves autopilot integrators, filters and engine
         state from the previous flight, and the expert's exact replay of the reference flight
         needs bit-identical starts (about 30 ms)."""

@@ -16,7 +16,7 @@ import ctypes
 import math
 import os
 import sys
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -69,7 +69,7 @@ def scene_xml(road: Loop, seed: int, theme: str, rig: RigConfig) -> str:
     nxt = np.roll(pts, -1, axis=0)
     half = LANE_WIDTH
     asphalt = "0.22 0.22 0.24 1" if urban else "0.28 0.28 0.28 1"
-    for i, (a, b) in enumerate(zip(pts, nxt)):
+    for i, (a, b) in enumerate(zip(pts, nxt, strict=True)):
         d = b - a
         seg = float(np.hypot(*d))
         yaw = math.atan2(d[1], d[0])
@@ -120,7 +120,7 @@ def scene_xml(road: Loop, seed: int, theme: str, rig: RigConfig) -> str:
             geoms.append(f'<geom type="sphere" pos="{_f([p[0], p[1], hgt + r * 0.7])}" size="{r:.3f}" '
                          f'rgba="0.12 {g:.3f} 0.1 1" contype="0" conaffinity="0"/>')
     if not urban:  # hills far away
-        for k in range(10):
+        for _ in range(10):
             ang = rng.uniform(0, 2 * np.pi)
             rad = road.length / (2 * np.pi) + rng.uniform(60, 120)
             sz = rng.uniform(25, 50)
@@ -144,8 +144,10 @@ def scene_xml(road: Loop, seed: int, theme: str, rig: RigConfig) -> str:
     <headlight ambient="0.55 0.55 0.55" diffuse="0.45 0.45 0.45" specular="0 0 0"/>
   </visual>
   <asset>
-    <texture name="sky" type="skybox" builtin="gradient" rgb1="0.55 0.7 0.95" rgb2="0.95 0.97 1" width="32" height="32"/>
-    <texture name="ground" type="2d" builtin="checker" rgb1="{ground_rgb[0]}" rgb2="{ground_rgb[1]}" width="64" height="64"/>
+    <texture name="sky" type="skybox" builtin="gradient" rgb1="0.55 0.7 0.95" rgb2="0.95 0.97 1"
+             width="32" height="32"/>
+    <texture name="ground" type="2d" builtin="checker" rgb1="{ground_rgb[0]}" rgb2="{ground_rgb[1]}"
+             width="64" height="64"/>
     <material name="ground" texture="ground" texrepeat="150 150"/>
   </asset>
   <worldbody>

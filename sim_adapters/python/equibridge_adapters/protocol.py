@@ -1,10 +1,12 @@
 """The equibridge wire protocol (bridge/PROTOCOL.md, schema version 1) for Python simulators.
 
-This module is the Python twin of the Rust `bridge` crate plus `sim_adapters/src/adapter.rs`:
-Zenoh session set-up from zenoh-style command-line flags, CBOR codecs with the same validation
-order and reject kinds, the live-parameter service, the `Simulator` base class, and the adapter
-loop (lockstep stepping with deadline and expert fallback, driver modes, interventions with
-expert takeover, `done`). Any simulator that subclasses `Simulator` is served with
+This module is the Python twin of the Rust `bridge` crate plus `sim_adapters/sim/src/adapter.rs`
+and `episode.rs`: Zenoh session set-up from zenoh-style command-line flags, CBOR codecs with the
+same validation order and reject kinds, the live-parameter service, the `Simulator` base class,
+the IO-free `EpisodeCore` (driver modes, expert fallback, interventions with expert takeover,
+`done`; replayed against `bridge/conformance/episodes.json` as the Rust core is), and the adapter
+loop, which does the IO (lockstep stepping with a deadline, frames) and asks the core every
+decision. Any simulator that subclasses `Simulator` is served with
 `run_adapter(factory)`; `python -m equibridge_adapters.<name>` does exactly that.
 
 Threading model: Zenoh delivers queries and samples on its own threads. `info` and `params`
@@ -29,8 +31,9 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Callable, Iterable, Sequence
+from typing import Any
 
 import cbor2
 import numpy as np
@@ -128,7 +131,6 @@ def _is_num(v: Any) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool)
 
 
-LATE_IN_A_ROW_WARNING = 10  # late lockstep actions in a row before a simulator says so
 MAX_NESTING = 128  # arrays and maps, the message's own map included (as the Rust decoder)
 MAX_CAMERA_NAMES = 64
 MAX_EPISODE_STEPS = 10_000_000
@@ -692,8 +694,129 @@ class Simulator(abc.ABC):
     def finished(self) -> bool:
         """Whether the route is complete."""
 
-    def close(self) -> None:
+    def close(self) -> None:  # noqa: B027  (an optional hook: most simulators hold nothing to release)
         """Release renderers and files; called once at exit."""
+
+
+# --------------------------------------------------------------------------------------------
+# The episode core (no IO): the Python twin of Rust's `sim::episode`
+# --------------------------------------------------------------------------------------------
+
+LATE_IN_A_ROW_WARNING = 10
+"""Late actions in a row after which a simulator says, once per streak, that nobody seems to
+answer: Zenoh reports a matching subscriber even when access control drops every message, so
+this is where a misconfigured ACL or a vanished learner becomes visible."""
+
+TIME_EPS = 1e-9
+"""Slack when comparing accumulated simulated time with a takeover's end: `dt` added step by step
+does not sum exactly to the takeover's length, and the takeover must last the same number of
+steps in every language (a takeover ends when `sim_time + TIME_EPS >= takeover_until`)."""
+
+
+def _clamp(v: float, s: dict) -> float:
+    return min(max(float(v), s["min"]), s["max"])
+
+
+def sanitize_expert(raw: Iterable[float], specs: Sequence[dict]) -> list[float]:
+    """The expert's action as it may go out: each value clamped to its spec's range, a non-finite
+    one replaced by 0 (learners reject bundles whose expert contradicts the `SimInfo`, and a NaN
+    must never leave a simulator)."""
+    return [_clamp(v, s) if math.isfinite(float(v)) else 0.0 for v, s in zip(raw, specs, strict=False)]
+
+
+@dataclass(frozen=True)
+class StepOutcome:
+    """What one step did to the episode."""
+
+    intervened: bool = False  # the vehicle left the course and the expert took over
+    done: bool = False  # the episode ended with this step
+
+
+class EpisodeCore:
+    """One running episode's state and every decision of the adapter loop, without IO: who drives
+    each step, when a takeover starts and ends, when the episode ends, which actions may go out.
+    Mirrors Rust's `sim::episode::EpisodeCore`; both are replayed against
+    `bridge/conformance/episodes.json`.
+
+    `mode` is "expert", "policy" or ("mixed", beta); drivers are the strings of `DRIVERS`."""
+
+    def __init__(self, id: int, mode: Any, max_steps: int, noise_seed: int) -> None:
+        self.id = id
+        self.mode = mode
+        self.max_steps = max_steps
+        self.step = 0  # steps taken (the step of the next frame)
+        self.sim_time = 0.0
+        self.interventions = 0
+        self.applied: list[float] = []  # the action applied in the last step
+        self.driver = "expert"  # and who chose it
+        self.takeover_until: float | None = None
+        self.rng = random.Random(noise_seed ^ 0x5EEDD1CE)
+        self.late_in_a_row = 0
+
+    @property
+    def episode(self) -> int:
+        return self.id
+
+    @property
+    def intervening(self) -> bool:
+        """Whether the expert has taken over after an intervention."""
+        return self.takeover_until is not None
+
+    def note_action(self, lockstep: bool, arrived: bool) -> str:
+        """Counts the step's action: "on_time", "late", or "warn" (late, and the
+        LATE_IN_A_ROW_WARNING-th time in a row: say so once). Free-running steps are never late."""
+        if not lockstep or arrived:
+            self.late_in_a_row = 0
+            return "on_time"
+        self.late_in_a_row += 1
+        return "warn" if self.late_in_a_row == LATE_IN_A_ROW_WARNING else "late"
+
+    def choose(self, expert: Sequence[float], got: Sequence[float] | None,
+               specs: Sequence[dict]) -> tuple[list[float], str]:
+        """The action to apply and who chose it, from the (sanitised) expert action and the
+        learner's action if one came (empty: "use your expert"). Clamped to `specs`."""
+        expert = list(expert)
+        if self.intervening:
+            action, driver = expert, "takeover"
+        elif self.mode == "expert":
+            action, driver = expert, "expert"
+        elif got is None:
+            action, driver = expert, "fallback"
+        elif len(got) == 0:
+            action, driver = expert, "expert"
+        elif self.mode == "policy":
+            action, driver = list(got), "policy"
+        else:
+            _, beta = self.mode
+            if self.rng.random() < beta:
+                action, driver = expert, "expert"
+            else:
+                action, driver = list(got), "policy"
+        return [_clamp(v, s) for v, s in zip(action, specs, strict=False)], driver
+
+    def stepped(self, action: Sequence[float], driver: str, dt: float, off_course: bool, finished: bool,
+                takeover_s: float) -> StepOutcome:
+        """The simulator applied `action` for one step: advance time, start or end a takeover
+        (`takeover_s` simulated seconds of expert driving after leaving the course), decide
+        whether the episode is over."""
+        self.step += 1
+        self.sim_time += float(dt)
+        self.applied = [float(v) for v in action]
+        self.driver = driver
+        intervened = False
+        if self.takeover_until is not None:
+            if self.sim_time + TIME_EPS >= self.takeover_until:
+                self.takeover_until = None
+        elif off_course:
+            self.interventions += 1
+            self.takeover_until = self.sim_time + float(takeover_s)
+            intervened = True
+        return StepOutcome(intervened=intervened, done=bool(finished) or self.step >= self.max_steps)
+
+    def step_failed(self) -> StepOutcome:
+        """The simulator failed to step: the episode ends here, its last frame repeating the state
+        it is in (no step is counted)."""
+        return StepOutcome(intervened=False, done=True)
 
 
 # --------------------------------------------------------------------------------------------
@@ -728,18 +851,14 @@ class AdapterStats:
 
 @dataclass
 class _Running:
-    episode: int
-    mode: Any
-    max_steps: int
-    rng: random.Random
-    step: int = 0
-    sim_time: float = 0.0
-    interventions: int = 0
-    takeover_until: float | None = None
-    applied: list[float] = field(default_factory=list)
-    driver: str = "expert"
+    """A started episode: its decisions live in `core`; the rest is what only IO needs."""
+
+    core: EpisodeCore
     wanted: list[bool] | None = None  # per camera: sent in this episode (None: all)
-    late_in_a_row: int = 0  # lockstep steps in a row whose action missed the deadline
+
+    @property
+    def episode(self) -> int:
+        return self.core.id
 
 
 class Adapter:
@@ -890,8 +1009,7 @@ class Adapter:
         ep = self._next_episode
         self._next_episode += 1
         self.stats.episodes += 1
-        return _Running(episode=ep, mode=mode, max_steps=max_steps,
-                        rng=random.Random(noise_seed ^ 0x5EEDD1CE), wanted=wanted)
+        return _Running(EpisodeCore(ep, mode, max_steps, noise_seed), wanted=wanted)
 
     def _handle_control(self, query: Any, current: int | None) -> _Running | str | None:
         """Answers one control query; returns a started episode, "stop", or None."""
@@ -927,6 +1045,7 @@ class Adapter:
             query.drop()
 
     def _publish(self, publisher: Any, run: _Running, expert: list[float], done: bool) -> None:
+        core = run.core
         images = self.sim.render()
         spec = self.sim.image_spec()
         h, w = int(spec["height"]), int(spec["width"])
@@ -947,12 +1066,12 @@ class Adapter:
                  "speed": float(st["speed"]), "cross_track_error": float(st["cross_track_error"]),
                  "vertical_error": float(st.get("vertical_error", 0.0)),
                  "progress": float(min(max(st["progress"], 0.0), 1.0)),
-                 "intervening": run.takeover_until is not None, "interventions": run.interventions}
-        bundle = {"version": SCHEMA_VERSION, "sim_id": self.cfg.id, "episode": run.episode, "step": run.step,
-                  "sim_time": float(run.sim_time), "image": spec, "images": blobs,
-                  "expert_action": [float(x) for x in expert], "applied_action": [float(x) for x in run.applied],
-                  "driver": run.driver, "state": state, "done": done}
-        if run.step == 0 and not publisher.matching_status:
+                 "intervening": core.intervening, "interventions": core.interventions}
+        bundle = {"version": SCHEMA_VERSION, "sim_id": self.cfg.id, "episode": core.id, "step": core.step,
+                  "sim_time": float(core.sim_time), "image": spec, "images": blobs,
+                  "expert_action": [float(x) for x in expert], "applied_action": [float(x) for x in core.applied],
+                  "driver": core.driver, "state": state, "done": done}
+        if core.step == 0 and not publisher.matching_status:
             # Routes to a subscriber that just appeared may still be forming; a lost step-0
             # bundle would stall a lockstep learner until the deadline.
             t_end = time.monotonic() + 0.5
@@ -963,23 +1082,6 @@ class Adapter:
             self.stats.frames += 1
         except Exception as e:
             log.warning("frame publish failed: %s", e)
-
-    def _choose(self, run: _Running, expert: list[float], got: list[float] | None) -> tuple[list[float], str]:
-        if run.takeover_until is not None:
-            return expert, "takeover"
-        mode = run.mode
-        if mode == "expert":
-            return expert, "expert"
-        if got is None:
-            return expert, "fallback"
-        if not got:
-            return expert, "expert"
-        if mode == "policy":
-            return got, "policy"
-        _, beta = mode
-        if run.rng.random() < beta:
-            return expert, "expert"
-        return got, "policy"
 
     def _note_unexpected(self, key: str, data: bytes) -> None:
         try:
@@ -1072,7 +1174,7 @@ class Adapter:
                 except WireError as e:
                     self.stats.rejects.record(key, e)
                     continue
-                if act["episode"] == run.episode and act["step"] == run.step:
+                if act["episode"] == run.episode and act["step"] == run.core.step:
                     got = act["values"]
                     if lockstep:
                         break
@@ -1085,52 +1187,38 @@ class Adapter:
                 self._publish(frames, control, pending_expert, False)
                 running = control
                 continue
-            if lockstep and got is None:
+            core = run.core
+            timeliness = core.note_action(lockstep, got is not None)
+            if timeliness != "on_time":
                 self.stats.late_actions += 1
-                run.late_in_a_row += 1
-                if run.late_in_a_row == LATE_IN_A_ROW_WARNING:
-                    # Zenoh reports a match even when access control drops every message.
-                    log.warning("no action for %d steps in a row of episode %d (the expert drives): is a "
-                                "learner there, and does access control let its actions reach this "
-                                "simulator?", LATE_IN_A_ROW_WARNING, run.episode)
-            else:
-                run.late_in_a_row = 0
+            if timeliness == "warn":
+                # Zenoh reports a match even when access control drops every message.
+                log.warning("no action for %d steps in a row of episode %d (the expert drives): is a "
+                            "learner there, and does access control let its actions reach this "
+                            "simulator?", LATE_IN_A_ROW_WARNING, core.id)
 
             expert = pending_expert
-            action, driver = self._choose(run, expert, got)
-            action = [min(max(float(v), s["min"]), s["max"]) for v, s in zip(action, self._specs)]
+            action, driver = core.choose(expert, got, self._specs)
             try:
                 self.sim.step(action)
             except Exception:
                 log.exception("simulator step failed; ending the episode")
-                self._publish(frames, run, expert, True)
+                self._publish(frames, run, expert, core.step_failed().done)
                 continue
-            run.step += 1
-            run.sim_time += float(self.sim.dt())
-            run.applied = action
-            run.driver = driver
-            # Interventions: leaving the course hands control to the expert for takeover_s.
-            if run.takeover_until is not None:
-                if run.sim_time >= run.takeover_until - 1e-9:
-                    run.takeover_until = None
-            elif self.sim.off_course():
-                run.interventions += 1
+            outcome = core.stepped(action, driver, float(self.sim.dt()), bool(self.sim.off_course()),
+                                   bool(self.sim.finished()), float(self.params.get("takeover_s")))
+            if outcome.intervened:
+                # Leaving the course hands control to the expert for takeover_s.
                 self.stats.interventions += 1
-                run.takeover_until = run.sim_time + float(self.params.get("takeover_s"))
-                log.debug("intervention: episode %d step %d", run.episode, run.step)
-            done = bool(self.sim.finished()) or run.step >= run.max_steps
+                log.debug("intervention: episode %d step %d", core.id, core.step)
             pending_expert = self._expert()
-            self._publish(frames, run, pending_expert, done)
-            if not done:
+            self._publish(frames, run, pending_expert, outcome.done)
+            if not outcome.done:
                 running = run
 
     def _expert(self) -> list[float]:
         """The expert's action, clamped and finite (a NaN from a simulator must not go out)."""
-        vals = [float(v) for v in self.sim.expert_action()]
-        out = []
-        for v, s in zip(vals, self._specs):
-            out.append(min(max(v, s["min"]), s["max"]) if math.isfinite(v) else 0.0)
-        return out
+        return sanitize_expert([float(v) for v in self.sim.expert_action()], self._specs)
 
 
 # --------------------------------------------------------------------------------------------
@@ -1147,7 +1235,8 @@ def base_parser(description: str, *, width: int, height: int, speed: float, came
     p.add_argument("--camera-offset", type=float, default=camera_offset,
                    help=f"lateral offset of the side cameras, m (default {camera_offset})")
     p.add_argument("--labels", choices=["expert", "paper"], default="expert",
-                   help="label corrections: the expert's response to each camera's displacement, or the paper's constants")
+                   help="label corrections: the expert's response to each camera's displacement, or the "
+                        "paper's constants")
     p.add_argument("--speed", type=float, default=speed, help=f"default forward speed, m/s (default {speed})")
     p.add_argument("--max-steps", type=int, default=max_steps, help=f"default episode length (default {max_steps})")
     p.add_argument("--action-deadline-ms", type=int, default=1000, help="lockstep action deadline (default 1000)")

@@ -26,7 +26,7 @@ def mid_action(info: dict, frac: float = 0.7) -> list[float]:
 
 
 def close(a: list[float], b: list[float], tol: float = 1e-5) -> bool:
-    return len(a) == len(b) and all(abs(x - y) <= tol * max(1.0, abs(y)) for x, y in zip(a, b))
+    return len(a) == len(b) and all(abs(x - y) <= tol * max(1.0, abs(y)) for x, y in zip(a, b, strict=True))
 
 
 def test_info_is_valid(sim: Harness) -> None:

@@ -90,7 +90,8 @@ def test_an_outsider_learner_runs_an_episode(sim) -> None:
     got = []
     for step in range(steps + 1):
         with cond:
-            assert cond.wait_for(lambda: any(f["episode"] == episode and f["step"] == step for f in frames), 10), step
+            assert cond.wait_for(lambda step=step: any(f["episode"] == episode and f["step"] == step for f in frames),
+                                 10), step
             f = next(f for f in frames if f["episode"] == episode and f["step"] == step)
         got.append(f)
         assert len(f["images"]) == len(names) and all(isinstance(i, bytes) and len(i) == w * h * 3 for i in f["images"])

@@ -9,8 +9,14 @@ from pathlib import Path
 import cbor2
 import pytest
 
-from equibridge_adapters.protocol import (ParamError, ParamStore, RigConfig, WireError, decode_action,
-                                          decode_control_request)
+from equibridge_adapters.protocol import (
+    ParamError,
+    ParamStore,
+    RigConfig,
+    WireError,
+    decode_action,
+    decode_control_request,
+)
 
 RIG = RigConfig(0.25, 40, 16)
 
@@ -70,7 +76,8 @@ def test_action_decoder_reject_kinds() -> None:
 
 
 def test_control_decoder_names_fields() -> None:
-    r = decode_control_request(cbor2.dumps({"version": 1, "command": {"reset": {"seed": 3, "driver": {"mixed": {"beta": 0.5}}}}}))
+    reset = {"seed": 3, "driver": {"mixed": {"beta": 0.5}}}
+    r = decode_control_request(cbor2.dumps({"version": 1, "command": {"reset": reset}}))
     assert r.seed == 3 and r.driver == {"mixed": {"beta": 0.5}}
     assert decode_control_request(cbor2.dumps({"version": 1, "command": "stop"})) == "stop"
     for reset, field in [({"seed": "x"}, "seed"), ({"seed": 1, "speed": "fast"}, "speed"),

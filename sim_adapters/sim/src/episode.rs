@@ -10,7 +10,7 @@ use bridge::wire::{ActionSpec, Driver, DriverMode};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-/// Late actions in a row after which a simulator says, once per episode, that nobody seems
+/// Late actions in a row after which a simulator says, once per streak, that nobody seems
 /// to answer: Zenoh reports a matching subscriber even when access control drops every
 /// message, so this is where a misconfigured ACL or a vanished learner becomes visible.
 pub const LATE_IN_A_ROW_WARNING: u32 = 10;

@@ -16,6 +16,10 @@
 //! 64×1×18 = 1152) and `quick` (3×32×96; conv 16, 32 5×5 stride 2, conv 48, 48 3×3; flatten
 //! 48×1×17 = 816), the small one used for the demo preset and the tests.
 
+pub mod device;
+pub mod losses;
+pub mod policy;
+
 use crate::error::{LearnerError, Result};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -844,7 +848,7 @@ mod tests {
     /// 1152 → 100 → 50 → 10 → 1 (120,871), i.e. NVIDIA's network without our embedding layer.
     #[test]
     fn pilotnet_parameter_count_matches_paper() {
-        let _g = crate::fixture::torch_lock();
+        let _g = crate::data::fixture::torch_lock();
         tch::set_num_threads(1);
         let vs = nn::VarStore::new(Device::Cpu);
         let cfg = ModelConfig::pilotnet();
@@ -882,7 +886,7 @@ mod tests {
     /// Adam step moves it: the zeroed last layer still receives gradient.
     #[test]
     fn decoder_started_at_the_mean_image_draws_it_and_learns() {
-        let _g = crate::fixture::torch_lock();
+        let _g = crate::data::fixture::torch_lock();
         tch::manual_seed(3);
         let cfg = ModelConfig::quick();
         let mut m = RepresentationModel::new(&cfg, 3, Device::Cpu).unwrap();
@@ -908,7 +912,7 @@ mod tests {
 
     #[test]
     fn policy_head_learns_in_units_of_each_actions_declared_range() {
-        let _g = crate::fixture::torch_lock();
+        let _g = crate::data::fixture::torch_lock();
         tch::manual_seed(0);
         let vs = nn::VarStore::new(Device::Cpu);
         let mut p = PolicyNet::new(&vs.root(), 8, &[16], 2);
@@ -940,7 +944,7 @@ mod tests {
 
     #[test]
     fn output_shapes_both_variants_and_families() {
-        let _g = crate::fixture::torch_lock();
+        let _g = crate::data::fixture::torch_lock();
         tch::set_num_threads(2);
         for cfg in [ModelConfig::pilotnet(), ModelConfig::quick()] {
             shapes_for(&cfg, 3, 1);
@@ -959,7 +963,7 @@ mod tests {
 
     #[test]
     fn random_and_translation_maps() {
-        let _g = crate::fixture::torch_lock();
+        let _g = crate::data::fixture::torch_lock();
         let r = RandomMap::new(3, 8, 7, Device::Cpu);
         let r2 = RandomMap::new(3, 8, 7, Device::Cpu);
         let z = Tensor::rand([4, 8], (Kind::Float, Device::Cpu));

@@ -2,9 +2,9 @@
 //! crops of one wider rendered image (a lateral camera offset becomes a horizontal shift), so
 //! equivariance is learnable; the action steers toward a vertical "road line".
 
-use crate::dataset::tests::{meta, sim_info};
-use crate::dataset::{Dataset, DatasetSpec, Sample};
-use crate::models::ModelConfig;
+use crate::data::dataset::tests::{meta, sim_info};
+use crate::data::dataset::{Dataset, DatasetSpec, Sample};
+use crate::model::ModelConfig;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use std::path::Path;

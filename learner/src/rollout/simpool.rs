@@ -75,6 +75,12 @@ pub struct EpisodeOutcome {
     pub trajectory: Vec<TrajPoint>,
 }
 
+/// Autonomy as the NVIDIA paper defines it: the share of `elapsed_s` not lost to takeovers
+/// (`taken_s` in all), in percent, never below 0.
+pub fn autonomy_pct(taken_s: f64, elapsed_s: f64) -> f64 {
+    ((1.0 - taken_s / elapsed_s.max(1e-9)) * 100.0).max(0.0)
+}
+
 fn design_takeover_s() -> f64 {
     6.0
 }
@@ -85,7 +91,7 @@ pub trait Actor {
     fn act(&mut self, images: &[&[u8]], width: usize, height: usize) -> Result<Vec<Vec<f32>>>;
 }
 
-impl Actor for crate::policy::Policy {
+impl Actor for crate::model::policy::Policy {
     fn act(&mut self, images: &[&[u8]], width: usize, height: usize) -> Result<Vec<Vec<f32>>> {
         self.act_resized(images, width, height)
     }
@@ -317,7 +323,7 @@ fn judge<'a>(bytes: &'a [u8], info: &SimInfo, center: usize, a: &Active) -> Verd
     if b.images[center].is_empty() {
         return Verdict::Fail("the center image is empty".into(), None);
     }
-    match crate::dataset::decode_rgb8(&b) {
+    match crate::data::dataset::decode_rgb8(&b) {
         Ok(rgb) => Verdict::Accept(Frame { bundle: b, rgb }),
         Err(e) => Verdict::Fail(format!("bad image: {e}"), Some(e)),
     }
@@ -1112,10 +1118,7 @@ impl SimPool {
                 } else {
                     0.0
                 },
-                autonomy_pct: crate::evaluation::autonomy_pct(
-                    s.interventions as f64 * takeover,
-                    b.sim_time.max(1e-9),
-                ),
+                autonomy_pct: autonomy_pct(s.interventions as f64 * takeover, b.sim_time.max(1e-9)),
                 fallback_steps: a.fallback,
                 takeover_s: takeover,
                 trajectory: a.traj,
@@ -1178,7 +1181,7 @@ impl SimPool {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::dataset::tests::sim_info;
+    use crate::data::dataset::tests::sim_info;
 
     fn info() -> SimInfo {
         sim_info("g0", &["left", "center", "right"], &[0.1, 0.0, -0.1])

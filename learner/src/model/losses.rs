@@ -13,7 +13,7 @@
 //! which is what the paper's choice of λ assumes. In `L_eq` the target `z(I_j)` is not detached:
 //! θ receives gradient through both sides, as in the paper's joint optimisation of θ and M.
 
-use crate::models::{EmbeddingMap, RepresentationModel};
+use crate::model::{EmbeddingMap, RepresentationModel};
 use serde::{Deserialize, Serialize};
 use tch::{Kind, Reduction, Tensor};
 
@@ -305,7 +305,7 @@ pub fn reconstruction_ratio(model: &RepresentationModel, images: &Tensor) -> f64
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::models::{ModelConfig, PolicyNet};
+    use crate::model::{ModelConfig, PolicyNet};
     use tch::{nn, Device};
 
     fn small_cfg() -> ModelConfig {
@@ -345,7 +345,7 @@ mod tests {
 
     #[test]
     fn shift_agreement_of_identity_and_perfect_maps() {
-        let _g = crate::fixture::torch_lock();
+        let _g = crate::data::fixture::torch_lock();
         tch::manual_seed(3);
         // Residual maps start as the identity: no shift predicted, error = the real shift.
         let m = RepresentationModel::new(&small_cfg(), 3, Device::Cpu).unwrap();
@@ -370,7 +370,7 @@ mod tests {
 
     #[test]
     fn the_shift_form_rewards_no_collapse_of_the_cameras() {
-        let _g = crate::fixture::torch_lock();
+        let _g = crate::data::fixture::torch_lock();
         tch::manual_seed(5);
         let m = RepresentationModel::new(&small_cfg(), 3, Device::Cpu).unwrap();
         let x = batch(&m, 4);
@@ -398,7 +398,7 @@ mod tests {
 
     #[test]
     fn reconstruction_ratio_by_hand() {
-        let _g = crate::fixture::torch_lock();
+        let _g = crate::data::fixture::torch_lock();
         tch::manual_seed(4);
         let m = RepresentationModel::new(&small_cfg(), 3, Device::Cpu).unwrap();
         let x = batch(&m, 5).select(1, 0);
@@ -441,7 +441,7 @@ mod tests {
 
     #[test]
     fn terms_match_hand_computation() {
-        let _g = crate::fixture::torch_lock();
+        let _g = crate::data::fixture::torch_lock();
         tch::set_num_threads(2);
         tch::manual_seed(1);
         let m = RepresentationModel::new(&small_cfg(), 3, Device::Cpu).unwrap();
@@ -498,7 +498,7 @@ mod tests {
 
     #[test]
     fn gradients_reach_exactly_the_right_parameters() {
-        let _g = crate::fixture::torch_lock();
+        let _g = crate::data::fixture::torch_lock();
         tch::set_num_threads(2);
         tch::manual_seed(2);
         let m = RepresentationModel::new(&small_cfg(), 3, Device::Cpu).unwrap();

@@ -3,18 +3,22 @@
 //! held-out routes. Every finished unit of work is recorded in `state.json` of the run
 //! directory, so a learner restarted on the same directory resumes where it stopped.
 
-use crate::dataset::{write_atomic, Dataset, DatasetSpec, Sample};
-use crate::diagnostics;
+pub mod config;
+pub mod evaluation;
+
+pub use config::ExperimentConfig;
+
+use crate::data::dataset::{write_atomic, Dataset, DatasetSpec, Sample};
 use crate::error::{IoContext, LearnerError, Result};
-use crate::evaluation::{EvalRow, ParamChangeRecord, Results};
-use crate::experiment::ExperimentConfig;
-use crate::models::RepresentationModel;
-use crate::policy::Policy;
-use crate::setups::{self, EmbeddingCache, PolicyData, Setup};
-use crate::simpool::{
+use crate::experiment::evaluation::{EvalRow, ParamChangeRecord, Results};
+use crate::model::policy::Policy;
+use crate::model::RepresentationModel;
+use crate::rollout::simpool::{
     EpisodeJob, EpisodeOutcome, Frame, PoolConfig, Quarantined, RigNeeds, SimPool, POLICY_CAMERA,
 };
-use crate::training::{self, PolicyTrainConfig, RepresentationTrainConfig};
+use crate::train::diagnostics;
+use crate::train::setups::{self, EmbeddingCache, PolicyData, Setup};
+use crate::train::{self, PolicyTrainConfig, RepresentationTrainConfig};
 use bridge::params::ParamStore;
 use bridge::wire::{DriverMode, Family, SimInfo};
 use bridge::KeySpace;
@@ -311,7 +315,7 @@ impl Experiment {
             }
             Ok(())
         };
-        let actor = policy.map(|p| p as &mut dyn crate::simpool::Actor);
+        let actor = policy.map(|p| p as &mut dyn crate::rollout::simpool::Actor);
         // Inference on a handful of small images gains nothing from more threads, and idle
         // OpenMP threads spinning would take the cores the simulators render on.
         let training_threads = tch::get_num_threads();
@@ -459,8 +463,8 @@ impl Experiment {
         };
         tch::manual_seed(seed as i64);
         let ranges = parts[0].0.action_ranges()?;
-        let mut policy = Policy::from_representation(repr, &ranges, setup)?;
-        training::train_policy_head(&mut policy, &data, &pc.train, None)?;
+        let mut policy = Policy::from_representation(repr, &ranges, &setup.to_string())?;
+        train::train_policy_head(&mut policy, &data, &pc.train, None)?;
         Ok(policy)
     }
 
@@ -558,7 +562,7 @@ impl Experiment {
                 // The maps were fitted in another theme: how far do they carry into this one?
                 let z = cache_ood.z.to_device(ood.device());
                 let agreement = agreement_lines(
-                    &crate::losses::shift_agreement(&ood, &z, c),
+                    &crate::model::losses::shift_agreement(&ood, &z, c),
                     &policy_data.spec().camera_names,
                 );
                 tracing::info!(family = %family, theme = %themes.policy, ?agreement,
@@ -746,7 +750,7 @@ pub fn train_representation_stage(
     // removes from) random convolutional features.
     let before = match center {
         Some(c) => {
-            let fresh = training::init_representation(&cfg.model, seed, data, device)?;
+            let fresh = train::init_representation(&cfg.model, seed, data, device)?;
             let z = EmbeddingCache::compute(&fresh, data, &all, 256, true)?.z;
             Some(diagnostics::Snapshot::take(
                 &fresh, data, &all, &z, &held_out, c,
@@ -755,7 +759,7 @@ pub fn train_representation_stage(
         None => None,
     };
     tracing::info!(family = %family, theme, seed, samples = data.len(), "training representation");
-    let (model, report) = training::train_representation(&rc, data, None, Some(&ckpt), device)?;
+    let (model, report) = train::train_representation(&rc, data, None, Some(&ckpt), device)?;
     if let Some(l) = report.final_losses() {
         tracing::info!(family = %family, theme, rc = l.rc, eq = l.eq, eq_rc = l.eq_rc,
             steps = report.steps, "representation trained");
@@ -769,7 +773,7 @@ pub fn train_representation_stage(
         let after = diagnostics::Snapshot::take(&model, data, &all, &z, &held_out, c)?;
         let maps_joint = diagnostics::MapRatios::measure(&model, &z, c, &held_out, names);
         let maps_fitted = if fit.epochs > 0 {
-            let r = training::fit_maps_from(&model, &cache, c, fit, seed)?;
+            let r = train::fit_maps_from(&model, &cache, c, fit, seed)?;
             let ratios: Vec<String> =
                 r.to.iter()
                     .zip(r.ratio_before.iter().zip(&r.ratio_after))
@@ -789,7 +793,8 @@ pub fn train_representation_stage(
         };
         // Do the maps move embeddings the way the cameras do? The policy's augmented rows
         // are only as good as that.
-        let agreement = agreement_lines(&crate::losses::shift_agreement(&model, &z, c), names);
+        let agreement =
+            agreement_lines(&crate::model::losses::shift_agreement(&model, &z, c), names);
         tracing::info!(family = %family, theme, ?agreement, "maps from the center camera");
         let diag = diagnostics::RepresentationDiagnostics {
             loss: rc.loss,
@@ -860,7 +865,7 @@ fn skip_committed(jobs: Vec<EpisodeJob>, ds: &Dataset) -> Vec<EpisodeJob> {
 }
 
 /// One "camera: cos C ratio R" entry per target camera, for the logs.
-fn agreement_lines(a: &[crate::losses::ShiftAgreement], names: &[String]) -> Vec<String> {
+fn agreement_lines(a: &[crate::model::losses::ShiftAgreement], names: &[String]) -> Vec<String> {
     a.iter()
         .map(|s| format!("{}: cos {:.2} ratio {:.2}", names[s.to], s.cos, s.ratio))
         .collect()

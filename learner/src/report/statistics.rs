@@ -4,7 +4,7 @@
 //! bootstrap: resample seeds (each seed trained its own policies), then routes within each drawn
 //! seed; percentiles 2.5 and 97.5 of the resampled statistic.
 
-use crate::evaluation::Results;
+use crate::experiment::evaluation::Results;
 use bridge::wire::Family;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -221,9 +221,9 @@ pub fn compute(results: &Results, resamples: usize, seed: u64) -> Statistics {
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
-    use crate::evaluation::EvalRow;
-    use crate::experiment::ExperimentConfig;
-    use crate::simpool::EpisodeOutcome;
+    use crate::experiment::config::ExperimentConfig;
+    use crate::experiment::evaluation::EvalRow;
+    use crate::rollout::simpool::EpisodeOutcome;
 
     /// A ground row of `setup`, one 10-step episode per value of `ctes`.
     pub(crate) fn row(setup: &str, seed: u64, ctes: &[f64]) -> EvalRow {

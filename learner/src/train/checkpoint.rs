@@ -14,10 +14,10 @@
 //! atomically. Loading trusts `LATEST` if it points to a complete checkpoint, else takes the
 //! newest complete `step-*` directory. Older checkpoints beyond `keep` are removed.
 
-use crate::dataset::write_atomic;
+use crate::data::dataset::write_atomic;
 use crate::error::{IoContext, Result};
-use crate::losses::LossValues;
-use crate::optim::Adam;
+use crate::model::losses::LossValues;
+use crate::train::optim::Adam;
 use serde::{Deserialize, Serialize};
 use std::fs;
 use std::path::{Path, PathBuf};
@@ -35,7 +35,7 @@ pub struct EpochLog {
     /// Each weighted term's gradient on the encoder at the epoch's start (representation
     /// training; absent for policies and for an epoch resumed mid-way).
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub grad_shares: Option<crate::diagnostics::GradientShares>,
+    pub grad_shares: Option<crate::train::diagnostics::GradientShares>,
 }
 
 /// Loop counters and history saved with a checkpoint.

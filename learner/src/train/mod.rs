@@ -9,21 +9,26 @@
 //! and skips the batches done; nothing else in a step is random, so the losses continue
 //! bit-identically (on the same device and thread count).
 
-use crate::checkpoint::{self, CheckpointState, EpochLog};
-use crate::dataset::Dataset;
-use crate::diagnostics::{self, GradientShares};
+pub mod checkpoint;
+pub mod diagnostics;
+pub mod optim;
+pub mod progress;
+pub mod setups;
+
+use crate::data::dataset::Dataset;
 use crate::error::{LearnerError, Result};
-use crate::losses::{self, LossTerms, LossValues, LossWeights};
-use crate::models::{ModelConfig, RepresentationModel};
-use crate::optim::{Adam, AdamConfig};
-use crate::policy::Policy;
-use crate::setups::{self, EmbeddingCache, PolicyData, Setup, SetupConfig};
-use indicatif::{ProgressBar, ProgressStyle};
+use crate::model::losses::{self, LossTerms, LossValues, LossWeights};
+use crate::model::policy::Policy;
+use crate::model::{ModelConfig, RepresentationModel};
+use crate::train::optim::{Adam, AdamConfig};
+use checkpoint::{CheckpointState, EpochLog};
+use diagnostics::GradientShares;
+use progress::progress;
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
-use std::io::IsTerminal;
+use setups::{EmbeddingCache, PolicyData, Setup, SetupConfig};
 use std::path::Path;
 use std::time::Instant;
 use tch::nn::VarStore;
@@ -160,20 +165,6 @@ fn epoch_order(train: &[usize], seed: u64, epoch: usize) -> Vec<usize> {
     let mut rng = ChaCha8Rng::seed_from_u64(splitmix(seed) ^ splitmix(epoch as u64 + 1));
     v.shuffle(&mut rng);
     v
-}
-
-pub(crate) fn progress(len: u64, quiet: bool, msg: String) -> ProgressBar {
-    if quiet || !std::io::stderr().is_terminal() {
-        return ProgressBar::hidden();
-    }
-    let pb = ProgressBar::new(len);
-    pb.set_style(
-        ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} {per_sec} eta {eta}")
-            .unwrap_or_else(|_| ProgressStyle::default_bar())
-            .progress_chars("=> "),
-    );
-    pb.set_message(msg);
-    pb
 }
 
 /// The shared optimisation loop. `loss` maps a batch of items to its loss terms.
@@ -766,7 +757,8 @@ pub fn train_policy(
     };
     let data = setups::build_policy_data(setup, repr, dataset, cache, indices, &cfg.setup)?;
     tch::manual_seed(cfg.train.seed as i64);
-    let mut policy = Policy::from_representation(repr, &dataset.action_ranges()?, setup)?;
+    let mut policy =
+        Policy::from_representation(repr, &dataset.action_ranges()?, &setup.to_string())?;
     let report = train_policy_head(&mut policy, &data, &cfg.train, ckpt_dir)?;
     Ok((policy, report))
 }
@@ -774,8 +766,8 @@ pub fn train_policy(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::fixture;
-    use crate::models::EmbeddingMap;
+    use crate::data::fixture;
+    use crate::model::EmbeddingMap;
 
     #[test]
     fn split_is_stable_and_disjoint() {
@@ -808,7 +800,7 @@ mod tests {
 
     #[test]
     fn checkpoint_resume_is_bit_identical() {
-        let _g = crate::fixture::torch_lock();
+        let _g = crate::data::fixture::torch_lock();
         tch::set_num_threads(1);
         let dir = tempfile::tempdir().unwrap();
         let ds = fixture::dataset(&dir.path().join("data"), 48, 1);
@@ -860,9 +852,9 @@ mod tests {
         let held: Vec<usize> = (256..320).collect();
         let test_cache = EmbeddingCache::compute(&model, &ds, &held, 64, true).unwrap();
         let c = ds.spec().camera_index("center").unwrap();
-        let trans = crate::models::TranslationMap::fit(&train_cache.z, c);
+        let trans = crate::model::TranslationMap::fit(&train_cache.z, c);
         let d = cfg.model.embedding();
-        let random = crate::models::RandomMap::new(3, d, 1, tch::Device::Cpu);
+        let random = crate::model::RandomMap::new(3, d, 1, tch::Device::Cpu);
         let err = |m: &dyn EmbeddingMap| -> f64 {
             tch::no_grad(|| {
                 let zc = test_cache.z.select(1, c as i64);
@@ -892,7 +884,7 @@ mod tests {
     /// side-camera embeddings better than both baselines: the random map and the translation map.
     #[test]
     fn equivariance_loss_falls_and_learned_map_beats_baselines() {
-        let _g = crate::fixture::torch_lock();
+        let _g = crate::data::fixture::torch_lock();
         let (first, last, e_l, e_t, e_r) = train_and_compare(12);
         assert!(
             last.eq < 0.5 * first.eq,
@@ -910,7 +902,7 @@ mod tests {
     /// must explain most of the shift, and must touch only the maps out of the center camera.
     #[test]
     fn map_fit_learns_the_shift_and_touches_only_its_maps() {
-        let _g = crate::fixture::torch_lock();
+        let _g = crate::data::fixture::torch_lock();
         tch::manual_seed(11);
         let model = RepresentationModel::new(&fixture::test_model_cfg(), 3, tch::Device::Cpu)
             .expect("a valid model");

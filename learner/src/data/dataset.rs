@@ -856,7 +856,7 @@ impl Dataset {
             self.spec.width as i64,
             3,
         ]);
-        crate::models::u8_hwc_to_float(&t, device)
+        crate::model::u8_hwc_to_float(&t, device)
     }
 
     /// `[B, n_actions]` expert actions.

@@ -4,10 +4,9 @@
 //! A saved policy is a directory with `policy.json` (model config, action count, setup name) and
 //! `weights.ot` (encoder and head).
 
-use crate::dataset::{resize_rgb8, write_atomic};
+use crate::data::dataset::{resize_rgb8, write_atomic};
 use crate::error::{IoContext, LearnerError, Result};
-use crate::models::{images_to_tensor, Encoder, ModelConfig, PolicyNet, RepresentationModel};
-use crate::setups::Setup;
+use crate::model::{images_to_tensor, Encoder, ModelConfig, PolicyNet, RepresentationModel};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 use tch::nn::VarStore;
@@ -64,14 +63,15 @@ impl Policy {
     }
 
     /// A fresh head on a copy of `repr`'s encoder (frozen), for actions with the declared
-    /// `(min, max)` ranges (see [`crate::dataset::Dataset::action_ranges`]).
+    /// `(min, max)` ranges (see [`crate::data::dataset::Dataset::action_ranges`]); `setup`
+    /// names the data it is trained on (e.g. `equivariant`).
     pub fn from_representation(
         repr: &RepresentationModel,
         action_ranges: &[(f32, f32)],
-        setup: &Setup,
+        setup: &str,
     ) -> Result<Self> {
         let n_actions = action_ranges.len() as i64;
-        let mut p = Self::new(&repr.cfg, n_actions, &setup.to_string(), repr.device())?;
+        let mut p = Self::new(&repr.cfg, n_actions, setup, repr.device())?;
         p.head.set_action_ranges(action_ranges)?;
         let src = repr.vs.variables();
         tch::no_grad(|| -> Result<()> {

@@ -20,9 +20,10 @@
 //! - `translation-map`: like equivariant with `M_{c→j}(Z) = Z + Δ_j`, `Δ_j` the mean of
 //!   `Z_j − Z_c` over the setup's samples (the policy training set).
 
-use crate::dataset::Dataset;
+use crate::data::dataset::Dataset;
 use crate::error::{LearnerError, Result};
-use crate::models::{EmbeddingMap, RandomMap, RepresentationModel, TranslationMap};
+use crate::model::{EmbeddingMap, RandomMap, RepresentationModel, TranslationMap};
+use crate::train::progress;
 use serde::{Deserialize, Serialize};
 use std::fmt;
 use std::str::FromStr;
@@ -164,7 +165,7 @@ impl EmbeddingCache {
         let cams: Vec<usize> = (0..model.n_cams).collect();
         let dev = model.device();
         let n = model.n_cams as i64;
-        let pb = crate::training::progress(indices.len() as u64, quiet, "encoding".into());
+        let pb = progress::progress(indices.len() as u64, quiet, "encoding".into());
         let parts: Vec<Tensor> = tch::no_grad(|| {
             indices
                 .chunks(batch.max(1))
@@ -374,7 +375,7 @@ pub fn build_policy_data(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::fixture;
+    use crate::data::fixture;
 
     #[test]
     fn setup_names_roundtrip() {
@@ -396,7 +397,7 @@ mod tests {
 
     #[test]
     fn every_setup_builds_with_corrected_labels() {
-        let _g = crate::fixture::torch_lock();
+        let _g = crate::data::fixture::torch_lock();
         tch::set_num_threads(2);
         let dir = tempfile::tempdir().unwrap();
         let ds = fixture::dataset(dir.path(), 12, 3);

@@ -4,12 +4,14 @@
 //! and policy inference latency (raw RGB8 bytes → encoder → policy → actions) at batch 1 and 16.
 //! `scripts/bench-pytorch` runs the same models and batch sizes in PyTorch for comparison.
 
+pub mod flops;
+
 use crate::error::Result;
-use crate::flops::{self, sync, LayerTiming};
-use crate::losses::{policy_loss, representation_losses, LossWeights};
-use crate::models::{u8_hwc_to_float, ModelConfig, RepresentationModel, Variant};
-use crate::optim::{Adam, AdamConfig};
-use crate::policy::Policy;
+use crate::model::losses::{policy_loss, representation_losses, LossWeights};
+use crate::model::policy::Policy;
+use crate::model::{u8_hwc_to_float, ModelConfig, RepresentationModel, Variant};
+use crate::train::optim::{Adam, AdamConfig};
+use flops::{sync, LayerTiming};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use std::fmt;
@@ -33,7 +35,7 @@ pub struct BenchOptions {
     pub warmup: usize,
     /// torch intra-op threads (None: leave as is).
     pub threads: Option<i32>,
-    /// Also time every layer on its own (see [`crate::flops`]).
+    /// Also time every layer on its own (see [`crate::bench::flops`]).
     pub layers: bool,
     /// Per-layer timings with activations and weights in NHWC.
     pub channels_last: bool,
@@ -76,7 +78,7 @@ pub struct VariantBench {
     /// Median milliseconds per `Policy::act` call.
     pub latency_b1_ms: f64,
     pub latency_b16_ms: f64,
-    /// Counted training FLOPs per representation sample (see [`crate::flops`]).
+    /// Counted training FLOPs per representation sample (see [`crate::bench::flops`]).
     pub flops_per_sample: u64,
     /// `flops_per_sample · repr_samples_per_s`.
     pub repr_gflops: f64,
@@ -309,7 +311,7 @@ mod tests {
 
     #[test]
     fn quick_bench_runs() {
-        let _g = crate::fixture::torch_lock();
+        let _g = crate::data::fixture::torch_lock();
         let o = BenchOptions {
             variants: vec![Variant::Quick],
             batch: 4,
@@ -352,7 +354,7 @@ mod full {
     #[test]
     #[ignore]
     fn bench_full_report() {
-        let _g = crate::fixture::torch_lock();
+        let _g = crate::data::fixture::torch_lock();
         let o = BenchOptions {
             threads: Some(2),
             ..Default::default()

@@ -10,7 +10,7 @@
 //! percent of the total at these sizes.
 
 use crate::error::Result;
-use crate::models::{ConvGeom, ModelConfig};
+use crate::model::{ConvGeom, ModelConfig};
 use std::fmt;
 use std::time::Instant;
 use tch::{Device, Kind, Tensor};
@@ -316,7 +316,7 @@ pub fn matmul_gflops(n: i64, reps: usize, device: Device) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::models::Variant;
+    use crate::model::Variant;
 
     #[test]
     fn pilotnet_counts_match_the_hand_computed_ones() {
@@ -352,7 +352,7 @@ mod tests {
 
     #[test]
     fn transposed_sizes_rebuild_the_input_image() {
-        let _g = crate::fixture::torch_lock();
+        let _g = crate::data::fixture::torch_lock();
         for cfg in [ModelConfig::pilotnet(), ModelConfig::quick()] {
             let layers = representation_layers(&cfg, 2).unwrap();
             let Some(Layer {
@@ -372,7 +372,7 @@ mod tests {
 
     #[test]
     fn timings_and_matmul_rate_are_measured() {
-        let _g = crate::fixture::torch_lock();
+        let _g = crate::data::fixture::torch_lock();
         let cfg = ModelConfig {
             variant: Variant::Quick,
             ..ModelConfig::default()

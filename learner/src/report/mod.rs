@@ -1,10 +1,12 @@
 //! The run's outputs: `results.json`, `report.md` with the paper-style tables, and PNG plots
 //! (cross-track error vs DAgger iteration, driven vs reference trajectories, reconstructions).
 
-use crate::dataset::Dataset;
+pub mod statistics;
+
+use crate::data::dataset::Dataset;
 use crate::error::{IoContext, LearnerError, Result};
-use crate::evaluation::{aggregate, Results};
-use crate::models::RepresentationModel;
+use crate::experiment::evaluation::{aggregate, Results};
+use crate::model::RepresentationModel;
 use bridge::wire::Family;
 use plotters::prelude::*;
 use std::fmt::Write as _;
@@ -30,7 +32,7 @@ pub fn write_report(
     notes: &[String],
     family_notes: &[(Family, String)],
 ) -> Result<String> {
-    let stats = crate::statistics::compute(results, 2000, 0);
+    let stats = crate::report::statistics::compute(results, 2000, 0);
     let mut json = serde_json::to_value(results)?;
     if let Some(o) = json.as_object_mut() {
         o.insert("statistics".into(), serde_json::to_value(&stats)?);
@@ -226,7 +228,7 @@ pub fn labels_note(data: &Dataset) -> Option<String> {
 
 /// The paired comparisons of `family`: equivariant against every other setup, and the share of
 /// the center → all-cameras gap it closes, per DAgger iteration.
-fn paired_section(md: &mut String, stats: &crate::statistics::Statistics, family: Family) {
+fn paired_section(md: &mut String, stats: &crate::report::statistics::Statistics, family: Family) {
     let paired: Vec<_> = stats.paired.iter().filter(|p| p.family == family).collect();
     if paired.is_empty() {
         return;
@@ -297,7 +299,7 @@ pub fn diagnostics_note(dir: &Path, name: &str) -> Result<Option<String>> {
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
         Err(e) => return Err(e).at(&path),
     };
-    let d: crate::diagnostics::RepresentationDiagnostics = serde_json::from_slice(&bytes)?;
+    let d: crate::train::diagnostics::RepresentationDiagnostics = serde_json::from_slice(&bytes)?;
     let mut md = String::new();
     let _ = writeln!(
         md,
@@ -305,9 +307,9 @@ pub fn diagnostics_note(dir: &Path, name: &str) -> Result<Option<String>> {
          probes and decoder on {} held-out samples (whole episodes).\n",
         d.loss.rc, d.loss.eq, d.loss.eq_rc,
         match d.loss.eq_form {
-            crate::losses::EqForm::Paper => "paper's (per-element mean squared error)",
-            crate::losses::EqForm::Spread => "spread-scaled (error / the target embeddings' spread over the batch)",
-            crate::losses::EqForm::Shift => "shift-scaled (error / the mean squared difference of the two cameras' embeddings)",
+            crate::model::losses::EqForm::Paper => "paper's (per-element mean squared error)",
+            crate::model::losses::EqForm::Spread => "spread-scaled (error / the target embeddings' spread over the batch)",
+            crate::model::losses::EqForm::Shift => "shift-scaled (error / the mean squared difference of the two cameras' embeddings)",
         },
         d.steps, d.epochs, d.n_train_samples, d.n_probe_val_samples
     );
@@ -355,7 +357,7 @@ pub fn diagnostics_note(dir: &Path, name: &str) -> Result<Option<String>> {
         "| decoder error / image spread | {:.2} | {:.2} |",
         b.decoder_ratio, a.decoder_ratio
     );
-    let share = |g: Option<&crate::diagnostics::GradientShares>| {
+    let share = |g: Option<&crate::train::diagnostics::GradientShares>| {
         g.map(|g| {
             let [r, e, q] = g.shares();
             format!("{:.0} / {:.0} / {:.0} %", 100.0 * r, 100.0 * e, 100.0 * q)
@@ -558,7 +560,7 @@ pub fn plot_trajectories(dir: &Path, results: &Results, family: Family) -> Resul
 }
 
 /// Real side-camera images beside those decoded from M_{c→side}(Z_c), for a few samples.
-/// Returns the decoder's [`crate::losses::reconstruction_ratio`] on up to 64 real center images
+/// Returns the decoder's [`crate::model::losses::reconstruction_ratio`] on up to 64 real center images
 /// spread over `data` (`None` when the rig has no center, left and right cameras).
 pub fn plot_reconstructions(
     dir: &Path,
@@ -640,14 +642,14 @@ pub fn plot_reconstructions(
     let x = data
         .batch_images(&spread, &[c], model.device())
         .select(1, 0);
-    Ok(Some(crate::losses::reconstruction_ratio(model, &x)))
+    Ok(Some(crate::model::losses::reconstruction_ratio(model, &x)))
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::simpool::{QuarantineKind, Quarantined};
-    use crate::statistics::tests::{results, row};
+    use crate::report::statistics::tests::{results, row};
+    use crate::rollout::simpool::{QuarantineKind, Quarantined};
 
     #[test]
     fn the_report_says_how_many_steps_the_expert_drove_and_who_was_quarantined() {

@@ -2,9 +2,9 @@
 //! Every field has a default, so a preset only says what differs.
 
 use crate::error::{LearnerError, Result};
-use crate::losses::LossWeights;
-use crate::models::ModelConfig;
-use crate::training::{MapFitConfig, TrainConfig};
+use crate::model::losses::LossWeights;
+use crate::model::ModelConfig;
+use crate::train::{MapFitConfig, TrainConfig};
 use bridge::wire::Family;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
@@ -320,7 +320,7 @@ impl ExperimentConfig {
             ));
         }
         for s in &self.setups {
-            s.parse::<crate::setups::Setup>()
+            s.parse::<crate::train::setups::Setup>()
                 .map_err(|e| LearnerError::Config(format!("setup {s:?}: {e}")))?;
         }
         if self.collect.routes.is_empty() || self.eval.routes.is_empty() {
@@ -362,11 +362,11 @@ impl ExperimentConfig {
                 .cameras
                 .of(*f)
                 .iter()
-                .any(|c| c == crate::simpool::POLICY_CAMERA)
+                .any(|c| c == crate::rollout::simpool::POLICY_CAMERA)
             {
                 return Err(LearnerError::Config(format!(
                     "sims.cameras.{f} must include {:?}, the camera policies drive from",
-                    crate::simpool::POLICY_CAMERA
+                    crate::rollout::simpool::POLICY_CAMERA
                 )));
             }
         }

@@ -1,8 +1,8 @@
 //! Evaluation rows (one per family, setup, seed and DAgger iteration) and their aggregation
 //! over seeds: mean ± 95% confidence interval (Student's t).
 
-use crate::experiment::ExperimentConfig;
-use crate::simpool::EpisodeOutcome;
+use crate::experiment::config::ExperimentConfig;
+use crate::rollout::simpool::{autonomy_pct, EpisodeOutcome};
 use bridge::wire::Family;
 use serde::{Deserialize, Serialize};
 
@@ -21,12 +21,6 @@ pub struct EvalRow {
     pub autonomy_pct: f64,
     pub policy_train_s: f64,
     pub episodes: Vec<EpisodeOutcome>,
-}
-
-/// Autonomy as the NVIDIA paper defines it: the share of `elapsed_s` not lost to takeovers
-/// (`taken_s` in all), in percent, never below 0.
-pub fn autonomy_pct(taken_s: f64, elapsed_s: f64) -> f64 {
-    ((1.0 - taken_s / elapsed_s.max(1e-9)) * 100.0).max(0.0)
 }
 
 impl EvalRow {
@@ -95,7 +89,7 @@ pub struct Results {
     pub param_changes: Vec<ParamChangeRecord>,
     /// Simulators the run stopped using, and why.
     #[serde(default)]
-    pub quarantined: Vec<crate::simpool::Quarantined>,
+    pub quarantined: Vec<crate::rollout::simpool::Quarantined>,
 }
 
 /// Mean and 95% half-interval of `xs` (0 for a single value).

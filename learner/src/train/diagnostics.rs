@@ -9,10 +9,10 @@
 //! - the decoder's error on held-out images against their spread (1: no better than the mean);
 //! - the jointly trained maps against the translation map on held-out embeddings.
 
-use crate::dataset::Dataset;
+use crate::data::dataset::Dataset;
 use crate::error::{LearnerError, Result};
-use crate::losses::{self, LossWeights};
-use crate::models::{EmbeddingMap, RepresentationModel, TranslationMap};
+use crate::model::losses::{self, LossWeights};
+use crate::model::{EmbeddingMap, RepresentationModel, TranslationMap};
 use serde::{Deserialize, Serialize};
 use tch::{Kind, Tensor};
 
@@ -442,7 +442,7 @@ mod tests {
 
     #[test]
     fn ridge_reads_a_linear_target_and_not_noise() {
-        let _g = crate::fixture::torch_lock();
+        let _g = crate::data::fixture::torch_lock();
         tch::manual_seed(3);
         let x = Tensor::randn([400, 8], (Kind::Float, Device::Cpu));
         let y = x.select(1, 2) * 3.0 - x.select(1, 5) + 0.5;
@@ -455,12 +455,12 @@ mod tests {
 
     #[test]
     fn shares_follow_the_weights() {
-        let _g = crate::fixture::torch_lock();
+        let _g = crate::data::fixture::torch_lock();
         tch::manual_seed(0);
-        let cfg = crate::models::ModelConfig {
+        let cfg = crate::model::ModelConfig {
             embedding_dim: Some(16),
             map_hidden: Some(16),
-            ..crate::models::ModelConfig::quick()
+            ..crate::model::ModelConfig::quick()
         };
         let m = RepresentationModel::new(&cfg, 3, Device::Cpu).unwrap();
         let x = Tensor::rand([4, 3, 3, 32, 96], (Kind::Float, Device::Cpu));
@@ -470,7 +470,7 @@ mod tests {
             rc: 1.0,
             eq: 1.0,
             eq_rc: 0.0,
-            eq_form: crate::losses::EqForm::Spread,
+            eq_form: crate::model::losses::EqForm::Spread,
         };
         let g1 = gradient_shares(&m, &x, &w);
         assert!(g1.norms[0] > 0.0 && g1.norms[1] > 0.0 && g1.norms[2] == 0.0);
