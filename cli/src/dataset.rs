@@ -84,7 +84,7 @@ fn representation_cmd(
     if cfg.threads > 0 {
         tch::set_num_threads(cfg.threads);
     }
-    let device = learner::parse_device(&cfg.device)?;
+    let device = learner::model::device::resolve(cfg.device)?;
     let data = learner::Dataset::open(dir).with_context(|| format!("opening {}", dir.display()))?;
     let family: bridge::wire::Family = data
         .spec()

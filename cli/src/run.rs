@@ -41,7 +41,7 @@ pub async fn run(args: RunArgs, external: bool) -> Result<()> {
     if cfg.threads > 0 {
         tch::set_num_threads(cfg.threads);
     }
-    let device = learner::parse_device(&cfg.device)?;
+    let device = learner::model::device::resolve(cfg.device)?;
     let ks = args.zenoh.key_space()?;
     let session = args.zenoh.open().await?;
     let t0 = std::time::Instant::now();

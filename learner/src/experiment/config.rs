@@ -2,8 +2,10 @@
 //! Every field has a default, so a preset only says what differs.
 
 use crate::error::{LearnerError, Result};
+use crate::model::device::DeviceChoice;
 use crate::model::losses::LossWeights;
 use crate::model::ModelConfig;
+use crate::train::setups::Setup;
 use crate::train::{MapFitConfig, TrainConfig};
 use bridge::wire::Family;
 use serde::{Deserialize, Serialize};
@@ -186,7 +188,7 @@ pub struct ExperimentConfig {
     /// One representation per family and theme for all seeds (cheaper; the quick preset).
     pub share_representation: bool,
     /// Setups, by name: center, equivariant, all-cameras, noise-σ, random-map, translation-map.
-    pub setups: Vec<String>,
+    pub setups: Vec<Setup>,
     /// Add the row "equivariant (in-dist)": maps trained in the policy's own theme.
     pub in_distribution_row: bool,
     pub model: ModelConfig,
@@ -197,8 +199,8 @@ pub struct ExperimentConfig {
     pub dagger: DaggerConfig,
     pub themes: ThemesConfig,
     pub sims: SimsConfig,
-    /// cpu, cuda or auto.
-    pub device: String,
+    /// cpu, cuda, cuda:N or auto.
+    pub device: DeviceChoice,
     /// torch intra-op threads for training (0: libtorch's default).
     pub threads: i32,
     /// torch intra-op threads while simulators run (0: same as training).
@@ -213,17 +215,14 @@ impl Default for ExperimentConfig {
             families: vec![Family::Ground, Family::Flying],
             seeds: vec![0, 1, 2],
             share_representation: false,
-            setups: [
-                "center",
-                "equivariant",
-                "all-cameras",
-                "noise-0.05",
-                "random-map",
-                "translation-map",
-            ]
-            .iter()
-            .map(|s| s.to_string())
-            .collect(),
+            setups: vec![
+                Setup::Center,
+                Setup::Equivariant,
+                Setup::AllCameras,
+                Setup::Noise(0.05),
+                Setup::RandomMap,
+                Setup::TranslationMap,
+            ],
             in_distribution_row: true,
             model: ModelConfig::default(),
             representation: RepresentationSection::default(),
@@ -236,7 +235,7 @@ impl Default for ExperimentConfig {
             dagger: DaggerConfig::default(),
             themes: ThemesConfig::default(),
             sims: SimsConfig::default(),
-            device: "auto".into(),
+            device: DeviceChoice::Auto,
             threads: 0,
             rollout_threads: 1,
         }
@@ -318,10 +317,6 @@ impl ExperimentConfig {
             return Err(LearnerError::Config(
                 "families, seeds and setups must not be empty".into(),
             ));
-        }
-        for s in &self.setups {
-            s.parse::<crate::train::setups::Setup>()
-                .map_err(|e| LearnerError::Config(format!("setup {s:?}: {e}")))?;
         }
         if self.collect.routes.is_empty() || self.eval.routes.is_empty() {
             return Err(LearnerError::Config(

@@ -128,7 +128,12 @@ pub struct Aggregate {
 
 /// Aggregates rows of `family` per setup and iteration, in the configured setup order.
 pub fn aggregate(results: &Results, family: Family) -> Vec<Aggregate> {
-    let mut setups: Vec<String> = results.config.setups.clone();
+    let mut setups: Vec<String> = results
+        .config
+        .setups
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
     for r in &results.rows {
         if !setups.contains(&r.setup) {
             setups.push(r.setup.clone());

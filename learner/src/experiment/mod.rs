@@ -5,8 +5,14 @@
 
 pub mod config;
 pub mod evaluation;
+mod keys;
+mod params;
 
 pub use config::ExperimentConfig;
+
+use config::FamilyThemes;
+use keys::UnitKey;
+pub use params::learner_params;
 
 use crate::data::dataset::{write_atomic, Dataset, DatasetSpec, Sample};
 use crate::error::{IoContext, LearnerError, Result};
@@ -65,6 +71,47 @@ pub struct Experiment {
     earlier_s: f64,
 }
 
+/// One row of the tables: a setup under its report name.
+struct SetupRow {
+    name: String,
+    setup: Setup,
+    /// Trained on maps from the policy's own theme ("equivariant (in-dist)").
+    in_dist: bool,
+}
+
+/// One seed's representations and the embeddings of the policy data under each.
+struct SeedModels {
+    ood: RepresentationModel,
+    ood_cache: EmbeddingCache,
+    in_dist: Option<(RepresentationModel, EmbeddingCache)>,
+}
+
+impl SeedModels {
+    fn for_row(&self, row: &SetupRow) -> (&RepresentationModel, &EmbeddingCache) {
+        match (&self.in_dist, row.in_dist) {
+            (Some((m, c)), true) => (m, c),
+            _ => (&self.ood, &self.ood_cache),
+        }
+    }
+}
+
+/// What one setup's policies are trained and evaluated with.
+struct SetupRun<'a> {
+    unit: &'a UnitKey,
+    setup: &'a Setup,
+    repr: &'a RepresentationModel,
+    cache: &'a EmbeddingCache,
+    data: &'a Dataset,
+    theme: &'a str,
+}
+
+/// A setup's DAgger data so far and the last policy trained (which drives the next rollout).
+#[derive(Default)]
+struct DaggerData {
+    ds: Option<Dataset>,
+    last_policy: Option<Policy>,
+}
+
 /// One episode of `steps` steps per route of `routes`, keyed `{key_prefix}{route}`, rendering
 /// `cameras` (every camera when `None`).
 fn route_jobs(
@@ -86,85 +133,6 @@ fn route_jobs(
             cameras: cameras.map(|c| c.iter().map(|s| s.to_string()).collect()),
         })
         .collect()
-}
-
-/// Registers the learner's live parameters from the config.
-pub fn learner_params(cfg: &ExperimentConfig) -> Result<ParamStore> {
-    let p = ParamStore::new();
-    let e = |e: bridge::params::ParamError| LearnerError::Config(e.to_string());
-    p.register_float(
-        "lr",
-        cfg.policy.adam.lr,
-        1e-8,
-        1.0,
-        "policy learning rate (next policy training)",
-    )
-    .map_err(e)?;
-    p.register_float(
-        "representation.lr",
-        cfg.representation.train.adam.lr,
-        1e-8,
-        1.0,
-        "representation learning rate (next representation training)",
-    )
-    .map_err(e)?;
-    p.register_float(
-        "lambda1",
-        cfg.representation.loss.rc,
-        0.0,
-        1e4,
-        "weight of L_rc",
-    )
-    .map_err(e)?;
-    p.register_float(
-        "lambda2",
-        cfg.representation.loss.eq,
-        0.0,
-        1e4,
-        "weight of L_eq",
-    )
-    .map_err(e)?;
-    p.register_float(
-        "lambda3",
-        cfg.representation.loss.eq_rc,
-        0.0,
-        1e4,
-        "weight of L_eq-rc",
-    )
-    .map_err(e)?;
-    p.register_int(
-        "batch_size",
-        cfg.policy.batch_size as i64,
-        1,
-        65536,
-        "policy batch size",
-    )
-    .map_err(e)?;
-    p.register_float(
-        "dagger_beta",
-        cfg.dagger.beta as f64,
-        0.0,
-        1.0,
-        "DAgger beta (next DAgger iteration)",
-    )
-    .map_err(e)?;
-    p.register_int(
-        "epochs",
-        cfg.policy.epochs as i64,
-        1,
-        100_000,
-        "policy epochs",
-    )
-    .map_err(e)?;
-    p.register_int(
-        "representation.epochs",
-        cfg.representation.train.epochs as i64,
-        1,
-        100_000,
-        "representation epochs",
-    )
-    .map_err(e)?;
-    Ok(p)
 }
 
 impl Experiment {
@@ -238,31 +206,7 @@ impl Experiment {
             });
             any = true;
         }
-        let p = &self.params;
-        let c = &mut self.cfg;
-        c.policy.adam.lr = p.get_f64("lr").unwrap_or(c.policy.adam.lr);
-        c.representation.train.adam.lr = p
-            .get_f64("representation.lr")
-            .unwrap_or(c.representation.train.adam.lr);
-        c.representation.loss.rc = p.get_f64("lambda1").unwrap_or(c.representation.loss.rc);
-        c.representation.loss.eq = p.get_f64("lambda2").unwrap_or(c.representation.loss.eq);
-        c.representation.loss.eq_rc = p.get_f64("lambda3").unwrap_or(c.representation.loss.eq_rc);
-        c.policy.batch_size = p
-            .get_i64("batch_size")
-            .map(|v| v as usize)
-            .unwrap_or(c.policy.batch_size);
-        c.dagger.beta = p
-            .get_f64("dagger_beta")
-            .map(|v| v as f32)
-            .unwrap_or(c.dagger.beta);
-        c.policy.epochs = p
-            .get_i64("epochs")
-            .map(|v| v as usize)
-            .unwrap_or(c.policy.epochs);
-        c.representation.train.epochs = p
-            .get_i64("representation.epochs")
-            .map(|v| v as usize)
-            .unwrap_or(c.representation.train.epochs);
+        params::apply(&self.params, &mut self.cfg);
         if any {
             self.save_state()?;
         }
@@ -390,7 +334,7 @@ impl Experiment {
         let name = format!("{family}-{theme}");
         let mut ds = self.open_dataset(&name, family, pool).await?;
         let jobs: Vec<EpisodeJob> = route_jobs(
-            &format!("collect/{name}/route-"),
+            &keys::collect_prefix(&name),
             &self.cfg.collect.routes,
             self.cfg.collect.steps,
             theme,
@@ -476,7 +420,7 @@ impl Experiment {
         theme: &str,
     ) -> Result<Vec<EpisodeOutcome>> {
         let jobs = route_jobs(
-            &format!("{key}/eval-"),
+            &keys::eval_prefix(key),
             &self.cfg.eval.routes,
             self.cfg.eval.steps,
             theme,
@@ -489,29 +433,10 @@ impl Experiment {
         Ok(out)
     }
 
-    /// Runs one family end to end.
+    /// Runs one family end to end: find its simulators, collect expert data, then for every
+    /// seed its representations and for every setup the policy and its DAgger iterations.
     pub async fn run_family(&mut self, family: Family) -> Result<()> {
-        let sims = &self.cfg.sims;
-        let pool_cfg = PoolConfig {
-            stall_timeout: Duration::from_secs_f64(sims.stall_timeout_s),
-            max_strikes: sims.max_strikes,
-            theme_map: sims.theme_map.clone(),
-            ..PoolConfig::default()
-        };
-        let mut pool = SimPool::new(&self.session, &self.ks, family, pool_cfg).await?;
-        let want = self.cfg.sims.per_family.max(1);
-        let n = pool
-            .wait_for(
-                want,
-                Duration::from_secs_f64(self.cfg.sims.discovery_timeout_s),
-            )
-            .await?;
-        if n == 0 {
-            return Err(LearnerError::Other(format!(
-                "no {family} simulator found on the bridge"
-            )));
-        }
-        tracing::info!(family = %family, simulators = n, "simulators discovered");
+        let mut pool = self.discover(family).await?;
         let themes = self.cfg.themes.of(family).clone();
         let policy_data = self.collect(&mut pool, family, &themes.policy).await?;
         let rep_data = if themes.representation != themes.policy {
@@ -522,19 +447,7 @@ impl Experiment {
         } else {
             None
         };
-
-        let setups: Vec<(String, Setup, bool)> = {
-            let mut v: Vec<(String, Setup, bool)> = self
-                .cfg
-                .setups
-                .iter()
-                .map(|s| Ok((s.clone(), s.parse::<Setup>()?, false)))
-                .collect::<Result<_>>()?;
-            if self.cfg.in_distribution_row && rep_data.is_some() {
-                v.push(("equivariant-in-dist".into(), Setup::Equivariant, true));
-            }
-            v
-        };
+        let rows = self.setup_rows(rep_data.is_some());
         let seeds = self.cfg.seeds.clone();
         for &seed in &seeds {
             let rep_seed = if self.cfg.share_representation {
@@ -542,126 +455,27 @@ impl Experiment {
             } else {
                 seed
             };
-            let ood = match &rep_data {
-                Some(d) => self.representation(family, &themes.representation, rep_seed, d)?,
-                None => self.representation(family, &themes.policy, rep_seed, &policy_data)?,
-            };
-            let indist = if setups.iter().any(|s| s.2) {
-                Some(self.representation(family, &themes.policy, rep_seed, &policy_data)?)
-            } else {
-                None
-            };
-            let all: Vec<usize> = (0..policy_data.len()).collect();
-            let cache_ood = EmbeddingCache::compute(&ood, &policy_data, &all, 256, true)?;
-            // Once per representation: every seed after the first reuses a shared one.
-            if let (Some(c), Some(_), true) = (
-                policy_data.spec().camera_index(POLICY_CAMERA),
-                &rep_data,
-                seed == rep_seed,
-            ) {
-                // The maps were fitted in another theme: how far do they carry into this one?
-                let z = cache_ood.z.to_device(ood.device());
-                let agreement = agreement_lines(
-                    &crate::model::losses::shift_agreement(&ood, &z, c),
-                    &policy_data.spec().camera_names,
-                );
-                tracing::info!(family = %family, theme = %themes.policy, ?agreement,
-                    "out-of-distribution maps from the center camera, on the policy's data");
-            }
-            let cache_in = match &indist {
-                Some(m) => Some(EmbeddingCache::compute(m, &policy_data, &all, 256, true)?),
-                None => None,
-            };
-            for (name, setup, in_dist) in &setups {
-                let (repr, cache0) = if *in_dist {
-                    (
-                        indist.as_ref().unwrap_or(&ood),
-                        cache_in.as_ref().unwrap_or(&cache_ood),
-                    )
-                } else {
-                    (&ood, &cache_ood)
+            let needs_in_dist = rows.iter().any(|r| r.in_dist);
+            let reps = self.seed_representations(
+                family,
+                &themes,
+                (seed, rep_seed),
+                &policy_data,
+                rep_data.as_ref(),
+                needs_in_dist,
+            )?;
+            for row in &rows {
+                let (repr, cache) = reps.for_row(row);
+                let unit = UnitKey::new(family, &row.name, seed);
+                let ctx = SetupRun {
+                    unit: &unit,
+                    setup: &row.setup,
+                    repr,
+                    cache,
+                    data: &policy_data,
+                    theme: &themes.policy,
                 };
-                let unit = format!("{family}/{name}/s{seed}");
-                let iterations = self.cfg.dagger.iterations;
-                let last_key = format!("{unit}/it{iterations}");
-                if self.state.rows.contains_key(&last_key) {
-                    continue;
-                }
-                let dagger_name = format!("{family}-dagger-{name}-s{seed}").replace('.', "_");
-                let mut dagger_ds: Option<Dataset> = None;
-                let mut last_policy: Option<Policy> = None;
-                for it in 0..=iterations {
-                    let key = format!("{unit}/it{it}");
-                    // DAgger data of this iteration, gathered with the previous iteration's policy.
-                    if it > 0 {
-                        let collect_key = format!("{unit}/dagger{it}");
-                        if !self.state.dagger_done.contains(&collect_key) {
-                            self.apply_params(&format!("DAgger iteration {it} of {unit}"))?;
-                            // The previous iteration's policy drives; after a resume it is
-                            // retrained, deterministically, from the same data.
-                            let mut prev = match last_policy.take() {
-                                Some(p) => p,
-                                None => self.train_policy_for(
-                                    setup,
-                                    repr,
-                                    &policy_data,
-                                    cache0,
-                                    dagger_ds.as_ref(),
-                                    seed,
-                                    it - 1,
-                                )?,
-                            };
-                            let mut ds = match dagger_ds.take() {
-                                Some(d) => d,
-                                None => self.open_dataset(&dagger_name, family, &mut pool).await?,
-                            };
-                            let beta = self.cfg.dagger.beta.powi(it as i32);
-                            let jobs = route_jobs(
-                                &format!("{collect_key}/route-"),
-                                &self.cfg.dagger.routes,
-                                self.cfg.dagger.steps,
-                                &themes.policy,
-                                DriverMode::Mixed { beta },
-                                None,
-                            );
-                            let jobs = skip_committed(jobs, &ds);
-                            self.run_jobs(&mut pool, jobs, Some(&mut prev), Some((&mut ds, it)))
-                                .await?;
-                            self.state.dagger_done.push(collect_key);
-                            self.save_state()?;
-                            dagger_ds = Some(ds);
-                        } else if dagger_ds.is_none() {
-                            dagger_ds = Some(Dataset::open(self.dataset_dir(&dagger_name))?);
-                        }
-                    }
-                    if self.state.rows.contains_key(&key) {
-                        continue;
-                    }
-                    self.apply_params(&format!("policy training {key}"))?;
-                    let t0 = Instant::now();
-                    let mut policy = self.train_policy_for(
-                        setup,
-                        repr,
-                        &policy_data,
-                        cache0,
-                        dagger_ds.as_ref(),
-                        seed,
-                        it,
-                    )?;
-                    let train_s = t0.elapsed().as_secs_f64();
-                    let outcomes = self
-                        .evaluate(&mut pool, &mut policy, &key, &themes.policy)
-                        .await?;
-                    let row = EvalRow::from_outcomes(family, name, seed, it, &outcomes, train_s);
-                    let (fallback, steps) = row.fallback_steps();
-                    tracing::info!(family = %family, setup = name, seed, iteration = it, cte = row.mean_cte_m, interventions = row.interventions, autonomy = row.autonomy_pct, fallback, steps, "evaluated");
-                    if fallback > 0 {
-                        tracing::warn!(family = %family, setup = name, seed, iteration = it, "{fallback} of {steps} held-out steps were driven by the expert because the action missed the deadline");
-                    }
-                    self.state.rows.insert(key, row);
-                    self.save_state()?;
-                    last_policy = Some(policy);
-                }
+                self.run_setup(&mut pool, &ctx).await?;
             }
         }
         if pool.rejects.total() > 0 {
@@ -670,15 +484,187 @@ impl Experiment {
         Ok(())
     }
 
-    #[allow(clippy::too_many_arguments)]
+    /// A pool of `family`'s simulators, once the configured number (or at least one before the
+    /// discovery timeout) has appeared.
+    async fn discover(&self, family: Family) -> Result<SimPool> {
+        let sims = &self.cfg.sims;
+        let pool_cfg = PoolConfig {
+            stall_timeout: Duration::from_secs_f64(sims.stall_timeout_s),
+            max_strikes: sims.max_strikes,
+            theme_map: sims.theme_map.clone(),
+            ..PoolConfig::default()
+        };
+        let mut pool = SimPool::new(&self.session, &self.ks, family, pool_cfg).await?;
+        let timeout = Duration::from_secs_f64(sims.discovery_timeout_s);
+        let n = pool.wait_for(sims.per_family.max(1), timeout).await?;
+        if n == 0 {
+            return Err(LearnerError::Other(format!(
+                "no {family} simulator found on the bridge"
+            )));
+        }
+        tracing::info!(family = %family, simulators = n, "simulators discovered");
+        Ok(pool)
+    }
+
+    /// The configured setups, and the in-distribution row when the maps come from another
+    /// theme and the config asks for it.
+    fn setup_rows(&self, other_theme: bool) -> Vec<SetupRow> {
+        let mut v: Vec<SetupRow> = self
+            .cfg
+            .setups
+            .iter()
+            .map(|&setup| SetupRow {
+                name: setup.to_string(),
+                setup,
+                in_dist: false,
+            })
+            .collect();
+        if self.cfg.in_distribution_row && other_theme {
+            v.push(SetupRow {
+                name: "equivariant-in-dist".into(),
+                setup: Setup::Equivariant,
+                in_dist: true,
+            });
+        }
+        v
+    }
+
+    /// The representations one seed's policies are trained on, with the embeddings of the
+    /// policy data: out of distribution (maps from the representation theme) and, when a row
+    /// needs it, in distribution (maps from the policy's own theme).
+    fn seed_representations(
+        &mut self,
+        family: Family,
+        themes: &FamilyThemes,
+        (seed, rep_seed): (u64, u64),
+        policy_data: &Dataset,
+        rep_data: Option<&Dataset>,
+        needs_in_dist: bool,
+    ) -> Result<SeedModels> {
+        let ood = match rep_data {
+            Some(d) => self.representation(family, &themes.representation, rep_seed, d)?,
+            None => self.representation(family, &themes.policy, rep_seed, policy_data)?,
+        };
+        let all: Vec<usize> = (0..policy_data.len()).collect();
+        let ood_cache = EmbeddingCache::compute(&ood, policy_data, &all, 256, true)?;
+        // Once per representation: every seed after the first reuses a shared one.
+        if let (Some(c), true, true) = (
+            policy_data.spec().camera_index(POLICY_CAMERA),
+            rep_data.is_some(),
+            seed == rep_seed,
+        ) {
+            // The maps were fitted in another theme: how far do they carry into this one?
+            let z = ood_cache.z.to_device(ood.device());
+            let agreement = agreement_lines(
+                &crate::model::losses::shift_agreement(&ood, &z, c),
+                &policy_data.spec().camera_names,
+            );
+            tracing::info!(family = %family, theme = %themes.policy, ?agreement,
+                "out-of-distribution maps from the center camera, on the policy's data");
+        }
+        let in_dist = if needs_in_dist {
+            let m = self.representation(family, &themes.policy, rep_seed, policy_data)?;
+            let c = EmbeddingCache::compute(&m, policy_data, &all, 256, true)?;
+            Some((m, c))
+        } else {
+            None
+        };
+        Ok(SeedModels {
+            ood,
+            ood_cache,
+            in_dist,
+        })
+    }
+
+    /// One setup of one seed: its policy at every DAgger iteration, each evaluated; the
+    /// iterations after the first gather data with the previous iteration's policy.
+    async fn run_setup(&mut self, pool: &mut SimPool, ctx: &SetupRun<'_>) -> Result<()> {
+        let iterations = self.cfg.dagger.iterations;
+        if self.state.rows.contains_key(&ctx.unit.row(iterations)) {
+            return Ok(());
+        }
+        let mut dagger = DaggerData::default();
+        for it in 0..=iterations {
+            if it > 0 {
+                self.dagger_rollout(pool, ctx, it, &mut dagger).await?;
+            }
+            let key = ctx.unit.row(it);
+            if self.state.rows.contains_key(&key) {
+                continue;
+            }
+            self.apply_params(&format!("policy training {key}"))?;
+            let t0 = Instant::now();
+            let mut policy = self.train_policy_for(ctx, dagger.ds.as_ref(), it)?;
+            let train_s = t0.elapsed().as_secs_f64();
+            let outcomes = self.evaluate(pool, &mut policy, &key, ctx.theme).await?;
+            let (family, name, seed) = (ctx.unit.family, ctx.unit.setup.as_str(), ctx.unit.seed);
+            let row = EvalRow::from_outcomes(family, name, seed, it, &outcomes, train_s);
+            let (fallback, steps) = row.fallback_steps();
+            tracing::info!(family = %family, setup = name, seed, iteration = it, cte = row.mean_cte_m, interventions = row.interventions, autonomy = row.autonomy_pct, fallback, steps, "evaluated");
+            if fallback > 0 {
+                tracing::warn!(family = %family, setup = name, seed, iteration = it, "{fallback} of {steps} held-out steps were driven by the expert because the action missed the deadline");
+            }
+            self.state.rows.insert(key, row);
+            self.save_state()?;
+            dagger.last_policy = Some(policy);
+        }
+        Ok(())
+    }
+
+    /// DAgger iteration `it`'s data, gathered with iteration `it - 1`'s policy under the
+    /// mixture β^it (or, when an earlier invocation gathered it, the dataset reopened).
+    async fn dagger_rollout(
+        &mut self,
+        pool: &mut SimPool,
+        ctx: &SetupRun<'_>,
+        it: u32,
+        dagger: &mut DaggerData,
+    ) -> Result<()> {
+        let collect_key = ctx.unit.dagger(it);
+        if self.state.dagger_done.contains(&collect_key) {
+            if dagger.ds.is_none() {
+                dagger.ds = Some(Dataset::open(self.dataset_dir(&ctx.unit.dagger_dataset()))?);
+            }
+            return Ok(());
+        }
+        self.apply_params(&format!("DAgger iteration {it} of {}", ctx.unit))?;
+        // The previous iteration's policy drives; after a resume it is retrained,
+        // deterministically, from the same data.
+        let mut prev = match dagger.last_policy.take() {
+            Some(p) => p,
+            None => self.train_policy_for(ctx, dagger.ds.as_ref(), it - 1)?,
+        };
+        let mut ds = match dagger.ds.take() {
+            Some(d) => d,
+            None => {
+                let name = ctx.unit.dagger_dataset();
+                self.open_dataset(&name, ctx.unit.family, pool).await?
+            }
+        };
+        let beta = self.cfg.dagger.beta.powi(it as i32);
+        let jobs = route_jobs(
+            &format!("{collect_key}/route-"),
+            &self.cfg.dagger.routes,
+            self.cfg.dagger.steps,
+            ctx.theme,
+            DriverMode::Mixed { beta },
+            None,
+        );
+        let jobs = skip_committed(jobs, &ds);
+        self.run_jobs(pool, jobs, Some(&mut prev), Some((&mut ds, it)))
+            .await?;
+        self.state.dagger_done.push(collect_key);
+        self.save_state()?;
+        dagger.ds = Some(ds);
+        Ok(())
+    }
+
+    /// The policy of `ctx` at DAgger iteration `upto`: trained on the expert data and the
+    /// DAgger data of iterations 1..=`upto`.
     fn train_policy_for(
         &self,
-        setup: &Setup,
-        repr: &RepresentationModel,
-        base: &Dataset,
-        cache0: &EmbeddingCache,
+        ctx: &SetupRun<'_>,
         dagger: Option<&Dataset>,
-        seed: u64,
         upto: u32,
     ) -> Result<Policy> {
         let mut parts_owned = Vec::new();
@@ -687,19 +673,15 @@ impl Experiment {
                 .filter(|&i| d.meta(i).dagger_iteration <= upto)
                 .collect();
             if !idx.is_empty() && upto > 0 {
-                parts_owned.push(EmbeddingCache::compute(repr, d, &idx, 256, true)?);
+                parts_owned.push(EmbeddingCache::compute(ctx.repr, d, &idx, 256, true)?);
             }
         }
-        let mut parts: Vec<(&Dataset, &EmbeddingCache)> = vec![(base, cache0)];
+        let mut parts: Vec<(&Dataset, &EmbeddingCache)> = vec![(ctx.data, ctx.cache)];
         if let (Some(d), Some(c)) = (dagger, parts_owned.first()) {
             parts.push((d, c));
         }
-        self.train_on(
-            setup,
-            repr,
-            &parts,
-            seed.wrapping_mul(1000).wrapping_add(upto as u64),
-        )
+        let seed = ctx.unit.seed.wrapping_mul(1000).wrapping_add(upto as u64);
+        self.train_on(ctx.setup, ctx.repr, &parts, seed)
     }
 
     /// Everything recorded so far.

@@ -11,8 +11,9 @@ use std::fmt;
 use std::str::FromStr;
 use std::sync::OnceLock;
 
-/// What the user asked for.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+/// What the user asked for; in configs as its [`fmt::Display`] form.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(try_from = "String", into = "String")]
 pub enum DeviceChoice {
     /// The CPU.
     Cpu,
@@ -21,6 +22,19 @@ pub enum DeviceChoice {
     /// CUDA device 0 when available, else the CPU.
     #[default]
     Auto,
+}
+
+impl TryFrom<String> for DeviceChoice {
+    type Error = LearnerError;
+    fn try_from(s: String) -> Result<Self> {
+        s.parse()
+    }
+}
+
+impl From<DeviceChoice> for String {
+    fn from(d: DeviceChoice) -> String {
+        d.to_string()
+    }
 }
 
 impl FromStr for DeviceChoice {

@@ -884,6 +884,65 @@ impl SimPool {
         parts.join("; ")
     }
 
+    /// Adds everything already queued to `received`, so inference covers all simulators;
+    /// with an actor, waits up to the batch window for the other active simulators' frames
+    /// (lockstep simulators answer our actions at about the same time, and one inference for
+    /// them all beats one call per frame).
+    async fn gather_batch(
+        &mut self,
+        received: &mut Vec<pubsub::Received>,
+        acting: bool,
+        active: usize,
+    ) {
+        while let Ok(r) = self.frames.rx.try_recv() {
+            received.push(r);
+        }
+        if acting && received.len() < active {
+            let until = Instant::now() + self.cfg.batch_window;
+            while received.len() < active {
+                match tokio::time::timeout_at(until, self.frames.rx.recv()).await {
+                    Ok(Some(r)) => received.push(r),
+                    _ => break,
+                }
+            }
+        }
+    }
+
+    /// The frames of `received` that can be judged now. Frames of a simulator whose reset
+    /// reply has not been read yet wait in `early` for it: step 0 can overtake the reply, and
+    /// a free-running simulator sends on without waiting, so up to one episode's bundles are
+    /// kept, never more.
+    fn hold_early_frames(
+        &self,
+        received: Vec<pubsub::Received>,
+        jobs: &Jobs,
+        early: &mut BTreeMap<String, Vec<pubsub::Received>>,
+    ) -> Vec<pubsub::Received> {
+        let starting_sim = |r: &pubsub::Received| match self.ks.parse(&r.key) {
+            Some(ParsedKey::Sim(from, SimKey::Frames)) => jobs
+                .starting
+                .contains_key(from.as_str())
+                .then(|| from.to_string()),
+            _ => None,
+        };
+        let mut ready = Vec::with_capacity(received.len());
+        for r in received {
+            let Some(sim) = starting_sim(&r) else {
+                ready.push(r);
+                continue;
+            };
+            let cap = jobs
+                .starting
+                .get(&sim)
+                .map_or(0, |j| j.max_steps as usize + 1);
+            let kept = early.entry(sim).or_default();
+            if kept.len() < cap {
+                kept.push(r);
+            }
+        }
+        ready
+    }
+
     /// Runs every job on the simulators present (and any that join), `actor` driving the
     /// policy and mixed jobs, `sink` seeing every accepted bundle. Returns one outcome per job.
     pub async fn run_jobs(
@@ -943,46 +1002,9 @@ impl SimPool {
                     continue;
                 }
             }
-            // Everything already queued joins this batch, so inference covers all simulators.
-            while let Ok(r) = self.frames.rx.try_recv() {
-                received.push(r);
-            }
-            // Lockstep simulators answer our actions at about the same time: wait a moment for
-            // the others, so one inference serves them all instead of one call per frame.
-            if actor.is_some() && received.len() < jobs.active.len() {
-                let until = Instant::now() + self.cfg.batch_window;
-                while received.len() < jobs.active.len() {
-                    match tokio::time::timeout_at(until, self.frames.rx.recv()).await {
-                        Ok(Some(r)) => received.push(r),
-                        _ => break,
-                    }
-                }
-            }
-            // Frames of a simulator whose reset reply has not been read yet wait for it.
-            let starting_sim = |r: &pubsub::Received| match self.ks.parse(&r.key) {
-                Some(ParsedKey::Sim(from, SimKey::Frames)) => jobs
-                    .starting
-                    .contains_key(from.as_str())
-                    .then(|| from.to_string()),
-                _ => None,
-            };
-            let (waiting, received): (Vec<_>, Vec<_>) = received
-                .into_iter()
-                .partition(|r| starting_sim(r).is_some());
-            for r in waiting {
-                if let Some(sim) = starting_sim(&r) {
-                    // Step 0 can overtake the reply, and a free-running simulator sends on
-                    // without waiting: keep up to one episode's bundles, never more.
-                    let cap = jobs
-                        .starting
-                        .get(&sim)
-                        .map_or(0, |j| j.max_steps as usize + 1);
-                    let kept = early.entry(sim).or_default();
-                    if kept.len() < cap {
-                        kept.push(r);
-                    }
-                }
-            }
+            self.gather_batch(&mut received, actor.is_some(), jobs.active.len())
+                .await;
+            let received = self.hold_early_frames(received, &jobs, &mut early);
             frames_seen += received.len() as u64;
             let mut pending: Vec<Pending> = Vec::new();
             for r in &received {

@@ -195,7 +195,53 @@ fn run_loop(
         )));
     }
     let mut adam = Adam::new(vs, cfg.adam);
-    let mut st = CheckpointState {
+    let (st, resumed_from_step) = resume(vs, &mut adam, &args)?;
+    let mut run = Run {
+        vs,
+        adam,
+        args: &args,
+        elapsed0: st.elapsed_s,
+        st,
+        started: Instant::now(),
+    };
+    let mut completed = true;
+    while run.st.epoch < cfg.epochs {
+        let order = epoch_order(&args.train, cfg.seed, run.st.epoch);
+        let t_epoch = Instant::now();
+        let shares = match args.grad_shares {
+            Some(f) if run.st.batch_in_epoch == 0 => Some(f()),
+            _ => None,
+        };
+        if !run.epoch(&order, loss)? {
+            completed = false;
+            break;
+        }
+        run.close_epoch(loss, shares, t_epoch)?;
+    }
+    let st = run.st;
+    Ok(TrainReport {
+        kind: args.kind.to_string(),
+        steps: st.step,
+        completed,
+        resumed_from_step,
+        history: st.history,
+        step_losses: st.step_losses,
+        n_train: args.train.len(),
+        n_val: args.val.len(),
+        elapsed_s: st.elapsed_s,
+        final_grad_shares: args.grad_shares.map(|f| f()),
+    })
+}
+
+/// The loop's state at its start: fresh, or the newest checkpoint's (weights and optimiser
+/// restored into `vs` and `adam`), with the step it resumed from.
+fn resume(
+    vs: &mut VarStore,
+    adam: &mut Adam,
+    args: &LoopArgs<'_>,
+) -> Result<(CheckpointState, Option<u64>)> {
+    let cfg = args.cfg;
+    let fresh = CheckpointState {
         kind: args.kind.to_string(),
         step: 0,
         epoch: 0,
@@ -209,96 +255,105 @@ fn run_loop(
         elapsed_s: 0.0,
         config: args.config_json.clone(),
     };
-    let mut resumed_from_step = None;
-    if let Some(dir) = args.ckpt_dir {
-        if let Some((path, saved)) = checkpoint::latest(dir)? {
-            if saved.kind != args.kind {
-                return Err(LearnerError::Config(format!(
-                    "checkpoint in {} is a {} checkpoint, not {}",
-                    dir.display(),
-                    saved.kind,
-                    args.kind
-                )));
-            }
-            checkpoint::restore(&path, vs, &mut adam)?;
-            if saved.n_train != args.train.len() || saved.seed != cfg.seed {
-                tracing::warn!(
-                    "resuming {} with a different training set or seed ({} → {} samples): the \
-                     sample order changes, resume is not exact",
-                    args.kind,
-                    saved.n_train,
-                    args.train.len()
-                );
-            }
-            tracing::info!(
-                "resuming {} from {} (step {}, epoch {}, batch {})",
-                args.kind,
-                path.display(),
-                saved.step,
-                saved.epoch,
-                saved.batch_in_epoch
-            );
-            resumed_from_step = Some(saved.step);
-            st = CheckpointState {
-                n_train: args.train.len(),
-                seed: cfg.seed,
-                config: args.config_json.clone(),
-                ..saved
-            };
-        }
+    let Some(dir) = args.ckpt_dir else {
+        return Ok((fresh, None));
+    };
+    let Some((path, saved)) = checkpoint::latest(dir)? else {
+        return Ok((fresh, None));
+    };
+    if saved.kind != args.kind {
+        return Err(LearnerError::Config(format!(
+            "checkpoint in {} is a {} checkpoint, not {}",
+            dir.display(),
+            saved.kind,
+            args.kind
+        )));
     }
-    let save = |st: &CheckpointState, adam: &Adam, vs: &VarStore| -> Result<()> {
-        if let Some(dir) = args.ckpt_dir {
-            checkpoint::save(dir, vs, adam, st, cfg.keep_checkpoints)?;
+    checkpoint::restore(&path, vs, adam)?;
+    if saved.n_train != args.train.len() || saved.seed != cfg.seed {
+        tracing::warn!(
+            "resuming {} with a different training set or seed ({} → {} samples): the \
+             sample order changes, resume is not exact",
+            args.kind,
+            saved.n_train,
+            args.train.len()
+        );
+    }
+    tracing::info!(
+        "resuming {} from {} (step {}, epoch {}, batch {})",
+        args.kind,
+        path.display(),
+        saved.step,
+        saved.epoch,
+        saved.batch_in_epoch
+    );
+    let step = saved.step;
+    let st = CheckpointState {
+        n_train: args.train.len(),
+        seed: cfg.seed,
+        config: args.config_json.clone(),
+        ..saved
+    };
+    Ok((st, Some(step)))
+}
+
+/// One optimisation run in progress.
+struct Run<'v, 'a> {
+    vs: &'v mut VarStore,
+    adam: Adam,
+    args: &'a LoopArgs<'a>,
+    st: CheckpointState,
+    started: Instant,
+    /// Seconds spent by earlier invocations (from the checkpoint).
+    elapsed0: f64,
+}
+
+impl Run<'_, '_> {
+    fn save(&mut self) -> Result<()> {
+        self.st.elapsed_s = self.elapsed0 + self.started.elapsed().as_secs_f64();
+        if let Some(dir) = self.args.ckpt_dir {
+            let keep = self.args.cfg.keep_checkpoints;
+            checkpoint::save(dir, self.vs, &self.adam, &self.st, keep)?;
         }
         Ok(())
-    };
-    let bs = cfg.batch_size;
-    let n_batches = args.train.len().div_ceil(bs);
-    let started = Instant::now();
-    let elapsed0 = st.elapsed_s;
-    let mut completed = true;
-    'epochs: while st.epoch < cfg.epochs {
-        let order = epoch_order(&args.train, cfg.seed, st.epoch);
-        let t_epoch = Instant::now();
+    }
+
+    /// The rest of the current epoch in `order`; false when a step or time budget stopped it
+    /// (a checkpoint is saved first).
+    fn epoch(&mut self, order: &[usize], loss: &dyn Fn(&[usize]) -> LossTerms) -> Result<bool> {
+        let (cfg, kind) = (self.args.cfg, self.args.kind);
+        let bs = cfg.batch_size;
+        let n_batches = order.len().div_ceil(bs);
         let pb = progress(
             n_batches as u64,
             cfg.quiet,
-            format!("{} epoch {}/{}", args.kind, st.epoch + 1, cfg.epochs),
+            format!("{kind} epoch {}/{}", self.st.epoch + 1, cfg.epochs),
         );
-        pb.set_position(st.batch_in_epoch as u64);
-        let shares = match args.grad_shares {
-            Some(f) if st.batch_in_epoch == 0 => Some(f()),
-            _ => None,
-        };
-        while st.batch_in_epoch < n_batches {
-            st.elapsed_s = elapsed0 + started.elapsed().as_secs_f64();
-            let over_steps = cfg.max_steps.is_some_and(|m| st.step >= m);
-            let over_time = cfg.time_budget_s.is_some_and(|t| st.elapsed_s >= t);
+        pb.set_position(self.st.batch_in_epoch as u64);
+        while self.st.batch_in_epoch < n_batches {
+            let elapsed = self.elapsed0 + self.started.elapsed().as_secs_f64();
+            let over_steps = cfg.max_steps.is_some_and(|m| self.st.step >= m);
+            let over_time = cfg.time_budget_s.is_some_and(|t| elapsed >= t);
             if over_steps || over_time {
                 pb.finish_and_clear();
-                tracing::info!(
-                    "{}: stopping at step {} (budget reached)",
-                    args.kind,
-                    st.step
-                );
-                save(&st, &adam, vs)?;
-                completed = false;
-                break 'epochs;
+                tracing::info!("{kind}: stopping at step {} (budget reached)", self.st.step);
+                self.save()?;
+                return Ok(false);
             }
-            let b = st.batch_in_epoch;
+            let b = self.st.batch_in_epoch;
             let idx = &order[b * bs..((b + 1) * bs).min(order.len())];
-            adam.zero_grad();
+            self.adam.zero_grad();
             let terms = loss(idx);
             terms.total.backward();
-            adam.step();
+            self.adam.step();
             let v = terms.values();
             if !v.total.is_finite() {
                 return Err(LearnerError::Config(format!(
-                    "{}: loss became non-finite at step {}",
-                    args.kind, st.step
+                    "{kind}: loss became non-finite at step {}",
+                    self.st.step
                 )));
             }
+            let st = &mut self.st;
             st.epoch_sum.add_scaled(&v, 1.0);
             st.epoch_batches += 1;
             st.step_losses.push(v.total as f32);
@@ -306,14 +361,26 @@ fn run_loop(
             st.batch_in_epoch += 1;
             pb.inc(1);
             if st.step.checked_rem(cfg.checkpoint_every) == Some(0) {
-                st.elapsed_s = elapsed0 + started.elapsed().as_secs_f64();
-                save(&st, &adam, vs)?;
+                self.save()?;
             }
         }
         pb.finish_and_clear();
+        Ok(true)
+    }
+
+    /// Logs the finished epoch (train and validation losses, gradient shares), records it and
+    /// checkpoints the start of the next.
+    fn close_epoch(
+        &mut self,
+        loss: &dyn Fn(&[usize]) -> LossTerms,
+        shares: Option<GradientShares>,
+        t_epoch: Instant,
+    ) -> Result<()> {
+        let (cfg, args) = (self.args.cfg, self.args);
+        let st = &mut self.st;
         let mut train = LossValues::default();
         train.add_scaled(&st.epoch_sum, 1.0 / st.epoch_batches.max(1) as f64);
-        let val = (!args.val.is_empty()).then(|| evaluate(&args.val, bs, loss));
+        let val = (!args.val.is_empty()).then(|| evaluate(&args.val, cfg.batch_size, loss));
         let line = format!(
             "{} epoch {}/{}: train {train}{}{}",
             args.kind,
@@ -341,21 +408,8 @@ fn run_loop(
         st.batch_in_epoch = 0;
         st.epoch_sum = LossValues::default();
         st.epoch_batches = 0;
-        st.elapsed_s = elapsed0 + started.elapsed().as_secs_f64();
-        save(&st, &adam, vs)?;
+        self.save()
     }
-    Ok(TrainReport {
-        kind: args.kind.to_string(),
-        steps: st.step,
-        completed,
-        resumed_from_step,
-        history: st.history,
-        step_losses: st.step_losses,
-        n_train: args.train.len(),
-        n_val: args.val.len(),
-        elapsed_s: st.elapsed_s,
-        final_grad_shares: args.grad_shares.map(|f| f()),
-    })
 }
 
 /// Mean loss terms over `items` (no gradient), weighted by batch size.

@@ -29,7 +29,7 @@ use std::fmt;
 use std::str::FromStr;
 use tch::{Device, Kind, Tensor};
 
-/// A policy-training setup.
+/// A policy-training setup; named in configs and results as its [`fmt::Display`] form.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum Setup {
     Center,

@@ -278,133 +278,179 @@ impl Prim {
                 half,
                 cos,
                 sin,
-            } => {
-                let p = o - centre;
-                let lo = Vec3::new(cos * p.x + sin * p.y, -sin * p.x + cos * p.y, p.z);
-                let ld = Vec3::new(cos * d.x + sin * d.y, -sin * d.x + cos * d.y, d.z);
-                let inv = ld.recip();
-                let t1 = (-half - lo) * inv;
-                let t2 = (half - lo) * inv;
-                let tmin = t1.min(t2);
-                let tmax = t1.max(t2);
-                let t_near = tmin.max_element();
-                let t_far = tmax.min_element();
-                if t_near > t_far || t_near <= EPS || t_near >= t_max {
-                    return None;
-                }
-                let ln = if t_near == tmin.x {
-                    Vec3::new(-ld.x.signum(), 0.0, 0.0)
-                } else if t_near == tmin.y {
-                    Vec3::new(0.0, -ld.y.signum(), 0.0)
-                } else {
-                    Vec3::new(0.0, 0.0, -ld.z.signum())
-                };
-                Some((
-                    t_near,
-                    Vec3::new(cos * ln.x - sin * ln.y, sin * ln.x + cos * ln.y, ln.z),
-                ))
-            }
+            } => hit_box(o, d, t_max, centre, half, (cos, sin)),
             Shape::Cylinder {
                 centre,
                 radius,
                 z0,
                 z1,
-            } => {
-                let p = o.truncate() - centre;
-                let dd = d.truncate();
-                let a = dd.length_squared();
-                let mut best: Option<(f32, Vec3)> = None;
-                if a > 1e-12 {
-                    let b = p.dot(dd);
-                    let c = p.length_squared() - radius * radius;
-                    let disc = b * b - a * c;
-                    if disc < 0.0 {
-                        return None;
-                    }
-                    let t = (-b - disc.sqrt()) / a;
-                    if t > EPS && t < t_max {
-                        let z = o.z + t * d.z;
-                        if z >= z0 && z <= z1 {
-                            let n = (p + dd * t) / radius;
-                            best = Some((t, n.extend(0.0)));
-                        }
-                    }
-                }
-                if best.is_none() && d.z < 0.0 && o.z > z1 {
-                    let t = (z1 - o.z) / d.z;
-                    if t > EPS && t < t_max && (p + dd * t).length_squared() <= radius * radius {
-                        best = Some((t, Vec3::Z));
-                    }
-                }
-                best
-            }
-            Shape::Sphere { centre, radius } => {
-                let p = o - centre;
-                let b = p.dot(d);
-                let c = p.length_squared() - radius * radius;
-                let disc = b * b - c;
-                if disc < 0.0 {
-                    return None;
-                }
-                let t = -b - disc.sqrt();
-                if t > EPS && t < t_max {
-                    Some((t, (p + d * t) / radius))
-                } else {
-                    None
-                }
-            }
+            } => hit_cylinder(o, d, t_max, centre, radius, (z0, z1)),
+            Shape::Sphere { centre, radius } => hit_sphere(o, d, t_max, centre, radius),
             Shape::Cone {
                 centre,
                 radius,
                 z0,
                 z1,
-            } => {
-                let h = z1 - z0;
-                let k2 = (radius / h) * (radius / h);
-                let p = o.truncate() - centre;
-                let dd = d.truncate();
-                let top = z1 - o.z;
-                let a = dd.length_squared() - k2 * d.z * d.z;
-                let b = p.dot(dd) + k2 * top * d.z;
-                let c = p.length_squared() - k2 * top * top;
-                let mut best: Option<(f32, Vec3)> = None;
-                if a.abs() > 1e-9 {
-                    let disc = b * b - a * c;
-                    if disc >= 0.0 {
-                        let sq = disc.sqrt();
-                        let (r1, r2) = ((-b - sq) / a, (-b + sq) / a);
-                        let (r1, r2) = if r1 < r2 { (r1, r2) } else { (r2, r1) };
-                        for t in [r1, r2] {
-                            if t > EPS && t < t_max {
-                                let below = top - t * d.z;
-                                if (0.0..=h).contains(&below) {
-                                    let q = p + dd * t;
-                                    let n = Vec3::new(q.x, q.y, k2 * below).normalize_or_zero();
-                                    best = Some((t, n));
-                                    break;
-                                }
-                            }
-                        }
-                    }
-                }
-                if d.z > 0.0 && o.z < z0 {
-                    let t = (z0 - o.z) / d.z;
-                    if t > EPS
-                        && t < best.map_or(t_max, |b| b.0)
-                        && (p + dd * t).length_squared() <= radius * radius
-                    {
-                        best = Some((t, -Vec3::Z));
-                    }
-                }
-                best
+            } => hit_cone(o, d, t_max, centre, radius, (z0, z1)),
+        }
+    }
+}
+
+/// A box turned by (cos, sin) about the vertical: slabs in its own frame.
+#[inline(always)]
+fn hit_box(
+    o: Vec3,
+    d: Vec3,
+    t_max: f32,
+    centre: Vec3,
+    half: Vec3,
+    (cos, sin): (f32, f32),
+) -> Option<(f32, Vec3)> {
+    let p = o - centre;
+    let lo = Vec3::new(cos * p.x + sin * p.y, -sin * p.x + cos * p.y, p.z);
+    let ld = Vec3::new(cos * d.x + sin * d.y, -sin * d.x + cos * d.y, d.z);
+    let inv = ld.recip();
+    let t1 = (-half - lo) * inv;
+    let t2 = (half - lo) * inv;
+    let tmin = t1.min(t2);
+    let tmax = t1.max(t2);
+    let t_near = tmin.max_element();
+    let t_far = tmax.min_element();
+    if t_near > t_far || t_near <= EPS || t_near >= t_max {
+        return None;
+    }
+    let ln = if t_near == tmin.x {
+        Vec3::new(-ld.x.signum(), 0.0, 0.0)
+    } else if t_near == tmin.y {
+        Vec3::new(0.0, -ld.y.signum(), 0.0)
+    } else {
+        Vec3::new(0.0, 0.0, -ld.z.signum())
+    };
+    Some((
+        t_near,
+        Vec3::new(cos * ln.x - sin * ln.y, sin * ln.x + cos * ln.y, ln.z),
+    ))
+}
+
+/// An upright cylinder's side and its top cap (seen from above).
+#[inline(always)]
+fn hit_cylinder(
+    o: Vec3,
+    d: Vec3,
+    t_max: f32,
+    centre: Vec2,
+    radius: f32,
+    (z0, z1): (f32, f32),
+) -> Option<(f32, Vec3)> {
+    let p = o.truncate() - centre;
+    let dd = d.truncate();
+    let a = dd.length_squared();
+    let mut best: Option<(f32, Vec3)> = None;
+    if a > 1e-12 {
+        let b = p.dot(dd);
+        let c = p.length_squared() - radius * radius;
+        let disc = b * b - a * c;
+        if disc < 0.0 {
+            return None;
+        }
+        let t = (-b - disc.sqrt()) / a;
+        if t > EPS && t < t_max {
+            let z = o.z + t * d.z;
+            if z >= z0 && z <= z1 {
+                let n = (p + dd * t) / radius;
+                best = Some((t, n.extend(0.0)));
             }
         }
     }
+    if best.is_none() && d.z < 0.0 && o.z > z1 {
+        let t = (z1 - o.z) / d.z;
+        if t > EPS && t < t_max && (p + dd * t).length_squared() <= radius * radius {
+            best = Some((t, Vec3::Z));
+        }
+    }
+    best
+}
+
+#[inline(always)]
+fn hit_sphere(o: Vec3, d: Vec3, t_max: f32, centre: Vec3, radius: f32) -> Option<(f32, Vec3)> {
+    let p = o - centre;
+    let b = p.dot(d);
+    let c = p.length_squared() - radius * radius;
+    let disc = b * b - c;
+    if disc < 0.0 {
+        return None;
+    }
+    let t = -b - disc.sqrt();
+    if t > EPS && t < t_max {
+        Some((t, (p + d * t) / radius))
+    } else {
+        None
+    }
+}
+
+/// An upright cone (apex at z1) and its base disc (seen from below).
+#[inline(always)]
+fn hit_cone(
+    o: Vec3,
+    d: Vec3,
+    t_max: f32,
+    centre: Vec2,
+    radius: f32,
+    (z0, z1): (f32, f32),
+) -> Option<(f32, Vec3)> {
+    let h = z1 - z0;
+    let k2 = (radius / h) * (radius / h);
+    let p = o.truncate() - centre;
+    let dd = d.truncate();
+    let top = z1 - o.z;
+    let a = dd.length_squared() - k2 * d.z * d.z;
+    let b = p.dot(dd) + k2 * top * d.z;
+    let c = p.length_squared() - k2 * top * top;
+    let mut best: Option<(f32, Vec3)> = None;
+    if a.abs() > 1e-9 {
+        let disc = b * b - a * c;
+        if disc >= 0.0 {
+            let sq = disc.sqrt();
+            let (r1, r2) = ((-b - sq) / a, (-b + sq) / a);
+            let (r1, r2) = if r1 < r2 { (r1, r2) } else { (r2, r1) };
+            for t in [r1, r2] {
+                if t > EPS && t < t_max {
+                    let below = top - t * d.z;
+                    if (0.0..=h).contains(&below) {
+                        let q = p + dd * t;
+                        let n = Vec3::new(q.x, q.y, k2 * below).normalize_or_zero();
+                        best = Some((t, n));
+                        break;
+                    }
+                }
+            }
+        }
+    }
+    if d.z > 0.0 && o.z < z0 {
+        let t = (z0 - o.z) / d.z;
+        if t > EPS
+            && t < best.map_or(t_max, |b| b.0)
+            && (p + dd * t).length_squared() <= radius * radius
+        {
+            best = Some((t, -Vec3::Z));
+        }
+    }
+    best
 }
 
 /// Heights that split the primitives into "reachable" levels for empty-space skipping: a ray
 /// above `SKIP_LEVELS[l]` can ignore every cell whose contents end below it (level 0 = empty).
 const SKIP_LEVELS: [f32; 4] = [0.0, 4.0, 9.0, 14.0];
+
+/// The nearest hit of a ray walking the grid so far.
+struct Nearest {
+    /// Its distance (the walk's far limit until something is hit).
+    best: f32,
+    hit: Option<(Vec3, u32)>,
+    /// The last few primitives tested: big buildings span many cells.
+    mailbox: [u32; 4],
+    mb: usize,
+}
 
 /// Uniform 2-D grid of primitive indices (compressed rows).
 #[derive(Clone, Debug, Default)]
@@ -534,17 +580,12 @@ impl Grid {
         2 * (self.nx + self.ny) as u32 + 2 * SKIP_LEVELS.len() as u32 + 8
     }
 
-    /// [`Self::trace`] and the number of loop iterations it took (never above
-    /// [`Self::walk_budget`]; tests check that the budget is never what stopped a walk).
-    fn walk(
-        &self,
-        prims: &[Prim],
-        o: Vec3,
-        d: Vec3,
-        t_max: f32,
-    ) -> (Option<(f32, Vec3, u32)>, u32) {
+    /// The part of the ray within the grid's columns and below its highest top, as
+    /// parameters (t0, t1) with t0 < t1; `None` when it misses (or the pose is NaN).
+    #[inline(always)]
+    fn clip(&self, o: Vec3, d: Vec3, t_max: f32) -> Option<(f32, f32)> {
         if self.nx == 0 {
-            return (None, 0);
+            return None;
         }
         let x1 = self.x0 + self.nx as f32 * self.cs;
         let y1 = self.y0 + self.ny as f32 * self.cs;
@@ -555,7 +596,7 @@ impl Grid {
             for (oo, dd, a, b) in [(o.x, d.x, self.x0, x1), (o.y, d.y, self.y0, y1)] {
                 if dd.abs() < 1e-12 {
                     if oo < a || oo > b {
-                        return (None, 0);
+                        return None;
                     }
                 } else {
                     let inv = 1.0 / dd;
@@ -570,14 +611,67 @@ impl Grid {
             t1 = t1.min((self.zmax - o.z) / d.z);
         } else if o.z > self.zmax {
             if d.z >= 0.0 {
-                return (None, 0);
+                return None;
             }
             t0 = t0.max((self.zmax - o.z) / d.z);
         }
         // Also rejects NaN bounds (a NaN pose), which compare as neither less nor greater.
         if t0.partial_cmp(&t1) != Some(std::cmp::Ordering::Less) {
-            return (None, 0);
+            return None;
         }
+        Some((t0, t1))
+    }
+
+    /// Tests a cell's primitives (lowest first) against the ray, keeping the nearest hit in
+    /// `near`: stops at the first primitive that starts above the ray's highest point in the
+    /// cell, and skips those whose bounding circle it misses, enters beyond the best hit, or
+    /// passes over, and those just tested in a neighbouring cell.
+    #[inline(always)]
+    fn test_cell(
+        &self,
+        prims: &[Prim],
+        (o, d): (Vec3, Vec3),
+        items: &[u32],
+        (z_low, z_high): (f32, f32),
+        near: &mut Nearest,
+    ) {
+        let len2 = d.x * d.x + d.y * d.y;
+        let lh = len2.sqrt();
+        for &k in items {
+            if z_high < self.bottom[k as usize] {
+                break;
+            }
+            let [cx, cy, r, ztop] = self.bound[k as usize];
+            let wx = cx - o.x;
+            let wy = cy - o.y;
+            let tca = wx * d.x + wy * d.y;
+            // Scaled by |d_xy|² to avoid divisions.
+            let miss = (wx * wx + wy * wy) * len2 - tca * tca > r * r * len2;
+            if miss || tca - r * lh > near.best * len2 || z_low > ztop || near.mailbox.contains(&k)
+            {
+                continue;
+            }
+            near.mailbox[near.mb & 3] = k;
+            near.mb += 1;
+            if let Some((t, n)) = prims[k as usize].intersect(o, d, near.best) {
+                near.best = t;
+                near.hit = Some((n, k));
+            }
+        }
+    }
+
+    /// [`Self::trace`] and the number of loop iterations it took (never above
+    /// [`Self::walk_budget`]; tests check that the budget is never what stopped a walk).
+    fn walk(
+        &self,
+        prims: &[Prim],
+        o: Vec3,
+        d: Vec3,
+        t_max: f32,
+    ) -> (Option<(f32, Vec3, u32)>, u32) {
+        let Some((t0, t1)) = self.clip(o, d, t_max) else {
+            return (None, 0);
+        };
         let p = o + d * t0;
         let mut ix = (((p.x - self.x0) * self.inv_cs) as i32).clamp(0, self.nx - 1);
         let mut iy = (((p.y - self.y0) * self.inv_cs) as i32).clamp(0, self.ny - 1);
@@ -591,12 +685,13 @@ impl Grid {
         let mut next_y = next_y_of(iy);
         let len2 = d.x * d.x + d.y * d.y;
         let lh = len2.sqrt();
-        let mut best = t1;
+        let mut near = Nearest {
+            best: t1,
+            hit: None,
+            mailbox: [u32::MAX; 4],
+            mb: 0,
+        };
         let mut t_in = t0;
-        let mut hit: Option<(Vec3, u32)> = None;
-        // The last few primitives tested: big buildings span many cells.
-        let mut mailbox = [u32::MAX; 4];
-        let mut mb = 0usize;
         let budget = self.walk_budget();
         let mut steps = 0u32;
         while steps < budget {
@@ -617,7 +712,7 @@ impl Grid {
                 // behind a boundary), jumping would land on the same `t` and cell forever — the
                 // flying hang. Then the cell is tested and stepped through instead.
                 if t > exit && t > t_in {
-                    if t >= best {
+                    if t >= near.best {
                         break;
                     }
                     let p = o + d * t;
@@ -633,36 +728,16 @@ impl Grid {
                 }
             }
             let (a, b) = (self.start[c] as usize, self.start[c + 1] as usize);
-            let z_out = o.z + d.z * exit.min(best);
+            let z_out = o.z + d.z * exit.min(near.best);
             let (z_low, z_high) = if d.z > 0.0 {
                 (z_in, z_out)
             } else {
                 (z_out, z_in)
             };
             if a != b && z_low <= self.top[c] {
-                for &k in &self.items[a..b] {
-                    if z_high < self.bottom[k as usize] {
-                        break;
-                    }
-                    let [cx, cy, r, ztop] = self.bound[k as usize];
-                    let wx = cx - o.x;
-                    let wy = cy - o.y;
-                    let tca = wx * d.x + wy * d.y;
-                    // Scaled by |d_xy|² to avoid divisions: misses the circle, or enters it
-                    // beyond the best hit so far, or passes over the top here.
-                    let miss = (wx * wx + wy * wy) * len2 - tca * tca > r * r * len2;
-                    if miss || tca - r * lh > best * len2 || z_low > ztop || mailbox.contains(&k) {
-                        continue;
-                    }
-                    mailbox[mb & 3] = k;
-                    mb += 1;
-                    if let Some((t, n)) = prims[k as usize].intersect(o, d, best) {
-                        best = t;
-                        hit = Some((n, k));
-                    }
-                }
+                self.test_cell(prims, (o, d), &self.items[a..b], (z_low, z_high), &mut near);
             }
-            if exit >= best {
+            if exit >= near.best {
                 break;
             }
             t_in = exit;
@@ -680,7 +755,7 @@ impl Grid {
                 next_y += tdy;
             }
         }
-        (hit.map(|(n, k)| (best, n, k)), steps)
+        (near.hit.map(|(n, k)| (near.best, n, k)), steps)
     }
 
     /// Ray parameter of the next cell boundary along one axis from cell `i`.
