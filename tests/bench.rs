@@ -1,6 +1,7 @@
 //! The benchmark commands end to end: `bench loop` drives real simulators over a real Zenoh
 //! session and reports every row; `bench train` shows the allocator settings of
 //! `learner::alloc` at work (page faults with and without them).
+#![allow(clippy::unwrap_used, clippy::too_many_lines)] // tests: a panic is how they fail, a scenario reads top to bottom
 
 use equibridge_e2e::{bin, prefix};
 use std::process::Command;

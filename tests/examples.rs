@@ -1,6 +1,7 @@
 //! The examples' custom simulators — `examples/rust-sim` (on the SDK alone) and
 //! `examples/python-sim` — each a real process, serve a real learner run over Zenoh: it
 //! collects from both, trains a representation and policies, evaluates, and reports.
+#![allow(clippy::unwrap_used, clippy::too_many_lines)] // tests: a panic is how they fail, a scenario reads top to bottom
 
 use equibridge_e2e::*;
 use std::path::Path;

@@ -1,6 +1,7 @@
 //! The whole experiment with every node in its own process over real Zenoh: a learner and
 //! simulator processes; a simulator killed mid-episode; a parameter set during the run; a
 //! learner killed and restarted on its run directory.
+#![allow(clippy::unwrap_used, clippy::too_many_lines)] // tests: a panic is how they fail, a scenario reads top to bottom
 
 use bridge::codec::{self, Limits};
 use bridge::{KeySpace, SimKey};

@@ -6,6 +6,7 @@
 //! must complete with exactly the healthy simulators' episodes stored, every dataset verifying
 //! clean, every rogue quarantined and named in the report, and the learner's peak memory
 //! within the frame queue's byte bound of the same run without the rogues.
+#![allow(clippy::unwrap_used, clippy::too_many_lines)] // tests: a panic is how they fail, a scenario reads top to bottom
 
 use bridge::KeySpace;
 use equibridge_e2e::rogue::{self, Fault};

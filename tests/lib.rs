@@ -1,5 +1,6 @@
 //! Helpers for the end-to-end tests: the `equibridge` binary, child processes that are killed
 //! when dropped, free ports and unique prefixes so tests can run in parallel.
+#![allow(clippy::unwrap_used, clippy::too_many_lines)] // tests: a panic is how they fail, a scenario reads top to bottom
 
 pub mod rogue;
 

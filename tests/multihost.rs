@@ -6,6 +6,7 @@
 //! built-in simulator are killed and restarted mid-run. The run must complete with exactly the
 //! committed episodes, a simulator-user's actions and parameter set must be refused, and a
 //! learner-user's applied.
+#![allow(clippy::unwrap_used, clippy::too_many_lines)] // tests: a panic is how they fail, a scenario reads top to bottom
 
 use equibridge_e2e::*;
 use std::path::{Path, PathBuf};

@@ -1,5 +1,6 @@
 //! A built-in simulator in its own process, driven over real Zenoh: shapes, lockstep actions,
 //! the deadline fallback, bad control arguments and malformed actions.
+#![allow(clippy::unwrap_used, clippy::too_many_lines)] // tests: a panic is how they fail, a scenario reads top to bottom
 
 use bridge::codec::{self, Limits};
 use bridge::pubsub::{self, Stream};

@@ -196,6 +196,82 @@ fn bundle<'a>(images: &'a [Vec<u8>], spec: ImageSpec, step: u64) -> FrameBundle<
     }
 }
 
+/// Round trips of `n` bundles (after 50 to warm up): one goes out from `a`, `b` decodes it
+/// and answers with an action; milliseconds each.
+async fn round_trips(
+    a: &zenoh::Session,
+    b: &zenoh::Session,
+    ks: &KeySpace,
+    id: &NodeId,
+    images: &[Vec<u8>],
+    spec: ImageSpec,
+    n: usize,
+) -> Result<Vec<f64>, BridgeError> {
+    // Round trip: a bundle goes out, the other side decodes it and answers with an action.
+    let action_key = ks.sim(id, SimKey::Action);
+    let frames_key = ks.sim(id, SimKey::Frames);
+    let responder_pub = pubsub::publisher(b, action_key.clone(), Stream::Actions).await?;
+    let mut frames_in = pubsub::subscribe_bounded(b, frames_key.clone(), 8).await?;
+    let responder = tokio::spawn(async move {
+        while let Some(r) = frames_in.rx.recv().await {
+            let bytes = r.bytes();
+            if let Ok(fb) =
+                codec::decode_frame_bundle(&bytes, Some("bench"), None, &Limits::default())
+            {
+                let a = Action {
+                    version: SCHEMA_VERSION,
+                    sim_id: "bench".into(),
+                    episode: fb.episode,
+                    step: fb.step,
+                    values: vec![0.0],
+                };
+                if responder_pub.put(codec::encode(&a)).await.is_err() {
+                    break;
+                }
+            }
+        }
+    });
+    let mut actions = pubsub::subscribe_bounded(a, action_key, 8).await?;
+    let frames_pub = pubsub::publisher(a, frames_key, Stream::Frames).await?;
+    pubsub::wait_matching(&frames_pub, Duration::from_secs(5)).await;
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    let mut rtts = Vec::with_capacity(n);
+    for step in 0..(n.max(1) as u64 + 50) {
+        let fb = bundle(images, spec, step);
+        let t0 = Instant::now();
+        frames_pub
+            .put(codec::encode(&fb))
+            .await
+            .map_err(BridgeError::zenoh)?;
+        loop {
+            match tokio::time::timeout(Duration::from_secs(2), actions.rx.recv()).await {
+                Ok(Some(r)) => {
+                    let act = codec::decode_action(
+                        &r.bytes(),
+                        Some("bench"),
+                        Some(1),
+                        &Limits::default(),
+                    )?;
+                    if act.step == step {
+                        break;
+                    }
+                }
+                _ => {
+                    return Err(BridgeError::Timeout {
+                        key: "bench round trip".into(),
+                        timeout_ms: 2000,
+                    })
+                }
+            }
+        }
+        if step >= 50 {
+            rtts.push(t0.elapsed().as_secs_f64() * 1e3);
+        }
+    }
+    responder.abort();
+    Ok(rtts)
+}
+
 /// Runs the whole benchmark.
 pub async fn run(cfg: &BenchConfig) -> Result<BenchReport, BridgeError> {
     let prefix = format!("bench-{}/v1", std::process::id());
@@ -260,67 +336,7 @@ pub async fn run(cfg: &BenchConfig) -> Result<BenchReport, BridgeError> {
     )
     .await?;
 
-    // Round trip: a bundle goes out, the other side decodes it and answers with an action.
-    let action_key = ks.sim(&id, SimKey::Action);
-    let responder_pub = pubsub::publisher(&b, action_key.clone(), Stream::Actions).await?;
-    let mut frames_in = pubsub::subscribe_bounded(&b, frames_key.clone(), 8).await?;
-    let responder = tokio::spawn(async move {
-        while let Some(r) = frames_in.rx.recv().await {
-            let bytes = r.bytes();
-            if let Ok(fb) =
-                codec::decode_frame_bundle(&bytes, Some("bench"), None, &Limits::default())
-            {
-                let a = Action {
-                    version: SCHEMA_VERSION,
-                    sim_id: "bench".into(),
-                    episode: fb.episode,
-                    step: fb.step,
-                    values: vec![0.0],
-                };
-                if responder_pub.put(codec::encode(&a)).await.is_err() {
-                    break;
-                }
-            }
-        }
-    });
-    let mut actions = pubsub::subscribe_bounded(&a, action_key, 8).await?;
-    let frames_pub = pubsub::publisher(&a, frames_key, Stream::Frames).await?;
-    pubsub::wait_matching(&frames_pub, Duration::from_secs(5)).await;
-    tokio::time::sleep(Duration::from_millis(200)).await;
-    let mut rtts = Vec::with_capacity(cfg.round_trips);
-    for step in 0..(cfg.round_trips.max(1) as u64 + 50) {
-        let fb = bundle(&images, spec, step);
-        let t0 = Instant::now();
-        frames_pub
-            .put(codec::encode(&fb))
-            .await
-            .map_err(BridgeError::zenoh)?;
-        loop {
-            match tokio::time::timeout(Duration::from_secs(2), actions.rx.recv()).await {
-                Ok(Some(r)) => {
-                    let act = codec::decode_action(
-                        &r.bytes(),
-                        Some("bench"),
-                        Some(1),
-                        &Limits::default(),
-                    )?;
-                    if act.step == step {
-                        break;
-                    }
-                }
-                _ => {
-                    return Err(BridgeError::Timeout {
-                        key: "bench round trip".into(),
-                        timeout_ms: 2000,
-                    })
-                }
-            }
-        }
-        if step >= 50 {
-            rtts.push(t0.elapsed().as_secs_f64() * 1e3);
-        }
-    }
-    responder.abort();
+    let mut rtts = round_trips(&a, &b, &ks, &id, &images, spec, cfg.round_trips).await?;
     rtts.sort_by(f64::total_cmp);
     let pct = |p: f64| rtts[((rtts.len() as f64 - 1.0) * p).round() as usize];
     let report = BenchReport {

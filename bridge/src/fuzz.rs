@@ -635,6 +635,9 @@ fn set(pairs: &mut [(String, serde_cbor::Value)], key: &str, v: serde_cbor::Valu
 }
 
 /// The malformed corpus: `(case, bytes)`, one case per rule of PROTOCOL.md a message can break.
+// One case after another, each a few lines: split by message, the corpus would only be
+// harder to read against `corpus/manifest.json`.
+#[allow(clippy::too_many_lines)]
 pub fn corpus() -> Vec<(CorpusCase, Vec<u8>)> {
     use serde_cbor::Value as V;
     let f = |x: f64| V::Float(x);

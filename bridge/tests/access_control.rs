@@ -2,6 +2,7 @@
 //! (over TCP instead of TLS, and with this test's prefix, which the router applies to the
 //! rules): every legitimate flow passes on both of its halves, a simulator can neither drive
 //! another simulator nor set its parameters, and a tool reads parameters but cannot set them.
+#![allow(clippy::unwrap_used, clippy::too_many_lines)] // tests: a panic is how they fail, a scenario reads top to bottom
 
 use bridge::params::{self, ParamStore};
 use bridge::pubsub::{self, Stream};

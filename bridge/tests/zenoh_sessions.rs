@@ -1,4 +1,5 @@
 //! Two real Zenoh sessions on loopback: frames, actions, deadlines, parameters, liveliness.
+#![allow(clippy::unwrap_used, clippy::too_many_lines)] // tests: a panic is how they fail, a scenario reads top to bottom
 
 use bridge::codec::{self, Limits, RejectKind};
 use bridge::discovery::{self, DiscoveryEvent};

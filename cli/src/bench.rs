@@ -212,7 +212,7 @@ async fn one_round(
     n: usize,
 ) -> Result<LoopRow> {
     let family = args.family;
-    let mut tasks = SimTasks::new();
+    let mut tasks = SimTasks::default();
     let mut stats = Vec::new();
     for i in 0..n {
         let id = NodeId::new(format!("bench-loop-{}-{round}-{i}", std::process::id()))?;

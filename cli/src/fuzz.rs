@@ -129,6 +129,63 @@ struct Tally {
     unanswered: u64,
 }
 
+/// Sends `count` mutated messages of campaign `c` to the simulator `node`: 60 % actions,
+/// 25 % control queries, 15 % parameter reads and sets, with up to `window` queries in flight.
+async fn fire(
+    c: &mut Campaign,
+    count: u64,
+    window: usize,
+    (session, ks, node): (&zenoh::Session, &bridge::KeySpace, &NodeId),
+    names: &[String],
+    tally: &mut Tally,
+) -> Result<()> {
+    let action_pub = pubsub::publisher(
+        session,
+        ks.sim(node, SimKey::Action),
+        pubsub::Stream::Actions,
+    )
+    .await?;
+    let control_key = ks.sim(node, SimKey::Control);
+    let mut in_flight = FuturesUnordered::new();
+    for _ in 0..count {
+        let msg = c.next_message();
+        let key = match c.pick(100) {
+            0..60 => {
+                tally.actions += 1;
+                action_pub
+                    .put(msg)
+                    .await
+                    .map_err(|e| anyhow::anyhow!("publishing an action: {e}"))?;
+                continue;
+            }
+            60..85 => {
+                tally.control += 1;
+                control_key.clone()
+            }
+            _ => {
+                tally.params += 1;
+                let name = names
+                    .get(c.pick(names.len()))
+                    .map_or("speed", String::as_str);
+                if c.pick(2) == 0 {
+                    ks.param(node, name)?
+                } else {
+                    ks.param_set(node, name)?
+                }
+            }
+        };
+        let s = session.clone();
+        in_flight.push(async move { query_all(&s, &key, Some(msg), Duration::from_secs(5)).await });
+        while in_flight.len() >= window {
+            count_reply(tally, in_flight.next().await);
+        }
+    }
+    while !in_flight.is_empty() {
+        count_reply(tally, in_flight.next().await);
+    }
+    Ok(())
+}
+
 async fn sim(
     id: &str,
     count: u64,
@@ -154,52 +211,17 @@ async fn sim(
     let mem_before = pid.and_then(memory_mb);
 
     let mut c = Campaign::with_seeds(seed, fuzz::seeds_for(&info), info.clone());
-    let action_pub = pubsub::publisher(
-        &session,
-        ks.sim(&node, SimKey::Action),
-        pubsub::Stream::Actions,
+    let mut tally = Tally::default();
+    let t = Instant::now();
+    fire(
+        &mut c,
+        count,
+        window,
+        (&session, &ks, &node),
+        &names,
+        &mut tally,
     )
     .await?;
-    let control_key = ks.sim(&node, SimKey::Control);
-    let mut tally = Tally::default();
-    let mut in_flight = FuturesUnordered::new();
-    let t = Instant::now();
-    for _ in 0..count {
-        let msg = c.next_message();
-        let key = match c.pick(100) {
-            0..60 => {
-                tally.actions += 1;
-                action_pub
-                    .put(msg)
-                    .await
-                    .map_err(|e| anyhow::anyhow!("publishing an action: {e}"))?;
-                continue;
-            }
-            60..85 => {
-                tally.control += 1;
-                control_key.clone()
-            }
-            _ => {
-                tally.params += 1;
-                let name = names
-                    .get(c.pick(names.len()))
-                    .map_or("speed", String::as_str);
-                if c.pick(2) == 0 {
-                    ks.param(&node, name)?
-                } else {
-                    ks.param_set(&node, name)?
-                }
-            }
-        };
-        let s = session.clone();
-        in_flight.push(async move { query_all(&s, &key, Some(msg), Duration::from_secs(5)).await });
-        while in_flight.len() >= window {
-            count_reply(&mut tally, in_flight.next().await);
-        }
-    }
-    while !in_flight.is_empty() {
-        count_reply(&mut tally, in_flight.next().await);
-    }
     let secs = t.elapsed().as_secs_f64();
     let mem_after = pid.and_then(memory_mb);
     println!(

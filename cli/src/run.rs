@@ -3,13 +3,11 @@
 
 use crate::serve;
 use anyhow::{Context, Result};
-use bridge::wire::Family;
 use bridge::{NodeId, ZenohArgs};
 use clap::Args;
 use learner::experiment::config::ExperimentConfig;
-use learner::experiment::{learner_params, representation_name, representation_path, Experiment};
-use learner::model::RepresentationModel;
-use learner::{report, Dataset};
+use learner::experiment::{learner_params, Experiment};
+use learner::report;
 use sim::AdapterConfig;
 use std::path::PathBuf;
 use std::time::Duration;
@@ -47,24 +45,11 @@ pub async fn run(args: RunArgs, external: bool) -> Result<()> {
     let t0 = std::time::Instant::now();
 
     // Embedded simulators: their own tasks on this session, reached only through Zenoh keys.
-    let mut sims = serve::SimTasks::new();
-    if !external {
-        for &family in &cfg.families {
-            for i in 0..cfg.sims.per_family {
-                let id = NodeId::new(format!("emb-{family}-{i}"))?;
-                let rig = serve::rig(
-                    family,
-                    cfg.sims.camera_offset,
-                    Some(cfg.model.width() as u32),
-                    Some(cfg.model.height() as u32),
-                    cfg.sims.labels,
-                );
-                let mut ac = AdapterConfig::new(id, worlds::default_speed(family), rig);
-                ac.action_deadline = Duration::from_millis(cfg.sims.deadline_ms);
-                sims.spawn(&session, &ks, family, ac)?;
-            }
-        }
-    }
+    let sims = if external {
+        serve::SimTasks::default()
+    } else {
+        embedded_sims(&cfg, &session, &ks)?
+    };
 
     let params = learner_params(&cfg)?;
     let node = NodeId::new(args.id.clone())?;
@@ -108,43 +93,7 @@ pub async fn run(args: RunArgs, external: bool) -> Result<()> {
             format!("{} per family", cfg.sims.per_family)
         }
     )];
-    let mut family_notes = Vec::new();
-    for &family in &cfg.families {
-        let name = representation_name(family, &cfg.themes.of(family).representation, cfg.seeds[0]);
-        if let Some(n) = report::diagnostics_note(&dir, &name)? {
-            family_notes.push((family, n));
-        }
-        let policy_data = dir
-            .join("data")
-            .join(format!("{family}-{}", cfg.themes.of(family).policy));
-        if let Some(n) = Dataset::open(&policy_data)
-            .ok()
-            .and_then(|d| report::labels_note(&d))
-        {
-            family_notes.push((
-                family,
-                format!(
-                    "{n} Embedded simulators were started with `sims.labels = \"{}\"`.",
-                    cfg.sims.labels.as_str()
-                ),
-            ));
-        }
-        report::plot_cte(&dir, &results, family)?;
-        report::plot_trajectories(&dir, &results, family)?;
-        match reconstructions(&dir, &cfg, family, device) {
-            Ok(Some(r)) => family_notes.push((
-                family,
-                format!(
-                    "Reconstructions on `{}` images, the representation's own theme; the decoder's error on real center \
-                     images is {r:.2} of their spread (1: no better than decoding the mean image).",
-                    cfg.themes.of(family).representation
-                ),
-            )),
-            Ok(None) => {}
-            Err(e) => tracing::warn!(family = %family, "reconstruction plot skipped: {e:#}"),
-        }
-    }
-    let md = report::write_report(&dir, &results, &notes, &family_notes)?;
+    let md = report::write_run_report(&dir, &results, &notes, device)?;
     if let Err(e) = sims.stop().await {
         tracing::warn!("embedded simulators: {e:#}");
     }
@@ -156,25 +105,27 @@ pub async fn run(args: RunArgs, external: bool) -> Result<()> {
     Ok(())
 }
 
-/// The reconstruction plot of `family`'s first representation, on the data it was trained on
-/// (where its maps and decoder can be judged); returns the decoder's error ratio.
-fn reconstructions(
-    dir: &std::path::Path,
+/// The config's simulators, `sims.per_family` per family, served as tasks on `session`.
+fn embedded_sims(
     cfg: &ExperimentConfig,
-    family: Family,
-    device: tch::Device,
-) -> Result<Option<f64>> {
-    let th = cfg.themes.of(family);
-    let data = Dataset::open(
-        dir.join("data")
-            .join(format!("{family}-{}", th.representation)),
-    )?;
-    let mut model = RepresentationModel::new(&cfg.model, data.spec().n_cams(), device)?;
-    model.load(&representation_path(
-        dir,
-        family,
-        &th.representation,
-        cfg.seeds[0],
-    ))?;
-    Ok(report::plot_reconstructions(dir, family, &model, &data, 4)?)
+    session: &zenoh::Session,
+    ks: &bridge::KeySpace,
+) -> Result<serve::SimTasks> {
+    let mut sims = serve::SimTasks::default();
+    for &family in &cfg.families {
+        for i in 0..cfg.sims.per_family {
+            let id = NodeId::new(format!("emb-{family}-{i}"))?;
+            let rig = serve::rig(
+                family,
+                cfg.sims.camera_offset,
+                Some(cfg.model.width() as u32),
+                Some(cfg.model.height() as u32),
+                cfg.sims.labels,
+            );
+            let mut ac = AdapterConfig::new(id, worlds::default_speed(family), rig);
+            ac.action_deadline = Duration::from_millis(cfg.sims.deadline_ms);
+            sims.spawn(session, ks, family, ac)?;
+        }
+    }
+    Ok(sims)
 }

@@ -132,7 +132,7 @@ pub async fn serve(args: ServeArgs) -> Result<()> {
         .id
         .clone()
         .unwrap_or_else(|| format!("{}-{}", args.family, std::process::id()));
-    let mut sims = SimTasks::new();
+    let mut sims = SimTasks::default();
     for i in 0..args.count.max(1) {
         let id = if args.count > 1 {
             format!("{base}-{i}")
@@ -172,14 +172,16 @@ pub struct SimTasks {
     tasks: Vec<tokio::task::JoinHandle<Result<(), sim::AdapterError>>>,
 }
 
-impl SimTasks {
-    pub fn new() -> Self {
+impl Default for SimTasks {
+    fn default() -> Self {
         SimTasks {
             stop: tokio::sync::broadcast::channel(1).0,
             tasks: Vec::new(),
         }
     }
+}
 
+impl SimTasks {
     /// Serves a built-in simulator of `family` with `cfg` until [`SimTasks::stop`]; returns
     /// its counters.
     pub fn spawn(

@@ -5,7 +5,8 @@ pub mod statistics;
 
 use crate::data::dataset::Dataset;
 use crate::error::{IoContext, LearnerError, Result};
-use crate::experiment::evaluation::{aggregate, Results};
+use crate::experiment::evaluation::{aggregate, Aggregate, EvalRow, Results};
+use crate::experiment::{representation_name, representation_path, ExperimentConfig};
 use crate::model::RepresentationModel;
 use bridge::wire::Family;
 use plotters::prelude::*;
@@ -24,6 +25,78 @@ fn pm((m, h): (f64, f64), digits: usize) -> String {
     }
 }
 
+/// The whole run's report: per family the plots, the representation's diagnostics, the label
+/// corrections the simulators declared and the reconstructions; `notes` under the header.
+/// Writes `results.json`, `report.md` and the PNGs into `dir`; returns the markdown.
+pub fn write_run_report(
+    dir: &Path,
+    results: &Results,
+    notes: &[String],
+    device: tch::Device,
+) -> Result<String> {
+    let cfg = &results.config;
+    let mut family_notes = Vec::new();
+    for &family in &cfg.families {
+        let name = representation_name(family, &cfg.themes.of(family).representation, cfg.seeds[0]);
+        if let Some(n) = diagnostics_note(dir, &name)? {
+            family_notes.push((family, n));
+        }
+        let policy_data = dir
+            .join("data")
+            .join(format!("{family}-{}", cfg.themes.of(family).policy));
+        if let Some(n) = Dataset::open(&policy_data)
+            .ok()
+            .and_then(|d| labels_note(&d))
+        {
+            family_notes.push((
+                family,
+                format!(
+                    "{n} Embedded simulators were started with `sims.labels = \"{}\"`.",
+                    cfg.sims.labels.as_str()
+                ),
+            ));
+        }
+        plot_cte(dir, results, family)?;
+        plot_trajectories(dir, results, family)?;
+        match reconstructions(dir, cfg, family, device) {
+            Ok(Some(r)) => family_notes.push((
+                family,
+                format!(
+                    "Reconstructions on `{}` images, the representation's own theme; the decoder's error on real center \
+                     images is {r:.2} of their spread (1: no better than decoding the mean image).",
+                    cfg.themes.of(family).representation
+                ),
+            )),
+            Ok(None) => {}
+            Err(e) => tracing::warn!(family = %family, "reconstruction plot skipped: {e:#}"),
+        }
+    }
+    write_report(dir, results, notes, &family_notes)
+}
+
+/// The reconstruction plot of `family`'s first representation, on the data it was trained on
+/// (where its maps and decoder can be judged); returns the decoder's error ratio.
+fn reconstructions(
+    dir: &Path,
+    cfg: &ExperimentConfig,
+    family: Family,
+    device: tch::Device,
+) -> Result<Option<f64>> {
+    let th = cfg.themes.of(family);
+    let data = Dataset::open(
+        dir.join("data")
+            .join(format!("{family}-{}", th.representation)),
+    )?;
+    let mut model = RepresentationModel::new(&cfg.model, data.spec().n_cams(), device)?;
+    model.load(&representation_path(
+        dir,
+        family,
+        &th.representation,
+        cfg.seeds[0],
+    ))?;
+    plot_reconstructions(dir, family, &model, &data, 4)
+}
+
 /// Writes `results.json` and `report.md`; returns the markdown. `notes` go under the header,
 /// `family_notes` under their family's plots.
 pub fn write_report(
@@ -39,8 +112,29 @@ pub fn write_report(
     }
     std::fs::write(dir.join("results.json"), serde_json::to_vec_pretty(&json)?)
         .at(dir.join("results.json"))?;
-    let c = &results.config;
     let mut md = String::new();
+    header_section(&mut md, results, notes);
+    for family in &results.config.families {
+        let agg = aggregate(results, *family);
+        if agg.is_empty() {
+            continue;
+        }
+        family_tables(&mut md, results, &agg, *family);
+        paired_section(&mut md, &stats, *family);
+        dagger_table(&mut md, &agg);
+        let _ = writeln!(md, "\n![cross-track error vs DAgger iteration](cte_{family}.png)\n\n![trajectories](trajectory_{family}.png)\n\n![reconstructions](reconstructions_{family}.png)\n");
+        for (_, n) in family_notes.iter().filter(|(f, _)| f == family) {
+            let _ = writeln!(md, "{n}\n");
+        }
+    }
+    run_sections(&mut md, results);
+    std::fs::write(dir.join("report.md"), &md).at(dir.join("report.md"))?;
+    Ok(md)
+}
+
+/// The run's header: model, seeds, DAgger, routes, what the numbers mean, and `notes`.
+fn header_section(md: &mut String, results: &Results, notes: &[String]) {
+    let c = &results.config;
     let _ = writeln!(md, "# equibridge run `{}`\n", results.name);
     let _ = writeln!(
         md,
@@ -72,87 +166,89 @@ pub fn write_report(
     for n in notes {
         let _ = writeln!(md, "{n}\n");
     }
-    for family in &c.families {
-        let agg = aggregate(results, *family);
-        if agg.is_empty() {
-            continue;
-        }
-        let th = c.themes.of(*family);
-        let in_dist = if c.in_distribution_row {
-            format!(
-                "; `equivariant-in-dist` uses maps trained in `{}`",
-                th.policy
-            )
-        } else {
-            String::new()
-        };
+}
+
+/// A family's heading, themes, and its DAgger-iteration-0 table with the deadline misses.
+fn family_tables(md: &mut String, results: &Results, agg: &[Aggregate], family: Family) {
+    let c = &results.config;
+    let th = c.themes.of(family);
+    let in_dist = if c.in_distribution_row {
+        format!(
+            "; `equivariant-in-dist` uses maps trained in `{}`",
+            th.policy
+        )
+    } else {
+        String::new()
+    };
+    let _ = writeln!(
+        md,
+        "## {family}\n\nRepresentation and maps trained in `{}` (out of distribution), policies trained and tested in `{}`{in_dist}.\n",
+        th.representation, th.policy
+    );
+    let _ = writeln!(md, "### DAgger iteration 0\n\n| setup | interventions | interventions / min | autonomy (%) | cross-track error (m) |\n|---|---|---|---|---|");
+    for a in agg.iter().filter(|a| a.iteration == 0) {
         let _ = writeln!(
             md,
-            "## {family}\n\nRepresentation and maps trained in `{}` (out of distribution), policies trained and tested in `{}`{in_dist}.\n",
-            th.representation, th.policy
+            "| {} | {} | {} | {} | {} |",
+            a.setup,
+            pm(a.interventions, 1),
+            pm(a.interventions_per_min, 2),
+            pm(a.autonomy, 1),
+            pm(a.cte, 2)
         );
-        let _ = writeln!(md, "### DAgger iteration 0\n\n| setup | interventions | interventions / min | autonomy (%) | cross-track error (m) |\n|---|---|---|---|---|");
-        for a in agg.iter().filter(|a| a.iteration == 0) {
-            let _ = writeln!(
-                md,
-                "| {} | {} | {} | {} | {} |",
-                a.setup,
-                pm(a.interventions, 1),
-                pm(a.interventions_per_min, 2),
-                pm(a.autonomy, 1),
-                pm(a.cte, 2)
-            );
-        }
-        let (fallback, steps) = results
-            .rows
-            .iter()
-            .filter(|r| r.family == *family)
-            .map(|r| r.fallback_steps())
-            .fold((0, 0), |(f, s), (a, b)| (f + a, s + b));
-        let _ = writeln!(
-            md,
-            "\nActions that missed their simulator's deadline (the expert drove those steps instead): {fallback} of {steps} \
-             held-out steps, every setup and iteration.{}",
-            if fallback > 0 { " **These rows partly measure the expert.**" } else { "" }
-        );
-        paired_section(&mut md, &stats, *family);
-        let its: Vec<u32> = {
-            let mut v: Vec<u32> = agg.iter().map(|a| a.iteration).collect();
-            v.sort_unstable();
-            v.dedup();
-            v
-        };
-        let _ = write!(
-            md,
-            "\n### Cross-track error (m) over DAgger iterations\n\n| setup |"
-        );
+    }
+    let (fallback, steps) = results
+        .rows
+        .iter()
+        .filter(|r| r.family == family)
+        .map(|r| r.fallback_steps())
+        .fold((0, 0), |(f, s), (a, b)| (f + a, s + b));
+    let _ = writeln!(
+        md,
+        "\nActions that missed their simulator's deadline (the expert drove those steps instead): {fallback} of {steps} \
+         held-out steps, every setup and iteration.{}",
+        if fallback > 0 { " **These rows partly measure the expert.**" } else { "" }
+    );
+}
+
+/// Cross-track error (and interventions) of every setup at every DAgger iteration.
+fn dagger_table(md: &mut String, agg: &[Aggregate]) {
+    let its: Vec<u32> = {
+        let mut v: Vec<u32> = agg.iter().map(|a| a.iteration).collect();
+        v.sort_unstable();
+        v.dedup();
+        v
+    };
+    let _ = write!(
+        md,
+        "\n### Cross-track error (m) over DAgger iterations\n\n| setup |"
+    );
+    for i in &its {
+        let _ = write!(md, " it {i} |");
+    }
+    let _ = write!(md, "\n|---|");
+    for _ in &its {
+        let _ = write!(md, "---|");
+    }
+    let _ = writeln!(md);
+    let mut setups: Vec<&str> = agg.iter().map(|a| a.setup.as_str()).collect();
+    setups.dedup();
+    for s in setups {
+        let _ = write!(md, "| {s} |");
         for i in &its {
-            let _ = write!(md, " it {i} |");
-        }
-        let _ = write!(md, "\n|---|");
-        for _ in &its {
-            let _ = write!(md, "---|");
+            let cell = agg
+                .iter()
+                .find(|a| a.setup == s && a.iteration == *i)
+                .map(|a| format!("{} ({:.0} int.)", pm(a.cte, 2), a.interventions.0))
+                .unwrap_or_default();
+            let _ = write!(md, " {cell} |");
         }
         let _ = writeln!(md);
-        let mut setups: Vec<&str> = agg.iter().map(|a| a.setup.as_str()).collect();
-        setups.dedup();
-        for s in setups {
-            let _ = write!(md, "| {s} |");
-            for i in &its {
-                let cell = agg
-                    .iter()
-                    .find(|a| a.setup == s && a.iteration == *i)
-                    .map(|a| format!("{} ({:.0} int.)", pm(a.cte, 2), a.interventions.0))
-                    .unwrap_or_default();
-                let _ = write!(md, " {cell} |");
-            }
-            let _ = writeln!(md);
-        }
-        let _ = writeln!(md, "\n![cross-track error vs DAgger iteration](cte_{family}.png)\n\n![trajectories](trajectory_{family}.png)\n\n![reconstructions](reconstructions_{family}.png)\n");
-        for (_, n) in family_notes.iter().filter(|(f, _)| f == family) {
-            let _ = writeln!(md, "{n}\n");
-        }
     }
+}
+
+/// The live parameter changes and the simulators not used, when there are any.
+fn run_sections(md: &mut String, results: &Results) {
     if !results.param_changes.is_empty() {
         let _ = writeln!(md, "## Live parameter changes\n\n| parameter | value | applied at | t (s) |\n|---|---|---|---|");
         for p in &results.param_changes {
@@ -185,8 +281,6 @@ Quarantined during the run; their episodes ran on the others and nothing they se
             );
         }
     }
-    std::fs::write(dir.join("report.md"), &md).at(dir.join("report.md"))?;
-    Ok(md)
 }
 
 /// The label corrections the simulators of `data` declared (they label the side cameras of the
@@ -449,6 +543,25 @@ pub fn plot_cte(dir: &Path, results: &Results, family: Family) -> Result<()> {
     Ok(())
 }
 
+/// The x and y range of the first episode's trajectory and reference path of every row.
+fn trajectory_bounds(rows: &[&EvalRow]) -> (f32, f32, f32, f32) {
+    let (mut x0, mut x1, mut y0, mut y1) = (f32::MAX, f32::MIN, f32::MAX, f32::MIN);
+    for r in rows {
+        for p in r
+            .episodes
+            .first()
+            .map(|e| e.trajectory.as_slice())
+            .unwrap_or(&[])
+        {
+            x0 = x0.min(p.x.min(p.ref_x));
+            x1 = x1.max(p.x.max(p.ref_x));
+            y0 = y0.min(p.y.min(p.ref_y));
+            y1 = y1.max(p.y.max(p.ref_y));
+        }
+    }
+    (x0, x1, y0, y1)
+}
+
 /// Driven vs reference trajectory on the first held-out route, iteration 0, first seed, for
 /// center, equivariant and all-cameras; interventions marked with crosses.
 pub fn plot_trajectories(dir: &Path, results: &Results, family: Family) -> Result<()> {
@@ -467,20 +580,7 @@ pub fn plot_trajectories(dir: &Path, results: &Results, family: Family) -> Resul
     let Some(first) = rows.first().and_then(|r| r.episodes.first()) else {
         return Ok(());
     };
-    let (mut x0, mut x1, mut y0, mut y1) = (f32::MAX, f32::MIN, f32::MAX, f32::MIN);
-    for r in &rows {
-        for p in r
-            .episodes
-            .first()
-            .map(|e| e.trajectory.as_slice())
-            .unwrap_or(&[])
-        {
-            x0 = x0.min(p.x.min(p.ref_x));
-            x1 = x1.max(p.x.max(p.ref_x));
-            y0 = y0.min(p.y.min(p.ref_y));
-            y1 = y1.max(p.y.max(p.ref_y));
-        }
-    }
+    let (x0, x1, y0, y1) = trajectory_bounds(&rows);
     let pad = 5.0;
     let path = dir.join(format!("trajectory_{family}.png"));
     let root = BitMapBackend::new(&path, (800, 700)).into_drawing_area();

@@ -241,6 +241,59 @@ fn actions_tensor(v: Vec<f32>, rows: usize, n_actions: i64) -> Tensor {
     Tensor::from_slice(&v).view([rows as i64, n_actions])
 }
 
+/// The rows of `cache` holding `indices` (all rows when `None`), and their sample indices.
+fn cache_rows(cache: &EmbeddingCache, indices: Option<&[usize]>) -> Result<(Vec<i64>, Vec<usize>)> {
+    Ok(match indices {
+        None => ((0..cache.len() as i64).collect(), cache.indices.clone()),
+        Some(idx) => {
+            let pos: std::collections::HashMap<usize, usize> = cache
+                .indices
+                .iter()
+                .enumerate()
+                .map(|(k, &i)| (i, k))
+                .collect();
+            let mut r = Vec::with_capacity(idx.len());
+            for i in idx {
+                r.push(*pos.get(i).ok_or_else(|| {
+                    LearnerError::NotFound(format!("sample {i} in the embedding cache"))
+                })? as i64);
+            }
+            (r, idx.to_vec())
+        }
+    })
+}
+
+/// The center camera's embeddings of `samples` re-encoded from images with Gaussian pixel
+/// noise of `sigma`, one tensor per copy (`cfg.noise_copies`, default one per other camera, so
+/// the noise rows have as many samples as the augmented ones), seeded from `cfg.seed` and σ.
+fn noisy_copies(
+    sigma: f32,
+    model: &RepresentationModel,
+    dataset: &Dataset,
+    samples: &[usize],
+    c: usize,
+    cfg: &SetupConfig,
+) -> Vec<Tensor> {
+    let copies = cfg.noise_copies.unwrap_or(dataset.spec().n_cams() - 1);
+    let dev = model.device();
+    tch::manual_seed((cfg.seed ^ (sigma.to_bits() as u64).wrapping_mul(0x9E37_79B9)) as i64);
+    (0..copies)
+        .map(|_| {
+            let parts: Vec<Tensor> = tch::no_grad(|| {
+                samples
+                    .chunks(cfg.encode_batch.max(1))
+                    .map(|b| {
+                        let x = dataset.batch_images(b, &[c], dev).squeeze_dim(1);
+                        let noisy = (&x + x.randn_like() * sigma as f64).clamp(0.0, 1.0);
+                        model.encode(&noisy).to_device(Device::Cpu)
+                    })
+                    .collect()
+            });
+            Tensor::cat(&parts, 0)
+        })
+        .collect()
+}
+
 /// Builds the pairs of `setup` for `indices` (default: all samples of `cache`), which must all be
 /// in `cache`.
 pub fn build_policy_data(
@@ -259,25 +312,7 @@ pub fn build_policy_data(
         .ok_or_else(|| {
             LearnerError::NotFound(format!("camera {:?} in the dataset", cfg.center_camera))
         })?;
-    // Rows of the cache to use.
-    let (rows, samples): (Vec<i64>, Vec<usize>) = match indices {
-        None => ((0..cache.len() as i64).collect(), cache.indices.clone()),
-        Some(idx) => {
-            let pos: std::collections::HashMap<usize, usize> = cache
-                .indices
-                .iter()
-                .enumerate()
-                .map(|(k, &i)| (i, k))
-                .collect();
-            let mut r = Vec::with_capacity(idx.len());
-            for i in idx {
-                r.push(*pos.get(i).ok_or_else(|| {
-                    LearnerError::NotFound(format!("sample {i} in the embedding cache"))
-                })? as i64);
-            }
-            (r, idx.to_vec())
-        }
-    };
+    let (rows, samples) = cache_rows(cache, indices)?;
     if samples.is_empty() {
         return Err(LearnerError::Config("no samples for policy data".into()));
     }
@@ -341,25 +376,9 @@ pub fn build_policy_data(
             }
         }
         Setup::Noise(sigma) => {
-            let sigma = *sigma;
-            let copies = cfg.noise_copies.unwrap_or(n_cams - 1);
-            let dev = model.device();
-            tch::manual_seed(
-                (cfg.seed ^ (sigma.to_bits() as u64).wrapping_mul(0x9E37_79B9)) as i64,
-            );
             let labels = actions_tensor(corrected_labels(dataset, &samples, c)?, n, na);
-            for _ in 0..copies {
-                let parts: Vec<Tensor> = tch::no_grad(|| {
-                    samples
-                        .chunks(cfg.encode_batch.max(1))
-                        .map(|b| {
-                            let x = dataset.batch_images(b, &[c], dev).squeeze_dim(1);
-                            let noisy = (&x + x.randn_like() * sigma as f64).clamp(0.0, 1.0);
-                            model.encode(&noisy).to_device(Device::Cpu)
-                        })
-                        .collect()
-                });
-                zs.push(Tensor::cat(&parts, 0));
+            for z in noisy_copies(*sigma, model, dataset, &samples, c, cfg) {
+                zs.push(z);
                 acts.push(labels.shallow_clone());
                 src.extend_from_slice(&samples);
             }

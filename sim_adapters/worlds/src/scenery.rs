@@ -222,6 +222,62 @@ const BUILDING_PALETTE: [Vec3; 6] = [
     Vec3::new(0.46, 0.40, 0.36),
 ];
 
+/// Trees in pits on the sidewalk, between the street lights, on either side.
+fn sidewalk_trees(prims: &mut Vec<Prim>, rng: &mut ChaCha8Rng, path: &Path2) {
+    let n = (path.length() / 30.0) as usize;
+    for i in 0..n {
+        if rng.gen_bool(0.6) {
+            let s = i as f32 * 30.0 + 15.0;
+            let side = if rng.gen_bool(0.5) { 1.0 } else { -1.0 };
+            let h = path.heading_at(s);
+            let p =
+                path.point_at(s) + Vec2::new(-h.sin(), h.cos()) * side * (ROAD_HALF_WIDTH + 2.0);
+            let leaf = jitter(rng, Vec3::new(0.22, 0.42, 0.16), 0.15);
+            prims.push(Prim::cylinder(
+                p,
+                0.18,
+                0.0,
+                3.0,
+                Vec3::new(0.33, 0.24, 0.16),
+            ));
+            prims.push(Prim::sphere(p.extend(4.2), 1.7, leaf));
+        }
+    }
+}
+
+/// Post-and-rail fences along some stretches: strong lateral cues near the road.
+fn fences(prims: &mut Vec<Prim>, rng: &mut ChaCha8Rng, path: &Path2) {
+    let post = Vec3::new(0.45, 0.36, 0.26);
+    let l = path.length();
+    let mut s = 0.0;
+    while s < l - 4.0 {
+        let run = rng.gen_range(40.0..120.0);
+        let fenced = rng.gen_bool(0.5);
+        let side = if rng.gen_bool(0.5) { 1.0f32 } else { -1.0 };
+        let end = (s + run).min(l - 4.0);
+        if fenced {
+            let mut q = s;
+            while q < end {
+                let h = path.heading_at(q);
+                let left = Vec2::new(-h.sin(), h.cos()) * side;
+                let p = path.point_at(q) + left * (ROAD_HALF_WIDTH + 2.5);
+                prims.push(Prim::cylinder(p, 0.08, 0.0, 1.1, post));
+                let mid = path.point_at(q + 2.0) + left * (ROAD_HALF_WIDTH + 2.5);
+                let hm = path.heading_at(q + 2.0);
+                prims.push(Prim::boxed(
+                    mid.extend(0.85),
+                    Vec3::new(2.0, 0.04, 0.06),
+                    hm,
+                    post,
+                    Material::Plain,
+                ));
+                q += 4.0;
+            }
+        }
+        s = end + rng.gen_range(10.0..40.0);
+    }
+}
+
 /// Scene of a ground-vehicle road in `theme` (rural or urban).
 pub fn ground_scene(track: &RoadTrack, theme: Theme, seed: u64) -> Scene {
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5343_454e_4547);
@@ -242,26 +298,7 @@ pub fn ground_scene(track: &RoadTrack, theme: Theme, seed: u64) -> Scene {
                 &BUILDING_PALETTE,
             );
             street_lights(&mut prims, path, ROAD_HALF_WIDTH + 0.6, 30.0, 6.5);
-            // Trees in pits on the sidewalk, between the lights.
-            let n = (path.length() / 30.0) as usize;
-            for i in 0..n {
-                if rng.gen_bool(0.6) {
-                    let s = i as f32 * 30.0 + 15.0;
-                    let side = if rng.gen_bool(0.5) { 1.0 } else { -1.0 };
-                    let h = path.heading_at(s);
-                    let p = path.point_at(s)
-                        + Vec2::new(-h.sin(), h.cos()) * side * (ROAD_HALF_WIDTH + 2.0);
-                    let leaf = jitter(&mut rng, Vec3::new(0.22, 0.42, 0.16), 0.15);
-                    prims.push(Prim::cylinder(
-                        p,
-                        0.18,
-                        0.0,
-                        3.0,
-                        Vec3::new(0.33, 0.24, 0.16),
-                    ));
-                    prims.push(Prim::sphere(p.extend(4.2), 1.7, leaf));
-                }
-            }
+            sidewalk_trees(&mut prims, &mut rng, path);
             let atmosphere = Atmosphere {
                 zenith: Vec3::new(0.42, 0.55, 0.75),
                 horizon: Vec3::new(0.78, 0.78, 0.78),
@@ -289,36 +326,7 @@ pub fn ground_scene(track: &RoadTrack, theme: Theme, seed: u64) -> Scene {
                 ROAD_HALF_WIDTH + 4.5,
                 &[],
             );
-            // Post-and-rail fences along some stretches: strong lateral cues near the road.
-            let post = Vec3::new(0.45, 0.36, 0.26);
-            let l = path.length();
-            let mut s = 0.0;
-            while s < l - 4.0 {
-                let run = rng.gen_range(40.0..120.0);
-                let fenced = rng.gen_bool(0.5);
-                let side = if rng.gen_bool(0.5) { 1.0f32 } else { -1.0 };
-                let end = (s + run).min(l - 4.0);
-                if fenced {
-                    let mut q = s;
-                    while q < end {
-                        let h = path.heading_at(q);
-                        let left = Vec2::new(-h.sin(), h.cos()) * side;
-                        let p = path.point_at(q) + left * (ROAD_HALF_WIDTH + 2.5);
-                        prims.push(Prim::cylinder(p, 0.08, 0.0, 1.1, post));
-                        let mid = path.point_at(q + 2.0) + left * (ROAD_HALF_WIDTH + 2.5);
-                        let hm = path.heading_at(q + 2.0);
-                        prims.push(Prim::boxed(
-                            mid.extend(0.85),
-                            Vec3::new(2.0, 0.04, 0.06),
-                            hm,
-                            post,
-                            Material::Plain,
-                        ));
-                        q += 4.0;
-                    }
-                }
-                s = end + rng.gen_range(10.0..40.0);
-            }
+            fences(&mut prims, &mut rng, path);
             let atmosphere = Atmosphere {
                 zenith: Vec3::new(0.30, 0.50, 0.85),
                 horizon: Vec3::new(0.75, 0.82, 0.90),
