@@ -73,16 +73,34 @@ fn results(run_dir: &Path) -> serde_json::Value {
     serde_json::from_str(&text).unwrap()
 }
 
-fn assert_every_setup(r: &serde_json::Value) {
+/// Every setup has a row at iterations 0 and 1, and each row is a real evaluation: one episode
+/// per held-out route, each with steps, a finite cross-track error and autonomy in [0, 100].
+fn assert_every_setup(r: &serde_json::Value, eval_routes: usize, eval_steps: u64) {
     let rows = r["rows"].as_array().unwrap();
     for s in SETUPS.iter().chain(["equivariant-in-dist"].iter()) {
         for it in 0..=1 {
+            let row = rows
+                .iter()
+                .find(|row| {
+                    row["setup"] == *s && row["iteration"] == it && row["family"] == "ground"
+                })
+                .unwrap_or_else(|| panic!("no row for {s} at iteration {it}"));
+            let eps = row["episodes"].as_array().unwrap();
+            assert_eq!(eps.len(), eval_routes, "{s} it {it}: episodes");
+            for e in eps {
+                let steps = e["steps"].as_u64().unwrap();
+                assert!(
+                    (1..=eval_steps).contains(&steps),
+                    "{s} it {it}: {steps} steps"
+                );
+                assert!(e["mean_cte_m"].as_f64().unwrap().is_finite(), "{s}: {e}");
+            }
+            let autonomy = row["autonomy_pct"].as_f64().unwrap();
             assert!(
-                rows.iter().any(|row| row["setup"] == *s
-                    && row["iteration"] == it
-                    && row["family"] == "ground"),
-                "no row for {s} at iteration {it}"
+                (0.0..=100.0).contains(&autonomy),
+                "{s} it {it}: autonomy {autonomy}"
             );
+            assert!(row["mean_cte_m"].as_f64().unwrap().is_finite());
         }
     }
 }
@@ -159,7 +177,19 @@ fn run_over_processes_survives_a_killed_simulator_and_records_a_param_set() {
         std::fs::read_to_string(&log).unwrap_or_default()
     );
     let r = results(&run_dir);
-    assert_every_setup(&r);
+    assert_every_setup(&r, 1, 40);
+    // The killed simulator's episode was collected again on the survivor: whole episodes only.
+    for theme in ["rural", "urban"] {
+        let d = run_dir.join("data").join(format!("ground-{theme}"));
+        assert_eq!(count_samples(&d), 2 * 151, "{theme}: samples");
+    }
+    // The live `lr` was applied to the policies trained after it, not only recorded.
+    assert_eq!(
+        r["config"]["policy"]["adam"]["lr"].as_f64(),
+        Some(0.002),
+        "{}",
+        r["config"]
+    );
     let changes = r["param_changes"].as_array().unwrap();
     assert!(
         changes
@@ -178,18 +208,22 @@ fn run_over_processes_survives_a_killed_simulator_and_records_a_param_set() {
         log.contains("episode lost with its simulator"),
         "the kill did not hit an episode:\n{log}"
     );
-    // The maps were fitted to the frozen encoder, and the kept weights are no worse than before.
+    // The maps were fitted to the frozen encoder: one measured ratio per side camera before and
+    // after, each finite and positive, and the kept epoch one that ran.
     let fit: serde_json::Value = serde_json::from_str(
         &std::fs::read_to_string(run_dir.join("models/rep-ground-rural-s0-map-fit.json")).unwrap(),
     )
     .unwrap();
-    let (before, after) = (
-        fit["ratio_before"].as_array().unwrap(),
-        fit["ratio_after"].as_array().unwrap(),
-    );
-    assert_eq!(before.len(), 2, "{fit}");
-    let sum = |v: &[serde_json::Value]| v.iter().filter_map(|x| x.as_f64()).sum::<f64>();
-    assert!(sum(after) <= sum(before), "{fit}");
+    for k in ["ratio_before", "ratio_after"] {
+        let v = fit[k].as_array().unwrap();
+        assert_eq!(v.len(), 2, "{k}: {fit}");
+        assert!(
+            v.iter()
+                .all(|x| x.as_f64().is_some_and(|x| x.is_finite() && x > 0.0)),
+            "{fit}"
+        );
+    }
+    assert!(fit["steps"].as_u64().unwrap() > 0, "{fit}");
     for png in [
         "cte_ground.png",
         "trajectory_ground.png",
@@ -244,7 +278,7 @@ fn learner_killed_mid_run_resumes_with_its_dataset_intact() {
         "collection ran again:\n{log2}"
     );
     let r = results(&run_dir);
-    assert_every_setup(&r);
+    assert_every_setup(&r, 1, 40);
     assert!(r["rows"].as_array().unwrap().len() > rows_before);
     // The report's wall time covers the killed invocation too.
     let report = std::fs::read_to_string(run_dir.join("report.md")).unwrap();

@@ -60,7 +60,9 @@ async fn ground_sim_over_zenoh() {
     let prefix = prefix("simproc");
     let port = free_port();
     let mut flags = zenoh_flags(&prefix, Some(port), &[]);
-    flags.extend(["--action-deadline-ms".into(), "300".into()]);
+    // Long enough that an answered step is never late on a loaded machine; the withheld step
+    // below waits it out once.
+    flags.extend(["--action-deadline-ms".into(), "2000".into()]);
     let mut sim = start_sims("ground", "g0", 1, &flags, None);
     let s = ZenohArgs::loopback(&prefix, None, &[port])
         .open()

@@ -31,6 +31,23 @@ fn unique_prefix(name: &str) -> String {
     format!("test-{name}-{}/v1", std::process::id())
 }
 
+/// Polls `check` every 20 ms until it holds (a route forming, a declaration arriving), for up to
+/// 10 s, instead of sleeping a fixed time that a loaded machine may not honour.
+async fn poll_until<F, Fut>(what: &str, mut check: F)
+where
+    F: FnMut() -> Fut,
+    Fut: std::future::Future<Output = bool>,
+{
+    let t0 = std::time::Instant::now();
+    while !check().await {
+        assert!(
+            t0.elapsed() < Duration::from_secs(10),
+            "{what}: not within 10 s"
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn frames_and_actions_cross_sessions() {
     let (sim, learner, ks) = pair(&unique_prefix("frames")).await;
@@ -162,7 +179,22 @@ async fn query_deadline_passes_with_timeout_error() {
             held.push(query);
         }
     });
-    tokio::time::sleep(Duration::from_millis(300)).await;
+    // Declarations from one session reach the other in order: once a probe declared after the
+    // held queryable answers, the held one is routed too.
+    let probe_key = ks.sim(&NodeId::new("probe").unwrap(), SimKey::Info);
+    let probe = a.declare_queryable(probe_key.clone()).await.unwrap();
+    let answer = tokio::spawn(async move {
+        while let Ok(q) = probe.recv_async().await {
+            query::reply_ok(&q, q.key_expr().as_str(), vec![1]).await;
+        }
+    });
+    poll_until("the probe answers", || async {
+        query::query_one(&b, &probe_key, None, Duration::from_millis(200))
+            .await
+            .is_ok()
+    })
+    .await;
+    answer.abort();
     let t0 = std::time::Instant::now();
     let err = query::query_one(&b, &key, None, Duration::from_millis(300))
         .await
@@ -201,8 +233,13 @@ async fn parameters_get_set_and_invalid_set() {
     let _server = params::serve(&owner, &ks, &node, store.clone())
         .await
         .unwrap();
-    tokio::time::sleep(Duration::from_millis(300)).await;
     let t = Duration::from_secs(3);
+    poll_until("the parameters are reachable", || async {
+        params::get(&user, &ks.param_selector("learner").unwrap(), t)
+            .await
+            .is_ok_and(|r| r.len() == 3)
+    })
+    .await;
 
     let all = params::get(&user, &ks.param_selector("learner").unwrap(), t)
         .await

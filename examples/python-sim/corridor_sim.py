@@ -2,7 +2,7 @@
 at a floor with a dark road band between two bright lines (the twin of examples/rust-sim).
 
 Everything a simulator author writes is here: a `Simulator` subclass (state, step, expert, render)
-and a `main` that hands it to the adapter loop of `equibridge_adapters.protocol`, which speaks the
+and a `main` that hands it to the adapter loop of `equibridge_adapters.adapter`, which speaks the
 protocol (info, control, lockstep actions, interventions, live parameters).
 
 Run: python examples/python-sim/corridor_sim.py --id corridor-0 [--width 200 --height 66] [zenoh flags]
@@ -16,7 +16,9 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from equibridge_adapters.protocol import RigConfig, Simulator, base_parser, camera_info, run_adapter
+from equibridge_adapters.adapter import base_parser, run_adapter
+from equibridge_adapters.simulator import RigConfig, Simulator
+from equibridge_adapters.wire import camera_info
 
 HALF_ROAD = 1.5  # half the road's width, m: beyond it the vehicle is off course
 DT = 0.05

@@ -18,7 +18,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent / "tests"))
 os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
 
 import conftest  # noqa: E402  (the tests' process harness)
-from equibridge_adapters.protocol import RigConfig  # noqa: E402
+from equibridge_adapters.simulator import RigConfig  # noqa: E402
 
 ADAPTERS = ["mujoco_car", "highway", "jsbsim_flyer"]
 

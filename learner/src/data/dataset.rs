@@ -877,6 +877,53 @@ pub(crate) mod tests {
     use super::*;
     use bridge::wire::{ActionSpec, CameraInfo, EpisodeInfo, Family, ImageSpec, Pose};
 
+    /// DAgger's labels: whatever drove a step (the policy, a takeover), the sample keeps the
+    /// expert's action for the state the images show, never the applied one.
+    #[test]
+    fn a_policy_driven_step_is_labelled_with_the_experts_action() {
+        use bridge::wire::{Driver, FrameBundle, ImageEncoding, VehicleState, SCHEMA_VERSION};
+        let spec = DatasetSpec {
+            camera_names: vec!["center".into()],
+            height: 2,
+            width: 2,
+            n_actions: 1,
+            family: Some("ground".into()),
+        };
+        let img = vec![7u8; 2 * 2 * 3];
+        let bundle = FrameBundle {
+            version: SCHEMA_VERSION,
+            sim_id: "s".into(),
+            episode: 3,
+            step: 5,
+            sim_time: 0.25,
+            image: ImageSpec {
+                width: 2,
+                height: 2,
+                encoding: ImageEncoding::Rgb8,
+            },
+            images: vec![serde_bytes::Bytes::new(&img)],
+            expert_action: vec![0.1],
+            applied_action: vec![0.9],
+            driver: Driver::Policy,
+            state: VehicleState {
+                position: [0.0; 3],
+                yaw: 0.0,
+                speed: 5.0,
+                cross_track_error: 0.4,
+                vertical_error: 0.0,
+                progress: 0.1,
+                intervening: false,
+                interventions: 0,
+            },
+            done: false,
+        };
+        let rgb = vec![std::borrow::Cow::Borrowed(img.as_slice())];
+        let s = Sample::from_bundle(&bundle, &rgb, &spec, 2, "urban", 7).unwrap();
+        assert_eq!(s.expert_action, vec![0.1]);
+        assert_eq!(s.meta.driver, Driver::Policy);
+        assert_eq!((s.meta.dagger_iteration, s.meta.route), (2, 7));
+    }
+
     pub fn sim_info(sim_id: &str, names: &[&str], corr: &[f32]) -> SimInfo {
         SimInfo {
             version: bridge::wire::SCHEMA_VERSION,

@@ -183,4 +183,79 @@ mod tests {
         assert!((h - 4.303 / 3f64.sqrt()).abs() < 1e-9);
         assert_eq!(mean_ci(&[5.0]), (5.0, 0.0));
     }
+
+    fn episode(cte: f64, interventions: u32, takeover_s: f64, sim_time_s: f64) -> EpisodeOutcome {
+        EpisodeOutcome {
+            key: "k".into(),
+            sim_id: "s".into(),
+            seed: 101,
+            steps: 100,
+            sim_time_s,
+            interventions,
+            mean_cte_m: cte,
+            autonomy_pct: 0.0,
+            fallback_steps: 0,
+            takeover_s,
+            trajectory: Vec::new(),
+        }
+    }
+
+    /// Autonomy counts each simulator's own takeover: 2 × 6 s and 1 × 2 s lost in 100 s.
+    #[test]
+    fn autonomy_uses_each_simulators_takeover() {
+        let eps = [episode(0.2, 2, 6.0, 60.0), episode(0.4, 1, 2.0, 40.0)];
+        let row = EvalRow::from_outcomes(Family::Ground, "center", 0, 0, &eps, 1.0);
+        assert!(
+            (row.autonomy_pct - 86.0).abs() < 1e-9,
+            "{}",
+            row.autonomy_pct
+        );
+        assert_eq!(row.interventions, 3);
+        assert!((row.mean_cte_m - 0.3).abs() < 1e-12);
+        assert!((row.interventions_per_min() - 1.8).abs() < 1e-9);
+        // More takeover than driving is no autonomy, not negative autonomy.
+        assert_eq!(autonomy_pct(200.0, 100.0), 0.0);
+    }
+
+    /// The report's cells over two seeds: mean and Student's t half-interval (t = 12.706).
+    #[test]
+    fn aggregates_over_seeds_give_mean_and_interval() {
+        let config = ExperimentConfig {
+            setups: vec![crate::train::setups::Setup::Center],
+            ..ExperimentConfig::default()
+        };
+        let rows = [0.2, 0.4]
+            .iter()
+            .enumerate()
+            .map(|(seed, &c)| {
+                EvalRow::from_outcomes(
+                    Family::Ground,
+                    "center",
+                    seed as u64,
+                    0,
+                    &[episode(c, seed as u32, 6.0, 60.0)],
+                    1.0,
+                )
+            })
+            .collect();
+        let results = Results {
+            name: "t".into(),
+            config,
+            rows,
+            param_changes: Vec::new(),
+            quarantined: Vec::new(),
+        };
+        let agg = aggregate(&results, Family::Ground);
+        assert_eq!(agg.len(), 1);
+        let a = &agg[0];
+        assert_eq!((a.setup.as_str(), a.seeds), ("center", 2));
+        // sd of {0.2, 0.4} = 0.1414; half = 12.706 · 0.1414 / √2 = 1.2706.
+        assert!(
+            (a.cte.0 - 0.3).abs() < 1e-12 && (a.cte.1 - 1.2706).abs() < 1e-9,
+            "{:?}",
+            a.cte
+        );
+        assert!((a.interventions.0 - 0.5).abs() < 1e-12);
+        assert!(aggregate(&results, Family::Flying).is_empty());
+    }
 }

@@ -641,13 +641,12 @@ impl Experiment {
                 self.open_dataset(&name, ctx.unit.family, pool).await?
             }
         };
-        let beta = self.cfg.dagger.beta.powi(it as i32);
         let jobs = route_jobs(
             &format!("{collect_key}/route-"),
             &self.cfg.dagger.routes,
             self.cfg.dagger.steps,
             ctx.theme,
-            DriverMode::Mixed { beta },
+            dagger_mixture(self.cfg.dagger.beta, it),
             None,
         );
         let jobs = skip_committed(jobs, &ds);
@@ -829,6 +828,14 @@ pub fn representation_path(
     ))
 }
 
+/// Who drives DAgger iteration `it`'s rollouts: the expert with probability β_i = β^i, else
+/// the previous iteration's policy (the paper's schedule; iteration 0 is the expert's data).
+fn dagger_mixture(beta: f32, it: u32) -> DriverMode {
+    DriverMode::Mixed {
+        beta: beta.powi(it as i32),
+    }
+}
+
 /// `jobs` less those whose episode is already in `ds` (committed by an earlier invocation that
 /// died before it recorded the job as done in `state.json`).
 fn skip_committed(jobs: Vec<EpisodeJob>, ds: &Dataset) -> Vec<EpisodeJob> {
@@ -851,4 +858,21 @@ fn agreement_lines(a: &[crate::model::losses::ShiftAgreement], names: &[String])
     a.iter()
         .map(|s| format!("{}: cos {:.2} ratio {:.2}", names[s.to], s.cos, s.ratio))
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn dagger_hands_over_to_the_policy_as_beta_to_the_iteration() {
+        let beta = |m: DriverMode| match m {
+            DriverMode::Mixed { beta } => beta,
+            other => panic!("{other:?}"),
+        };
+        assert_eq!(beta(dagger_mixture(0.5, 0)), 1.0);
+        assert_eq!(beta(dagger_mixture(0.5, 1)), 0.5);
+        assert_eq!(beta(dagger_mixture(0.5, 3)), 0.125);
+        assert_eq!(beta(dagger_mixture(0.0, 2)), 0.0);
+    }
 }

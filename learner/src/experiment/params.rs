@@ -136,4 +136,22 @@ mod tests {
             );
         }
     }
+
+    #[test]
+    fn the_learner_refuses_values_outside_its_ranges() {
+        let p = learner_params(&ExperimentConfig::default()).unwrap();
+        assert!(p.set("lr", ParamValue::Float(2.0)).is_err(), "above 1");
+        assert!(p.set("lr", ParamValue::Float(0.0)).is_err(), "below 1e-8");
+        assert!(p.set("batch_size", ParamValue::Int(0)).is_err());
+        assert!(p.set("dagger_beta", ParamValue::Float(1.5)).is_err());
+        assert!(
+            p.set("epochs", ParamValue::Float(1.5)).is_err(),
+            "an integer parameter"
+        );
+        assert!(p.set("no_such", ParamValue::Float(1.0)).is_err());
+        assert!(
+            p.set("lambda2", ParamValue::Float(0.0)).is_ok(),
+            "a zero weight is allowed"
+        );
+    }
 }

@@ -141,7 +141,7 @@ fn header_section(md: &mut String, results: &Results, notes: &[String]) {
         "Model `{}` at {}×{} (embedding {}), {} seed(s) {:?}{}, {} DAgger iteration(s) after iteration 0 (β_i = {}^i), \
          held-out routes {:?} ({} steps each). Values are mean ± 95% interval over seeds; cross-track error is the mean \
          distance to the reference path while the policy drives (lateral on the ground, 3-D in the air); interventions are summed over the held-out routes; \
-         autonomy = (1 − n·6 s / elapsed)·100.\n",
+         autonomy = (1 − Σ interventions · takeover_s / elapsed)·100, each simulator's own takeover_s.\n",
         c.model.variant,
         c.model.height(),
         c.model.width(),

@@ -167,3 +167,66 @@ pub fn restore(path: &Path, vs: &mut VarStore, adam: &mut Adam) -> Result<()> {
     vs.load(path.join("weights.ot"))?;
     adam.load(&path.join("adam.ot"))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::train::optim::AdamConfig;
+
+    fn state(step: u64) -> CheckpointState {
+        CheckpointState {
+            kind: "policy".into(),
+            step,
+            epoch: 0,
+            batch_in_epoch: step as usize,
+            seed: 0,
+            n_train: 10,
+            epoch_sum: LossValues::default(),
+            epoch_batches: 0,
+            history: Vec::new(),
+            step_losses: Vec::new(),
+            elapsed_s: 0.0,
+            config: serde_json::Value::Null,
+        }
+    }
+
+    #[test]
+    fn an_incomplete_latest_falls_back_to_the_newest_complete_checkpoint() {
+        let dir = tempfile::tempdir().unwrap();
+        let vs = VarStore::new(tch::Device::Cpu);
+        let _w = vs.root().zeros("w", &[2]);
+        let adam = Adam::new(&vs, AdamConfig::default());
+        for step in [10, 20, 30] {
+            save(dir.path(), &vs, &adam, &state(step), 5).unwrap();
+        }
+        assert_eq!(latest(dir.path()).unwrap().unwrap().1.step, 30);
+        // A crash between writing the weights and the state of step 30 leaves it incomplete,
+        // and LATEST may still name it.
+        fs::remove_file(dir.path().join("step-00000030/state.json")).unwrap();
+        let (path, st) = latest(dir.path()).unwrap().unwrap();
+        assert_eq!(st.step, 20);
+        assert!(path.ends_with("step-00000020"));
+        // A LATEST naming nothing at all, and a corrupt state file, are skipped too.
+        fs::write(dir.path().join(LATEST), "step-99999999").unwrap();
+        fs::write(dir.path().join("step-00000020/state.json"), b"{ torn").unwrap();
+        assert_eq!(latest(dir.path()).unwrap().unwrap().1.step, 10);
+    }
+
+    #[test]
+    fn old_checkpoints_beyond_keep_are_pruned() {
+        let dir = tempfile::tempdir().unwrap();
+        let vs = VarStore::new(tch::Device::Cpu);
+        let _w = vs.root().zeros("w", &[2]);
+        let adam = Adam::new(&vs, AdamConfig::default());
+        for step in 1..=4 {
+            save(dir.path(), &vs, &adam, &state(step), 2).unwrap();
+        }
+        let mut left: Vec<u64> = complete_checkpoints(dir.path())
+            .unwrap()
+            .into_iter()
+            .map(|(n, _)| n)
+            .collect();
+        left.sort_unstable();
+        assert_eq!(left, vec![3, 4]);
+    }
+}

@@ -828,6 +828,10 @@ mod tests {
         let items: Vec<usize> = (0..1000).collect();
         let (t, v) = split_indices(&items, 0.1, 3);
         assert_eq!(t.len() + v.len(), 1000);
+        // Disjoint and covering: every item is in exactly one part.
+        let mut all: Vec<usize> = t.iter().chain(&v).copied().collect();
+        all.sort_unstable();
+        assert_eq!(all, items);
         assert!(v.len() > 50 && v.len() < 150, "{}", v.len());
         let (t2, v2) = split_indices(&items[..500], 0.1, 3);
         assert!(v2.iter().all(|i| v.contains(i)) && t2.iter().all(|i| t.contains(i)));

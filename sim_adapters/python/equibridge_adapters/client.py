@@ -13,7 +13,9 @@ from typing import Any
 
 import zenoh
 
-from .protocol import SCHEMA_VERSION, WireError, _decode_versioned, decode_frame_bundle, encode
+from .codec import _decode_versioned, decode_frame_bundle, encode
+from .keys import alive_key, param_key, sim_key
+from .wire import SCHEMA_VERSION, WireError
 
 
 class QueryError(Exception):
@@ -65,7 +67,7 @@ def discover(session: zenoh.Session, prefix: str, timeout: float = 5.0) -> list[
     end = time.monotonic() + timeout
     while True:
         ids = sorted({str(r.ok.key_expr).rsplit("/", 1)[-1]
-                      for r in session.liveliness().get(f"{prefix}/alive/sim/*", timeout=1.0) if r.ok})
+                      for r in session.liveliness().get(alive_key(prefix, "sim", "*"), timeout=1.0) if r.ok})
         if ids or time.monotonic() > end:
             return ids
         time.sleep(0.1)
@@ -78,13 +80,12 @@ class SimClient:
         self.session = session
         self.prefix = prefix
         self.sim_id = sim_id
-        self._base = f"{prefix}/sim/{sim_id}"
         self._frames: collections.deque = collections.deque(maxlen=queue)
         self._cond = threading.Condition()
         self.rejected = 0
         self.n_cameras: int | None = None
-        self._sub = session.declare_subscriber(f"{self._base}/frames", self._on_frame)
-        self._pub = session.declare_publisher(f"{self._base}/action",
+        self._sub = session.declare_subscriber(self._key("frames"), self._on_frame)
+        self._pub = session.declare_publisher(self._key("action"),
                                               congestion_control=zenoh.CongestionControl.BLOCK,
                                               priority=zenoh.Priority.INTERACTIVE_HIGH)
         self.info = self.fetch_info()
@@ -93,6 +94,9 @@ class SimClient:
         end = time.monotonic() + 3.0
         while not self._pub.matching_status and time.monotonic() < end:
             time.sleep(0.01)
+
+    def _key(self, what: str) -> str:
+        return sim_key(self.prefix, self.sim_id, what)
 
     def _on_frame(self, sample: zenoh.Sample) -> None:
         try:
@@ -105,19 +109,19 @@ class SimClient:
             self._cond.notify_all()
 
     def fetch_info(self, timeout: float = 5.0) -> dict:
-        return query_one(self.session, f"{self._base}/info", timeout=timeout)
+        return query_one(self.session, self._key("info"), timeout=timeout)
 
     def stats(self, timeout: float = 5.0) -> dict:
         """The simulator's counters (`SimStats`): frames, episodes, late and stale actions,
         rejects by kind."""
-        return query_one(self.session, f"{self._base}/stats", timeout=timeout)
+        return query_one(self.session, self._key("stats"), timeout=timeout)
 
     def control(self, command: Any, timeout: float = 10.0) -> dict:
-        return query_one(self.session, f"{self._base}/control",
+        return query_one(self.session, self._key("control"),
                          encode({"version": SCHEMA_VERSION, "command": command}), timeout)
 
     def control_raw(self, payload: bytes, timeout: float = 10.0) -> dict:
-        return query_one(self.session, f"{self._base}/control", payload, timeout)
+        return query_one(self.session, self._key("control"), payload, timeout)
 
     def reset(self, seed: int, **kw: Any) -> int:
         """Starts an episode; returns its id. Frames of older episodes are discarded."""
@@ -153,14 +157,14 @@ class SimClient:
 
     def params(self, name: str = "*") -> list[dict]:
         out = []
-        for _, p in query_all(self.session, f"{self.prefix}/params/{self.sim_id}/{name}"):
+        for _, p in query_all(self.session, param_key(self.prefix, self.sim_id, name)):
             if isinstance(p, QueryError):
                 raise p
             out.append(_decode_versioned(p))
         return out
 
     def set_param(self, name: str, value: Any) -> dict:
-        return query_one(self.session, f"{self.prefix}/params/{self.sim_id}/{name}/set",
+        return query_one(self.session, param_key(self.prefix, self.sim_id, name) + "/set",
                          encode({"version": SCHEMA_VERSION, "value": value}))
 
     def close(self) -> None:

@@ -17,12 +17,18 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-import gymnasium
 import numpy as np
-from gymnasium import spaces
 
 from .client import SimClient, discover
-from .protocol import DEFAULT_PREFIX, add_zenoh_args, open_session
+from .extras import MissingExtra
+from .keys import DEFAULT_PREFIX
+from .session import add_zenoh_args, open_session
+
+try:
+    import gymnasium
+    from gymnasium import spaces
+except ImportError as e:  # BridgeEnv subclasses gymnasium.Env, so this module needs it now
+    raise MissingExtra("gym", e) from None
 
 
 class BridgeEnv(gymnasium.Env):

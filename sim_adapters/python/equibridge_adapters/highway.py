@@ -31,12 +31,16 @@ os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
 os.environ.setdefault("SDL_AUDIODRIVER", "dummy")
 os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
 
-import gymnasium as gym  # noqa: E402
-import highway_env  # noqa: E402,F401  (registers the environments)
 import numpy as np  # noqa: E402
-from highway_env.envs.common.graphics import EnvViewer  # noqa: E402
 
-from .protocol import RigConfig, SimError, Simulator, base_parser, camera_info, run_adapter  # noqa: E402
+from .adapter import base_parser, run_adapter  # noqa: E402
+from .extras import optional_import, require  # noqa: E402
+from .simulator import RigConfig, SimError, Simulator  # noqa: E402
+from .wire import camera_info  # noqa: E402
+
+gym = optional_import("gymnasium", "highway")
+highway_env = optional_import("highway_env", "highway")  # registers the environments
+graphics = optional_import("highway_env.envs.common.graphics", "highway")
 
 DT = 0.1
 DEFAULT_SPEED = 8.0
@@ -98,7 +102,7 @@ class HighwaySim(Simulator):
             warnings.simplefilter("ignore")
             self.env = gym.make(scenario, config=cfg, disable_env_checker=True).unwrapped
         self.speed = DEFAULT_SPEED
-        self.viewer: EnvViewer | None = None
+        self.viewer: graphics.EnvViewer | None = None
         self._viewer_size = 0
         self.travelled = 0.0
         self.route_length = 1.0
@@ -137,7 +141,7 @@ class HighwaySim(Simulator):
             return
         if self.viewer is not None:
             self.viewer.close()
-        self.viewer = EnvViewer(self.env, config=dict(self.env.config, screen_width=size, screen_height=size,
+        self.viewer = graphics.EnvViewer(self.env, config=dict(self.env.config, screen_width=size, screen_height=size,
                                                       scaling=SOURCE_SCALING, centering_position=[0.5, 0.5],
                                                       offscreen_rendering=True, render_agent=False))
         self._viewer_size = size
@@ -260,6 +264,7 @@ class HighwaySim(Simulator):
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    require(gym, highway_env, graphics)
     p = base_parser("equibridge highway-env simulator (family ground)", width=200, height=66,
                     speed=DEFAULT_SPEED, camera_offset=0.5)
     p.add_argument("--scenario", choices=SCENARIOS, default="racetrack-v0", help="highway-env environment")

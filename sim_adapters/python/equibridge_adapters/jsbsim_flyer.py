@@ -33,8 +33,11 @@ from collections.abc import Iterator, Sequence
 
 import numpy as np
 
+from .adapter import base_parser, run_adapter
+from .extras import optional_import, require
 from .geometry import Loop, wrap_angle
-from .protocol import RigConfig, SimError, Simulator, base_parser, camera_info, run_adapter
+from .simulator import RigConfig, SimError, Simulator
+from .wire import camera_info
 
 DT = 0.1
 JSB_HZ = 120
@@ -79,7 +82,7 @@ def _quiet_stdout() -> Iterator[None]:
 
 
 with _quiet_stdout():
-    import jsbsim
+    jsbsim = optional_import("jsbsim", "jsbsim")
 
 
 
@@ -476,6 +479,7 @@ class JsbsimFlyer(Simulator):
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    require(jsbsim)
     p = base_parser("equibridge JSBSim c172x simulator (family flying)", width=200, height=66,
                     speed=DEFAULT_SPEED, camera_offset=0.25)
 

@@ -20,8 +20,11 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from .adapter import base_parser, run_adapter
+from .extras import optional_import, require
 from .geometry import Loop, seeded_loop, wrap_angle
-from .protocol import RigConfig, SimError, Simulator, base_parser, camera_info, run_adapter
+from .simulator import RigConfig, SimError, Simulator
+from .wire import camera_info
 
 
 def _choose_gl() -> None:
@@ -38,7 +41,7 @@ def _choose_gl() -> None:
 
 
 _choose_gl()
-import mujoco  # noqa: E402  (must follow MUJOCO_GL)
+mujoco = optional_import("mujoco", "mujoco")  # must follow MUJOCO_GL
 
 DT = 0.1
 DEFAULT_SPEED = 8.0
@@ -327,6 +330,7 @@ def make(args: argparse.Namespace) -> MujocoCar:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    require(mujoco)
     p = base_parser("equibridge MuJoCo car simulator (family ground)", width=200, height=66,
                     speed=DEFAULT_SPEED, camera_offset=0.25)
     return run_adapter(make, p, argv)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import subprocess
 import time
 from pathlib import Path
@@ -128,11 +129,16 @@ def test_withheld_action_falls_back_to_expert(sim: Harness) -> None:
         assert f["driver"] == "fallback"
         assert close(f["applied_action"], f0["expert_action"])
         assert waited >= 0.1
-        # The late action for step 0 is stale now and ignored; step 1 still works.
-        c.send_action(ep, 0, mid_action(c.info))
-        c.send_action(ep, 1, mid_action(c.info))
+        # The late action for step 0 is stale now and ignored (and counted); step 1 still works
+        # and applies its own values, not the stale ones.
+        stale_before = c.stats()["stale_actions"]
+        stale, fresh = mid_action(c.info, 0.1), mid_action(c.info, 0.9)
+        c.send_action(ep, 0, stale)
+        c.send_action(ep, 1, fresh)
         f = c.next_frame(ep, 2)
         assert f["driver"] == "policy"
+        assert close(f["applied_action"], fresh) and not close(f["applied_action"], stale), f["applied_action"]
+        assert c.stats()["stale_actions"] == stale_before + 1
     finally:
         c.set_param("action_deadline_ms", 1000)
         c.stop()
@@ -342,7 +348,9 @@ def test_survives_a_mutation_fuzz_campaign(sim: Harness) -> None:
            "--no-multicast-scouting", "--prefix", sim.prefix]
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stdout + r.stderr
-    assert "0 unanswered" in r.stdout and "clean 5-step policy episode: ok" in r.stdout, r.stdout
+    # Whole lines: "0 unanswered" alone would also match "10 unanswered".
+    assert re.search(r"^query replies: \d+ ok, \d+ error replies, 0 unanswered$", r.stdout, re.M), r.stdout
+    assert re.search(r"^then a clean 5-step policy episode: ok$", r.stdout, re.M), r.stdout
     assert sim.proc.poll() is None, "the simulator died"
     for name, value in params.items():
         sim.client.set_param(name, value)

@@ -15,6 +15,7 @@ from equibridge_adapters.protocol import EpisodeCore, sanitize_expert
 CASES_PATH = Path(__file__).resolve().parents[3] / "bridge" / "conformance" / "episodes.json"
 DOC = json.loads(CASES_PATH.read_text())
 CASES = DOC["cases"]
+EXPECT_KEYS = {"expert_sent", "late", "driver", "applied", "intervening", "interventions", "step", "done"}
 
 
 def num(v: Any) -> float:
@@ -63,6 +64,8 @@ def test_case(case: dict) -> None:
                                        bool(step.get("finished", False)), takeover_s)
             ended = outcome.done
             e = step["expect"]
+            # An expectation this replay does not know would be skipped silently, not checked.
+            assert set(e) <= EXPECT_KEYS, f"{at}: unknown expectations {sorted(set(e) - EXPECT_KEYS)}"
             if "expert_sent" in e:
                 assert expert == nums(e["expert_sent"]), f"{at}: expert_sent"
             if "late" in e:

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import sys
 import tempfile
@@ -100,8 +101,10 @@ def test_rust_learner_runs_an_experiment_on_the_adapter(adapter: str) -> None:
         # The expert demonstrations really came from this adapter.
         info = subprocess.run([BIN, "dataset", "info", str(run_dir / "data" / f"{family}-{policy_theme}")],
                               capture_output=True, text=True, check=True).stdout
-        assert "samples: 26" in info, info
-        assert "report.md" and (run_dir / "report.md").read_text().count("| center |") >= 1
+        assert re.search(r"^samples: 26$", info, re.M), info
+        report = run_dir / "report.md"
+        assert report.is_file(), f"no {report}"
+        assert re.search(r"^\| center \|", report.read_text(), re.M), report.read_text()[-2000:]
     finally:
         sim.kill()
         sim.wait()

@@ -105,8 +105,14 @@ def test_an_outsider_learner_runs_an_episode(sim) -> None:
     # An episode of max_steps has max_steps + 1 bundles, the last one done.
     assert [f["step"] for f in got] == list(range(steps + 1)) and got[-1]["done"]
 
+    # The simulator counts a frame once its put returns, which may be just after the frame
+    # arrived here: give the counter a moment to catch up with the last one.
+    end = time.monotonic() + 2.0
     stats = query(session, f"{base}/stats")
-    assert stats["sim_id"] == sim_id and stats["frames"] >= steps + 1 and stats["late_actions"] == 0
+    while stats["frames"] < steps + 1 and time.monotonic() < end:
+        time.sleep(0.02)
+        stats = query(session, f"{base}/stats")
+    assert stats["sim_id"] == sim_id and stats["frames"] >= steps + 1 and stats["late_actions"] == 0, stats
     speed = query(session, f"{prefix}/params/{sim_id}/speed")
     assert speed["node"] == sim_id and "float" in speed["kind"]
     # An integer set on a float parameter is stored and echoed as a float.

@@ -392,11 +392,12 @@ impl Adapter {
         let mut buf = Vec::with_capacity(codec::frame_capacity_hint(&bundle));
         codec::encode_into(&bundle, &mut buf);
         self.frame_sent = Some(std::time::Instant::now());
-        match publisher.put(buf).await {
-            Ok(()) => {
-                self.stats.frames.fetch_add(1, Ordering::Relaxed);
-            }
-            Err(e) => tracing::warn!(id = %self.cfg.id, "frame publish failed: {e}"),
+        // Counted before the put: a learner that has the frame and asks for the counters at
+        // once must find it counted.
+        self.stats.frames.fetch_add(1, Ordering::Relaxed);
+        if let Err(e) = publisher.put(buf).await {
+            self.stats.frames.fetch_sub(1, Ordering::Relaxed);
+            tracing::warn!(id = %self.cfg.id, "frame publish failed: {e}");
         }
     }
 

@@ -1,7 +1,7 @@
 //! The episode core, without IO: who drives each step, when a takeover starts and ends, when
 //! an episode ends, and which actions may go out.
 //!
-//! The adapter loop (here and in Python's `protocol.py`) does the IO — waits for actions,
+//! The adapter loop (here and in Python's `equibridge_adapters.adapter`) does the IO — waits for actions,
 //! steps the simulator, publishes frames — and asks this core every decision. Its cases are
 //! stored as data in `bridge/conformance/episodes.json` and replayed by `cargo test` and by
 //! pytest against both languages' cores, so the two loops cannot drift apart again.
