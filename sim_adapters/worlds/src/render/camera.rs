@@ -2,13 +2,36 @@
 
 use super::Scene;
 use bridge::wire::Pose;
-use glam::{EulerRot, Quat, Vec3};
+use glam::{Mat3, Vec3};
 use rayon::prelude::*;
 
 /// Rotation of a camera relative to the body: intrinsic yaw, then pitch (+ = nose down), then
-/// roll.
-fn pose_rotation(pose: &Pose) -> Quat {
-    Quat::from_euler(EulerRot::ZYX, pose.yaw, pose.pitch, pose.roll)
+/// roll, as glam matrices applied one axis at a time (not multiplied into one), so every ray
+/// direction is exactly what the per-axis formulas gave and frames stay byte-identical.
+struct PoseRotation {
+    roll: Mat3,
+    pitch: Mat3,
+    yaw: Mat3,
+}
+
+impl PoseRotation {
+    fn new(pose: &Pose) -> Self {
+        PoseRotation {
+            roll: Mat3::from_rotation_x(pose.roll),
+            pitch: Mat3::from_rotation_y(pose.pitch),
+            yaw: Mat3::from_rotation_z(pose.yaw),
+        }
+    }
+
+    /// Camera frame → body frame.
+    fn apply(&self, v: Vec3) -> Vec3 {
+        self.yaw * (self.pitch * (self.roll * v))
+    }
+
+    /// Body frame → camera frame.
+    fn invert(&self, v: Vec3) -> Vec3 {
+        self.roll.transpose() * (self.pitch.transpose() * (self.yaw.transpose() * v))
+    }
 }
 
 /// Vehicle pose in the world: position and yaw (+ = counter-clockwise from +x).
@@ -36,14 +59,14 @@ impl Camera {
         let tan_h = (0.5 * hfov_deg.to_radians()).tan();
         // Square pixels.
         let tan_v = tan_h * height as f32 / width as f32;
-        let rot = pose_rotation(&pose);
+        let rot = PoseRotation::new(&pose);
         let mut dirs = Vec::with_capacity(width as usize * height as usize);
         for r in 0..height {
             let v = (1.0 - 2.0 * (r as f32 + 0.5) / height as f32) * tan_v;
             for c in 0..width {
                 let u = (2.0 * (c as f32 + 0.5) / width as f32 - 1.0) * tan_h;
                 // Camera frame: x forward, y left, z up; image right = -y.
-                dirs.push(rot * Vec3::new(1.0, -u, v).normalize());
+                dirs.push(rot.apply(Vec3::new(1.0, -u, v).normalize()));
             }
         }
         Camera {
@@ -69,7 +92,7 @@ impl Camera {
         let rel = world - self.origin(vp);
         let (s, c) = vp.yaw.sin_cos();
         let body = Vec3::new(c * rel.x + s * rel.y, -s * rel.x + c * rel.y, rel.z);
-        let cam = pose_rotation(&self.pose).inverse() * body;
+        let cam = PoseRotation::new(&self.pose).invert(body);
         if cam.x <= 1e-6 {
             return None;
         }
