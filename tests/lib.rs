@@ -10,26 +10,21 @@ use std::time::{Duration, Instant};
 
 /// The `equibridge` binary: `$EQUIBRIDGE_BIN`, else the workspace's release build.
 pub fn bin() -> PathBuf {
-    if let Ok(p) = std::env::var("EQUIBRIDGE_BIN") {
-        return PathBuf::from(p);
-    }
-    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..");
-    let p = root.join("target/release/equibridge");
-    assert!(
-        p.exists(),
-        "{} is missing: run `cargo build --release -p equibridge` (scripts/test does)",
-        p.display()
-    );
-    p
+    release_bin("EQUIBRIDGE_BIN", "equibridge")
 }
 
 /// The simulator host's `equibridge-sim`: `$EQUIBRIDGE_SIM_HOST_BIN` (scripts/test builds it
 /// without the learner feature, so without libtorch), else the workspace's release build.
 pub fn sim_host_bin() -> PathBuf {
-    if let Ok(p) = std::env::var("EQUIBRIDGE_SIM_HOST_BIN") {
+    release_bin("EQUIBRIDGE_SIM_HOST_BIN", "equibridge-sim")
+}
+
+/// The binary `$var` names, else `target/release/NAME`, which must exist.
+fn release_bin(var: &str, name: &str) -> PathBuf {
+    if let Ok(p) = std::env::var(var) {
         return PathBuf::from(p);
     }
-    let p = root().join("target/release/equibridge-sim");
+    let p = root().join("target/release").join(name);
     assert!(p.exists(), "{} is missing: run scripts/test", p.display());
     p
 }

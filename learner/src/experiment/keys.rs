@@ -43,6 +43,11 @@ impl std::fmt::Display for UnitKey {
     }
 }
 
+/// The expert dataset of `family` in `theme` (a directory under the run's `data/`).
+pub fn dataset_name(family: Family, theme: &str) -> String {
+    format!("{family}-{theme}")
+}
+
 /// The expert collection of dataset `name`, route by route: `collect/{name}/route-{seed}`.
 pub fn collect_prefix(dataset: &str) -> String {
     format!("collect/{dataset}/route-")

@@ -5,7 +5,7 @@
 
 pub mod config;
 pub mod evaluation;
-mod keys;
+pub mod keys;
 mod params;
 
 pub use config::ExperimentConfig;
@@ -331,7 +331,7 @@ impl Experiment {
         family: Family,
         theme: &str,
     ) -> Result<Dataset> {
-        let name = format!("{family}-{theme}");
+        let name = keys::dataset_name(family, theme);
         let mut ds = self.open_dataset(&name, family, pool).await?;
         let jobs: Vec<EpisodeJob> = route_jobs(
             &keys::collect_prefix(&name),
@@ -812,7 +812,7 @@ pub fn train_representation_stage(
 /// What a representation's files under `models/` are named after: `rep-<name>.ot`,
 /// `rep-<name>-diagnostics.json`, `rep-<name>-map-fit.json`, `rep-<name>.json`.
 pub fn representation_name(family: Family, theme: &str, seed: u64) -> String {
-    format!("{family}-{theme}-s{seed}")
+    format!("{}-s{seed}", keys::dataset_name(family, theme))
 }
 
 /// The weights of representation [`representation_name`] in the run directory `dir`.

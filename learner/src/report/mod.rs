@@ -6,6 +6,7 @@ pub mod statistics;
 use crate::data::dataset::Dataset;
 use crate::error::{IoContext, LearnerError, Result};
 use crate::experiment::evaluation::{aggregate, Aggregate, EvalRow, Results};
+use crate::experiment::keys::dataset_name;
 use crate::experiment::{representation_name, representation_path, ExperimentConfig};
 use crate::model::RepresentationModel;
 use bridge::wire::Family;
@@ -43,7 +44,7 @@ pub fn write_run_report(
         }
         let policy_data = dir
             .join("data")
-            .join(format!("{family}-{}", cfg.themes.of(family).policy));
+            .join(dataset_name(family, &cfg.themes.of(family).policy));
         if let Some(n) = Dataset::open(&policy_data)
             .ok()
             .and_then(|d| labels_note(&d))
@@ -85,7 +86,7 @@ fn reconstructions(
     let th = cfg.themes.of(family);
     let data = Dataset::open(
         dir.join("data")
-            .join(format!("{family}-{}", th.representation)),
+            .join(dataset_name(family, &th.representation)),
     )?;
     let mut model = RepresentationModel::new(&cfg.model, data.spec().n_cams(), device)?;
     model.load(&representation_path(
