@@ -255,6 +255,7 @@ async fn one_round(
             driver: DriverMode::Policy,
             max_steps: args.steps,
             cameras: Some(vec![POLICY_CAMERA.to_string()]),
+            disturbance: None,
         })
         .collect();
     let t = Instant::now();

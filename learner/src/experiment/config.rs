@@ -6,6 +6,7 @@ use crate::model::device::DeviceChoice;
 use crate::model::losses::LossWeights;
 use crate::model::ModelConfig;
 use crate::train::setups::Setup;
+use crate::rollout::disturbance::Disturbance;
 use crate::train::{MapFitConfig, TrainConfig};
 use bridge::wire::Family;
 use serde::{Deserialize, Serialize};
@@ -68,6 +69,28 @@ impl Default for RoutesConfig {
         RoutesConfig {
             routes: vec![1, 2, 3, 4],
             steps: 400,
+        }
+    }
+}
+
+/// The held-out evaluation: routes, their length, and the pushes every setup meets on them.
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct EvalConfig {
+    pub routes: Vec<u64>,
+    /// Steps per episode.
+    pub steps: u32,
+    /// Not in the paper: seeded pushes on the policy's actions (off by default), so that the
+    /// evaluation tests recovery; see [`Disturbance`].
+    pub disturbance: Disturbance,
+}
+
+impl Default for EvalConfig {
+    fn default() -> Self {
+        EvalConfig {
+            routes: vec![101, 102],
+            steps: 400,
+            disturbance: Disturbance::default(),
         }
     }
 }
@@ -195,7 +218,7 @@ pub struct ExperimentConfig {
     pub representation: RepresentationSection,
     pub policy: TrainConfig,
     pub collect: RoutesConfig,
-    pub eval: RoutesConfig,
+    pub eval: EvalConfig,
     pub dagger: DaggerConfig,
     pub themes: ThemesConfig,
     pub sims: SimsConfig,
@@ -228,10 +251,7 @@ impl Default for ExperimentConfig {
             representation: RepresentationSection::default(),
             policy: TrainConfig::default(),
             collect: RoutesConfig::default(),
-            eval: RoutesConfig {
-                routes: vec![101, 102],
-                steps: 400,
-            },
+            eval: EvalConfig::default(),
             dagger: DaggerConfig::default(),
             themes: ThemesConfig::default(),
             sims: SimsConfig::default(),
@@ -333,6 +353,10 @@ impl ExperimentConfig {
                 "eval route {r} is also a training route: held-out routes must be unseen"
             )));
         }
+        self.eval
+            .disturbance
+            .validate("eval.disturbance")
+            .map_err(LearnerError::Config)?;
         if !(0.0..=1.0).contains(&self.dagger.beta) {
             return Err(LearnerError::Config("dagger.beta must be in [0, 1]".into()));
         }

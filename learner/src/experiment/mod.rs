@@ -131,6 +131,7 @@ fn route_jobs(
             driver,
             max_steps: steps,
             cameras: cameras.map(|c| c.iter().map(|s| s.to_string()).collect()),
+            disturbance: None,
         })
         .collect()
 }
@@ -419,7 +420,7 @@ impl Experiment {
         key: &str,
         theme: &str,
     ) -> Result<Vec<EpisodeOutcome>> {
-        let jobs = route_jobs(
+        let mut jobs = route_jobs(
             &keys::eval_prefix(key),
             &self.cfg.eval.routes,
             self.cfg.eval.steps,
@@ -428,6 +429,12 @@ impl Experiment {
             // Nothing is recorded: the simulators need render only what the policy looks at.
             Some(&[POLICY_CAMERA]),
         );
+        let pushes = self.cfg.eval.disturbance;
+        if pushes.enabled() {
+            for j in &mut jobs {
+                j.disturbance = Some(pushes);
+            }
+        }
         let mut out = self.run_jobs(pool, jobs, Some(policy), None).await?;
         out.sort_by_key(|o| o.seed);
         Ok(out)

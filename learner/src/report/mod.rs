@@ -155,6 +155,16 @@ fn header_section(md: &mut String, results: &Results, notes: &[String]) {
         c.eval.routes,
         c.eval.steps
     );
+    let d = &c.eval.disturbance;
+    if d.enabled() {
+        let _ = writeln!(
+            md,
+            "Not in the paper: on the held-out routes the policy's actions were pushed once every {} s, at a seeded moment, \
+             for {} s by ±{} of one action's half-range (`eval.disturbance`, seed {}); every setup met the same pushes on a \
+             route, so that the evaluation tests recovery from off-path states and not only tracking.\n",
+            d.interval_s, d.duration_s, d.magnitude, d.seed
+        );
+    }
     let fit = &c.representation.map_fit;
     if fit.epochs > 0 {
         let _ = writeln!(
@@ -425,6 +435,11 @@ pub fn diagnostics_note(dir: &Path, name: &str) -> Result<Option<String>> {
         md,
         "| probe R²: cross-track error (center camera) | {:.3} | {:.3} |",
         b.probe.cte_r2, a.probe.cte_r2
+    );
+    let _ = writeln!(
+        md,
+        "| probe RMSE, m: cross-track error (held-out spread {:.3} m) | {:.3} | {:.3} |",
+        a.probe.cte_spread_m, b.probe.cte_rmse_m, a.probe.cte_rmse_m
     );
     let _ = writeln!(
         md,

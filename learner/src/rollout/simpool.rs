@@ -9,6 +9,7 @@
 //! stops sending is quarantined. The run goes on with the others.
 
 use crate::error::{LearnerError, Result};
+use crate::rollout::disturbance::{self, Disturbance, Push};
 use bridge::codec::{self, Limits, WireError};
 use bridge::discovery::{self, DiscoveryEvent};
 use bridge::keys::{KeySpace, NodeId, ParsedKey, SimKey};
@@ -37,6 +38,9 @@ pub struct EpisodeJob {
     pub max_steps: u32,
     /// Cameras the simulator renders (every one when `None`); see `ResetRequest::cameras`.
     pub cameras: Option<Vec<String>>,
+    /// Pushes on the policy's actions (evaluation only; none when `None`).
+    #[serde(default)]
+    pub disturbance: Option<Disturbance>,
 }
 
 /// The camera policies drive from.
@@ -250,6 +254,7 @@ struct Pending {
     step: u64,
     image: Option<Vec<u8>>,
     size: (usize, usize),
+    push: Option<Push>,
 }
 
 /// The jobs of one `run_jobs` call.
@@ -1117,12 +1122,16 @@ impl SimPool {
         }
         if !b.done {
             let needs_policy = !matches!(a.job.driver, DriverMode::Expert);
+            let push = a.job.disturbance.and_then(|d| {
+                d.push(a.job.seed, b.step, h.info.episode.dt, &h.info.actions)
+            });
             return Ok(Some(Pending {
                 sim: sim.to_string(),
                 episode: b.episode,
                 step: b.step,
                 image: needs_policy.then(|| frame.rgb[h.center].to_vec()),
                 size: (b.image.width as usize, b.image.height as usize),
+                push,
             }));
         }
         h.strikes = 0;
@@ -1181,10 +1190,13 @@ impl SimPool {
                 }
             }
         }
-        for (p, v) in pending.iter().zip(values) {
+        for (p, mut v) in pending.iter().zip(values) {
             let Some(handle) = self.sims.get(&p.sim) else {
                 continue;
             };
+            if let Some(push) = p.push {
+                disturbance::apply(&mut v, push, &handle.info.actions);
+            }
             let a = Action {
                 version: SCHEMA_VERSION,
                 sim_id: p.sim.clone(),
@@ -1217,6 +1229,7 @@ mod tests {
             driver: DriverMode::Expert,
             max_steps,
             cameras: None,
+            disturbance: None,
         }
     }
 

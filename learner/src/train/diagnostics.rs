@@ -110,9 +110,24 @@ fn rows_where(val: &[bool], want: bool) -> Tensor {
     Tensor::from_slice(&rows)
 }
 
-/// R² on the validation rows of a ridge regression `y ≈ X w + b` fitted on the training rows
-/// (features standardised on the training rows; ridge 1e-2 per row). `x: [N, D]`, `y: [N]`.
-fn ridge_r2(x: &Tensor, y: &Tensor, val: &[bool]) -> Result<f64> {
+/// How well a linear probe predicts its target on the validation rows.
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct ProbeFit {
+    /// Out-of-sample R²: 1 − SSE / Σ (y − training mean)². Measured against the training rows'
+    /// mean, not the validation rows' own: when the target hardly varies (the noiseless expert
+    /// holds the path), a validation-own denominator is tiny and any offset between the two
+    /// sets' means gave R² of −200 and below.
+    r2: f64,
+    /// Root mean squared error, in the target's units.
+    rmse: f64,
+    /// Root mean square of the validation targets around the training mean (what predicting
+    /// that mean alone would cost).
+    spread: f64,
+}
+
+/// A ridge regression `y ≈ X w + b` fitted on the training rows (features standardised on the
+/// training rows; ridge 1e-2 per row), judged on the validation rows. `x: [N, D]`, `y: [N]`.
+fn ridge_fit(x: &Tensor, y: &Tensor, val: &[bool]) -> Result<ProbeFit> {
     let x = x.to_kind(Kind::Double).to_device(tch::Device::Cpu);
     let y = y.to_kind(Kind::Double).to_device(tch::Device::Cpu);
     let (tr, va) = (rows_where(val, false), rows_where(val, true));
@@ -135,16 +150,22 @@ fn ridge_r2(x: &Tensor, y: &Tensor, val: &[bool]) -> Result<f64> {
     let xv = (x.index_select(0, &va) - &mu) / &sd;
     let yv = y.index_select(0, &va);
     let pred = xv.matmul(&wts).squeeze_dim(1) + &ym;
+    let n = m_va as f64;
     let sse = (&pred - &yv).square().sum(Kind::Double).double_value(&[]);
-    let sst = (&yv - yv.mean(Kind::Double))
-        .square()
-        .sum(Kind::Double)
-        .double_value(&[]);
-    Ok(if sst > 0.0 { 1.0 - sse / sst } else { 0.0 })
+    let sst = (&yv - &ym).square().sum(Kind::Double).double_value(&[]);
+    Ok(ProbeFit {
+        r2: if sst > 0.0 { 1.0 - sse / sst } else { 0.0 },
+        rmse: (sse / n).sqrt(),
+        spread: (sst / n).sqrt(),
+    })
 }
 
-/// What a linear probe reads from embeddings of held-out episodes (R², 1 = perfectly, ≤ 0 = not
-/// at all).
+fn ridge_r2(x: &Tensor, y: &Tensor, val: &[bool]) -> Result<f64> {
+    Ok(ridge_fit(x, y, val)?.r2)
+}
+
+/// What a linear probe reads from embeddings of held-out episodes (out-of-sample R², 1 =
+/// perfectly, ≤ 0 = no better than the training rows' mean).
 #[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq)]
 pub struct ProbeReport {
     /// Each camera's lateral offset in the rig, from that camera's embedding.
@@ -154,6 +175,13 @@ pub struct ProbeReport {
     /// The vehicle's signed cross-track error, from the center camera's embedding (what a
     /// policy must read to steer back).
     pub cte_r2: f64,
+    /// That probe's root mean squared error, m (0 in diagnostics written before it existed).
+    #[serde(default)]
+    pub cte_rmse_m: f64,
+    /// The held-out cross-track errors' root mean square around the training mean, m: what
+    /// the probe's error compares with.
+    #[serde(default)]
+    pub cte_spread_m: f64,
     /// Each side camera's lateral offset from the center camera, from the change of embedding
     /// `z_j − z_c`: what the maps must predict. A view-invariant encoder drives it to 0.
     #[serde(default)]
@@ -177,7 +205,11 @@ impl std::fmt::Display for ProbeReport {
         if let Some(v) = self.vertical_offset_r2 {
             write!(f, ", vertical offset R² {v:.3}")?;
         }
-        write!(f, ", cross-track error R² {:.3}", self.cte_r2)?;
+        write!(
+            f,
+            ", cross-track error R² {:.3} (RMSE {:.3} m of {:.3} m)",
+            self.cte_r2, self.cte_rmse_m, self.cte_spread_m
+        )?;
         write!(f, ", label R² {:.3}", self.label_r2)?;
         write!(
             f,
@@ -236,7 +268,7 @@ pub fn viewpoint_probe(
         .iter()
         .map(|&i| data.meta(i).cross_track_error)
         .collect();
-    let cte_r2 = ridge_r2(&z.select(1, center as i64), &Tensor::from_slice(&cte), val)?;
+    let cte_fit = ridge_fit(&z.select(1, center as i64), &Tensor::from_slice(&cte), val)?;
     // Rows (sample, side camera): z_j − z_c against p_j − p_c.
     let sides: Vec<i64> = (0..cams).filter(|&j| j != center as i64).collect();
     let zc = z.select(1, center as i64).unsqueeze(1);
@@ -284,7 +316,9 @@ pub fn viewpoint_probe(
     Ok(ProbeReport {
         lateral_offset_r2,
         vertical_offset_r2,
-        cte_r2,
+        cte_r2: cte_fit.r2,
+        cte_rmse_m: cte_fit.rmse,
+        cte_spread_m: cte_fit.spread,
         lateral_shift_r2,
         vertical_shift_r2,
         label_r2,
@@ -451,6 +485,22 @@ mod tests {
         let noise = Tensor::randn([400], (Kind::Float, Device::Cpu));
         assert!(ridge_r2(&x, &noise, &val).unwrap() < 0.1);
         assert!(ridge_r2(&x, &y, &[false; 400]).is_err());
+    }
+
+    #[test]
+    fn a_nearly_constant_target_scores_near_zero_not_hugely_negative() {
+        let _g = crate::data::fixture::torch_lock();
+        tch::manual_seed(4);
+        let x = Tensor::randn([400, 8], (Kind::Float, Device::Cpu));
+        let val: Vec<bool> = (0..400).map(|i| i >= 300).collect();
+        // Validation rows sit 1 mm above the training rows, with 0.1 mm of noise: the old
+        // validation-own denominator (0.1 mm²) made that offset an R² near −100.
+        let offset: Vec<f32> = (0..400).map(|i| if i >= 300 { 1e-3 } else { 0.0 }).collect();
+        let y = Tensor::randn([400], (Kind::Float, Device::Cpu)) * 1e-4 + Tensor::from_slice(&offset);
+        let fit = ridge_fit(&x, &y, &val).unwrap();
+        assert!(fit.r2 > -0.5 && fit.r2 < 0.2, "{fit:?}");
+        assert!((fit.spread - 1e-3).abs() < 2e-4, "{fit:?}");
+        assert!(fit.rmse > 0.5e-3 && fit.rmse < 1.5e-3, "{fit:?}");
     }
 
     #[test]
