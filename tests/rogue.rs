@@ -154,6 +154,7 @@ fn bundle_bytes(info: &SimInfo, fault: Fault, episode: u64, step: u64, done: boo
             ..Default::default()
         },
         done,
+        route: None,
     };
     codec::encode(&b)
 }

@@ -193,6 +193,7 @@ fn bundle<'a>(images: &'a [Vec<u8>], spec: ImageSpec, step: u64) -> FrameBundle<
         driver: Driver::Policy,
         state: VehicleState::default(),
         done: false,
+        route: None,
     }
 }
 

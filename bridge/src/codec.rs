@@ -445,6 +445,7 @@ mod tests {
             driver: Driver::Policy,
             state: VehicleState::default(),
             done: false,
+            route: None,
         }
     }
 

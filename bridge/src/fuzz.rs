@@ -91,6 +91,7 @@ fn sample_bundle() -> FrameBundle<'static> {
             ..Default::default()
         },
         done: false,
+        route: None,
     }
 }
 

@@ -235,6 +235,17 @@ pub struct FrameBundle<'a> {
     pub state: VehicleState,
     /// Last bundle of the episode.
     pub done: bool,
+    /// The reset this episode answers. Optional (older adapters leave it out): observers such
+    /// as a recorder never see the reset query and need it to tell episodes apart.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub route: Option<RouteTag>,
+}
+
+/// Which route (seed) and theme an episode runs, as its reset asked.
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub struct RouteTag {
+    pub seed: u64,
+    pub theme: String,
 }
 
 /// `…/sim/{id}/action`: the action for step `step` of `episode`. In lockstep mode the simulator

@@ -87,6 +87,7 @@ async fn frames_and_actions_cross_sessions() {
             driver: Driver::Expert,
             state: VehicleState::default(),
             done: false,
+            route: None,
         };
         fpub.put(codec::encode(&b)).await.unwrap();
         let r = tokio::time::timeout(Duration::from_secs(5), frames.rx.recv())

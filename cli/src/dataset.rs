@@ -10,6 +10,13 @@ pub enum DatasetCommand {
     /// Check a dataset: chunk CRCs and shapes, whole episodes with consecutive steps, no
     /// episode or job stored twice, finite actions, registered rigs. Exits 1 on any problem.
     Verify { dir: std::path::PathBuf },
+    /// Compare two datasets sample by sample: images, actions, label corrections and every
+    /// field of the samples' records but the simulator's id and episode counter (so a dataset
+    /// collected from a replay can be checked against the live one). Exits 1 at a difference.
+    Diff {
+        a: std::path::PathBuf,
+        b: std::path::PathBuf,
+    },
     /// Train a representation on a dataset as `run` does (model, loss, training and map-fit
     /// settings of the experiment config) and measure it: gradient shares per loss term, the
     /// viewpoint probe, the decoder's error, learned against translation maps. Writes
@@ -53,6 +60,19 @@ pub fn run(op: DatasetCommand) -> Result<()> {
             }
             println!("clean");
             Ok(())
+        }
+        DatasetCommand::Diff { a, b } => {
+            let open = |d: &std::path::Path| {
+                learner::Dataset::open(d).with_context(|| format!("opening {}", d.display()))
+            };
+            let (da, db) = (open(&a)?, open(&b)?);
+            match first_difference(&da, &db) {
+                None => {
+                    println!("equal: {} samples", da.len());
+                    Ok(())
+                }
+                Some(d) => bail!("{} and {} differ: {d}", a.display(), b.display()),
+            }
         }
         DatasetCommand::Info { dir } => {
             let d = learner::Dataset::open(&dir)
@@ -106,4 +126,59 @@ fn representation_cmd(
         learner::experiment::representation_path(out, family, &theme, seed).display()
     );
     Ok(())
+}
+
+/// Where `a` and `b` first differ, ignoring which simulator (and its episode counter)
+/// produced the samples.
+fn first_difference(a: &learner::Dataset, b: &learner::Dataset) -> Option<String> {
+    let (sa, sb) = (a.spec(), b.spec());
+    if sa.camera_names != sb.camera_names || (sa.width, sa.height) != (sb.width, sb.height) {
+        return Some(format!(
+            "rigs {:?} {}x{} and {:?} {}x{}",
+            sa.camera_names, sa.width, sa.height, sb.camera_names, sb.width, sb.height
+        ));
+    }
+    if a.len() != b.len() {
+        return Some(format!("{} and {} samples", a.len(), b.len()));
+    }
+    for i in 0..a.len() {
+        let (ma, mb) = (a.meta(i), b.meta(i));
+        let key = |m: &learner::data::dataset::SampleMeta| {
+            (
+                m.step,
+                m.cross_track_error.to_bits(),
+                m.driver,
+                m.intervening,
+                m.dagger_iteration,
+                m.theme.clone(),
+                m.route,
+                m.job.clone(),
+            )
+        };
+        if key(ma) != key(mb) {
+            return Some(format!("sample {i}: records {ma:?} and {mb:?}"));
+        }
+        if a.action(i) != b.action(i) {
+            return Some(format!(
+                "sample {i}: actions {:?} and {:?}",
+                a.action(i),
+                b.action(i)
+            ));
+        }
+        for cam in 0..sa.n_cams() {
+            if a.image(i, cam) != b.image(i, cam) {
+                return Some(format!(
+                    "sample {i}: camera {} images",
+                    sa.camera_names[cam]
+                ));
+            }
+            if a.label_correction(i, cam).ok() != b.label_correction(i, cam).ok() {
+                return Some(format!(
+                    "sample {i}: camera {} label corrections",
+                    sa.camera_names[cam]
+                ));
+            }
+        }
+    }
+    None
 }

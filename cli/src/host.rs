@@ -2,7 +2,7 @@
 //! built-in simulators, live parameters, a router, fuzzing, the bridge and renderer
 //! benchmarks. Nothing here links libtorch.
 
-use crate::{fuzz, serve};
+use crate::{fuzz, recording, serve};
 use anyhow::{bail, Context, Result};
 use bridge::params;
 use bridge::ZenohArgs;
@@ -24,6 +24,10 @@ pub enum HostCommand {
         #[command(flatten)]
         zenoh: ZenohArgs,
     },
+    /// Record simulators' frames, states and the learner's actions into an MCAP file.
+    Record(recording::RecordArgs),
+    /// Serve a recording as a simulator (open loop), or list what it holds.
+    Replay(recording::ReplayArgs),
     /// Mutated messages against the decoders, or against a running simulator.
     Fuzz {
         #[command(subcommand)]
@@ -38,6 +42,8 @@ impl HostCommand {
             HostCommand::Params { op } => params_cmd(op).await,
             HostCommand::Router { zenoh } => router(zenoh).await,
             HostCommand::Fuzz { what } => fuzz::run(what).await,
+            HostCommand::Record(args) => recording::record(args).await,
+            HostCommand::Replay(args) => recording::replay(args).await,
         }
     }
 }

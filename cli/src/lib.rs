@@ -6,11 +6,14 @@
 pub mod fuzz;
 pub mod host;
 pub mod process;
+pub mod recording;
 pub mod serve;
 
 #[cfg(feature = "learner")]
 pub mod bench;
 #[cfg(feature = "learner")]
 pub mod dataset;
+#[cfg(feature = "learner")]
+pub mod drive;
 #[cfg(feature = "learner")]
 pub mod run;

@@ -26,6 +26,10 @@ pub struct RunArgs {
     /// Node id of the learner (its parameters are at params/{id}/*).
     #[arg(long, default_value = "learner")]
     pub id: String,
+    /// Also record the run's frames, states and actions into this MCAP file (as `equibridge
+    /// record` would).
+    #[arg(long, value_name = "FILE")]
+    pub record: Option<PathBuf>,
     #[command(flatten)]
     pub zenoh: ZenohArgs,
 }
@@ -51,6 +55,10 @@ pub async fn run(args: RunArgs, external: bool) -> Result<()> {
         embedded_sims(&cfg, &session, &ks)?
     };
 
+    let recorder = match &args.record {
+        Some(path) => Some(Recorder::start(&session, &ks, path)?),
+        None => None,
+    };
     let params = learner_params(&cfg)?;
     let node = NodeId::new(args.id.clone())?;
     let _param_server = bridge::params::serve(&session, &ks, &node, params.clone()).await?;
@@ -93,6 +101,9 @@ pub async fn run(args: RunArgs, external: bool) -> Result<()> {
             format!("{} per family", cfg.sims.per_family)
         }
     )];
+    if let Some(r) = recorder {
+        r.stop().await?;
+    }
     let md = report::write_run_report(&dir, &results, &notes, device)?;
     if let Err(e) = sims.stop().await {
         tracing::warn!("embedded simulators: {e:#}");
@@ -128,4 +139,42 @@ fn embedded_sims(
         }
     }
     Ok(sims)
+}
+
+/// The run's own recorder, a task on its session until the run ends.
+struct Recorder {
+    stop: tokio::sync::oneshot::Sender<()>,
+    task: tokio::task::JoinHandle<Result<record::RecordSummary, record::RecordError>>,
+    path: PathBuf,
+}
+
+impl Recorder {
+    fn start(
+        session: &zenoh::Session,
+        ks: &bridge::KeySpace,
+        path: &std::path::Path,
+    ) -> Result<Self> {
+        let sink = record::McapSink::create(path)?;
+        let (stop, rx) = tokio::sync::oneshot::channel::<()>();
+        let (session, ks) = (session.clone(), ks.clone());
+        let task = tokio::spawn(async move {
+            let cfg = record::RecorderConfig::default();
+            record::record(&session, &ks, sink, &cfg, async {
+                let _ = rx.await;
+            })
+            .await
+        });
+        Ok(Recorder {
+            stop,
+            task,
+            path: path.to_path_buf(),
+        })
+    }
+
+    async fn stop(self) -> Result<()> {
+        let _ = self.stop.send(());
+        let summary = self.task.await.context("recorder task")??;
+        tracing::info!(file = %self.path.display(), "recorded: {summary}");
+        Ok(())
+    }
 }

@@ -2,7 +2,7 @@
 //! everything `equibridge-sim` does). Every subcommand takes the shared Zenoh flags.
 
 use clap::{Parser, Subcommand};
-use cli::{bench, dataset, host, run};
+use cli::{bench, dataset, drive, host, run};
 
 #[derive(Parser)]
 #[command(
@@ -32,6 +32,8 @@ enum Command {
         #[command(subcommand)]
         what: bench::BenchCommand,
     },
+    /// A trained policy drives the simulators on the bridge, or is exported (--export).
+    Drive(drive::DriveArgs),
     /// Inspect a dataset directory.
     Dataset {
         #[command(subcommand)]
@@ -50,6 +52,7 @@ fn main() -> std::process::ExitCode {
             Command::Run { args, external } => run::run(args, external).await,
             Command::Learn(args) => run::run(args, true).await,
             Command::Bench { what } => what.run().await,
+            Command::Drive(args) => drive::run(args).await,
             Command::Dataset { op } => tokio::task::block_in_place(|| dataset::run(op)),
             Command::Host(h) => h.run().await,
         }

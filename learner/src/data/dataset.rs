@@ -916,6 +916,7 @@ pub(crate) mod tests {
                 interventions: 0,
             },
             done: false,
+            route: None,
         };
         let rgb = vec![std::borrow::Cow::Borrowed(img.as_slice())];
         let s = Sample::from_bundle(&bundle, &rgb, &spec, 2, "urban", 7).unwrap();

@@ -31,6 +31,12 @@ impl UnitKey {
         format!("{self}/dagger{it}")
     }
 
+    /// The directory under the run's `models/` where the unit's last policy is saved (for
+    /// `equibridge drive`; no dots).
+    pub fn policy_dir(&self) -> String {
+        format!("policy-{}-{}-s{}", self.family, self.setup, self.seed).replace('.', "_")
+    }
+
     /// The dataset the unit's DAgger rollouts go to (a directory name: no dots).
     pub fn dagger_dataset(&self) -> String {
         format!("{}-dagger-{}-s{}", self.family, self.setup, self.seed).replace('.', "_")
@@ -69,6 +75,7 @@ mod tests {
         assert_eq!(u.row(0), "ground/noise-0.1/s3/it0");
         assert_eq!(u.dagger(2), "ground/noise-0.1/s3/dagger2");
         assert_eq!(u.dagger_dataset(), "ground-dagger-noise-0_1-s3");
+        assert_eq!(u.policy_dir(), "policy-ground-noise-0_1-s3");
         assert_eq!(
             collect_prefix("ground-rural"),
             "collect/ground-rural/route-"

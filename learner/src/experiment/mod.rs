@@ -603,6 +603,10 @@ impl Experiment {
             let t0 = Instant::now();
             let mut policy = self.train_policy_for(ctx, dagger.ds.as_ref(), it)?;
             let train_s = t0.elapsed().as_secs_f64();
+            if it == iterations {
+                // The unit's final policy, for `equibridge drive` and export.
+                policy.save(&self.dir.join("models").join(ctx.unit.policy_dir()))?;
+            }
             let outcomes = self.evaluate(pool, &mut policy, &key, ctx.theme).await?;
             let (family, name, seed) = (ctx.unit.family, ctx.unit.setup.as_str(), ctx.unit.seed);
             let row = EvalRow::from_outcomes(family, name, seed, it, &outcomes, train_s);

@@ -2,7 +2,8 @@
 //! policy MLP π, with batched inference on raw RGB8 images (one center image per simulator).
 //!
 //! A saved policy is a directory with `policy.json` (model config, action count, setup name) and
-//! `weights.ot` (encoder and head).
+//! `weights.ot` (encoder and head); [`Policy::export`] writes the same as one safetensors file
+//! whose header carries `policy.json` and the input spec, for use outside a run.
 
 use crate::data::dataset::{resize_rgb8, write_atomic};
 use crate::error::{IoContext, LearnerError, Result};
@@ -157,6 +158,91 @@ impl Policy {
         )
     }
 
+    /// Writes the policy as one safetensors file: every weight, and in the header's metadata
+    /// `equibridge.policy` (this policy's `policy.json`) and `equibridge.input` (what the
+    /// network expects: camera, image size, layout, scaling, and what it outputs).
+    pub fn export(&self, path: &Path) -> Result<()> {
+        let mut views = Vec::new();
+        for (name, t) in self.vs.variables() {
+            let t = t.to_device(Device::Cpu).contiguous();
+            let shape: Vec<usize> = t.size().iter().map(|&d| d as usize).collect();
+            let (dtype, bytes) = match t.kind() {
+                Kind::Float => {
+                    let v = Vec::<f32>::try_from(t.flatten(0, -1))?;
+                    (
+                        safetensors::Dtype::F32,
+                        v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+                    )
+                }
+                Kind::Int64 => {
+                    let v = Vec::<i64>::try_from(t.flatten(0, -1))?;
+                    (
+                        safetensors::Dtype::I64,
+                        v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+                    )
+                }
+                k => {
+                    return Err(LearnerError::Shape(format!(
+                        "{name}: cannot export a {k:?} tensor"
+                    )))
+                }
+            };
+            views.push((
+                name,
+                RawView {
+                    dtype,
+                    shape,
+                    bytes,
+                },
+            ));
+        }
+        let input = serde_json::json!({
+            "camera": crate::rollout::simpool::POLICY_CAMERA,
+            "height": self.meta.model.height(),
+            "width": self.meta.model.width(),
+            "layout": "a batch of RGB8 images, HWC, top row first, resized to height × width",
+            "scaling": "bytes / 255 as the model's images_to_tensor does, then the encoder, then the policy MLP",
+            "output": "one value per action, in the simulator's declared action units",
+        });
+        let meta = std::collections::HashMap::from([
+            (
+                "equibridge.policy".to_string(),
+                serde_json::to_string(&self.meta)?,
+            ),
+            ("equibridge.input".to_string(), input.to_string()),
+        ]);
+        safetensors::tensor::serialize_to_file(views, &Some(meta), path)
+            .map_err(|e| LearnerError::Shape(format!("{}: {e}", path.display())))
+    }
+
+    /// Loads a file written by [`Self::export`] onto `device`.
+    pub fn import(path: &Path, device: Device) -> Result<Self> {
+        let bytes = std::fs::read(path).at(path)?;
+        let bad = |what: String| LearnerError::Shape(format!("{}: {what}", path.display()));
+        let (_, header) = safetensors::SafeTensors::read_metadata(&bytes)
+            .map_err(|e| bad(format!("not a safetensors file: {e}")))?;
+        let meta = header
+            .metadata()
+            .as_ref()
+            .and_then(|m| m.get("equibridge.policy"))
+            .ok_or_else(|| {
+                bad("no equibridge.policy in the header: not an exported policy".into())
+            })?;
+        let meta: PolicyMeta = serde_json::from_str(meta)?;
+        let mut p = Self::new(&meta.model, meta.n_actions, &meta.setup, device)?;
+        p.vs.load(path)?;
+        Ok(p)
+    }
+
+    /// Loads a policy: a directory [`Self::save`] wrote, or a file [`Self::export`] wrote.
+    pub fn load_any(path: &Path, device: Device) -> Result<Self> {
+        if path.is_dir() {
+            Self::load(path, device)
+        } else {
+            Self::import(path, device)
+        }
+    }
+
     /// Loads a policy saved by [`Self::save`] onto `device`.
     pub fn load(dir: &Path, device: Device) -> Result<Self> {
         let mp = dir.join("policy.json");
@@ -164,5 +250,74 @@ impl Policy {
         let mut p = Self::new(&meta.model, meta.n_actions, &meta.setup, device)?;
         p.vs.load(dir.join("weights.ot"))?;
         Ok(p)
+    }
+}
+
+/// A tensor's bytes as safetensors wants them.
+struct RawView {
+    dtype: safetensors::Dtype,
+    shape: Vec<usize>,
+    bytes: Vec<u8>,
+}
+
+impl safetensors::View for RawView {
+    fn dtype(&self) -> safetensors::Dtype {
+        self.dtype
+    }
+    fn shape(&self) -> &[usize] {
+        &self.shape
+    }
+    fn data(&self) -> std::borrow::Cow<'_, [u8]> {
+        std::borrow::Cow::Borrowed(&self.bytes)
+    }
+    fn data_len(&self) -> usize {
+        self.bytes.len()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn an_exported_policy_loads_back_and_acts_the_same() {
+        let _g = crate::data::fixture::torch_lock();
+        tch::manual_seed(11);
+        let model = ModelConfig::quick();
+        let p = Policy::new(&model, 2, "equivariant", Device::Cpu).unwrap();
+        // Every weight away from its initialisation (a zero-initialised layer would make any
+        // two policies act alike).
+        tch::no_grad(|| {
+            for (_, mut t) in p.vs.variables() {
+                let noise = t.randn_like() * 0.1;
+                let _ = t.g_add_(&noise);
+            }
+        });
+        let (h, w) = (model.height() as usize, model.width() as usize);
+        let imgs: Vec<Vec<u8>> = (0..3)
+            .map(|k| {
+                (0..h * w * 3)
+                    .map(|i| ((i * 7 + k * 31) % 256) as u8)
+                    .collect()
+            })
+            .collect();
+        let refs: Vec<&[u8]> = imgs.iter().map(Vec::as_slice).collect();
+        let tmp = tempfile::tempdir().unwrap();
+        let file = tmp.path().join("p.safetensors");
+        p.export(&file).unwrap();
+        let q = Policy::load_any(&file, Device::Cpu).unwrap();
+        assert_eq!(q.meta, p.meta);
+        assert_eq!(q.act(&refs).unwrap(), p.act(&refs).unwrap());
+        // A directory saved by a run loads through the same call.
+        p.save(&tmp.path().join("dir")).unwrap();
+        let r = Policy::load_any(&tmp.path().join("dir"), Device::Cpu).unwrap();
+        assert_eq!(r.act(&refs).unwrap(), p.act(&refs).unwrap());
+        // Something else is refused, naming the file.
+        let other = tmp.path().join("other.safetensors");
+        std::fs::write(&other, b"not a safetensors file").unwrap();
+        let e = Policy::load_any(&other, Device::Cpu)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("other.safetensors"), "{e}");
     }
 }

@@ -393,31 +393,8 @@ fn paired_section(md: &mut String, stats: &crate::report::statistics::Statistics
     let _ = writeln!(md);
 }
 
-/// The representation diagnostics of `models/rep-<name>-diagnostics.json` as a markdown note
-/// (`None` when the run wrote none, e.g. a rig without a center camera).
-pub fn diagnostics_note(dir: &Path, name: &str) -> Result<Option<String>> {
-    let path = dir
-        .join("models")
-        .join(format!("rep-{name}-diagnostics.json"));
-    let bytes = match std::fs::read(&path) {
-        Ok(b) => b,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
-        Err(e) => return Err(e).at(&path),
-    };
-    let d: crate::train::diagnostics::RepresentationDiagnostics = serde_json::from_slice(&bytes)?;
-    let mut md = String::new();
-    let _ = writeln!(
-        md,
-        "Representation `{name}`: loss λ = ({}, {}, {}), L_eq in the {} form, {} Adam steps over {} epochs on {} samples; \
-         probes and decoder on {} held-out samples (whole episodes).\n",
-        d.loss.rc, d.loss.eq, d.loss.eq_rc,
-        match d.loss.eq_form {
-            crate::model::losses::EqForm::Paper => "paper's (per-element mean squared error)",
-            crate::model::losses::EqForm::Spread => "spread-scaled (error / the target embeddings' spread over the batch)",
-            crate::model::losses::EqForm::Shift => "shift-scaled (error / the mean squared difference of the two cameras' embeddings)",
-        },
-        d.steps, d.epochs, d.n_train_samples, d.n_probe_val_samples
-    );
+/// The measure table's header and its probe and decoder rows, before and after training.
+fn probe_rows(md: &mut String, d: &crate::train::diagnostics::RepresentationDiagnostics) {
     let _ = writeln!(md, "| measure | untrained | trained |\n|---|---|---|");
     let (b, a) = (&d.before, &d.after);
     let _ = writeln!(
@@ -467,6 +444,34 @@ pub fn diagnostics_note(dir: &Path, name: &str) -> Result<Option<String>> {
         "| decoder error / image spread | {:.2} | {:.2} |",
         b.decoder_ratio, a.decoder_ratio
     );
+}
+
+/// The representation diagnostics of `models/rep-<name>-diagnostics.json` as a markdown note
+/// (`None` when the run wrote none, e.g. a rig without a center camera).
+pub fn diagnostics_note(dir: &Path, name: &str) -> Result<Option<String>> {
+    let path = dir
+        .join("models")
+        .join(format!("rep-{name}-diagnostics.json"));
+    let bytes = match std::fs::read(&path) {
+        Ok(b) => b,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+        Err(e) => return Err(e).at(&path),
+    };
+    let d: crate::train::diagnostics::RepresentationDiagnostics = serde_json::from_slice(&bytes)?;
+    let mut md = String::new();
+    let _ = writeln!(
+        md,
+        "Representation `{name}`: loss λ = ({}, {}, {}), L_eq in the {} form, {} Adam steps over {} epochs on {} samples; \
+         probes and decoder on {} held-out samples (whole episodes).\n",
+        d.loss.rc, d.loss.eq, d.loss.eq_rc,
+        match d.loss.eq_form {
+            crate::model::losses::EqForm::Paper => "paper's (per-element mean squared error)",
+            crate::model::losses::EqForm::Spread => "spread-scaled (error / the target embeddings' spread over the batch)",
+            crate::model::losses::EqForm::Shift => "shift-scaled (error / the mean squared difference of the two cameras' embeddings)",
+        },
+        d.steps, d.epochs, d.n_train_samples, d.n_probe_val_samples
+    );
+    probe_rows(&mut md, &d);
     let share = |g: Option<&crate::train::diagnostics::GradientShares>| {
         g.map(|g| {
             let [r, e, q] = g.shares();

@@ -66,7 +66,9 @@ impl Disturbance {
             ));
         }
         if !(0.0..=2.0).contains(&self.magnitude.abs()) {
-            return Err(format!("{what}: |magnitude| must be at most 2 (the full range)"));
+            return Err(format!(
+                "{what}: |magnitude| must be at most 2 (the full range)"
+            ));
         }
         Ok(())
     }
@@ -75,7 +77,7 @@ impl Disturbance {
     /// any. Stateless: the same arguments give the same push, whichever setup drives, and a
     /// re-queued episode meets the same pushes again.
     pub fn push(&self, route: u64, step: u64, dt: f32, actions: &[ActionSpec]) -> Option<Push> {
-        if !self.enabled() || actions.is_empty() || !(dt > 0.0) {
+        if !self.enabled() || actions.is_empty() || dt.is_nan() || dt <= 0.0 {
             return None;
         }
         let t = step as f64 * dt as f64;
@@ -144,7 +146,11 @@ mod tests {
                 .filter(|s| (w * 40..(w + 1) * 40).contains(s))
                 .collect();
             assert_eq!(inside.len(), 5, "window {w}: {inside:?}");
-            assert_eq!(inside[4] - inside[0], 4, "window {w} is not one run: {inside:?}");
+            assert_eq!(
+                inside[4] - inside[0],
+                4,
+                "window {w} is not one run: {inside:?}"
+            );
         }
         for s in &pushed {
             let p = d.push(211, *s, 0.1, &a).expect("pushed");
@@ -155,7 +161,8 @@ mod tests {
     #[test]
     fn routes_differ_and_repeat() {
         let (d, a) = (every_4s(), steering());
-        let on = |route| -> Vec<Option<Push>> { (0..400).map(|s| d.push(route, s, 0.1, &a)).collect() };
+        let on =
+            |route| -> Vec<Option<Push>> { (0..400).map(|s| d.push(route, s, 0.1, &a)).collect() };
         assert_eq!(on(212), on(212));
         assert_ne!(on(212), on(213));
         let off = Disturbance::default();
@@ -172,9 +179,7 @@ mod tests {
             min: -2.0,
             max: 2.0,
         });
-        let pushes: Vec<Push> = (0..20_000)
-            .filter_map(|s| d.push(7, s, 0.1, &a))
-            .collect();
+        let pushes: Vec<Push> = (0..20_000).filter_map(|s| d.push(7, s, 0.1, &a)).collect();
         for (action, half) in [(0, 1.0), (1, 2.0)] {
             for sign in [1.0f32, -1.0] {
                 assert!(pushes
@@ -188,9 +193,23 @@ mod tests {
     fn applied_pushes_stay_in_range_and_bad_settings_are_refused() {
         let a = steering();
         let mut v = vec![0.9];
-        apply(&mut v, Push { action: 0, delta: 0.3 }, &a);
+        apply(
+            &mut v,
+            Push {
+                action: 0,
+                delta: 0.3,
+            },
+            &a,
+        );
         assert_eq!(v, vec![1.0]);
-        apply(&mut v, Push { action: 3, delta: 0.3 }, &a);
+        apply(
+            &mut v,
+            Push {
+                action: 3,
+                delta: 0.3,
+            },
+            &a,
+        );
         assert_eq!(v, vec![1.0]);
         assert!(every_4s().validate("eval.disturbance").is_ok());
         let long = Disturbance {

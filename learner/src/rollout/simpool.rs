@@ -1122,9 +1122,10 @@ impl SimPool {
         }
         if !b.done {
             let needs_policy = !matches!(a.job.driver, DriverMode::Expert);
-            let push = a.job.disturbance.and_then(|d| {
-                d.push(a.job.seed, b.step, h.info.episode.dt, &h.info.actions)
-            });
+            let push = a
+                .job
+                .disturbance
+                .and_then(|d| d.push(a.job.seed, b.step, h.info.episode.dt, &h.info.actions));
             return Ok(Some(Pending {
                 sim: sim.to_string(),
                 episode: b.episode,
@@ -1261,6 +1262,7 @@ mod tests {
                 ..Default::default()
             },
             done: false,
+            route: None,
         };
         edit(&mut b);
         codec::encode(&b)

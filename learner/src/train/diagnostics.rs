@@ -495,8 +495,11 @@ mod tests {
         let val: Vec<bool> = (0..400).map(|i| i >= 300).collect();
         // Validation rows sit 1 mm above the training rows, with 0.1 mm of noise: the old
         // validation-own denominator (0.1 mm²) made that offset an R² near −100.
-        let offset: Vec<f32> = (0..400).map(|i| if i >= 300 { 1e-3 } else { 0.0 }).collect();
-        let y = Tensor::randn([400], (Kind::Float, Device::Cpu)) * 1e-4 + Tensor::from_slice(&offset);
+        let offset: Vec<f32> = (0..400)
+            .map(|i| if i >= 300 { 1e-3 } else { 0.0 })
+            .collect();
+        let y =
+            Tensor::randn([400], (Kind::Float, Device::Cpu)) * 1e-4 + Tensor::from_slice(&offset);
         let fit = ridge_fit(&x, &y, &val).unwrap();
         assert!(fit.r2 > -0.5 && fit.r2 < 0.2, "{fit:?}");
         assert!((fit.spread - 1e-3).abs() < 2e-4, "{fit:?}");

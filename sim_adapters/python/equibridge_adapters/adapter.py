@@ -66,6 +66,7 @@ class _Running:
 
     core: EpisodeCore
     wanted: list[bool] | None = None  # per camera: sent in this episode (None: all)
+    route: dict | None = None  # {"seed", "theme"} of the reset, sent in every bundle
 
     @property
     def episode(self) -> int:
@@ -220,7 +221,8 @@ class Adapter:
         ep = self._next_episode
         self._next_episode += 1
         self.stats.episodes += 1
-        return _Running(EpisodeCore(ep, mode, max_steps, noise_seed), wanted=wanted)
+        return _Running(EpisodeCore(ep, mode, max_steps, noise_seed), wanted=wanted,
+                        route={"seed": r.seed, "theme": theme})
 
     def _handle_control(self, query: Any, current: int | None) -> _Running | str | None:
         """Answers one control query; returns a started episode, "stop", or None."""
@@ -282,6 +284,8 @@ class Adapter:
                   "sim_time": float(core.sim_time), "image": spec, "images": blobs,
                   "expert_action": [float(x) for x in expert], "applied_action": [float(x) for x in core.applied],
                   "driver": core.driver, "state": state, "done": done}
+        if run.route is not None:
+            bundle["route"] = run.route
         if core.step == 0 and not publisher.matching_status:
             # Routes to a subscriber that just appeared may still be forming; a lost step-0
             # bundle would stall a lockstep learner until the deadline.

@@ -62,10 +62,13 @@ def test_info_is_valid(sim: Harness) -> None:
 
 def test_reset_publishes_step0(sim: Harness) -> None:
     c = sim.client
-    ep = c.reset(11, theme=c.info["episode"]["themes"][-1], max_steps=20)
+    themes = c.info["episode"]["themes"]
+    ep = c.reset(11, theme=themes[-1], max_steps=20)
     assert ep >= 1
     f = c.next_frame(ep, 0)
     assert f["step"] == 0 and f["sim_id"] == sim.sim_id and f["done"] is False
+    # The route tag, so that observers (a recorder) can tell episodes apart.
+    assert f["route"] == {"seed": 11, "theme": themes[-1]}
     assert f["sim_time"] == 0
     assert f["applied_action"] == []
     assert len(f["images"]) == len(c.info["cameras"])
@@ -81,7 +84,7 @@ def test_reset_publishes_step0(sim: Harness) -> None:
     # A second reset gives a new episode id.
     ep2 = c.reset(11, max_steps=20)
     assert ep2 > ep
-    c.next_frame(ep2, 0)
+    assert c.next_frame(ep2, 0)["route"] == {"seed": 11, "theme": themes[0]}
     c.stop()
 
 

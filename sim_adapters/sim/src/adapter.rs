@@ -113,6 +113,8 @@ struct Running {
     core: EpisodeCore,
     /// Per camera: rendered and sent in this episode (ResetRequest::cameras).
     wanted: Vec<bool>,
+    /// The reset's route and theme, sent in every bundle.
+    route: RouteTag,
 }
 
 /// What a control query did to the episode.
@@ -338,6 +340,10 @@ impl Adapter {
             .configure_rig(&rig)
             .map_err(|e| bad(e.to_string()))?;
         let noise_seed = r.noise_seed.unwrap_or(r.seed);
+        let route = RouteTag {
+            seed: r.seed,
+            theme: theme.clone(),
+        };
         self.sim
             .reset(&EpisodeConfig {
                 seed: r.seed,
@@ -352,6 +358,7 @@ impl Adapter {
         Ok(Running {
             core: EpisodeCore::new(id, mode, max_steps, noise_seed),
             wanted,
+            route,
         })
     }
 
@@ -387,6 +394,7 @@ impl Adapter {
             driver: core.driver,
             state,
             done,
+            route: Some(run.route.clone()),
         };
         // A fresh buffer per frame: Zenoh takes ownership of it, so nothing is copied again.
         let mut buf = Vec::with_capacity(codec::frame_capacity_hint(&bundle));

@@ -1,0 +1,226 @@
+//! Write → read → replay without Zenoh: every byte comes back, a cut file reads up to its last
+//! whole chunk, damaged and foreign files are refused with the byte offset.
+
+use crate::{McapSink, Recording, ReplaySim};
+use bridge::wire::*;
+use sim::{EpisodeConfig, Simulator};
+use std::borrow::Cow;
+
+fn info() -> SimInfo {
+    let cam = |name: &str, y: f32| CameraInfo {
+        name: name.into(),
+        pose: Pose {
+            position: [1.0, y, 1.4],
+            ..Pose::default()
+        },
+        hfov_deg: 65.0,
+        label_correction: vec![-y * 0.1],
+    };
+    SimInfo {
+        version: SCHEMA_VERSION,
+        sim_id: "g-0".into(),
+        family: Family::Ground,
+        simulator: "test".into(),
+        cameras: vec![cam("left", 0.25), cam("center", 0.0), cam("right", -0.25)],
+        image: ImageSpec {
+            width: 8,
+            height: 4,
+            encoding: ImageEncoding::Rgb8,
+        },
+        actions: vec![ActionSpec {
+            name: "steering".into(),
+            unit: "normalized".into(),
+            min: -1.0,
+            max: 1.0,
+        }],
+        episode: EpisodeInfo {
+            dt: 0.1,
+            max_steps: 100,
+            lockstep: true,
+            action_deadline_ms: 1000,
+            takeover_s: 6.0,
+            themes: vec!["rural".into(), "urban".into()],
+        },
+    }
+}
+
+/// Pseudo-random but reproducible image bytes of `(episode, step, camera)`.
+fn image(ep: u64, step: u64, cam: usize) -> Vec<u8> {
+    (0..8 * 4 * 3)
+        .map(|i| ((i as u64 * 31 + ep * 7 + step * 13 + cam as u64 * 101) % 251) as u8)
+        .collect()
+}
+
+/// Writes `episodes` episodes of `steps + 1` bundles each (route = 10 + episode, rural) and an
+/// action per step; the last episode renders the center camera only.
+fn write(path: &std::path::Path, episodes: u64, steps: u64) {
+    let mut sink = McapSink::create(path).unwrap();
+    sink.sim_info(&info(), 1).unwrap();
+    for ep in 0..episodes {
+        for step in 0..=steps {
+            let only_center = ep + 1 == episodes && episodes > 1;
+            let imgs: Vec<Vec<u8>> = (0..3)
+                .map(|c| {
+                    if only_center && c != 1 {
+                        Vec::new()
+                    } else {
+                        image(ep, step, c)
+                    }
+                })
+                .collect();
+            let b = FrameBundle {
+                version: SCHEMA_VERSION,
+                sim_id: Cow::Borrowed("g-0"),
+                episode: ep,
+                step,
+                sim_time: step as f64 * 0.1,
+                image: info().image,
+                images: imgs.iter().map(|v| serde_bytes::Bytes::new(v)).collect(),
+                expert_action: vec![0.01 * step as f32 - 0.3],
+                applied_action: if step == 0 { vec![] } else { vec![0.5] },
+                driver: Driver::Expert,
+                state: VehicleState {
+                    position: [step as f32, ep as f32, 0.0],
+                    cross_track_error: 0.001 * step as f32,
+                    ..VehicleState::default()
+                },
+                done: step == steps,
+                route: Some(RouteTag {
+                    seed: 10 + ep,
+                    theme: "rural".into(),
+                }),
+            };
+            sink.bundle(&b, 1_000 + step).unwrap();
+            if step < steps {
+                let a = Action {
+                    version: SCHEMA_VERSION,
+                    sim_id: "g-0".into(),
+                    episode: ep,
+                    step,
+                    values: vec![0.25],
+                };
+                sink.action(&a, 1_001 + step).unwrap();
+            }
+        }
+    }
+    let stats = sink.finish().unwrap();
+    assert_eq!(stats.episodes, episodes);
+}
+
+#[test]
+fn every_byte_comes_back_and_the_replay_serves_it() {
+    let tmp = tempfile::tempdir().unwrap();
+    let path = tmp.path().join("r.mcap");
+    write(&path, 3, 20);
+    let rec = Recording::open(&path).unwrap();
+    assert_eq!(rec.truncated_at, None);
+    assert_eq!(rec.sims.get("g-0"), Some(&info()));
+    assert_eq!(rec.episodes.len(), 3);
+    for (ep, e) in rec.episodes.iter().enumerate() {
+        assert!(e.is_whole());
+        assert_eq!(e.steps.len(), 21);
+        for (step, s) in e.steps.iter().enumerate() {
+            for cam in 0..3 {
+                let want = if ep == 2 && cam != 1 {
+                    Vec::new()
+                } else {
+                    image(ep as u64, step as u64, cam)
+                };
+                assert_eq!(s.images[cam], want, "episode {ep} step {step} camera {cam}");
+            }
+            assert_eq!(s.step.expert_action, vec![0.01 * step as f32 - 0.3]);
+            assert_eq!(s.action, (step < 20).then(|| vec![0.25]));
+        }
+    }
+    assert_eq!(rec.episodes[2].cameras(), vec!["center".to_string()]);
+
+    let mut sim = ReplaySim::new(&rec, None).unwrap();
+    assert_eq!(sim.rig().camera_offset, 0.25);
+    let cfg = |seed| EpisodeConfig {
+        seed,
+        theme: "rural".into(),
+        speed: 8.0,
+        noise_seed: 0,
+    };
+    assert!(sim.reset(&cfg(99)).is_err(), "a route never recorded");
+    sim.reset(&cfg(11)).unwrap();
+    let mut out = vec![Vec::new(); 3];
+    let mut n = 0;
+    loop {
+        sim.render(&mut out);
+        assert_eq!(out[0], image(1, n, 0));
+        assert_eq!(sim.expert_action(), vec![0.01 * n as f32 - 0.3]);
+        assert_eq!(sim.state().position[0], n as f32);
+        if sim.finished() {
+            break;
+        }
+        // Open loop: whatever the action, the recorded next step.
+        sim.step(&[-1.0]).unwrap();
+        n += 1;
+    }
+    assert_eq!(n, 20);
+    assert!(sim.step(&[0.0]).is_err(), "nothing after the last step");
+}
+
+#[test]
+fn a_cut_file_reads_up_to_its_last_whole_chunk() {
+    let tmp = tempfile::tempdir().unwrap();
+    let path = tmp.path().join("r.mcap");
+    // Each episode ends a chunk (the sink flushes at `done`).
+    write(&path, 4, 20);
+    let bytes = std::fs::read(&path).unwrap();
+    let whole = Recording::open(&path).unwrap();
+    let mut seen_partial = false;
+    for cut in [bytes.len() * 3 / 4, bytes.len() / 2, bytes.len() / 4] {
+        let p = tmp.path().join(format!("cut-{cut}.mcap"));
+        std::fs::write(&p, &bytes[..cut]).unwrap();
+        let rec = Recording::open(&p).unwrap();
+        let at = rec.truncated_at.expect("a cut is reported");
+        assert!(at as usize <= cut);
+        let kept: Vec<_> = rec.episodes.iter().filter(|e| e.is_whole()).collect();
+        assert!(kept.len() < 4);
+        for e in &kept {
+            let same = whole
+                .episodes
+                .iter()
+                .find(|w| w.episode == e.episode)
+                .unwrap();
+            assert_eq!(*e, same, "a kept episode is kept whole and unchanged");
+        }
+        seen_partial |= !kept.is_empty();
+    }
+    assert!(seen_partial, "some cut kept a whole episode");
+}
+
+#[test]
+fn damaged_and_foreign_files_are_refused_with_the_offset() {
+    let tmp = tempfile::tempdir().unwrap();
+    let path = tmp.path().join("r.mcap");
+    write(&path, 2, 5);
+    let bytes = std::fs::read(&path).unwrap();
+    let msg = |b: &[u8]| -> String {
+        let p = tmp.path().join("x.mcap");
+        std::fs::write(&p, b).unwrap();
+        let e = Recording::open(&p).unwrap_err().to_string();
+        assert!(e.contains("x.mcap"), "{e}");
+        e
+    };
+    assert!(msg(b"PK\x03\x04 a zip").contains("at byte 0"));
+    assert!(msg(b"").contains("at byte 0"));
+    let mut other = bytes.clone();
+    let at = other.windows(10).position(|w| w == b"equibridge").unwrap();
+    other[at..at + 10].copy_from_slice(b"ros2xxxxxx");
+    let e = msg(&other);
+    assert!(
+        e.contains("at byte 8") && e.contains("not an equibridge recording"),
+        "{e}"
+    );
+    // A chunk whose compressed bytes are garbage: the offset is the chunk's.
+    let mut bad = bytes.clone();
+    let chunk = (8..bad.len()).find(|&i| bad[i] == 0x06).unwrap();
+    for b in bad.iter_mut().skip(chunk + 60).take(40) {
+        *b ^= 0x5a;
+    }
+    let e = msg(&bad);
+    assert!(e.contains("at byte "), "{e}");
+}

@@ -1,0 +1,340 @@
+//! Record, replay, train: a learner run on a built-in simulator records itself (`--record`)
+//! while a separate `equibridge record` process records the same traffic and is then killed;
+//! the recording, served by `equibridge replay`, feeds a second learner run whose datasets must
+//! equal the live run's sample for sample. Cut and foreign files are read or refused as
+//! documented.
+#![allow(clippy::unwrap_used, clippy::too_many_lines)] // tests: a panic is how they fail, a scenario reads top to bottom
+
+use equibridge_e2e::*;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::Duration;
+
+fn config(dir: &Path) -> PathBuf {
+    let cfg = r#"
+name = "recording"
+families = ["ground"]
+seeds = [0]
+share_representation = true
+setups = ["center", "equivariant"]
+in_distribution_row = false
+device = "cpu"
+threads = 1
+[model]
+variant = "quick"
+[representation.train]
+epochs = 1
+quiet = true
+[representation.map_fit]
+epochs = 1
+[policy]
+epochs = 2
+quiet = true
+[collect]
+routes = [1, 2]
+steps = 40
+[dagger]
+iterations = 0
+[eval]
+routes = [101]
+steps = 30
+[sims]
+per_family = 1
+discovery_timeout_s = 30.0
+"#;
+    let p = dir.join("recording.toml");
+    std::fs::write(&p, cfg).unwrap();
+    p
+}
+
+fn learn(name: &str, dir: &Path, run: &Path, prefix: &str, port: u16, extra: &[&str]) -> Proc {
+    let args: Vec<String> = [
+        "learn",
+        "--config",
+        &config(dir).display().to_string(),
+        "--run-dir",
+        &run.display().to_string(),
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .chain(extra.iter().map(|s| s.to_string()))
+    .chain(router_flags(prefix, port))
+    .collect();
+    Proc::start(name, &args, Some(&dir.join(format!("{name}.log"))))
+}
+
+/// `equibridge replay FILE --list`: success and what it printed (stdout, then stderr).
+fn list(file: &Path) -> (bool, String) {
+    let out = Command::new(sim_host_bin())
+        .args(["replay", &file.display().to_string(), "--list"])
+        .output()
+        .unwrap();
+    (
+        out.status.success(),
+        format!(
+            "{}{}",
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr)
+        ),
+    )
+}
+
+fn datasets(run: &Path) -> Vec<PathBuf> {
+    let mut d: Vec<PathBuf> = std::fs::read_dir(run.join("data"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.is_dir())
+        .collect();
+    d.sort();
+    d
+}
+
+#[test]
+fn a_recorded_run_replays_into_the_same_datasets() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path();
+    let live_mcap = dir.join("live.mcap");
+    let killed_mcap = dir.join("killed.mcap");
+
+    // 1. Live: a learner that records itself, a separate recorder, one built-in simulator.
+    let (prefix1, port) = (prefix("record-live"), free_port());
+    let run1 = dir.join("run-live");
+    let mut learner = learn(
+        "learner-live",
+        dir,
+        &run1,
+        &prefix1,
+        port,
+        &["--record", &live_mcap.display().to_string()],
+    );
+    wait_port(port, Duration::from_secs(30));
+    let rec_args: Vec<String> = ["record", "-o", &killed_mcap.display().to_string()]
+        .iter()
+        .map(|s| s.to_string())
+        .chain(client_flags(&prefix1, port))
+        .collect();
+    let mut recorder = Proc::start_program(
+        "recorder",
+        &sim_host_bin().display().to_string(),
+        &rec_args,
+        Some(&dir.join("recorder.log")),
+    );
+    std::thread::sleep(Duration::from_secs(2));
+    let sim_args: Vec<String> = [
+        "sim", "--family", "ground", "--id", "live-0", "--width", "96", "--height", "32",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .chain(client_flags(&prefix1, port))
+    .collect();
+    let sim = Proc::start_program(
+        "live sim",
+        &sim_host_bin().display().to_string(),
+        &sim_args,
+        Some(&dir.join("sim.log")),
+    );
+    let ok = learner.wait(Duration::from_secs(600));
+    let log = std::fs::read_to_string(dir.join("learner-live.log")).unwrap_or_default();
+    assert_eq!(ok, Some(true), "live learner failed:\n{log}");
+    // A crash, not a close: SIGKILL.
+    recorder.kill();
+    drop(sim);
+
+    // 2. What the files hold.
+    let (ok, text) = list(&live_mcap);
+    assert!(ok, "{text}");
+    assert!(text.contains("live-0: ground builtin-ground"), "{text}");
+    for route in [
+        "route 1 rural",
+        "route 2 rural",
+        "route 1 urban",
+        "route 2 urban",
+        "route 101 urban",
+    ] {
+        assert!(text.contains(route), "no {route} in\n{text}");
+    }
+    assert!(!text.contains("cut short"), "{text}");
+    let (ok, killed) = list(&killed_mcap);
+    assert!(ok, "a killed recorder's file must stay readable:\n{killed}");
+    assert!(killed.contains("cut short"), "{killed}");
+    // Every whole episode the killed recorder kept is in the learner's own recording.
+    let whole = |t: &str| -> Vec<String> {
+        t.lines()
+            .filter(|l| l.trim_start().starts_with("episode") && !l.contains("incomplete"))
+            .map(|l| l.trim().to_string())
+            .collect()
+    };
+    let kept = whole(&killed);
+    assert!(
+        kept.len() >= 4,
+        "the killed recorder kept {} whole episodes:\n{killed}",
+        kept.len()
+    );
+    for e in &kept {
+        assert!(
+            whole(&text).contains(e),
+            "{e} is not in the learner's recording:\n{text}"
+        );
+    }
+
+    // 3. Cut and foreign files.
+    let bytes = std::fs::read(&live_mcap).unwrap();
+    let half = dir.join("half.mcap");
+    std::fs::write(&half, &bytes[..bytes.len() / 2]).unwrap();
+    let (ok, cut) = list(&half);
+    assert!(ok, "{cut}");
+    assert!(cut.contains("cut short at byte"), "{cut}");
+    let foreign = dir.join("foreign.mcap");
+    std::fs::write(&foreign, b"PK\x03\x04 not an mcap file at all").unwrap();
+    let (ok, err) = list(&foreign);
+    assert!(!ok);
+    assert!(
+        err.contains(&foreign.display().to_string()) && err.contains("at byte 0"),
+        "{err}"
+    );
+    let mut other = bytes.clone();
+    // The header's profile string starts 4 bytes into its body (after its length).
+    let at = other.windows(10).position(|w| w == b"equibridge").unwrap();
+    other[at..at + 10].copy_from_slice(b"ros2xxxxxx");
+    let other_profile = dir.join("other.mcap");
+    std::fs::write(&other_profile, &other).unwrap();
+    let (ok, err) = list(&other_profile);
+    assert!(
+        !ok && err.contains("not an equibridge recording") && err.contains("at byte 8"),
+        "{err}"
+    );
+
+    // 4. Replay: the recording as the only simulator of a new learner run.
+    let (prefix2, port2) = (prefix("record-replay"), free_port());
+    let run2 = dir.join("run-replay");
+    let mut learner2 = learn("learner-replay", dir, &run2, &prefix2, port2, &[]);
+    wait_port(port2, Duration::from_secs(30));
+    let rp_args: Vec<String> = [
+        "replay",
+        &live_mcap.display().to_string(),
+        "--sim",
+        "live-0",
+        "--id",
+        "replay-0",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .chain(client_flags(&prefix2, port2))
+    .collect();
+    let _replay = Proc::start_program(
+        "replay",
+        &sim_host_bin().display().to_string(),
+        &rp_args,
+        Some(&dir.join("replay.log")),
+    );
+    let ok = learner2.wait(Duration::from_secs(600));
+    let log2 = std::fs::read_to_string(dir.join("learner-replay.log")).unwrap_or_default();
+    let rlog = std::fs::read_to_string(dir.join("replay.log")).unwrap_or_default();
+    assert_eq!(
+        ok,
+        Some(true),
+        "replay learner failed:\n{log2}\nreplay:\n{rlog}"
+    );
+
+    // The same datasets, sample for sample, and a trained, evaluated run.
+    let (d1, d2) = (datasets(&run1), datasets(&run2));
+    assert_eq!(
+        d1.iter()
+            .map(|p| p.file_name().unwrap().to_owned())
+            .collect::<Vec<_>>(),
+        d2.iter()
+            .map(|p| p.file_name().unwrap().to_owned())
+            .collect::<Vec<_>>()
+    );
+    assert!(d1.len() >= 2, "{d1:?}");
+    for (a, b) in d1.iter().zip(&d2) {
+        let out = Command::new(bin())
+            .args([
+                "dataset",
+                "diff",
+                &a.display().to_string(),
+                &b.display().to_string(),
+            ])
+            .output()
+            .unwrap();
+        let said = format!(
+            "{}{}",
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr)
+        );
+        assert!(out.status.success(), "{said}");
+        assert!(said.contains("equal: 82 samples"), "{said}");
+        let (_, info) = dataset_cmd("info", b);
+        assert!(info.contains("replay-0"), "{info}");
+    }
+    let results: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run2.join("results.json")).unwrap()).unwrap();
+    let rows = results["rows"].as_array().unwrap();
+    assert_eq!(rows.len(), 2, "{results}");
+    for r in rows {
+        assert!(r["mean_cte_m"].as_f64().unwrap().is_finite(), "{r}");
+    }
+
+    // 5. Drive: the live run's equivariant policy, exported to one file, drives a fresh
+    // simulator on a bridge of its own.
+    let pdir = run1.join("models/policy-ground-equivariant-s0");
+    assert!(
+        pdir.join("policy.json").exists(),
+        "the run saved no policy in {}",
+        pdir.display()
+    );
+    let file = dir.join("policy.safetensors");
+    let out = Command::new(bin())
+        .args([
+            "drive",
+            &pdir.display().to_string(),
+            "--export",
+            &file.display().to_string(),
+        ])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let (prefix3, port3) = (prefix("record-drive"), free_port());
+    let drive_args: Vec<String> = [
+        "drive",
+        &file.display().to_string(),
+        "--routes",
+        "301,302",
+        "--steps",
+        "50",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .chain(router_flags(&prefix3, port3))
+    .collect();
+    let drive_log = dir.join("drive.log");
+    let mut drive = Proc::start("drive", &drive_args, Some(&drive_log));
+    wait_port(port3, Duration::from_secs(30));
+    let sim3_args: Vec<String> = [
+        "sim", "--family", "ground", "--id", "drive-0", "--width", "96", "--height", "32",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .chain(client_flags(&prefix3, port3))
+    .collect();
+    let _sim3 = Proc::start_program(
+        "drive sim",
+        &sim_host_bin().display().to_string(),
+        &sim3_args,
+        Some(&dir.join("sim3.log")),
+    );
+    let ok = drive.wait(Duration::from_secs(180));
+    let text = std::fs::read_to_string(&drive_log).unwrap_or_default();
+    assert_eq!(ok, Some(true), "drive failed:\n{text}");
+    for route in [
+        "| 301 | drive-0 | 50 |",
+        "| 302 | drive-0 | 50 |",
+        "| all |",
+    ] {
+        assert!(text.contains(route), "no {route:?} in\n{text}");
+    }
+}
