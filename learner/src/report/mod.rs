@@ -342,18 +342,25 @@ fn paired_section(md: &mut String, stats: &crate::report::statistics::Statistics
         md,
         "\n### Paired comparisons\n\nEvery setup ran on the same seeds, routes and start states: differences are taken per \
          (seed, route) episode, intervals are 95 % hierarchical bootstrap intervals ({} resamples of seeds, then of routes \
-         within each seed). Negative: equivariant stays closer to the path.\n",
+         within each seed). Negative: equivariant stays closer to the path, or is taken over less often. \
+         The in-distribution row is also compared with center: it shows what maps trained out of distribution lose.\n",
         stats.resamples
     );
     let _ = writeln!(
         md,
-        "| iteration | comparison | episodes | Δ cross-track error (m) | 95 % interval | interval excludes 0 |\n|---|---|---|---|---|---|"
+        "| iteration | measure | comparison | episodes | Δ | 95 % interval | interval excludes 0 |\n|---|---|---|---|---|---|---|"
     );
+    let mut paired = paired;
+    paired.sort_by_key(|p| (p.iteration, p.metric));
     for p in &paired {
         let _ = writeln!(
             md,
-            "| {} | {} − {} | {} | {:+.3} | [{:+.3}, {:+.3}] | {} |",
+            "| {} | {} | {} − {} | {} | {:+.3} | [{:+.3}, {:+.3}] | {} |",
             p.iteration,
+            match p.metric {
+                crate::report::statistics::Metric::Cte => "cross-track error (m)",
+                crate::report::statistics::Metric::Interventions => "interventions per episode",
+            },
             p.subject,
             p.other,
             p.episodes,

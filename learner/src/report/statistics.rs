@@ -16,10 +16,28 @@ pub const SUBJECT: &str = "equivariant";
 pub const LOWER: &str = "center";
 pub const UPPER: &str = "all-cameras";
 
-/// `subject − other` in mean cross-track error (m) over shared episodes; negative: `subject`
-/// stays closer to the path.
+/// The in-distribution row, compared with center too: it isolates what out-of-distribution
+/// maps lose.
+pub const IN_DIST: &str = "equivariant-in-dist";
+
+/// What a paired difference measures, per episode.
+#[derive(Clone, Copy, Debug, Serialize, Deserialize, PartialEq, Eq, PartialOrd, Ord, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum Metric {
+    /// Mean cross-track error while the policy drives, m.
+    #[default]
+    Cte,
+    /// Interventions in the episode.
+    Interventions,
+}
+
+/// `subject − other` in the mean of `metric` over shared episodes; negative: `subject` stays
+/// closer to the path (or is taken over less often).
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 pub struct PairedDifference {
+    /// Cross-track error in results written before the field existed.
+    #[serde(default)]
+    pub metric: Metric,
     pub family: Family,
     pub iteration: u32,
     pub subject: String,
@@ -61,17 +79,21 @@ pub struct Statistics {
     pub gap_closed: Vec<GapClosed>,
 }
 
-/// `(seed, route)` → mean CTE of that episode, per `(family, setup, iteration)`.
+/// `(seed, route)` → that episode's value of a metric, per `(family, setup, iteration)`.
 type Units = BTreeMap<(u64, u64), f64>;
 
-fn units(results: &Results) -> BTreeMap<(Family, String, u32), Units> {
+fn units(results: &Results, metric: Metric) -> BTreeMap<(Family, String, u32), Units> {
     let mut out: BTreeMap<(Family, String, u32), Units> = BTreeMap::new();
     for r in &results.rows {
         let u = out
             .entry((r.family, r.setup.clone(), r.iteration))
             .or_default();
         for e in &r.episodes {
-            u.insert((r.seed, e.seed), e.mean_cte_m);
+            let v = match metric {
+                Metric::Cte => e.mean_cte_m,
+                Metric::Interventions => f64::from(e.interventions),
+            };
+            u.insert((r.seed, e.seed), v);
         }
     }
     out
@@ -128,94 +150,130 @@ fn mean_over(u: &Units, keys: &[(u64, u64)]) -> f64 {
     keys.iter().map(|k| u[k]).sum::<f64>() / keys.len().max(1) as f64
 }
 
-/// Paired differences of [`SUBJECT`] against every other setup, and the gap it closes, per
-/// family and DAgger iteration; `resamples` bootstrap draws from a ChaCha stream of `seed`.
+/// Paired differences of [`SUBJECT`] against every other setup (and of [`IN_DIST`] against
+/// center), in cross-track error then in interventions, and the gap it closes in cross-track
+/// error, per family and DAgger iteration; `resamples` bootstrap draws from a ChaCha stream of
+/// `seed`.
 pub fn compute(results: &Results, resamples: usize, seed: u64) -> Statistics {
-    let all = units(results);
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let mut stats = Statistics {
         resamples,
         ..Statistics::default()
     };
-    let keys: Vec<(Family, u32)> = {
-        let mut k: Vec<_> = all
-            .keys()
-            .filter(|(_, s, _)| s == SUBJECT)
-            .map(|(f, _, i)| (*f, *i))
-            .collect();
-        k.dedup();
-        k
-    };
-    for (family, it) in keys {
-        let subject = &all[&(family, SUBJECT.to_string(), it)];
-        for ((f, other, i), u) in &all {
-            if *f != family || *i != it || other == SUBJECT {
+    for metric in [Metric::Cte, Metric::Interventions] {
+        let all = units(results, metric);
+        for ((family, subject, it), su) in &all {
+            if subject != SUBJECT && subject != IN_DIST {
                 continue;
             }
-            let groups = shared(&[subject, u]);
-            let n: usize = groups.iter().map(|g| g.1.len()).sum();
-            if n == 0 {
-                continue;
+            for ((f, other, i), u) in &all {
+                let wanted = if subject == SUBJECT {
+                    other != SUBJECT
+                } else {
+                    other == LOWER
+                };
+                if f != family || i != it || !wanted {
+                    continue;
+                }
+                if let Some(d) = paired(su, u, resamples, &mut rng) {
+                    stats.paired.push(PairedDifference {
+                        metric,
+                        family: *family,
+                        iteration: *it,
+                        subject: subject.clone(),
+                        other: other.clone(),
+                        ..d
+                    });
+                }
             }
-            let point = flatten(&groups);
-            let diff = |k: &[(u64, u64)]| mean_over(subject, k) - mean_over(u, k);
-            let draws: Vec<f64> = (0..resamples)
-                .map(|_| diff(&resample(&groups, &mut rng)))
-                .collect();
-            let (lo, hi) = interval(draws);
-            stats.paired.push(PairedDifference {
-                family,
-                iteration: it,
-                subject: SUBJECT.into(),
-                other: other.clone(),
-                seeds: groups.len(),
-                episodes: n,
-                mean: diff(&point),
-                lo,
-                hi,
-            });
         }
-        let (Some(lower), Some(upper)) = (
-            all.get(&(family, LOWER.to_string(), it)),
-            all.get(&(family, UPPER.to_string(), it)),
-        ) else {
-            continue;
-        };
-        let groups = shared(&[subject, lower, upper]);
-        let n: usize = groups.iter().map(|g| g.1.len()).sum();
-        if n == 0 {
+    }
+    let all = units(results, Metric::Cte);
+    for ((family, subject, it), su) in &all {
+        if subject != SUBJECT {
             continue;
         }
-        let share = |k: &[(u64, u64)]| {
-            let (c, e, a) = (
-                mean_over(lower, k),
-                mean_over(subject, k),
-                mean_over(upper, k),
-            );
-            (c - a > 0.0).then(|| (c - e) / (c - a))
-        };
-        let point = flatten(&groups);
-        let mut undefined = 0;
-        let draws: Vec<f64> = (0..resamples)
-            .filter_map(|_| {
-                let v = share(&resample(&groups, &mut rng));
-                undefined += usize::from(v.is_none());
-                v
-            })
-            .collect();
-        let (lo, hi) = interval(draws);
-        stats.gap_closed.push(GapClosed {
-            family,
-            iteration: it,
-            seeds: groups.len(),
-            episodes: n,
-            share: share(&point).unwrap_or(f64::NAN),
-            lo,
-            hi,
-            undefined_resamples: undefined,
-        });
+        if let Some(g) = gap_closed(&all, su, *family, *it, resamples, &mut rng) {
+            stats.gap_closed.push(g);
+        }
     }
     stats
+}
+
+/// `subject − other` over their shared units (family, names and metric left for the caller).
+fn paired(
+    subject: &Units,
+    other: &Units,
+    resamples: usize,
+    rng: &mut ChaCha8Rng,
+) -> Option<PairedDifference> {
+    let groups = shared(&[subject, other]);
+    let n: usize = groups.iter().map(|g| g.1.len()).sum();
+    if n == 0 {
+        return None;
+    }
+    let diff = |k: &[(u64, u64)]| mean_over(subject, k) - mean_over(other, k);
+    let draws: Vec<f64> = (0..resamples)
+        .map(|_| diff(&resample(&groups, rng)))
+        .collect();
+    let (lo, hi) = interval(draws);
+    Some(PairedDifference {
+        metric: Metric::Cte,
+        family: Family::Ground,
+        iteration: 0,
+        subject: String::new(),
+        other: String::new(),
+        seeds: groups.len(),
+        episodes: n,
+        mean: diff(&flatten(&groups)),
+        lo,
+        hi,
+    })
+}
+
+/// The share of the center → all-cameras gap `subject` closes at iteration `it` of `family`.
+fn gap_closed(
+    all: &BTreeMap<(Family, String, u32), Units>,
+    subject: &Units,
+    family: Family,
+    it: u32,
+    resamples: usize,
+    rng: &mut ChaCha8Rng,
+) -> Option<GapClosed> {
+    let lower = all.get(&(family, LOWER.to_string(), it))?;
+    let upper = all.get(&(family, UPPER.to_string(), it))?;
+    let groups = shared(&[subject, lower, upper]);
+    let n: usize = groups.iter().map(|g| g.1.len()).sum();
+    if n == 0 {
+        return None;
+    }
+    let share = |k: &[(u64, u64)]| {
+        let (c, e, a) = (
+            mean_over(lower, k),
+            mean_over(subject, k),
+            mean_over(upper, k),
+        );
+        (c - a > 0.0).then(|| (c - e) / (c - a))
+    };
+    let mut undefined = 0;
+    let draws: Vec<f64> = (0..resamples)
+        .filter_map(|_| {
+            let v = share(&resample(&groups, rng));
+            undefined += usize::from(v.is_none());
+            v
+        })
+        .collect();
+    let (lo, hi) = interval(draws);
+    Some(GapClosed {
+        family,
+        iteration: it,
+        seeds: groups.len(),
+        episodes: n,
+        share: share(&flatten(&groups)).unwrap_or(f64::NAN),
+        lo,
+        hi,
+        undefined_resamples: undefined,
+    })
 }
 
 #[cfg(test)]
@@ -313,5 +371,44 @@ pub(crate) mod tests {
         assert_eq!((n.seeds, n.episodes), (1, 2));
         // No all-cameras rows: no gap to close.
         assert!(s.gap_closed.is_empty());
+    }
+
+    #[test]
+    fn interventions_are_paired_too_and_the_in_distribution_row_meets_center() {
+        let with = |setup: &str, seed: u64, n: u32| {
+            let mut r = row(setup, seed, &[0.3, 0.4, 0.5]);
+            for (k, e) in r.episodes.iter_mut().enumerate() {
+                e.interventions = n + k as u32;
+            }
+            r
+        };
+        let mut rows = Vec::new();
+        for seed in 0..3 {
+            rows.push(with("center", seed, 3));
+            rows.push(with("equivariant", seed, 2));
+            rows.push(with("all-cameras", seed, 1));
+            rows.push(with(IN_DIST, seed, 0));
+        }
+        let s = compute(&results(rows), 300, 4);
+        let find = |subject: &str, other: &str, m: Metric| {
+            s.paired
+                .iter()
+                .find(|p| p.subject == subject && p.other == other && p.metric == m)
+                .cloned()
+        };
+        let d = find(SUBJECT, LOWER, Metric::Interventions).expect("interventions row");
+        assert!(
+            (d.mean + 1.0).abs() < 1e-12 && (d.lo + 1.0).abs() < 1e-9 && (d.hi + 1.0).abs() < 1e-9
+        );
+        let c = find(SUBJECT, LOWER, Metric::Cte).expect("cte row");
+        assert!(c.mean.abs() < 1e-12 && !c.separated());
+        let i = find(IN_DIST, LOWER, Metric::Interventions).expect("in-dist against center");
+        assert!((i.mean + 3.0).abs() < 1e-12 && i.separated());
+        assert!(
+            find(IN_DIST, UPPER, Metric::Cte).is_none(),
+            "in-dist meets center only"
+        );
+        // The subject against the in-distribution row is kept, as before.
+        assert!(find(SUBJECT, IN_DIST, Metric::Cte).is_some());
     }
 }
