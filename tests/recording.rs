@@ -338,3 +338,140 @@ fn a_recorded_run_replays_into_the_same_datasets() {
         assert!(text.contains(route), "no {route:?} in\n{text}");
     }
 }
+
+/// Robot logs (a folder of camera images and an action CSV) imported, replayed, and learned
+/// from by a real learner run.
+#[test]
+fn robot_logs_import_and_a_learner_trains_from_them() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path();
+    let logs = dir.join("robot");
+    for (c, cam) in ["left", "center", "right"].iter().enumerate() {
+        std::fs::create_dir_all(logs.join(cam)).unwrap();
+        for k in 0..30u32 {
+            // A bright vertical band that moves with the camera and the step.
+            let img = image::RgbImage::from_fn(96, 32, |x, y| {
+                let band = (x + 8 * c as u32 + k) % 96 < 12;
+                let v = if band { 230 } else { (40 + y * 3) as u8 as u32 };
+                image::Rgb([v as u8, (v / 2) as u8, (255 - v) as u8])
+            });
+            img.save(logs.join(cam).join(format!("{k:04}.png")))
+                .unwrap();
+        }
+    }
+    let csv: String = std::iter::once("episode,steering\n".to_string())
+        .chain((0..30).map(|k| format!("{},{:.3}\n", k / 15, 0.02 * (k % 15) as f32 - 0.1)))
+        .collect();
+    std::fs::write(logs.join("actions.csv"), csv).unwrap();
+    let mcap = dir.join("robot.mcap");
+    let out = Command::new(sim_host_bin())
+        .args([
+            "import",
+            &logs.display().to_string(),
+            "-o",
+            &mcap.display().to_string(),
+        ])
+        .args([
+            "--camera",
+            "left:0.25",
+            "--camera",
+            "center:0",
+            "--camera",
+            "right:-0.25",
+        ])
+        .args([
+            "--correction",
+            "left:0.05",
+            "--correction",
+            "right:-0.05",
+            "--id",
+            "husky",
+        ])
+        .output()
+        .unwrap();
+    let said = String::from_utf8_lossy(&out.stdout).into_owned();
+    assert!(
+        out.status.success(),
+        "{said}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(said.contains("2 episode(s), 30 steps"), "{said}");
+
+    let cfg = r#"
+name = "robot"
+families = ["ground"]
+seeds = [0]
+share_representation = true
+setups = ["center", "equivariant"]
+in_distribution_row = false
+device = "cpu"
+threads = 1
+[themes.ground]
+representation = "real"
+policy = "real"
+[model]
+variant = "quick"
+[representation.train]
+epochs = 1
+quiet = true
+[policy]
+epochs = 1
+quiet = true
+[collect]
+routes = [0]
+steps = 14
+[dagger]
+iterations = 0
+routes = [7]
+[eval]
+routes = [1]
+steps = 14
+"#;
+    std::fs::write(dir.join("robot.toml"), cfg).unwrap();
+    let (prefix, port) = (prefix("robot-import"), free_port());
+    let run = dir.join("run");
+    let args: Vec<String> = [
+        "learn",
+        "--config",
+        &dir.join("robot.toml").display().to_string(),
+        "--run-dir",
+        &run.display().to_string(),
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .chain(router_flags(&prefix, port))
+    .collect();
+    let mut learner = Proc::start("learner", &args, Some(&dir.join("learner.log")));
+    wait_port(port, Duration::from_secs(30));
+    let rp: Vec<String> = [
+        "replay",
+        &mcap.display().to_string(),
+        "--id",
+        "replay-husky",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .chain(client_flags(&prefix, port))
+    .collect();
+    let _replay = Proc::start_program(
+        "replay",
+        &sim_host_bin().display().to_string(),
+        &rp,
+        Some(&dir.join("replay.log")),
+    );
+    let ok = learner.wait(Duration::from_secs(300));
+    let log = std::fs::read_to_string(dir.join("learner.log")).unwrap_or_default();
+    assert_eq!(ok, Some(true), "learner failed:\n{log}");
+    // 15 imported steps of episode 0, every camera, with the declared corrections.
+    let data = run.join("data/ground-real");
+    assert_eq!(count_samples(&data), 15);
+    let (_, info) = dataset_cmd("info", &data);
+    assert!(
+        info.contains("replay-husky") && info.contains("left"),
+        "{info}"
+    );
+    assert!(run.join("models/rep-ground-real-s0.ot").exists());
+    assert!(run
+        .join("models/policy-ground-equivariant-s0/policy.json")
+        .exists());
+}

@@ -28,6 +28,8 @@ pub enum HostCommand {
     Record(recording::RecordArgs),
     /// Serve a recording as a simulator (open loop), or list what it holds.
     Replay(recording::ReplayArgs),
+    /// Turn a folder of camera images and an action CSV (robot logs) into a recording.
+    Import(recording::ImportArgs),
     /// Mutated messages against the decoders, or against a running simulator.
     Fuzz {
         #[command(subcommand)]
@@ -44,6 +46,7 @@ impl HostCommand {
             HostCommand::Fuzz { what } => fuzz::run(what).await,
             HostCommand::Record(args) => recording::record(args).await,
             HostCommand::Replay(args) => recording::replay(args).await,
+            HostCommand::Import(args) => tokio::task::block_in_place(|| recording::import(args)),
         }
     }
 }

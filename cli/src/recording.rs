@@ -51,6 +51,104 @@ pub struct ReplayArgs {
     pub zenoh: ZenohArgs,
 }
 
+#[derive(Args)]
+pub struct ImportArgs {
+    /// The folder: one sub-folder of images per camera, sorted by name, and `actions.csv`
+    /// (header; optional `episode` column first, then one column per action).
+    pub dir: PathBuf,
+    /// The recording to write.
+    #[arg(long, short)]
+    pub out: PathBuf,
+    /// A camera (its sub-folder) as NAME:LATERAL[:VERTICAL], offsets in m (+ = left, up);
+    /// repeat per camera, in rig order.
+    #[arg(long = "camera", value_name = "NAME:Y[:Z]", required = true)]
+    pub cameras: Vec<String>,
+    /// A camera's label correction, NAME:V1[,V2…] (one value per action; default 0).
+    #[arg(long = "correction", value_name = "NAME:VALUES")]
+    pub corrections: Vec<String>,
+    /// An action's range, NAME:MIN:MAX (default -1:1).
+    #[arg(long = "range", value_name = "NAME:MIN:MAX")]
+    pub ranges: Vec<String>,
+    #[arg(long, default_value = "ground")]
+    pub family: bridge::wire::Family,
+    /// The theme the episodes are served under.
+    #[arg(long, default_value = "real")]
+    pub theme: String,
+    /// Seconds per step.
+    #[arg(long, default_value_t = 0.1)]
+    pub dt: f32,
+    #[arg(long, default_value_t = 65.0)]
+    pub hfov_deg: f32,
+    /// The simulator id the recording names.
+    #[arg(long, default_value = "robot")]
+    pub id: String,
+}
+
+fn floats(s: &str, what: &str) -> Result<Vec<f32>> {
+    s.split([',', ':'])
+        .map(|v| {
+            v.trim()
+                .parse::<f32>()
+                .ok()
+                .filter(|x| x.is_finite())
+                .with_context(|| format!("{what}: {v:?} is not a finite number"))
+        })
+        .collect()
+}
+
+/// `NAME:REST` → (name, the numbers of REST).
+fn named(s: &str, flag: &str) -> Result<(String, Vec<f32>)> {
+    let (name, rest) = s
+        .split_once(':')
+        .with_context(|| format!("{flag} {s:?}: expected NAME:VALUES"))?;
+    Ok((name.to_string(), floats(rest, flag)?))
+}
+
+pub fn import(args: ImportArgs) -> Result<()> {
+    let mut cameras = Vec::new();
+    for c in &args.cameras {
+        let (name, v) = named(c, "--camera")?;
+        match v.as_slice() {
+            [y] => cameras.push((name, *y, 0.0)),
+            [y, z] => cameras.push((name, *y, *z)),
+            _ => anyhow::bail!("--camera {c:?}: expected NAME:Y or NAME:Y:Z"),
+        }
+    }
+    let corrections = args
+        .corrections
+        .iter()
+        .map(|c| named(c, "--correction"))
+        .collect::<Result<Vec<_>>>()?;
+    let mut ranges = Vec::new();
+    for r in &args.ranges {
+        match named(r, "--range")? {
+            (n, v) if v.len() == 2 && v[0] < v[1] => ranges.push((n, v[0], v[1])),
+            _ => anyhow::bail!("--range {r:?}: expected NAME:MIN:MAX with MIN < MAX"),
+        }
+    }
+    let spec = record::ImportSpec {
+        sim_id: NodeId::new(args.id.clone())?.to_string(),
+        family: args.family,
+        theme: args.theme.clone(),
+        dt: args.dt,
+        cameras,
+        corrections,
+        ranges,
+        hfov_deg: args.hfov_deg,
+    };
+    let done = record::import(&args.dir, &spec, &args.out)?;
+    println!(
+        "{}: {} episode(s), {} steps of {} as simulator {:?}, theme {:?}",
+        args.out.display(),
+        done.episodes,
+        done.steps,
+        args.dir.display(),
+        spec.sim_id,
+        spec.theme
+    );
+    Ok(())
+}
+
 pub async fn record(args: RecordArgs) -> Result<()> {
     let ks = args.zenoh.key_space()?;
     let session = args.zenoh.open().await?;

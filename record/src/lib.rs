@@ -1,14 +1,17 @@
 //! Recordings of the bridge's traffic as MCAP files (`format`, `writer`, `reader`), the
-//! recorder that subscribes to simulators on the bridge (`recorder`), and a recording served
+//! recorder that subscribes to simulators on the bridge (`recorder`), robot logs (a folder of
+//! camera images and an action CSV) turned into a recording (`import`), and a recording served
 //! back as a simulator (`replay`), so that recorded data, live or from a robot, trains the
 //! learner like a live simulator. Knows no torch and no simulator of its own.
 
 pub mod format;
+pub mod import;
 pub mod reader;
 pub mod recorder;
 pub mod replay;
 pub mod writer;
 
+pub use import::{import, ImportSpec, Imported};
 pub use reader::{RecordedEpisode, RecordedStep, Recording};
 pub use recorder::{record, RecordSummary, RecorderConfig};
 pub use replay::ReplaySim;

@@ -224,3 +224,68 @@ fn damaged_and_foreign_files_are_refused_with_the_offset() {
     let e = msg(&bad);
     assert!(e.contains("at byte "), "{e}");
 }
+
+#[test]
+fn a_folder_of_camera_images_and_a_csv_imports_as_a_replayable_recording() {
+    use crate::{import, ImportSpec};
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("robot");
+    let cams = ["left", "center", "right"];
+    for (c, cam) in cams.iter().enumerate() {
+        std::fs::create_dir_all(dir.join(cam)).unwrap();
+        for k in 0..5u64 {
+            let img = image::RgbImage::from_raw(8, 4, image(0, k, c)).unwrap();
+            img.save(dir.join(cam).join(format!("{k:06}.png"))).unwrap();
+        }
+    }
+    std::fs::write(
+        dir.join("actions.csv"),
+        "episode,steering\n0,0.10\n0,0.20\n0,0.30\n1,-0.10\n1,-0.20\n",
+    )
+    .unwrap();
+    let spec = ImportSpec {
+        sim_id: "husky".into(),
+        family: Family::Ground,
+        theme: "real".into(),
+        dt: 0.1,
+        cameras: vec![
+            ("left".into(), 0.25, 0.0),
+            ("center".into(), 0.0, 0.0),
+            ("right".into(), -0.25, 0.0),
+        ],
+        corrections: vec![("left".into(), vec![0.05]), ("right".into(), vec![-0.05])],
+        ranges: vec![],
+        hfov_deg: 70.0,
+    };
+    let out = tmp.path().join("robot.mcap");
+    let done = import(&dir, &spec, &out).unwrap();
+    assert_eq!((done.episodes, done.steps), (2, 5));
+    let rec = Recording::open(&out).unwrap();
+    let info = &rec.sims["husky"];
+    assert_eq!(info.cameras[0].label_correction, vec![0.05]);
+    assert_eq!((info.image.width, info.image.height), (8, 4));
+    let eps: Vec<_> = rec.whole_episodes("husky").collect();
+    assert_eq!(eps.len(), 2);
+    assert_eq!(eps[1].steps.len(), 2);
+    assert_eq!(eps[1].steps[1].step.expert_action, vec![-0.2]);
+    // Step 1 of episode 1 is the CSV's fifth row: the fifth image of each camera.
+    for c in 0..3 {
+        assert_eq!(eps[1].steps[1].images[c], image(0, 4, c));
+    }
+    let mut sim = ReplaySim::new(&rec, None).unwrap();
+    sim.reset(&EpisodeConfig {
+        seed: 1,
+        theme: "real".into(),
+        speed: 1.0,
+        noise_seed: 0,
+    })
+    .unwrap();
+    assert_eq!(sim.expert_action(), vec![-0.1]);
+    // A CSV that does not match the images is refused, naming the folder.
+    std::fs::write(dir.join("actions.csv"), "steering\n0.1\n0.2\n").unwrap();
+    let e = import(&dir, &spec, &out).unwrap_err().to_string();
+    assert!(
+        e.contains("left") && e.contains("5 images for 2 CSV rows"),
+        "{e}"
+    );
+}
