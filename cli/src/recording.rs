@@ -41,6 +41,12 @@ pub struct ReplayArgs {
     /// Print what the file holds and exit.
     #[arg(long)]
     pub list: bool,
+    /// Draw an episode (its cameras at four steps and its trajectory) into this PNG and exit.
+    #[arg(long, value_name = "PNG")]
+    pub draw: Option<PathBuf>,
+    /// The episode `--draw` draws (its number in `--list`; default: the first whole one).
+    #[arg(long)]
+    pub episode: Option<u64>,
     /// Serve at the recorded rate (free-running) instead of as fast as the learner answers.
     #[arg(long)]
     pub realtime: bool,
@@ -193,6 +199,36 @@ pub async fn replay(args: ReplayArgs) -> Result<()> {
     let rec = tokio::task::block_in_place(|| open_recording(&args.file))?;
     if args.list {
         print!("{}", describe(&rec));
+        return Ok(());
+    }
+    if let Some(png) = &args.draw {
+        let ep = rec
+            .episodes
+            .iter()
+            .filter(|e| args.sim.as_ref().is_none_or(|s| &e.sim_id == s))
+            .find(|e| match args.episode {
+                Some(n) => e.episode == n,
+                None => e.is_whole(),
+            })
+            .context("no such episode in the recording (see --list)")?;
+        let info = rec
+            .sims
+            .get(&ep.sim_id)
+            .context("the episode's simulator has no description in the recording")?;
+        record::draw::draw_episode(
+            ep,
+            info.image.width,
+            info.image.height,
+            info.image.encoding,
+            png,
+        )?;
+        println!(
+            "{}: {} episode {} ({} steps)",
+            png.display(),
+            ep.sim_id,
+            ep.episode,
+            ep.steps.len()
+        );
         return Ok(());
     }
     let sim = ReplaySim::new(&rec, args.sim.as_deref())?;

@@ -4,6 +4,7 @@
 //! back as a simulator (`replay`), so that recorded data, live or from a robot, trains the
 //! learner like a live simulator. Knows no torch and no simulator of its own.
 
+pub mod draw;
 pub mod format;
 pub mod import;
 pub mod reader;

@@ -64,48 +64,38 @@ pub async fn record(
     } else {
         None
     };
-    let limits = Limits::default();
-    let mut rejected = 0u64;
-    let mut unreachable: HashSet<String> = HashSet::new();
+    let mut st = State {
+        limits: Limits::default(),
+        rejected: 0,
+        unreachable: HashSet::new(),
+    };
     let mut tick = tokio::time::interval(cfg.flush_every);
     tokio::pin!(stop);
     loop {
         tokio::select! {
             biased;
             _ = &mut stop => break,
-            Some(f) = frames.rx.recv() => {
-                let Some(ParsedKey::Sim(id, SimKey::Frames)) = ks.parse(&f.key) else { continue };
-                let bytes = f.bytes();
-                let Ok(b) = codec::decode_frame_bundle(&bytes, Some(id.as_str()), None, &limits) else {
-                    rejected += 1;
-                    continue;
-                };
-                if !sink.fits(&b) && !refresh_info(session, ks, &mut sink, &id, &mut unreachable).await? {
-                    rejected += 1;
-                    continue;
-                }
-                if let Err(e) = sink.bundle(&b, now_ns()) {
-                    match e {
-                        RecordError::Shape(_) | RecordError::UnknownSim(_) => rejected += 1,
-                        other => return Err(other),
-                    }
-                }
-            }
+            Some(f) = frames.rx.recv() => st.frame(session, ks, &mut sink, &f).await?,
             Some(a) = async {
                 match actions.as_mut() {
                     Some(s) => s.rx.recv().await,
                     None => std::future::pending().await,
                 }
-            } => {
-                let Some(ParsedKey::Sim(id, SimKey::Action)) = ks.parse(&a.key) else { continue };
-                match codec::decode_action(&a.bytes(), Some(id.as_str()), None, &limits) {
-                    Ok(act) => sink.action(&act, now_ns())?,
-                    Err(_) => rejected += 1,
-                }
-            }
+            } => st.action(ks, &mut sink, &a)?,
             _ = tick.tick() => sink.flush()?,
         }
     }
+    // What arrived before the stop is kept: a run that stops its recorder right after its
+    // last frame still finds that frame in the file.
+    while let Ok(f) = frames.rx.try_recv() {
+        st.frame(session, ks, &mut sink, &f).await?;
+    }
+    if let Some(acts) = actions.as_mut() {
+        while let Ok(a) = acts.rx.try_recv() {
+            st.action(ks, &mut sink, &a)?;
+        }
+    }
+    let rejected = st.rejected;
     let dropped = frames.dropped() + actions.as_ref().map_or(0, |a| a.dropped());
     let stats = sink.finish()?;
     Ok(RecordSummary {
@@ -113,6 +103,60 @@ pub async fn record(
         rejected,
         dropped,
     })
+}
+
+/// The recorder's counters and caches.
+struct State {
+    limits: Limits,
+    rejected: u64,
+    unreachable: HashSet<String>,
+}
+
+impl State {
+    async fn frame(
+        &mut self,
+        session: &Session,
+        ks: &KeySpace,
+        sink: &mut McapSink,
+        f: &pubsub::Received,
+    ) -> Result<(), RecordError> {
+        let Some(ParsedKey::Sim(id, SimKey::Frames)) = ks.parse(&f.key) else {
+            return Ok(());
+        };
+        let bytes = f.bytes();
+        let Ok(b) = codec::decode_frame_bundle(&bytes, Some(id.as_str()), None, &self.limits)
+        else {
+            self.rejected += 1;
+            return Ok(());
+        };
+        if !sink.fits(&b) && !refresh_info(session, ks, sink, &id, &mut self.unreachable).await? {
+            self.rejected += 1;
+            return Ok(());
+        }
+        match sink.bundle(&b, now_ns()) {
+            Err(RecordError::Shape(_) | RecordError::UnknownSim(_)) => self.rejected += 1,
+            other => other?,
+        }
+        Ok(())
+    }
+
+    fn action(
+        &mut self,
+        ks: &KeySpace,
+        sink: &mut McapSink,
+        a: &pubsub::Received,
+    ) -> Result<(), RecordError> {
+        let Some(ParsedKey::Sim(id, SimKey::Action)) = ks.parse(&a.key) else {
+            return Ok(());
+        };
+        match codec::decode_action(&a.bytes(), Some(id.as_str()), None, &self.limits) {
+            Ok(act) => sink.action(&act, now_ns()),
+            Err(_) => {
+                self.rejected += 1;
+                Ok(())
+            }
+        }
+    }
 }
 
 /// Fetches `id`'s description into the sink; `false` when the simulator does not answer (its

@@ -289,3 +289,26 @@ fn a_folder_of_camera_images_and_a_csv_imports_as_a_replayable_recording() {
         "{e}"
     );
 }
+
+#[test]
+fn an_episode_is_drawn_from_the_recording() {
+    let tmp = tempfile::tempdir().unwrap();
+    let path = tmp.path().join("r.mcap");
+    write(&path, 2, 9);
+    let rec = Recording::open(&path).unwrap();
+    let png = tmp.path().join("e.png");
+    crate::draw::draw_episode(&rec.episodes[0], 8, 4, ImageEncoding::Rgb8, &png).unwrap();
+    let img = image::open(&png).unwrap().to_rgb8();
+    // 3 cameras at 2× with 4-pixel gutters, then the trajectory panel.
+    assert_eq!(img.width(), 3 * 16 + 4 * 4 + 320 + 8);
+    // Row 0 is step 0; camera 1's first pixel, scaled 2×, sits at (4 + 16 + 4, 4).
+    let want = image(0, 0, 1);
+    assert_eq!(img.get_pixel(24, 4).0, [want[0], want[1], want[2]]);
+    assert_eq!(img.get_pixel(25, 5).0, [want[0], want[1], want[2]]);
+    // The last row is the last step.
+    let last = image(0, 9, 0);
+    assert_eq!(
+        img.get_pixel(4, 4 + 3 * (8 + 4)).0,
+        [last[0], last[1], last[2]]
+    );
+}
