@@ -200,6 +200,18 @@ pub struct VehicleState {
     pub interventions: u32,
 }
 
+impl VehicleState {
+    /// The reference path's point beside the vehicle (x, y): it lies `cross_track_error` to
+    /// the vehicle's left (cte > 0: the vehicle is right of the path).
+    pub fn reference_point(&self) -> [f32; 2] {
+        let (sy, cy) = self.yaw.sin_cos();
+        [
+            self.position[0] - sy * self.cross_track_error,
+            self.position[1] + cy * self.cross_track_error,
+        ]
+    }
+}
+
 /// Who drove the step a bundle reports.
 #[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq, Eq)]
 #[serde(rename_all = "lowercase")]

@@ -24,6 +24,12 @@ pub struct RecordArgs {
     /// Leave the learner's actions out.
     #[arg(long)]
     pub no_actions: bool,
+    /// Also serve the channels live to Foxglove on this port (`ws://HOST:PORT`).
+    #[arg(long, value_name = "PORT")]
+    pub live: Option<u16>,
+    /// The address the live view listens on.
+    #[arg(long, default_value = "127.0.0.1")]
+    pub live_host: String,
     #[command(flatten)]
     pub zenoh: ZenohArgs,
 }
@@ -158,7 +164,7 @@ pub fn import(args: ImportArgs) -> Result<()> {
 pub async fn record(args: RecordArgs) -> Result<()> {
     let ks = args.zenoh.key_space()?;
     let session = args.zenoh.open().await?;
-    let sink = McapSink::create(&args.out)?;
+    let sink = with_live(McapSink::create(&args.out)?, args.live, &args.live_host).await?;
     let cfg = RecorderConfig {
         sims: args.sims.clone(),
         actions: !args.no_actions,
@@ -181,6 +187,19 @@ pub async fn record(args: RecordArgs) -> Result<()> {
         .await
         .map_err(|e| anyhow::anyhow!("closing session: {e}"))?;
     Ok(())
+}
+
+/// `sink`, with a live view on `host:port` when a port is given.
+pub async fn with_live(sink: McapSink, port: Option<u16>, host: &str) -> Result<McapSink> {
+    let Some(port) = port else {
+        return Ok(sink);
+    };
+    let live = record::LiveView::start(host, port).await?;
+    tracing::info!(
+        "live view for Foxglove: ws://{host}:{} (Open connection → Foxglove WebSocket)",
+        live.port()
+    );
+    Ok(sink.with_live(live))
 }
 
 /// Reads a recording, naming the file in every error, and warns about a cut.

@@ -30,6 +30,9 @@ pub struct RunArgs {
     /// record` would).
     #[arg(long, value_name = "FILE")]
     pub record: Option<PathBuf>,
+    /// With --record, also serve the run live to Foxglove on this port (ws://127.0.0.1:PORT).
+    #[arg(long, value_name = "PORT", requires = "record")]
+    pub live: Option<u16>,
     #[command(flatten)]
     pub zenoh: ZenohArgs,
 }
@@ -56,7 +59,7 @@ pub async fn run(args: RunArgs, external: bool) -> Result<()> {
     };
 
     let recorder = match &args.record {
-        Some(path) => Some(Recorder::start(&session, &ks, path)?),
+        Some(path) => Some(Recorder::start(&session, &ks, path, args.live).await?),
         None => None,
     };
     let params = learner_params(&cfg)?;
@@ -149,12 +152,14 @@ struct Recorder {
 }
 
 impl Recorder {
-    fn start(
+    async fn start(
         session: &zenoh::Session,
         ks: &bridge::KeySpace,
         path: &std::path::Path,
+        live: Option<u16>,
     ) -> Result<Self> {
-        let sink = record::McapSink::create(path)?;
+        let sink =
+            crate::recording::with_live(record::McapSink::create(path)?, live, "127.0.0.1").await?;
         let (stop, rx) = tokio::sync::oneshot::channel::<()>();
         let (session, ks) = (session.clone(), ks.clone());
         let task = tokio::spawn(async move {

@@ -69,13 +69,8 @@ fn plot_trajectory(img: &mut RgbImage, ep: &RecordedEpisode, x0: u32, y0: u32) {
         .iter()
         .map(|s| {
             let st = &s.step.state;
-            let (sy, cy) = st.yaw.sin_cos();
             let p = [st.position[0], st.position[1]];
-            let r = [
-                p[0] - sy * st.cross_track_error,
-                p[1] + cy * st.cross_track_error,
-            ];
-            (p, r)
+            (p, st.reference_point())
         })
         .collect();
     let all = pts.iter().flat_map(|(p, r)| [*p, *r]);

@@ -79,6 +79,10 @@ pub struct StepMsg {
     pub route: Option<RouteTag>,
     /// Cameras whose image this bundle carried (an episode may render only some).
     pub cameras: Vec<String>,
+    /// The reference path's point beside the vehicle (x, y), [`VehicleState::reference_point`]:
+    /// what a trajectory is drawn against.
+    #[serde(default)]
+    pub reference: [f32; 2],
 }
 
 /// `equibridge.Action`.
@@ -191,7 +195,7 @@ pub fn schema_json(name: &str) -> String {
         "foxglove.CompressedImage" => format!(
             r#"{{"title":"foxglove.CompressedImage","type":"object","properties":{{"timestamp":{TIME},"frame_id":{{"type":"string"}},"format":{{"type":"string"}},"data":{{"type":"string","contentEncoding":"base64"}}}}}}"#
         ),
-        "equibridge.Step" => r#"{"title":"equibridge.Step","description":"A FrameBundle (bridge/PROTOCOL.md) without its images","type":"object","properties":{"sim_id":{"type":"string"},"episode":{"type":"integer"},"step":{"type":"integer"},"sim_time":{"type":"number"},"image":{"type":"object"},"expert_action":{"type":"array","items":{"type":"number"}},"applied_action":{"type":"array","items":{"type":"number"}},"driver":{"type":"string"},"state":{"type":"object","properties":{"position":{"type":"array","items":{"type":"number"}},"yaw":{"type":"number"},"speed":{"type":"number"},"cross_track_error":{"type":"number"},"vertical_error":{"type":"number"},"progress":{"type":"number"},"intervening":{"type":"boolean"},"interventions":{"type":"integer"}}},"done":{"type":"boolean"},"route":{"type":["object","null"],"properties":{"seed":{"type":"integer"},"theme":{"type":"string"}}},"cameras":{"type":"array","items":{"type":"string"}}}}"#.into(),
+        "equibridge.Step" => r#"{"title":"equibridge.Step","description":"A FrameBundle (bridge/PROTOCOL.md) without its images","type":"object","properties":{"sim_id":{"type":"string"},"episode":{"type":"integer"},"step":{"type":"integer"},"sim_time":{"type":"number"},"image":{"type":"object"},"expert_action":{"type":"array","items":{"type":"number"}},"applied_action":{"type":"array","items":{"type":"number"}},"driver":{"type":"string"},"state":{"type":"object","properties":{"position":{"type":"array","items":{"type":"number"}},"yaw":{"type":"number"},"speed":{"type":"number"},"cross_track_error":{"type":"number"},"vertical_error":{"type":"number"},"progress":{"type":"number"},"intervening":{"type":"boolean"},"interventions":{"type":"integer"}}},"done":{"type":"boolean"},"route":{"type":["object","null"],"properties":{"seed":{"type":"integer"},"theme":{"type":"string"}}},"cameras":{"type":"array","items":{"type":"string"}},"reference":{"type":"array","items":{"type":"number"}}}}"#.into(),
         "equibridge.Action" => r#"{"title":"equibridge.Action","type":"object","properties":{"sim_id":{"type":"string"},"episode":{"type":"integer"},"step":{"type":"integer"},"values":{"type":"array","items":{"type":"number"}}}}"#.into(),
         "equibridge.SimInfo" => r#"{"title":"equibridge.SimInfo","description":"A SimInfo (bridge/PROTOCOL.md)","type":"object"}"#.into(),
         _ => r#"{"type":"object"}"#.into(),

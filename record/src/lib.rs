@@ -7,12 +7,14 @@
 pub mod draw;
 pub mod format;
 pub mod import;
+pub mod live;
 pub mod reader;
 pub mod recorder;
 pub mod replay;
 pub mod writer;
 
 pub use import::{import, ImportSpec, Imported};
+pub use live::LiveView;
 pub use reader::{RecordedEpisode, RecordedStep, Recording};
 pub use recorder::{record, RecordSummary, RecorderConfig};
 pub use replay::ReplaySim;
@@ -43,6 +45,8 @@ pub enum RecordError {
     Zenoh(String),
     #[error("replay: {0}")]
     Replay(String),
+    #[error("live view: {0}")]
+    Live(String),
 }
 
 #[cfg(test)]

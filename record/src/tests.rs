@@ -312,3 +312,107 @@ fn an_episode_is_drawn_from_the_recording() {
         [last[0], last[1], last[2]]
     );
 }
+
+/// A Foxglove WebSocket client (as the app is) connects to the live view, sees the channels
+/// advertised, subscribes to the steps and receives them.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_live_view_advertises_the_channels_and_streams_them() {
+    use futures::{SinkExt, StreamExt};
+    use tokio_tungstenite::tungstenite::{client::IntoClientRequest, http::HeaderValue, Message};
+    let live = crate::LiveView::start("127.0.0.1", 0).await.unwrap();
+    let port = live.port();
+    let mut req = format!("ws://127.0.0.1:{port}/")
+        .into_client_request()
+        .unwrap();
+    req.headers_mut().insert(
+        "sec-websocket-protocol",
+        HeaderValue::from_static("foxglove.sdk.v1"),
+    );
+    let (mut ws, _) = tokio_tungstenite::connect_async(req).await.unwrap();
+
+    let tmp = tempfile::tempdir().unwrap();
+    let mut sink = McapSink::create(&tmp.path().join("r.mcap"))
+        .unwrap()
+        .with_live(live);
+    sink.sim_info(&info(), 1).unwrap();
+    let bundle = |step: u64, imgs: &[Vec<u8>]| -> Vec<u8> {
+        let b = FrameBundle {
+            version: SCHEMA_VERSION,
+            sim_id: Cow::Borrowed("g-0"),
+            episode: 0,
+            step,
+            sim_time: step as f64 * 0.1,
+            image: info().image,
+            images: imgs.iter().map(|v| serde_bytes::Bytes::new(v)).collect(),
+            expert_action: vec![0.125],
+            applied_action: vec![],
+            driver: Driver::Expert,
+            state: VehicleState::default(),
+            done: false,
+            route: None,
+        };
+        bridge::codec::encode(&b)
+    };
+    let imgs: Vec<Vec<u8>> = (0..3).map(|c| image(0, 0, c)).collect();
+    let put = |sink: &mut McapSink, step: u64| {
+        let bytes = bundle(step, &imgs);
+        let b =
+            bridge::codec::decode_frame_bundle(&bytes, None, None, &Default::default()).unwrap();
+        sink.bundle(&b, 5 + step).unwrap();
+    };
+    put(&mut sink, 0);
+
+    // Advertisements of every topic, whatever order they come in.
+    let mut topics: std::collections::BTreeMap<String, u64> = Default::default();
+    let deadline = tokio::time::Instant::now() + std::time::Duration::from_secs(10);
+    while ![
+        "/g-0/info",
+        "/g-0/step",
+        "/g-0/camera/left",
+        "/g-0/camera/center",
+        "/g-0/camera/right",
+    ]
+    .iter()
+    .all(|t| topics.contains_key(*t))
+    {
+        let msg = tokio::time::timeout_at(deadline, ws.next())
+            .await
+            .expect("advertisements")
+            .unwrap()
+            .unwrap();
+        if let Message::Text(t) = msg {
+            let v: serde_json::Value = serde_json::from_str(&t).unwrap();
+            if v["op"] == "advertise" {
+                for c in v["channels"].as_array().unwrap() {
+                    assert_eq!(c["encoding"], "json");
+                    assert_eq!(c["schemaEncoding"], "jsonschema");
+                    topics.insert(
+                        c["topic"].as_str().unwrap().to_string(),
+                        c["id"].as_u64().unwrap(),
+                    );
+                }
+            }
+        }
+    }
+    let step_channel = topics["/g-0/step"];
+    let sub = serde_json::json!({"op": "subscribe", "subscriptions": [{"id": 7, "channelId": step_channel}]});
+    ws.send(Message::Text(sub.to_string().into()))
+        .await
+        .unwrap();
+    // The subscription reaches the server asynchronously: keep sending steps until one arrives.
+    let mut step = 1;
+    let got = loop {
+        put(&mut sink, step);
+        step += 1;
+        match tokio::time::timeout(std::time::Duration::from_millis(200), ws.next()).await {
+            Ok(Some(Ok(Message::Binary(b)))) if b.first() == Some(&1) => break b,
+            Ok(_) | Err(_) => assert!(step < 100, "no step message arrived"),
+        }
+    };
+    // opcode 1, subscription id (u32 LE), log time (u64 LE), the JSON payload.
+    assert_eq!(u32::from_le_bytes(got[1..5].try_into().unwrap()), 7);
+    let payload: serde_json::Value = serde_json::from_slice(&got[13..]).unwrap();
+    assert_eq!(payload["sim_id"], "g-0");
+    assert_eq!(payload["expert_action"][0], 0.125);
+    sink.finish().unwrap();
+}

@@ -29,6 +29,8 @@ pub struct McapSink {
     infos: BTreeMap<String, SimInfo>,
     seq: u32,
     stats: SinkStats,
+    /// Every message also goes live, when a view is attached.
+    live: Option<crate::LiveView>,
 }
 
 impl McapSink {
@@ -50,7 +52,14 @@ impl McapSink {
             infos: BTreeMap::new(),
             seq: 0,
             stats: SinkStats::default(),
+            live: None,
         })
+    }
+
+    /// Also sends every message to `live` as it is written.
+    pub fn with_live(mut self, live: crate::LiveView) -> Self {
+        self.live = Some(live);
+        self
     }
 
     pub fn path(&self) -> &Path {
@@ -104,6 +113,9 @@ impl McapSink {
         sim_ns: u64,
         json: &[u8],
     ) -> Result<(), RecordError> {
+        if let Some(l) = self.live.as_mut() {
+            l.put(topic, schema, log_ns, json);
+        }
         let channel_id = self.channel(topic, schema)?;
         self.seq = self.seq.wrapping_add(1);
         let header = mcap::records::MessageHeader {
@@ -197,6 +209,7 @@ impl McapSink {
             done: b.done,
             route: b.route.clone(),
             cameras: carried,
+            reference: b.state.reference_point(),
         };
         let json = serde_json::to_vec(&step).map_err(|e| RecordError::Json(e.to_string()))?;
         self.put(
@@ -241,6 +254,9 @@ impl McapSink {
     /// Writes the summary and closes the file.
     pub fn finish(mut self) -> Result<SinkStats, RecordError> {
         self.w.finish().map_err(|e| self.err(e))?;
+        if let Some(l) = self.live.take() {
+            l.stop();
+        }
         Ok(self.stats)
     }
 }

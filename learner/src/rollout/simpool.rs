@@ -1110,13 +1110,12 @@ impl SimPool {
             a.fallback += 1;
         }
         if b.step % self.cfg.trajectory_stride == 0 || b.done {
-            // The reference point lies `cte` to the vehicle's left (cte > 0: right of path).
-            let (sy, cy) = s.yaw.sin_cos();
+            let [ref_x, ref_y] = s.reference_point();
             a.traj.push(TrajPoint {
                 x: s.position[0],
                 y: s.position[1],
-                ref_x: s.position[0] - sy * s.cross_track_error,
-                ref_y: s.position[1] + cy * s.cross_track_error,
+                ref_x,
+                ref_y,
                 intervening: s.intervening,
             });
         }
