@@ -47,20 +47,34 @@ discovery_timeout_s = 30.0
     p
 }
 
-fn learn(name: &str, dir: &Path, run: &Path, prefix: &str, port: u16, extra: &[&str]) -> Proc {
-    let args: Vec<String> = [
-        "learn",
-        "--config",
-        &config(dir).display().to_string(),
-        "--run-dir",
-        &run.display().to_string(),
-    ]
-    .iter()
-    .map(|s| s.to_string())
-    .chain(extra.iter().map(|s| s.to_string()))
-    .chain(router_flags(prefix, port))
-    .collect();
-    Proc::start(name, &args, Some(&dir.join(format!("{name}.log"))))
+/// `equibridge ARGS FLAGS` (`equibridge-sim` when `host`), logging to `dir/NAME.log`.
+fn start(dir: &Path, name: &str, host: bool, args: &[&str], flags: Vec<String>) -> Proc {
+    let program = if host { sim_host_bin() } else { bin() };
+    let all: Vec<String> = args.iter().map(|s| s.to_string()).chain(flags).collect();
+    Proc::start_program(
+        name,
+        &program.display().to_string(),
+        &all,
+        Some(&dir.join(format!("{name}.log"))),
+    )
+}
+
+/// A learner on `cfg` writing `run`, routing for the others on `port`.
+fn learn(
+    name: &str,
+    dir: &Path,
+    cfg: &Path,
+    run: &Path,
+    prefix: &str,
+    port: u16,
+    extra: &[&str],
+) -> Proc {
+    let (cfg, run) = (cfg.display().to_string(), run.display().to_string());
+    let args: Vec<&str> = ["learn", "--config", &cfg, "--run-dir", &run]
+        .into_iter()
+        .chain(extra.iter().copied())
+        .collect();
+    start(dir, name, false, &args, router_flags(prefix, port))
 }
 
 /// `equibridge replay FILE --list`: success and what it printed (stdout, then stderr).
@@ -102,36 +116,29 @@ fn a_recorded_run_replays_into_the_same_datasets() {
     let mut learner = learn(
         "learner-live",
         dir,
+        &config(dir),
         &run1,
         &prefix1,
         port,
         &["--record", &live_mcap.display().to_string()],
     );
     wait_port(port, Duration::from_secs(30));
-    let rec_args: Vec<String> = ["record", "-o", &killed_mcap.display().to_string()]
-        .iter()
-        .map(|s| s.to_string())
-        .chain(client_flags(&prefix1, port))
-        .collect();
-    let mut recorder = Proc::start_program(
+    let mut recorder = start(
+        dir,
         "recorder",
-        &sim_host_bin().display().to_string(),
-        &rec_args,
-        Some(&dir.join("recorder.log")),
+        true,
+        &["record", "-o", &killed_mcap.display().to_string()],
+        client_flags(&prefix1, port),
     );
     std::thread::sleep(Duration::from_secs(2));
-    let sim_args: Vec<String> = [
-        "sim", "--family", "ground", "--id", "live-0", "--width", "96", "--height", "32",
-    ]
-    .iter()
-    .map(|s| s.to_string())
-    .chain(client_flags(&prefix1, port))
-    .collect();
-    let sim = Proc::start_program(
-        "live sim",
-        &sim_host_bin().display().to_string(),
-        &sim_args,
-        Some(&dir.join("sim.log")),
+    let sim = start(
+        dir,
+        "sim",
+        true,
+        &[
+            "sim", "--family", "ground", "--id", "live-0", "--width", "96", "--height", "32",
+        ],
+        client_flags(&prefix1, port),
     );
     let ok = learner.wait(Duration::from_secs(600));
     let log = std::fs::read_to_string(dir.join("learner-live.log")).unwrap_or_default();
@@ -207,25 +214,29 @@ fn a_recorded_run_replays_into_the_same_datasets() {
     // 4. Replay: the recording as the only simulator of a new learner run.
     let (prefix2, port2) = (prefix("record-replay"), free_port());
     let run2 = dir.join("run-replay");
-    let mut learner2 = learn("learner-replay", dir, &run2, &prefix2, port2, &[]);
+    let mut learner2 = learn(
+        "learner-replay",
+        dir,
+        &config(dir),
+        &run2,
+        &prefix2,
+        port2,
+        &[],
+    );
     wait_port(port2, Duration::from_secs(30));
-    let rp_args: Vec<String> = [
+    let _replay = start(
+        dir,
         "replay",
-        &live_mcap.display().to_string(),
-        "--sim",
-        "live-0",
-        "--id",
-        "replay-0",
-    ]
-    .iter()
-    .map(|s| s.to_string())
-    .chain(client_flags(&prefix2, port2))
-    .collect();
-    let _replay = Proc::start_program(
-        "replay",
-        &sim_host_bin().display().to_string(),
-        &rp_args,
-        Some(&dir.join("replay.log")),
+        true,
+        &[
+            "replay",
+            &live_mcap.display().to_string(),
+            "--sim",
+            "live-0",
+            "--id",
+            "replay-0",
+        ],
+        client_flags(&prefix2, port2),
     );
     let ok = learner2.wait(Duration::from_secs(600));
     let log2 = std::fs::read_to_string(dir.join("learner-replay.log")).unwrap_or_default();
@@ -299,33 +310,30 @@ fn a_recorded_run_replays_into_the_same_datasets() {
         String::from_utf8_lossy(&out.stderr)
     );
     let (prefix3, port3) = (prefix("record-drive"), free_port());
-    let drive_args: Vec<String> = [
+    let mut drive = start(
+        dir,
         "drive",
-        &file.display().to_string(),
-        "--routes",
-        "301,302",
-        "--steps",
-        "50",
-    ]
-    .iter()
-    .map(|s| s.to_string())
-    .chain(router_flags(&prefix3, port3))
-    .collect();
+        false,
+        &[
+            "drive",
+            &file.display().to_string(),
+            "--routes",
+            "301,302",
+            "--steps",
+            "50",
+        ],
+        router_flags(&prefix3, port3),
+    );
     let drive_log = dir.join("drive.log");
-    let mut drive = Proc::start("drive", &drive_args, Some(&drive_log));
     wait_port(port3, Duration::from_secs(30));
-    let sim3_args: Vec<String> = [
-        "sim", "--family", "ground", "--id", "drive-0", "--width", "96", "--height", "32",
-    ]
-    .iter()
-    .map(|s| s.to_string())
-    .chain(client_flags(&prefix3, port3))
-    .collect();
-    let _sim3 = Proc::start_program(
-        "drive sim",
-        &sim_host_bin().display().to_string(),
-        &sim3_args,
-        Some(&dir.join("sim3.log")),
+    let _sim3 = start(
+        dir,
+        "sim3",
+        true,
+        &[
+            "sim", "--family", "ground", "--id", "drive-0", "--width", "96", "--height", "32",
+        ],
+        client_flags(&prefix3, port3),
     );
     let ok = drive.wait(Duration::from_secs(180));
     let text = std::fs::read_to_string(&drive_log).unwrap_or_default();
@@ -430,34 +438,27 @@ steps = 14
     std::fs::write(dir.join("robot.toml"), cfg).unwrap();
     let (prefix, port) = (prefix("robot-import"), free_port());
     let run = dir.join("run");
-    let args: Vec<String> = [
-        "learn",
-        "--config",
-        &dir.join("robot.toml").display().to_string(),
-        "--run-dir",
-        &run.display().to_string(),
-    ]
-    .iter()
-    .map(|s| s.to_string())
-    .chain(router_flags(&prefix, port))
-    .collect();
-    let mut learner = Proc::start("learner", &args, Some(&dir.join("learner.log")));
+    let mut learner = learn(
+        "learner",
+        dir,
+        &dir.join("robot.toml"),
+        &run,
+        &prefix,
+        port,
+        &[],
+    );
     wait_port(port, Duration::from_secs(30));
-    let rp: Vec<String> = [
+    let _replay = start(
+        dir,
         "replay",
-        &mcap.display().to_string(),
-        "--id",
-        "replay-husky",
-    ]
-    .iter()
-    .map(|s| s.to_string())
-    .chain(client_flags(&prefix, port))
-    .collect();
-    let _replay = Proc::start_program(
-        "replay",
-        &sim_host_bin().display().to_string(),
-        &rp,
-        Some(&dir.join("replay.log")),
+        true,
+        &[
+            "replay",
+            &mcap.display().to_string(),
+            "--id",
+            "replay-husky",
+        ],
+        client_flags(&prefix, port),
     );
     let ok = learner.wait(Duration::from_secs(300));
     let log = std::fs::read_to_string(dir.join("learner.log")).unwrap_or_default();
