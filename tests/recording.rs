@@ -347,14 +347,11 @@ fn a_recorded_run_replays_into_the_same_datasets() {
     }
 }
 
-/// Robot logs (a folder of camera images and an action CSV) imported, replayed, and learned
-/// from by a real learner run.
-#[test]
-fn robot_logs_import_and_a_learner_trains_from_them() {
-    let tmp = tempfile::tempdir().unwrap();
-    let dir = tmp.path();
+/// Writes robot logs for `cams` (30 steps, two episodes) under `dir/robot/` and imports them
+/// into `dir/robot.mcap` (simulator `husky`), which it returns.
+fn import_robot_logs(dir: &Path, cams: &[&str]) -> PathBuf {
     let logs = dir.join("robot");
-    for (c, cam) in ["left", "center", "right"].iter().enumerate() {
+    for (c, cam) in cams.iter().enumerate() {
         std::fs::create_dir_all(logs.join(cam)).unwrap();
         for k in 0..30u32 {
             // A bright vertical band that moves with the camera and the step.
@@ -372,31 +369,24 @@ fn robot_logs_import_and_a_learner_trains_from_them() {
         .collect();
     std::fs::write(logs.join("actions.csv"), csv).unwrap();
     let mcap = dir.join("robot.mcap");
-    let out = Command::new(sim_host_bin())
-        .args([
-            "import",
-            &logs.display().to_string(),
-            "-o",
-            &mcap.display().to_string(),
-        ])
-        .args([
-            "--camera",
-            "left:0.25",
-            "--camera",
-            "center:0",
-            "--camera",
-            "right:-0.25",
-        ])
-        .args([
-            "--correction",
-            "left:0.05",
-            "--correction",
-            "right:-0.05",
-            "--id",
-            "husky",
-        ])
-        .output()
-        .unwrap();
+    let offsets = [("left", "0.25"), ("center", "0"), ("right", "-0.25")];
+    let mut cmd = Command::new(sim_host_bin());
+    cmd.args([
+        "import",
+        &logs.display().to_string(),
+        "-o",
+        &mcap.display().to_string(),
+    ]);
+    for (name, y) in offsets.iter().filter(|(n, _)| cams.contains(n)) {
+        cmd.args(["--camera", &format!("{name}:{y}")]);
+    }
+    if cams.contains(&"left") {
+        cmd.args(["--correction", "left:0.05"]);
+    }
+    if cams.contains(&"right") {
+        cmd.args(["--correction", "right:-0.05"]);
+    }
+    let out = cmd.args(["--id", "husky"]).output().unwrap();
     let said = String::from_utf8_lossy(&out.stdout).into_owned();
     assert!(
         out.status.success(),
@@ -404,8 +394,11 @@ fn robot_logs_import_and_a_learner_trains_from_them() {
         String::from_utf8_lossy(&out.stderr)
     );
     assert!(said.contains("2 episode(s), 30 steps"), "{said}");
+    mcap
+}
 
-    let cfg = r#"
+/// The learner config the robot tests run: collect episode 0 of theme "real", evaluate on 1.
+const ROBOT_CONFIG: &str = r#"
 name = "robot"
 families = ["ground"]
 seeds = [0]
@@ -434,9 +427,14 @@ routes = [7]
 [eval]
 routes = [1]
 steps = 14
+[sims]
+discovery_timeout_s = 8.0
 "#;
-    std::fs::write(dir.join("robot.toml"), cfg).unwrap();
-    let (prefix, port) = (prefix("robot-import"), free_port());
+
+/// A learner run on the replay of `mcap`; returns whether it succeeded, its log, its run dir.
+fn learn_from_replay(dir: &Path, mcap: &Path, tag: &str) -> (Option<bool>, String, PathBuf) {
+    std::fs::write(dir.join("robot.toml"), ROBOT_CONFIG).unwrap();
+    let (prefix, port) = (prefix(tag), free_port());
     let run = dir.join("run");
     let mut learner = learn(
         "learner",
@@ -462,6 +460,17 @@ steps = 14
     );
     let ok = learner.wait(Duration::from_secs(300));
     let log = std::fs::read_to_string(dir.join("learner.log")).unwrap_or_default();
+    (ok, log, run)
+}
+
+/// Robot logs (a folder of camera images and an action CSV) imported, replayed, and learned
+/// from by a real learner run.
+#[test]
+fn robot_logs_import_and_a_learner_trains_from_them() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path();
+    let mcap = import_robot_logs(dir, &["left", "center", "right"]);
+    let (ok, log, run) = learn_from_replay(dir, &mcap, "robot-import");
     assert_eq!(ok, Some(true), "learner failed:\n{log}");
     // 15 imported steps of episode 0, every camera, with the declared corrections.
     let data = run.join("data/ground-real");
@@ -475,4 +484,24 @@ steps = 14
     assert!(run
         .join("models/policy-ground-equivariant-s0/policy.json")
         .exists());
+}
+
+/// A recording whose rig is not the learner's (two cameras where the config asks for three) is
+/// refused before any sample is written, and the learner says why.
+#[test]
+fn a_recording_with_another_rig_is_refused_before_any_sample() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path();
+    let mcap = import_robot_logs(dir, &["left", "center"]);
+    let (ok, log, run) = learn_from_replay(dir, &mcap, "robot-refused");
+    assert_eq!(ok, Some(false), "the learner must fail:\n{log}");
+    assert!(
+        log.contains(r#"no ground simulator has the cameras ["left", "center", "right"]"#),
+        "{log}"
+    );
+    let data = run.join("data/ground-real");
+    assert!(
+        !data.exists() || count_samples(&data) == 0,
+        "samples were written"
+    );
 }
