@@ -6,7 +6,7 @@ use anyhow::{Context, Result};
 use bridge::{NodeId, ZenohArgs};
 use clap::Args;
 use record::{McapSink, RecorderConfig, Recording, ReplaySim};
-use sim::{Adapter, AdapterConfig};
+use sim::AdapterConfig;
 use std::path::PathBuf;
 use std::time::Duration;
 
@@ -38,10 +38,12 @@ pub struct RecordArgs {
 pub struct ReplayArgs {
     /// The recording (`equibridge record`, `equibridge run --record`).
     pub file: PathBuf,
-    /// The recorded simulator to serve (needed when the file holds several).
+    /// Serve only this recorded simulator (default: one replay per recorded simulator, each
+    /// serving the episodes of every recorded simulator with its rig).
     #[arg(long)]
     pub sim: Option<String>,
-    /// Node id on the bridge. Default: replay-{pid}.
+    /// Node id on the bridge (with --sim; default replay-{pid}), or the prefix of the ids
+    /// (`{ID}-{recorded id}`; default `replay`).
     #[arg(long)]
     pub id: Option<String>,
     /// Print what the file holds and exit.
@@ -250,31 +252,36 @@ pub async fn replay(args: ReplayArgs) -> Result<()> {
         );
         return Ok(());
     }
-    let sim = ReplaySim::new(&rec, args.sim.as_deref())?;
+    let sims = ReplaySim::all(&rec, args.sim.as_deref())?;
     drop(rec);
-    let info = sim.recorded_info().clone();
     let ks = args.zenoh.key_space()?;
     let session = args.zenoh.open().await?;
-    let id = args
-        .id
-        .clone()
-        .unwrap_or_else(|| format!("replay-{}", std::process::id()));
-    let mut cfg = AdapterConfig::new(NodeId::new(id)?, 1.0, sim.rig());
-    cfg.lockstep = !args.realtime;
-    cfg.action_deadline = Duration::from_millis(args.deadline_ms);
-    cfg.takeover_s = info.episode.takeover_s;
-    cfg.max_steps = info.episode.max_steps;
-    tracing::info!(
-        file = %args.file.display(),
-        recorded = info.sim_id,
-        routes = sim.routes().len(),
-        "serving a recording"
-    );
-    let adapter = Adapter::new(session.clone(), ks, Box::new(sim), cfg)?;
-    adapter
-        .run(shutdown_signal())
-        .await
-        .context("replay adapter")?;
+    let mut tasks = crate::serve::SimTasks::default();
+    let one = sims.len() == 1;
+    for sim in sims {
+        let info = sim.recorded_info().clone();
+        let id = match (&args.id, one) {
+            (Some(id), true) => id.clone(),
+            (Some(base), false) => format!("{base}-{}", info.sim_id),
+            (None, true) => format!("replay-{}", std::process::id()),
+            (None, false) => format!("replay-{}", info.sim_id),
+        };
+        let mut cfg = AdapterConfig::new(NodeId::new(id.clone())?, 1.0, sim.rig());
+        cfg.lockstep = !args.realtime;
+        cfg.action_deadline = Duration::from_millis(args.deadline_ms);
+        cfg.takeover_s = info.episode.takeover_s;
+        cfg.max_steps = info.episode.max_steps;
+        tracing::info!(
+            file = %args.file.display(),
+            id,
+            recorded = info.sim_id,
+            routes = sim.routes().len(),
+            "serving a recording"
+        );
+        tasks.spawn_sim(&session, &ks, Box::new(sim), cfg)?;
+    }
+    shutdown_signal().await;
+    tasks.stop().await.context("replay adapters")?;
     session
         .close()
         .await

@@ -191,7 +191,17 @@ impl SimTasks {
         family: Family,
         cfg: AdapterConfig,
     ) -> Result<std::sync::Arc<sim::AdapterStats>> {
-        let sim = worlds::builtin(family, cfg.rig.clone());
+        self.spawn_sim(session, ks, worlds::builtin(family, cfg.rig.clone()), cfg)
+    }
+
+    /// Serves any simulator with `cfg` until [`SimTasks::stop`]; returns its counters.
+    pub fn spawn_sim(
+        &mut self,
+        session: &zenoh::Session,
+        ks: &bridge::KeySpace,
+        sim: Box<dyn sim::Simulator>,
+        cfg: AdapterConfig,
+    ) -> Result<std::sync::Arc<sim::AdapterStats>> {
         let adapter = Adapter::new(session.clone(), ks.clone(), sim, cfg)?;
         let stats = adapter.stats();
         let mut stop = self.stop.subscribe();

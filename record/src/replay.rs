@@ -19,7 +19,81 @@ pub struct ReplaySim {
     cursor: usize,
 }
 
+/// Simulators whose episodes can stand for each other: same family, cameras (poses and label
+/// corrections), images, actions and step length.
+fn same_rig(a: &SimInfo, b: &SimInfo) -> bool {
+    a.family == b.family
+        && a.cameras == b.cameras
+        && a.image == b.image
+        && a.actions == b.actions
+        && a.episode.dt == b.episode.dt
+}
+
 impl ReplaySim {
+    /// One replay per simulator recorded in `rec` (only `sim` when given). Each serves the
+    /// episodes of every recorded simulator with its rig, so a run that spread its routes over
+    /// several simulators replays whole on as many replays; the episodes are shared, not copied.
+    pub fn all(rec: &Recording, sim: Option<&str>) -> Result<Vec<Self>, RecordError> {
+        if let Some(s) = sim {
+            if !rec.sims.contains_key(s) {
+                return Err(RecordError::Replay(format!(
+                    "{} holds no simulator {s:?} (it holds {})",
+                    rec.path.display(),
+                    rec.sims.keys().cloned().collect::<Vec<_>>().join(", ")
+                )));
+            }
+        }
+        let shared: Vec<Arc<RecordedEpisode>> = rec
+            .episodes
+            .iter()
+            .filter(|e| e.is_whole())
+            .map(|e| Arc::new(e.clone()))
+            .collect();
+        let untagged = shared.iter().filter(|e| e.route.is_none()).count();
+        if untagged > 0 {
+            tracing::warn!(untagged, "episodes without a route tag (an adapter older than the tag) cannot be asked for by route and are not served");
+        }
+        let mut out = Vec::new();
+        for (id, info) in rec
+            .sims
+            .iter()
+            .filter(|(id, _)| sim.is_none_or(|s| s == *id))
+        {
+            let mut episodes: BTreeMap<(u64, String), Vec<Arc<RecordedEpisode>>> = BTreeMap::new();
+            for e in &shared {
+                let mate = rec.sims.get(&e.sim_id).is_some_and(|i| same_rig(i, info));
+                if let (true, Some(r)) = (mate, &e.route) {
+                    episodes
+                        .entry((r.seed, r.theme.clone()))
+                        .or_default()
+                        .push(e.clone());
+                }
+            }
+            for list in episodes.values_mut() {
+                // Its own episodes first, then those with the most cameras; among equals the
+                // first recorded wins (the sort is stable).
+                list.sort_by_key(|e| (e.sim_id != *id, std::cmp::Reverse(e.cameras().len())));
+            }
+            if episodes.is_empty() {
+                tracing::warn!(sim = id, "no whole episode with a route tag: not served");
+                continue;
+            }
+            out.push(ReplaySim {
+                info: info.clone(),
+                episodes,
+                current: None,
+                cursor: 0,
+            });
+        }
+        if out.is_empty() {
+            return Err(RecordError::Replay(format!(
+                "{} holds no whole episode with a route tag",
+                rec.path.display()
+            )));
+        }
+        Ok(out)
+    }
+
     /// The replay of `sim` in `rec` (the only simulator when `None`).
     pub fn new(rec: &Recording, sim: Option<&str>) -> Result<Self, RecordError> {
         let id = match sim {
@@ -39,39 +113,9 @@ impl ReplaySim {
                 }
             },
         };
-        let info = rec.sims.get(&id).cloned().ok_or_else(|| {
-            RecordError::Replay(format!("{} holds no simulator {id:?}", rec.path.display()))
-        })?;
-        let mut episodes: BTreeMap<(u64, String), Vec<Arc<RecordedEpisode>>> = BTreeMap::new();
-        let mut untagged = 0;
-        for e in rec.whole_episodes(&id) {
-            match &e.route {
-                Some(r) => episodes
-                    .entry((r.seed, r.theme.clone()))
-                    .or_default()
-                    .push(Arc::new(e.clone())),
-                None => untagged += 1,
-            }
-        }
-        for list in episodes.values_mut() {
-            // Stable: among equals the first recorded wins.
-            list.sort_by_key(|e| std::cmp::Reverse(e.cameras().len()));
-        }
-        if untagged > 0 {
-            tracing::warn!(sim = id, untagged, "episodes without a route tag (an adapter older than the tag) cannot be asked for by route and are not served");
-        }
-        if episodes.is_empty() {
-            return Err(RecordError::Replay(format!(
-                "{} holds no whole episode of {id:?} with a route tag",
-                rec.path.display()
-            )));
-        }
-        Ok(ReplaySim {
-            info,
-            episodes,
-            current: None,
-            cursor: 0,
-        })
+        let mut all = Self::all(rec, Some(&id))?;
+        all.pop()
+            .ok_or_else(|| RecordError::Replay(format!("{id}: nothing to serve")))
     }
 
     /// The recorded simulator's description.

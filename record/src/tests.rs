@@ -416,3 +416,56 @@ async fn the_live_view_advertises_the_channels_and_streams_them() {
     assert_eq!(payload["expert_action"][0], 0.125);
     sink.finish().unwrap();
 }
+
+#[test]
+fn replays_of_one_rig_serve_each_others_routes_and_no_other_rigs() {
+    let tmp = tempfile::tempdir().unwrap();
+    let path = tmp.path().join("r.mcap");
+    write(&path, 2, 4);
+    let mut rec = Recording::open(&path).unwrap();
+    // A second simulator with the same rig that ran route 50, and one with another image size
+    // that ran route 60.
+    let mut mate = rec.episodes[0].clone();
+    mate.sim_id = "g-1".into();
+    mate.route = Some(RouteTag {
+        seed: 50,
+        theme: "rural".into(),
+    });
+    let mut other = rec.episodes[0].clone();
+    other.sim_id = "h-0".into();
+    other.route = Some(RouteTag {
+        seed: 60,
+        theme: "rural".into(),
+    });
+    rec.episodes.extend([mate, other]);
+    rec.sims.insert(
+        "g-1".into(),
+        SimInfo {
+            sim_id: "g-1".into(),
+            ..info()
+        },
+    );
+    let mut h = info();
+    h.sim_id = "h-0".into();
+    h.image.width = 16;
+    rec.sims.insert("h-0".into(), h);
+    let all = crate::ReplaySim::all(&rec, None).unwrap();
+    let routes: Vec<(String, Vec<u64>)> = all
+        .iter()
+        .map(|s| {
+            let mut r: Vec<u64> = s.routes().into_iter().map(|(seed, _)| seed).collect();
+            r.dedup();
+            (s.recorded_info().sim_id.clone(), r)
+        })
+        .collect();
+    assert_eq!(
+        routes,
+        vec![
+            ("g-0".to_string(), vec![10, 11, 50]),
+            ("g-1".to_string(), vec![10, 11, 50]),
+            ("h-0".to_string(), vec![60]),
+        ]
+    );
+    assert!(crate::ReplaySim::all(&rec, Some("nobody")).is_err());
+    assert_eq!(crate::ReplaySim::all(&rec, Some("h-0")).unwrap().len(), 1);
+}
