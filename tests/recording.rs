@@ -212,40 +212,16 @@ fn a_recorded_run_replays_into_the_same_datasets() {
     );
 
     // 4. Replay: the recording as the only simulator of a new learner run.
-    let (prefix2, port2) = (prefix("record-replay"), free_port());
-    let run2 = dir.join("run-replay");
-    let mut learner2 = learn(
-        "learner-replay",
+    let m = live_mcap.display().to_string();
+    let (ok, log2, run2) = learn_from_replay(
         dir,
         &config(dir),
-        &run2,
-        &prefix2,
-        port2,
-        &[],
+        "learner-replay",
+        "run-replay",
+        &[&m, "--sim", "live-0", "--id", "replay-0"],
+        "record-replay",
     );
-    wait_port(port2, Duration::from_secs(30));
-    let _replay = start(
-        dir,
-        "replay",
-        true,
-        &[
-            "replay",
-            &live_mcap.display().to_string(),
-            "--sim",
-            "live-0",
-            "--id",
-            "replay-0",
-        ],
-        client_flags(&prefix2, port2),
-    );
-    let ok = learner2.wait(Duration::from_secs(600));
-    let log2 = std::fs::read_to_string(dir.join("learner-replay.log")).unwrap_or_default();
-    let rlog = std::fs::read_to_string(dir.join("replay.log")).unwrap_or_default();
-    assert_eq!(
-        ok,
-        Some(true),
-        "replay learner failed:\n{log2}\nreplay:\n{rlog}"
-    );
+    assert_eq!(ok, Some(true), "replay learner failed:\n{log2}");
 
     // The same datasets, sample for sample, and a trained, evaluated run.
     let (d1, d2) = (datasets(&run1), datasets(&run2));
@@ -431,36 +407,42 @@ steps = 14
 discovery_timeout_s = 8.0
 "#;
 
-/// A learner run on the replay of `mcap`; returns whether it succeeded, its log, its run dir.
-fn learn_from_replay(dir: &Path, mcap: &Path, tag: &str) -> (Option<bool>, String, PathBuf) {
-    std::fs::write(dir.join("robot.toml"), ROBOT_CONFIG).unwrap();
+/// A learner on `cfg` (log `NAME.log`, run dir `dir/RUN`) whose only simulators are `replay
+/// ARGS` (log `replay.log`); returns whether it succeeded, its log and the replay's, its run dir.
+fn learn_from_replay(
+    dir: &Path,
+    cfg: &Path,
+    name: &str,
+    run: &str,
+    replay: &[&str],
+    tag: &str,
+) -> (Option<bool>, String, PathBuf) {
     let (prefix, port) = (prefix(tag), free_port());
-    let run = dir.join("run");
-    let mut learner = learn(
-        "learner",
+    let run = dir.join(run);
+    let mut learner = learn(name, dir, cfg, &run, &prefix, port, &[]);
+    wait_port(port, Duration::from_secs(30));
+    let args: Vec<&str> = std::iter::once("replay")
+        .chain(replay.iter().copied())
+        .collect();
+    let _replay = start(dir, "replay", true, &args, client_flags(&prefix, port));
+    let ok = learner.wait(Duration::from_secs(600));
+    let log = std::fs::read_to_string(dir.join(format!("{name}.log"))).unwrap_or_default();
+    let rlog = std::fs::read_to_string(dir.join("replay.log")).unwrap_or_default();
+    (ok, format!("{log}\nreplay:\n{rlog}"), run)
+}
+
+/// [`learn_from_replay`] of `mcap` on [`ROBOT_CONFIG`].
+fn learn_from_robot_replay(dir: &Path, mcap: &Path, tag: &str) -> (Option<bool>, String, PathBuf) {
+    std::fs::write(dir.join("robot.toml"), ROBOT_CONFIG).unwrap();
+    let m = mcap.display().to_string();
+    learn_from_replay(
         dir,
         &dir.join("robot.toml"),
-        &run,
-        &prefix,
-        port,
-        &[],
-    );
-    wait_port(port, Duration::from_secs(30));
-    let _replay = start(
-        dir,
-        "replay",
-        true,
-        &[
-            "replay",
-            &mcap.display().to_string(),
-            "--id",
-            "replay-husky",
-        ],
-        client_flags(&prefix, port),
-    );
-    let ok = learner.wait(Duration::from_secs(300));
-    let log = std::fs::read_to_string(dir.join("learner.log")).unwrap_or_default();
-    (ok, log, run)
+        "learner",
+        "run",
+        &[&m, "--id", "replay-husky"],
+        tag,
+    )
 }
 
 /// Robot logs (a folder of camera images and an action CSV) imported, replayed, and learned
@@ -470,7 +452,7 @@ fn robot_logs_import_and_a_learner_trains_from_them() {
     let tmp = tempfile::tempdir().unwrap();
     let dir = tmp.path();
     let mcap = import_robot_logs(dir, &["left", "center", "right"]);
-    let (ok, log, run) = learn_from_replay(dir, &mcap, "robot-import");
+    let (ok, log, run) = learn_from_robot_replay(dir, &mcap, "robot-import");
     assert_eq!(ok, Some(true), "learner failed:\n{log}");
     // 15 imported steps of episode 0, every camera, with the declared corrections.
     let data = run.join("data/ground-real");
@@ -493,7 +475,7 @@ fn a_recording_with_another_rig_is_refused_before_any_sample() {
     let tmp = tempfile::tempdir().unwrap();
     let dir = tmp.path();
     let mcap = import_robot_logs(dir, &["left", "center"]);
-    let (ok, log, run) = learn_from_replay(dir, &mcap, "robot-refused");
+    let (ok, log, run) = learn_from_robot_replay(dir, &mcap, "robot-refused");
     assert_eq!(ok, Some(false), "the learner must fail:\n{log}");
     assert!(
         log.contains(r#"no ground simulator has the cameras ["left", "center", "right"]"#),

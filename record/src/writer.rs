@@ -8,6 +8,10 @@ use std::fs::File;
 use std::io::BufWriter;
 use std::path::{Path, PathBuf};
 
+fn to_json<T: serde::Serialize>(v: &T) -> Result<Vec<u8>, RecordError> {
+    serde_json::to_vec(v).map_err(|e| RecordError::Json(e.to_string()))
+}
+
 /// Counts of what a sink wrote.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct SinkStats {
@@ -135,7 +139,7 @@ impl McapSink {
         if self.infos.get(&info.sim_id) == Some(info) {
             return Ok(());
         }
-        let json = serde_json::to_vec(info).map_err(|e| RecordError::Json(e.to_string()))?;
+        let json = to_json(info)?;
         self.put(
             &format::info_topic(&info.sim_id),
             "equibridge.SimInfo",
@@ -184,7 +188,7 @@ impl McapSink {
                 continue;
             }
             let msg = ImageMsg::new(name, &b.image, b.sim_time, img);
-            let json = serde_json::to_vec(&msg).map_err(|e| RecordError::Json(e.to_string()))?;
+            let json = to_json(&msg)?;
             let schema = format::image_schema_name(b.image.encoding);
             self.put(
                 &format::camera_topic(&b.sim_id, name),
@@ -211,7 +215,7 @@ impl McapSink {
             cameras: carried,
             reference: b.state.reference_point(),
         };
-        let json = serde_json::to_vec(&step).map_err(|e| RecordError::Json(e.to_string()))?;
+        let json = to_json(&step)?;
         self.put(
             &format::step_topic(&b.sim_id),
             "equibridge.Step",
@@ -234,7 +238,7 @@ impl McapSink {
             step: a.step,
             values: a.values.clone(),
         };
-        let json = serde_json::to_vec(&msg).map_err(|e| RecordError::Json(e.to_string()))?;
+        let json = to_json(&msg)?;
         self.put(
             &format::action_topic(&a.sim_id),
             "equibridge.Action",
