@@ -105,6 +105,52 @@ fn assert_every_setup(r: &serde_json::Value, eval_routes: usize, eval_steps: u64
     }
 }
 
+/// The expert's row: on every held-out route at every iteration, the same each time (the
+/// evaluation is deterministic), and pushed off the path as the policies are (its undisturbed
+/// cross-track error on the same route is in the held-out dataset). Every policy row measured
+/// open loop on those frames, and the report shows it.
+fn assert_expert_row_and_open_loop(r: &serde_json::Value, run_dir: &Path, report: &str) {
+    let rows = r["rows"].as_array().unwrap();
+    let expert: Vec<&serde_json::Value> = rows.iter().filter(|x| x["setup"] == "expert").collect();
+    assert_eq!(expert.len(), 2, "one expert row per iteration");
+    assert_eq!(expert[0]["episodes"].as_array().unwrap().len(), 1);
+    let cte = |x: &serde_json::Value| x["mean_cte_m"].as_f64().unwrap();
+    assert_eq!(cte(expert[0]), cte(expert[1]), "the expert's rows differ");
+    let heldout = run_dir.join("data/ground-urban-heldout");
+    assert_eq!(count_samples(&heldout), 41, "40 steps and the last frame");
+    let (ok, info) = dataset_cmd("info", &heldout);
+    assert!(ok, "{info}");
+    let undisturbed: f64 = info
+        .lines()
+        .find_map(|l| l.strip_prefix("cross-track error: mean "))
+        .and_then(|l| l.split(' ').next())
+        .and_then(|v| v.parse().ok())
+        .unwrap_or_else(|| panic!("no cross-track error in {info}"));
+    assert!(
+        cte(expert[0]) > undisturbed + 0.05,
+        "pushed expert {} m vs undisturbed {undisturbed} m",
+        cte(expert[0])
+    );
+    for row in rows.iter().filter(|x| x["setup"] != "expert") {
+        let o = &row["open_loop"];
+        assert_eq!(o["frames"], 41, "{}: {o}", row["setup"]);
+        let declared = o["declared"].as_array().unwrap();
+        // left, center, right: the left camera's correction steers right (+), the right's left.
+        assert!(declared[0][0].as_f64().unwrap() > 0.0, "{o}");
+        assert_eq!(declared[1][0].as_f64(), Some(0.0), "{o}");
+        assert!(declared[2][0].as_f64().unwrap() < 0.0, "{o}");
+        assert_eq!(o["response"][1][0].as_f64(), Some(0.0), "{o}");
+        for v in [&o["response"][0][0], &o["response"][2][0], &o["center_rmse"][0]] {
+            assert!(v.as_f64().is_some_and(f64::is_finite), "{o}");
+        }
+    }
+    assert!(
+        report.contains("### Open loop on held-out expert frames"),
+        "{report}"
+    );
+    assert!(report.contains("| expert |"), "{report}");
+}
+
 #[test]
 fn run_over_processes_survives_a_killed_simulator_and_records_a_param_set() {
     let tmp = tempfile::tempdir().unwrap();
@@ -113,9 +159,17 @@ fn run_over_processes_survives_a_killed_simulator_and_records_a_param_set() {
     let config = tiny_config(tmp.path(), 150);
     let run_dir = tmp.path().join("run");
     let log = tmp.path().join("learner.log");
+    // Pushes on the held-out routes: the expert's own row must meet them too.
+    let mut flags = router_flags(&prefix, port);
+    for s in [
+        "eval.disturbance.interval_s=2",
+        "eval.disturbance.magnitude=0.3",
+    ] {
+        flags.extend(["--set".to_string(), s.to_string()]);
+    }
     let mut learner = Proc::start(
         "learner",
-        &learner_args(&config, &run_dir, &router_flags(&prefix, port)),
+        &learner_args(&config, &run_dir, &flags),
         Some(&log),
     );
     wait_port(port, Duration::from_secs(30));
@@ -199,6 +253,7 @@ fn run_over_processes_survives_a_killed_simulator_and_records_a_param_set() {
     );
     let report = std::fs::read_to_string(run_dir.join("report.md")).unwrap();
     assert!(report.contains("| lr | 0.002 |"), "{report}");
+    assert_expert_row_and_open_loop(&r, &run_dir, &report);
     assert!(
         report.contains("Reconstructions on `rural` images"),
         "{report}"

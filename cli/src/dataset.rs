@@ -88,6 +88,17 @@ pub fn run(op: DatasetCommand) -> Result<()> {
                 "simulators: {:?}",
                 d.sims().map(|s| s.sim_id.as_str()).collect::<Vec<_>>()
             );
+            let cte: Vec<f64> = d
+                .metas()
+                .map(|m| f64::from(m.cross_track_error.abs()))
+                .collect();
+            if !cte.is_empty() {
+                println!(
+                    "cross-track error: mean {:.4} m, max {:.4} m",
+                    cte.iter().sum::<f64>() / cte.len() as f64,
+                    cte.iter().copied().fold(0.0, f64::max)
+                );
+            }
             Ok(())
         }
     }

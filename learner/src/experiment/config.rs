@@ -83,6 +83,13 @@ pub struct EvalConfig {
     /// Not in the paper: seeded pushes on the policy's actions (off by default), so that the
     /// evaluation tests recovery; see [`Disturbance`].
     pub disturbance: Disturbance,
+    /// Also evaluate the simulators' own expert on the held-out routes, under the same pushes:
+    /// the row every policy imitates, so the tables show how far each is from it.
+    pub expert_row: bool,
+    /// Also record the expert on the held-out routes with every camera (never trained on), and
+    /// measure each policy on those frames open loop (`OpenLoop`): its error against the
+    /// expert and the correction it learned for each camera's displacement.
+    pub open_loop: bool,
 }
 
 impl Default for EvalConfig {
@@ -91,6 +98,8 @@ impl Default for EvalConfig {
             routes: vec![101, 102],
             steps: 400,
             disturbance: Disturbance::default(),
+            expert_row: true,
+            open_loop: true,
         }
     }
 }

@@ -1,7 +1,10 @@
 //! Evaluation rows (one per family, setup, seed and DAgger iteration) and their aggregation
 //! over seeds: mean ± 95% confidence interval (Student's t).
 
+use crate::data::dataset::Dataset;
+use crate::error::Result;
 use crate::experiment::config::ExperimentConfig;
+use crate::model::policy::Policy;
 use crate::rollout::simpool::{autonomy_pct, EpisodeOutcome};
 use bridge::wire::Family;
 use serde::{Deserialize, Serialize};
@@ -21,6 +24,74 @@ pub struct EvalRow {
     pub autonomy_pct: f64,
     pub policy_train_s: f64,
     pub episodes: Vec<EpisodeOutcome>,
+    /// The policy on held-out expert frames, open loop (none for the expert's own row).
+    #[serde(default)]
+    pub open_loop: Option<OpenLoop>,
+}
+
+/// How a policy acts on held-out frames that the expert drove, open loop: how far its action is
+/// from the expert's on the center camera, and how its action changes when it is shown another
+/// camera's image of the same moment instead: the correction it has learned for that
+/// displacement, beside the one the simulator declares (what the all-cameras labels carry).
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct OpenLoop {
+    pub frames: usize,
+    /// The dataset's cameras, in its order.
+    pub cameras: Vec<String>,
+    /// Root mean square of (policy − expert) on the center camera's frames, per action.
+    pub center_rmse: Vec<f64>,
+    /// Per camera, in the dataset's order: mean over frames of π(camera) − π(center), per action.
+    pub response: Vec<Vec<f64>>,
+    /// Per camera: the mean declared label correction, per action.
+    pub declared: Vec<Vec<f64>>,
+}
+
+impl OpenLoop {
+    /// Measures `policy` on every sample of `data` (the center camera is `center`).
+    pub fn measure(policy: &Policy, data: &Dataset, center: usize) -> Result<OpenLoop> {
+        let spec = data.spec();
+        let (n_cams, n_act) = (spec.n_cams(), spec.n_actions as usize);
+        let (w, h) = (spec.width as usize, spec.height as usize);
+        let mut sq = vec![0.0f64; n_act];
+        let mut response = vec![vec![0.0f64; n_act]; n_cams];
+        let mut declared = vec![vec![0.0f64; n_act]; n_cams];
+        let all: Vec<usize> = (0..data.len()).collect();
+        for batch in all.chunks(256) {
+            let act = |cam: usize| {
+                let imgs: Vec<&[u8]> = batch.iter().map(|&i| data.image(i, cam)).collect();
+                policy.act_resized(&imgs, w, h)
+            };
+            let at_center = act(center)?;
+            for (&i, a) in batch.iter().zip(&at_center) {
+                for (k, (p, e)) in a.iter().zip(data.action(i)).enumerate() {
+                    sq[k] += f64::from(p - e).powi(2);
+                }
+            }
+            for cam in (0..n_cams).filter(|&c| c != center) {
+                for ((&i, a), c) in batch.iter().zip(act(cam)?).zip(&at_center) {
+                    for k in 0..n_act {
+                        response[cam][k] += f64::from(a[k] - c[k]);
+                    }
+                    for (k, d) in data.label_correction(i, cam)?.iter().enumerate().take(n_act) {
+                        declared[cam][k] += f64::from(*d);
+                    }
+                }
+            }
+        }
+        let n = data.len().max(1) as f64;
+        let mean = |v: Vec<Vec<f64>>| -> Vec<Vec<f64>> {
+            v.into_iter()
+                .map(|r| r.into_iter().map(|x| x / n).collect())
+                .collect()
+        };
+        Ok(OpenLoop {
+            frames: data.len(),
+            cameras: spec.camera_names.clone(),
+            center_rmse: sq.into_iter().map(|x| (x / n).sqrt()).collect(),
+            response: mean(response),
+            declared: mean(declared),
+        })
+    }
 }
 
 impl EvalRow {
@@ -67,6 +138,7 @@ impl EvalRow {
             autonomy_pct: autonomy_pct(taken, elapsed),
             policy_train_s: train_s,
             episodes: eps.to_vec(),
+            open_loop: None,
         }
     }
 }
@@ -174,6 +246,36 @@ pub fn aggregate(results: &Results, family: Family) -> Vec<Aggregate> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The open-loop figures are the policy's own actions on those frames: recomputed here
+    /// sample by sample (and over more samples than one batch) they agree.
+    #[test]
+    fn open_loop_measures_the_policy_on_every_camera() {
+        let _g = crate::data::fixture::torch_lock();
+        tch::manual_seed(3);
+        let tmp = tempfile::tempdir().unwrap();
+        let ds = crate::data::fixture::dataset(tmp.path(), 300, 9);
+        let model = crate::data::fixture::test_model_cfg();
+        let p = Policy::new(&model, 1, "center", tch::Device::Cpu).unwrap();
+        let o = OpenLoop::measure(&p, &ds, 1).unwrap();
+        assert_eq!(o.frames, 300);
+        assert_eq!(o.cameras, ["left", "center", "right"]);
+        let one = |i: usize, cam: usize| f64::from(p.act(&[ds.image(i, cam)]).unwrap()[0][0]);
+        let n = ds.len() as f64;
+        let rmse = ((0..ds.len())
+            .map(|i| (one(i, 1) - f64::from(ds.action(i)[0])).powi(2))
+            .sum::<f64>()
+            / n)
+            .sqrt();
+        assert!((o.center_rmse[0] - rmse).abs() < 1e-4, "{o:?} vs {rmse}");
+        for (cam, declared) in [(0, 0.05), (2, -0.05)] {
+            let r = (0..ds.len()).map(|i| one(i, cam) - one(i, 1)).sum::<f64>() / n;
+            assert!((o.response[cam][0] - r).abs() < 1e-4, "{o:?}: camera {cam} {r}");
+            assert!((o.declared[cam][0] - declared).abs() < 1e-6, "{o:?}");
+        }
+        assert_eq!(o.response[1], [0.0]);
+        assert_eq!(o.declared[1], [0.0]);
+    }
 
     #[test]
     fn confidence_interval() {

@@ -54,6 +54,15 @@ pub fn dataset_name(family: Family, theme: &str) -> String {
     format!("{family}-{theme}")
 }
 
+/// Expert frames of `family` in `theme` on the held-out routes, every camera: never trained on,
+/// only measured on (open loop).
+pub fn heldout_dataset_name(family: Family, theme: &str) -> String {
+    format!("{family}-{theme}-heldout")
+}
+
+/// The name of the row where the simulators' own expert drives the held-out routes.
+pub const EXPERT_ROW: &str = "expert";
+
 /// The expert collection of dataset `name`, route by route: `collect/{name}/route-{seed}`.
 pub fn collect_prefix(dataset: &str) -> String {
     format!("collect/{dataset}/route-")

@@ -16,7 +16,7 @@ pub use params::learner_params;
 
 use crate::data::dataset::{write_atomic, Dataset, DatasetSpec, Sample};
 use crate::error::{IoContext, LearnerError, Result};
-use crate::experiment::evaluation::{EvalRow, ParamChangeRecord, Results};
+use crate::experiment::evaluation::{EvalRow, OpenLoop, ParamChangeRecord, Results};
 use crate::model::policy::Policy;
 use crate::model::RepresentationModel;
 use crate::rollout::simpool::{
@@ -103,6 +103,9 @@ struct SetupRun<'a> {
     cache: &'a EmbeddingCache,
     data: &'a Dataset,
     theme: &'a str,
+    /// Held-out expert frames for the open-loop measurement, and their center camera.
+    heldout: Option<&'a Dataset>,
+    center: usize,
 }
 
 /// A setup's DAgger data so far and the last policy trained (which drives the next rollout).
@@ -333,11 +336,26 @@ impl Experiment {
         theme: &str,
     ) -> Result<Dataset> {
         let name = keys::dataset_name(family, theme);
-        let mut ds = self.open_dataset(&name, family, pool).await?;
+        let (routes, steps) = (self.cfg.collect.routes.clone(), self.cfg.collect.steps);
+        self.collect_routes(pool, family, theme, &name, (&routes, steps))
+            .await
+    }
+
+    /// The expert driving `routes` for `steps` each in `theme`, every camera, into dataset
+    /// `name` (what an earlier invocation committed is kept).
+    async fn collect_routes(
+        &mut self,
+        pool: &mut SimPool,
+        family: Family,
+        theme: &str,
+        name: &str,
+        (routes, steps): (&[u64], u32),
+    ) -> Result<Dataset> {
+        let mut ds = self.open_dataset(name, family, pool).await?;
         let jobs: Vec<EpisodeJob> = route_jobs(
-            &keys::collect_prefix(&name),
-            &self.cfg.collect.routes,
-            self.cfg.collect.steps,
+            &keys::collect_prefix(name),
+            routes,
+            steps,
             theme,
             DriverMode::Expert,
             None,
@@ -413,10 +431,12 @@ impl Experiment {
         Ok(policy)
     }
 
+    /// The held-out routes driven by `policy`, or by the simulators' own expert when there is
+    /// none (under the same pushes).
     async fn evaluate(
         &mut self,
         pool: &mut SimPool,
-        policy: &mut Policy,
+        policy: Option<&mut Policy>,
         key: &str,
         theme: &str,
     ) -> Result<Vec<EpisodeOutcome>> {
@@ -435,7 +455,7 @@ impl Experiment {
                 j.disturbance = Some(pushes);
             }
         }
-        let mut out = self.run_jobs(pool, jobs, Some(policy), None).await?;
+        let mut out = self.run_jobs(pool, jobs, policy, None).await?;
         out.sort_by_key(|o| o.seed);
         Ok(out)
     }
@@ -454,6 +474,20 @@ impl Experiment {
         } else {
             None
         };
+        let heldout = if self.cfg.eval.open_loop {
+            let name = keys::heldout_dataset_name(family, &themes.policy);
+            let (routes, steps) = (self.cfg.eval.routes.clone(), self.cfg.eval.steps);
+            Some(
+                self.collect_routes(&mut pool, family, &themes.policy, &name, (&routes, steps))
+                    .await?,
+            )
+        } else {
+            None
+        };
+        let center = policy_data
+            .spec()
+            .camera_index(POLICY_CAMERA)
+            .ok_or_else(|| LearnerError::NotFound(format!("camera {POLICY_CAMERA}")))?;
         let rows = self.setup_rows(rep_data.is_some());
         let seeds = self.cfg.seeds.clone();
         for &seed in &seeds {
@@ -481,8 +515,14 @@ impl Experiment {
                     cache,
                     data: &policy_data,
                     theme: &themes.policy,
+                    heldout: heldout.as_ref(),
+                    center,
                 };
                 self.run_setup(&mut pool, &ctx).await?;
+            }
+            if self.cfg.eval.expert_row {
+                self.evaluate_expert(&mut pool, family, seed, &themes.policy)
+                    .await?;
             }
         }
         if pool.rejects.total() > 0 {
@@ -607,9 +647,14 @@ impl Experiment {
                 // The unit's final policy, for `equibridge drive` and export.
                 policy.save(&self.dir.join("models").join(ctx.unit.policy_dir()))?;
             }
-            let outcomes = self.evaluate(pool, &mut policy, &key, ctx.theme).await?;
+            let outcomes = self
+                .evaluate(pool, Some(&mut policy), &key, ctx.theme)
+                .await?;
             let (family, name, seed) = (ctx.unit.family, ctx.unit.setup.as_str(), ctx.unit.seed);
-            let row = EvalRow::from_outcomes(family, name, seed, it, &outcomes, train_s);
+            let mut row = EvalRow::from_outcomes(family, name, seed, it, &outcomes, train_s);
+            if let Some(h) = ctx.heldout {
+                row.open_loop = Some(OpenLoop::measure(&policy, h, ctx.center)?);
+            }
             let (fallback, steps) = row.fallback_steps();
             tracing::info!(family = %family, setup = name, seed, iteration = it, cte = row.mean_cte_m, interventions = row.interventions, autonomy = row.autonomy_pct, fallback, steps, "evaluated");
             if fallback > 0 {
@@ -618,6 +663,31 @@ impl Experiment {
             self.state.rows.insert(key, row);
             self.save_state()?;
             dagger.last_policy = Some(policy);
+        }
+        Ok(())
+    }
+
+    /// The simulators' own expert on the held-out routes under the same pushes, one row per
+    /// seed and DAgger iteration as the policies have (the expert is the same in each: the
+    /// repeats show the evaluation is deterministic).
+    async fn evaluate_expert(
+        &mut self,
+        pool: &mut SimPool,
+        family: Family,
+        seed: u64,
+        theme: &str,
+    ) -> Result<()> {
+        let unit = UnitKey::new(family, keys::EXPERT_ROW, seed);
+        for it in 0..=self.cfg.dagger.iterations {
+            let key = unit.row(it);
+            if self.state.rows.contains_key(&key) {
+                continue;
+            }
+            let outcomes = self.evaluate(pool, None, &key, theme).await?;
+            let row = EvalRow::from_outcomes(family, keys::EXPERT_ROW, seed, it, &outcomes, 0.0);
+            tracing::info!(family = %family, setup = keys::EXPERT_ROW, seed, iteration = it, cte = row.mean_cte_m, interventions = row.interventions, "evaluated");
+            self.state.rows.insert(key, row);
+            self.save_state()?;
         }
         Ok(())
     }

@@ -5,7 +5,7 @@ pub mod statistics;
 
 use crate::data::dataset::Dataset;
 use crate::error::{IoContext, LearnerError, Result};
-use crate::experiment::evaluation::{aggregate, Aggregate, EvalRow, Results};
+use crate::experiment::evaluation::{aggregate, Aggregate, EvalRow, OpenLoop, Results};
 use crate::experiment::keys::dataset_name;
 use crate::experiment::{representation_name, representation_path, ExperimentConfig};
 use crate::model::RepresentationModel;
@@ -123,6 +123,7 @@ pub fn write_report(
         family_tables(&mut md, results, &agg, *family);
         paired_section(&mut md, &stats, *family);
         dagger_table(&mut md, &agg);
+        open_loop_section(&mut md, results, *family);
         let _ = writeln!(md, "\n![cross-track error vs DAgger iteration](cte_{family}.png)\n\n![trajectories](trajectory_{family}.png)\n\n![reconstructions](reconstructions_{family}.png)\n");
         for (_, n) in family_notes.iter().filter(|(f, _)| f == family) {
             let _ = writeln!(md, "{n}\n");
@@ -220,6 +221,14 @@ fn family_tables(md: &mut String, results: &Results, agg: &[Aggregate], family: 
          held-out steps, every setup and iteration.{}",
         if fallback > 0 { " **These rows partly measure the expert.**" } else { "" }
     );
+    if agg.iter().any(|a| a.setup == crate::experiment::keys::EXPERT_ROW) {
+        let _ = writeln!(
+            md,
+            "
+`{}`: no policy; the simulators' own expert drives the same held-out routes and meets the same pushes.              It is what every row imitates, so its distance is the part of a row's error that imitation could still remove.",
+            crate::experiment::keys::EXPERT_ROW
+        );
+    }
 }
 
 /// Cross-track error (and interventions) of every setup at every DAgger iteration.
@@ -253,6 +262,86 @@ fn dagger_table(md: &mut String, agg: &[Aggregate]) {
                 .map(|a| format!("{} ({:.0} int.)", pm(a.cte, 2), a.interventions.0))
                 .unwrap_or_default();
             let _ = write!(md, " {cell} |");
+        }
+        let _ = writeln!(md);
+    }
+}
+
+/// A vector of per-action values, `⟨+0.012, −0.003⟩`.
+fn vector(v: &[f64]) -> String {
+    let parts: Vec<String> = v.iter().map(|x| format!("{x:+.4}")).collect();
+    format!("⟨{}⟩", parts.join(", "))
+}
+
+/// Each setup's policies on held-out expert frames, open loop (mean over seeds): the error
+/// against the expert on the center camera, and the correction learned for each other camera
+/// beside the declared one. It tells apart a policy that does not steer back from one that
+/// steers back by a different gain than its labels asked.
+fn open_loop_section(md: &mut String, results: &Results, family: Family) {
+    let rows: Vec<&EvalRow> = results
+        .rows
+        .iter()
+        .filter(|r| r.family == family && r.open_loop.is_some())
+        .collect();
+    let Some(first) = rows.iter().find_map(|r| r.open_loop.as_ref()) else {
+        return;
+    };
+    let cams: Vec<usize> = (0..first.cameras.len())
+        .filter(|&c| first.cameras[c] != crate::rollout::simpool::POLICY_CAMERA)
+        .collect();
+    let _ = writeln!(
+        md,
+        "
+### Open loop on held-out expert frames
+
+{} frames the expert drove on the held-out routes, every camera, never trained on.          Error: root mean square of policy − expert on the center camera. Response to a camera: the mean change of the policy's action when it          is shown that camera's image of the same moment instead of the center's, i.e. the correction it learned for that displacement;          the first row gives the corrections the simulators declared (the all-cameras labels).
+",
+        first.frames
+    );
+    let _ = write!(md, "| setup | iteration | seeds | error |");
+    for &c in &cams {
+        let _ = write!(md, " response to {} |", first.cameras[c]);
+    }
+    let _ = write!(md, "
+|---|---|---|---|");
+    for _ in &cams {
+        let _ = write!(md, "---|");
+    }
+    let _ = write!(md, "
+| declared | | | |");
+    for &c in &cams {
+        let _ = write!(md, " {} |", vector(&first.declared[c]));
+    }
+    let _ = writeln!(md);
+    let mut keys: Vec<(u32, &str)> = rows.iter().map(|r| (r.iteration, r.setup.as_str())).collect();
+    keys.dedup();
+    let mut seen = std::collections::BTreeSet::new();
+    for (it, setup) in keys {
+        if !seen.insert((it, setup)) {
+            continue;
+        }
+        let group: Vec<&OpenLoop> = rows
+            .iter()
+            .filter(|r| r.iteration == it && r.setup == setup)
+            .filter_map(|r| r.open_loop.as_ref())
+            .collect();
+        let mean = |f: &dyn Fn(&OpenLoop) -> Vec<f64>| -> Vec<f64> {
+            let mut acc = vec![0.0; f(group[0]).len()];
+            for o in &group {
+                for (a, v) in acc.iter_mut().zip(f(o)) {
+                    *a += v / group.len() as f64;
+                }
+            }
+            acc
+        };
+        let _ = write!(
+            md,
+            "| {setup} | {it} | {} | {} |",
+            group.len(),
+            vector(&mean(&|o| o.center_rmse.clone()))
+        );
+        for &c in &cams {
+            let _ = write!(md, " {} |", vector(&mean(&|o| o.response[c].clone())));
         }
         let _ = writeln!(md);
     }

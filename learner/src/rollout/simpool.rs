@@ -255,6 +255,9 @@ struct Pending {
     image: Option<Vec<u8>>,
     size: (usize, usize),
     push: Option<Push>,
+    /// The simulator's expert action for this frame: what a push is added to when no actor
+    /// drives (the expert reference row of an evaluation).
+    expert: Vec<f32>,
 }
 
 /// The jobs of one `run_jobs` call.
@@ -1132,6 +1135,11 @@ impl SimPool {
                 image: needs_policy.then(|| frame.rgb[h.center].to_vec()),
                 size: (b.image.width as usize, b.image.height as usize),
                 push,
+                expert: if push.is_some() {
+                    b.expert_action.clone()
+                } else {
+                    Vec::new()
+                },
             }));
         }
         h.strikes = 0;
@@ -1195,6 +1203,10 @@ impl SimPool {
                 continue;
             };
             if let Some(push) = p.push {
+                if v.is_empty() {
+                    // No actor: the expert drives, and meets the same push a policy would.
+                    v.clone_from(&p.expert);
+                }
                 disturbance::apply(&mut v, push, &handle.info.actions);
             }
             let a = Action {
