@@ -390,6 +390,8 @@ impl Experiment {
             let mut model =
                 RepresentationModel::new(&self.cfg.model, data.spec().n_cams(), self.device)?;
             model.load(&path)?;
+            // As training left it: the translation baseline on the representation's own data.
+            train::fit_translation_on(&mut model, data, None)?;
             return Ok(model);
         }
         train_representation_stage(&self.cfg, &self.dir, self.device, family, theme, seed, data)

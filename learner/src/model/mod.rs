@@ -716,6 +716,9 @@ pub struct RepresentationModel {
     pub decoder: Decoder,
     /// `n_cams * n_cams` entries, `None` on the diagonal.
     maps: Vec<Option<EquivariantMap>>,
+    /// The translation baseline, fitted on the data the learned maps were trained on (see
+    /// [`Self::fit_translation`]); not a trained variable, so not in [`Self::vs`].
+    translation: Option<TranslationMap>,
 }
 
 impl fmt::Debug for RepresentationModel {
@@ -759,7 +762,21 @@ impl RepresentationModel {
             encoder,
             decoder,
             maps,
+            translation: None,
         })
+    }
+
+    /// Fits the translation baseline to `z` (`[N, n_cams, D]`, this model's embeddings of the
+    /// data its maps were trained on). Fitted anywhere else, on the policy's own multi-camera
+    /// data for instance, it would know the shift of cameras the method assumes were never
+    /// mounted there, and stop being a baseline of the same information.
+    pub fn fit_translation(&mut self, z: &Tensor, center: usize) {
+        self.translation = Some(TranslationMap::fit(z, center));
+    }
+
+    /// The translation baseline, once [`Self::fit_translation`] ran.
+    pub fn translation(&self) -> Option<&TranslationMap> {
+        self.translation.as_ref()
     }
 
     pub fn device(&self) -> Device {

@@ -221,11 +221,20 @@ fn family_tables(md: &mut String, results: &Results, agg: &[Aggregate], family: 
          held-out steps, every setup and iteration.{}",
         if fallback > 0 { " **These rows partly measure the expert.**" } else { "" }
     );
+    if agg.iter().any(|a| a.setup == "translation-map") {
+        let _ = writeln!(
+            md,
+            "\n`translation-map`: M(Z) = Z + Δ_j with Δ_j the mean of Z_j − Z_c over the representation's own data (`{}`), \
+             the data its learned maps were trained on; the policy's multi-camera data are never used for it.",
+            th.representation
+        );
+    }
     if agg.iter().any(|a| a.setup == crate::experiment::keys::EXPERT_ROW) {
         let _ = writeln!(
             md,
             "
-`{}`: no policy; the simulators' own expert drives the same held-out routes and meets the same pushes.              It is what every row imitates, so its distance is the part of a row's error that imitation could still remove.",
+`{}`: no policy; the simulators' own expert drives the same held-out routes and meets the same pushes. \
+             It is what every row imitates, so its distance is the part of a row's error that imitation could still remove.",
             crate::experiment::keys::EXPERT_ROW
         );
     }
@@ -294,7 +303,10 @@ fn open_loop_section(md: &mut String, results: &Results, family: Family) {
         "
 ### Open loop on held-out expert frames
 
-{} frames the expert drove on the held-out routes, every camera, never trained on.          Error: root mean square of policy − expert on the center camera. Response to a camera: the mean change of the policy's action when it          is shown that camera's image of the same moment instead of the center's, i.e. the correction it learned for that displacement;          the first row gives the corrections the simulators declared (the all-cameras labels).
+{} frames the expert drove on the held-out routes, every camera, never trained on. \
+         Error: root mean square of policy − expert on the center camera. Response to a camera: the mean change of the policy's action when it \
+         is shown that camera's image of the same moment instead of the center's, i.e. the correction it learned for that displacement; \
+         the first row gives the corrections the simulators declared (the all-cameras labels).
 ",
         first.frames
     );
@@ -313,18 +325,17 @@ fn open_loop_section(md: &mut String, results: &Results, family: Family) {
         let _ = write!(md, " {} |", vector(&first.declared[c]));
     }
     let _ = writeln!(md);
-    let mut keys: Vec<(u32, &str)> = rows.iter().map(|r| (r.iteration, r.setup.as_str())).collect();
-    keys.dedup();
-    let mut seen = std::collections::BTreeSet::new();
-    for (it, setup) in keys {
-        if !seen.insert((it, setup)) {
-            continue;
-        }
+    // In the tables' order: setups as configured, iterations in turn.
+    let agg = aggregate(results, family);
+    for (it, setup) in agg.iter().map(|a| (a.iteration, a.setup.as_str())) {
         let group: Vec<&OpenLoop> = rows
             .iter()
             .filter(|r| r.iteration == it && r.setup == setup)
             .filter_map(|r| r.open_loop.as_ref())
             .collect();
+        if group.is_empty() {
+            continue;
+        }
         let mean = |f: &dyn Fn(&OpenLoop) -> Vec<f64>| -> Vec<f64> {
             let mut acc = vec![0.0; f(group[0]).len()];
             for o in &group {

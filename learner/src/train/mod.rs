@@ -445,7 +445,31 @@ pub fn train_representation(
     }
     let mut model = init_representation(&cfg.model, cfg.train.seed, dataset, device)?;
     let report = train_representation_model(&mut model, cfg, dataset, indices, ckpt_dir)?;
+    fit_translation_on(&mut model, dataset, indices)?;
     Ok((model, report))
+}
+
+/// Fits `model`'s translation baseline on its own training data (`indices` of `dataset`, or all
+/// of it), out of the camera the policies look through; a dataset without that camera has no
+/// translation baseline.
+pub fn fit_translation_on(
+    model: &mut RepresentationModel,
+    dataset: &Dataset,
+    indices: Option<&[usize]>,
+) -> Result<()> {
+    let Some(c) = dataset
+        .spec()
+        .camera_index(crate::rollout::simpool::POLICY_CAMERA)
+    else {
+        return Ok(());
+    };
+    let all: Vec<usize> = match indices {
+        Some(i) => i.to_vec(),
+        None => (0..dataset.len()).collect(),
+    };
+    let z = EmbeddingCache::compute(model, dataset, &all, 256, true)?.z;
+    model.fit_translation(&z, c);
+    Ok(())
 }
 
 /// A representation model as training starts it: weights drawn after `tch::manual_seed(seed)`,

@@ -22,7 +22,7 @@
 
 use crate::data::dataset::Dataset;
 use crate::error::{LearnerError, Result};
-use crate::model::{EmbeddingMap, RandomMap, RepresentationModel, TranslationMap};
+use crate::model::{EmbeddingMap, RandomMap, RepresentationModel};
 use crate::train::progress;
 use serde::{Deserialize, Serialize};
 use std::fmt;
@@ -361,8 +361,14 @@ pub fn build_policy_data(
             mapped(&r, &mut zs, &mut acts, &mut src)?
         }
         Setup::TranslationMap => {
-            let t = TranslationMap::fit(&z, c);
-            mapped(&t, &mut zs, &mut acts, &mut src)?
+            let t = model.translation().ok_or_else(|| {
+                LearnerError::Config(
+                    "translation-map: the representation's translation map was never fitted \
+                     (RepresentationModel::fit_translation, on the representation's own data)"
+                        .into(),
+                )
+            })?;
+            mapped(t, &mut zs, &mut acts, &mut src)?
         }
         Setup::AllCameras => {
             for &j in &others {
@@ -421,12 +427,27 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let ds = fixture::dataset(dir.path(), 12, 3);
         tch::manual_seed(0);
-        let m = RepresentationModel::new(&fixture::test_model_cfg(), 3, Device::Cpu).unwrap();
+        let mut m = RepresentationModel::new(&fixture::test_model_cfg(), 3, Device::Cpu).unwrap();
         let all: Vec<usize> = (0..12).collect();
         let cache = EmbeddingCache::compute(&m, &ds, &all, 5, true).unwrap();
         assert_eq!(cache.z.size(), vec![12, 3, m.cfg.embedding()]);
         let cfg = SetupConfig::default();
         let sub: Vec<usize> = (2..8).collect();
+        // Without its translation fitted, the representation refuses the translation setup
+        // rather than fit one on the policy's data.
+        let e = build_policy_data(&Setup::TranslationMap, &m, &ds, &cache, Some(&sub), &cfg)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("never fitted"), "{e}");
+        // Fitted on other data (samples 8..12 only), its shift is that data's, not the
+        // policy rows' own.
+        let other = cache.z.narrow(0, 8, 4);
+        m.fit_translation(&other, 1);
+        let t = build_policy_data(&Setup::TranslationMap, &m, &ds, &cache, Some(&sub), &cfg)
+            .unwrap();
+        let shift = (other.select(1, 0) - other.select(1, 1)).mean_dim(0, false, Kind::Float);
+        let want = cache.z.get(2).get(1) + &shift;
+        assert!(t.z.get(6).allclose(&want, 1e-5, 1e-6, false));
         for s in Setup::all() {
             let d = build_policy_data(&s, &m, &ds, &cache, Some(&sub), &cfg).unwrap();
             let rows = if s == Setup::Center { 6 } else { 18 };
