@@ -117,11 +117,12 @@ fn a_learner_runs_on_the_example_simulators() {
         assert!(!eps.is_empty(), "{setup}: no evaluation episode");
         assert!(row["mean_cte_m"].as_f64().unwrap().is_finite());
     }
-    // Both simulators served the collection: the dataset names them.
+    // Both simulators served the collection: the dataset names them (the held-out frames of
+    // the open-loop measurement are a dataset of their own, a few episodes only).
     let data = std::fs::read_dir(run_dir.join("data"))
         .unwrap()
         .map(|e| e.unwrap().path())
-        .find(|p| p.is_dir())
+        .find(|p| p.is_dir() && !p.to_string_lossy().ends_with("-heldout"))
         .expect("a dataset directory");
     let (ok, info) = dataset_cmd("info", &data);
     assert!(ok, "{info}");

@@ -140,7 +140,11 @@ fn assert_expert_row_and_open_loop(r: &serde_json::Value, run_dir: &Path, report
         assert_eq!(declared[1][0].as_f64(), Some(0.0), "{o}");
         assert!(declared[2][0].as_f64().unwrap() < 0.0, "{o}");
         assert_eq!(o["response"][1][0].as_f64(), Some(0.0), "{o}");
-        for v in [&o["response"][0][0], &o["response"][2][0], &o["center_rmse"][0]] {
+        for v in [
+            &o["response"][0][0],
+            &o["response"][2][0],
+            &o["center_rmse"][0],
+        ] {
             assert!(v.as_f64().is_some_and(f64::is_finite), "{o}");
         }
     }
@@ -342,8 +346,8 @@ fn learner_killed_mid_run_resumes_with_its_dataset_intact() {
         "{report}"
     );
     assert_eq!(
-        collected_before, 4,
-        "both themes' two routes were collected before the kill"
+        collected_before, 5,
+        "both themes' two routes and the held-out route were collected before the kill"
     );
     // The expert datasets hold exactly the collected episodes: 2 routes × 61 bundles each.
     let r = r["config"]["collect"]["steps"].as_u64().unwrap() + 1;

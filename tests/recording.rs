@@ -250,14 +250,21 @@ fn a_recorded_run_replays_into_the_same_datasets() {
             String::from_utf8_lossy(&out.stderr)
         );
         assert!(out.status.success(), "{said}");
-        assert!(said.contains("equal: 82 samples"), "{said}");
+        // Two routes of 40 steps collected; the held-out route's 30 steps for the open loop.
+        let n = if a.to_string_lossy().ends_with("-heldout") {
+            31
+        } else {
+            82
+        };
+        assert!(said.contains(&format!("equal: {n} samples")), "{said}");
         let (_, info) = dataset_cmd("info", b);
         assert!(info.contains("replay-0"), "{info}");
     }
     let results: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(run2.join("results.json")).unwrap()).unwrap();
     let rows = results["rows"].as_array().unwrap();
-    assert_eq!(rows.len(), 2, "{results}");
+    // center, equivariant and the expert's own row.
+    assert_eq!(rows.len(), 3, "{results}");
     for r in rows {
         assert!(r["mean_cte_m"].as_f64().unwrap().is_finite(), "{r}");
     }

@@ -72,7 +72,12 @@ impl OpenLoop {
                     for k in 0..n_act {
                         response[cam][k] += f64::from(a[k] - c[k]);
                     }
-                    for (k, d) in data.label_correction(i, cam)?.iter().enumerate().take(n_act) {
+                    for (k, d) in data
+                        .label_correction(i, cam)?
+                        .iter()
+                        .enumerate()
+                        .take(n_act)
+                    {
                         declared[cam][k] += f64::from(*d);
                     }
                 }
@@ -270,7 +275,10 @@ mod tests {
         assert!((o.center_rmse[0] - rmse).abs() < 1e-4, "{o:?} vs {rmse}");
         for (cam, declared) in [(0, 0.05), (2, -0.05)] {
             let r = (0..ds.len()).map(|i| one(i, cam) - one(i, 1)).sum::<f64>() / n;
-            assert!((o.response[cam][0] - r).abs() < 1e-4, "{o:?}: camera {cam} {r}");
+            assert!(
+                (o.response[cam][0] - r).abs() < 1e-4,
+                "{o:?}: camera {cam} {r}"
+            );
             assert!((o.declared[cam][0] - declared).abs() < 1e-6, "{o:?}");
         }
         assert_eq!(o.response[1], [0.0]);

@@ -229,7 +229,10 @@ fn family_tables(md: &mut String, results: &Results, agg: &[Aggregate], family: 
             th.representation
         );
     }
-    if agg.iter().any(|a| a.setup == crate::experiment::keys::EXPERT_ROW) {
+    if agg
+        .iter()
+        .any(|a| a.setup == crate::experiment::keys::EXPERT_ROW)
+    {
         let _ = writeln!(
             md,
             "
@@ -314,13 +317,19 @@ fn open_loop_section(md: &mut String, results: &Results, family: Family) {
     for &c in &cams {
         let _ = write!(md, " response to {} |", first.cameras[c]);
     }
-    let _ = write!(md, "
-|---|---|---|---|");
+    let _ = write!(
+        md,
+        "
+|---|---|---|---|"
+    );
     for _ in &cams {
         let _ = write!(md, "---|");
     }
-    let _ = write!(md, "
-| declared | | | |");
+    let _ = write!(
+        md,
+        "
+| declared | | | |"
+    );
     for &c in &cams {
         let _ = write!(md, " {} |", vector(&first.declared[c]));
     }

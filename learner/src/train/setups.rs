@@ -443,8 +443,8 @@ mod tests {
         // policy rows' own.
         let other = cache.z.narrow(0, 8, 4);
         m.fit_translation(&other, 1);
-        let t = build_policy_data(&Setup::TranslationMap, &m, &ds, &cache, Some(&sub), &cfg)
-            .unwrap();
+        let t =
+            build_policy_data(&Setup::TranslationMap, &m, &ds, &cache, Some(&sub), &cfg).unwrap();
         let shift = (other.select(1, 0) - other.select(1, 1)).mean_dim(0, false, Kind::Float);
         let want = cache.z.get(2).get(1) + &shift;
         assert!(t.z.get(6).allclose(&want, 1e-5, 1e-6, false));

@@ -90,7 +90,8 @@ def test_rust_learner_runs_an_experiment_on_the_adapter(adapter: str) -> None:
         results = json.loads((run_dir / "results.json").read_text())
         rows = results["rows"]
         setups = {r["setup"] for r in rows}
-        expected = {"center", "equivariant"} | ({"equivariant-in-dist"} if rep_theme != policy_theme else set())
+        # The adapter's own expert drives the held-out route too (the `expert` row).
+        expected = {"center", "equivariant", "expert"} | ({"equivariant-in-dist"} if rep_theme != policy_theme else set())
         assert setups == expected, setups
         for r in rows:
             assert r["family"] == family
