@@ -152,6 +152,23 @@ fn assert_expert_row_and_open_loop(r: &serde_json::Value, run_dir: &Path, report
         report.contains("### Open loop on held-out expert frames"),
         "{report}"
     );
+    // The rural maps, learned and translation, measured on the urban data: both side cameras.
+    let transfer = r["map_transfer"].as_array().unwrap();
+    for map in ["learned", "translation"] {
+        let got: Vec<&serde_json::Value> = transfer.iter().filter(|m| m["map"] == map).collect();
+        assert_eq!(got.len(), 2, "{map}: {transfer:?}");
+        for m in got {
+            assert_eq!(m["fitted_in"], "rural");
+            assert_eq!(m["measured_in"], "urban");
+            assert!(
+                m["ratio"]
+                    .as_f64()
+                    .is_some_and(|x| x.is_finite() && x > 0.0),
+                "{m}"
+            );
+        }
+    }
+    assert!(report.contains("(shift ratio"), "{report}");
     assert!(report.contains("| expert |"), "{report}");
 }
 

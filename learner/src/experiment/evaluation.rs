@@ -157,6 +157,24 @@ pub struct ParamChangeRecord {
     pub elapsed_s: f64,
 }
 
+/// How well maps fitted in the representation's theme predict the camera shifts of the
+/// policy's theme, on the policy data's own embeddings (the out-of-distribution question: do
+/// the maps carry over?).
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct MapTransfer {
+    pub family: Family,
+    /// Where the maps were fitted, and where they are measured.
+    pub fitted_in: String,
+    pub measured_in: String,
+    /// `learned` or `translation`.
+    pub map: String,
+    pub camera: String,
+    /// `‖M(Z_c) − Z_j‖² / ‖Z_c − Z_j‖²` (1: no better than predicting no change).
+    pub ratio: f64,
+    /// Mean cosine between the predicted and the real shift.
+    pub cos: f64,
+}
+
 /// Everything `results.json` holds.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct Results {
@@ -167,6 +185,9 @@ pub struct Results {
     /// Simulators the run stopped using, and why.
     #[serde(default)]
     pub quarantined: Vec<crate::rollout::simpool::Quarantined>,
+    /// The out-of-distribution maps on the policy's theme (none when both themes are one).
+    #[serde(default)]
+    pub map_transfer: Vec<MapTransfer>,
 }
 
 /// Mean and 95% half-interval of `xs` (0 for a single value).
@@ -354,6 +375,7 @@ mod tests {
             rows,
             param_changes: Vec::new(),
             quarantined: Vec::new(),
+            map_transfer: Vec::new(),
         };
         let agg = aggregate(&results, Family::Ground);
         assert_eq!(agg.len(), 1);

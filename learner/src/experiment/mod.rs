@@ -16,7 +16,7 @@ pub use params::learner_params;
 
 use crate::data::dataset::{write_atomic, Dataset, DatasetSpec, Sample};
 use crate::error::{IoContext, LearnerError, Result};
-use crate::experiment::evaluation::{EvalRow, OpenLoop, ParamChangeRecord, Results};
+use crate::experiment::evaluation::{EvalRow, MapTransfer, OpenLoop, ParamChangeRecord, Results};
 use crate::model::policy::Policy;
 use crate::model::RepresentationModel;
 use crate::rollout::simpool::{
@@ -54,6 +54,9 @@ struct State {
     /// Simulators the run stopped using, and why (the latest record per simulator and family).
     #[serde(default)]
     quarantined: Vec<Quarantined>,
+    /// Out-of-distribution maps measured on the policy theme's data, once per representation.
+    #[serde(default)]
+    map_transfer: Vec<MapTransfer>,
 }
 
 /// A running experiment.
@@ -604,12 +607,33 @@ impl Experiment {
         ) {
             // The maps were fitted in another theme: how far do they carry into this one?
             let z = ood_cache.z.to_device(ood.device());
-            let agreement = agreement_lines(
-                &crate::model::losses::shift_agreement(&ood, &z, c),
-                &policy_data.spec().camera_names,
-            );
+            let names = &policy_data.spec().camera_names;
+            let learned = crate::model::losses::shift_agreement(&ood, &z, c);
+            let agreement = agreement_lines(&learned, names);
             tracing::info!(family = %family, theme = %themes.policy, ?agreement,
                 "out-of-distribution maps from the center camera, on the policy's data");
+            let mut measured = vec![("learned", learned)];
+            if let Some(t) = ood.translation() {
+                measured.push((
+                    "translation",
+                    crate::model::losses::shift_agreement(t, &z, c),
+                ));
+            }
+            self.state.map_transfer.retain(|m| m.family != family);
+            for (map, agreements) in measured {
+                self.state
+                    .map_transfer
+                    .extend(agreements.iter().map(|a| MapTransfer {
+                        family,
+                        fitted_in: themes.representation.clone(),
+                        measured_in: themes.policy.clone(),
+                        map: map.to_string(),
+                        camera: names[a.to].clone(),
+                        ratio: a.ratio,
+                        cos: a.cos,
+                    }));
+            }
+            self.save_state()?;
         }
         let in_dist = if needs_in_dist {
             let m = self.representation(family, &themes.policy, rep_seed, policy_data)?;
@@ -774,6 +798,7 @@ impl Experiment {
             rows: self.state.rows.values().cloned().collect(),
             param_changes: self.state.param_changes.clone(),
             quarantined: self.state.quarantined.clone(),
+            map_transfer: self.state.map_transfer.clone(),
         }
     }
 

@@ -221,6 +221,30 @@ fn family_tables(md: &mut String, results: &Results, agg: &[Aggregate], family: 
          held-out steps, every setup and iteration.{}",
         if fallback > 0 { " **These rows partly measure the expert.**" } else { "" }
     );
+    let transfer: Vec<_> = results
+        .map_transfer
+        .iter()
+        .filter(|m| m.family == family)
+        .collect();
+    if !transfer.is_empty() {
+        let cell = |map: &str| -> String {
+            let v: Vec<String> = transfer
+                .iter()
+                .filter(|m| m.map == map)
+                .map(|m| format!("{} {:.2}", m.camera, m.ratio))
+                .collect();
+            v.join(", ")
+        };
+        let _ = writeln!(
+            md,
+            "\nThe maps fitted in `{}`, on the embeddings of the policy's theme `{}` (shift ratio ‖M(Z_c) − Z_j‖² / ‖Z_c − Z_j‖²; \
+             1: no better than predicting no change): learned {}; translation {}.",
+            th.representation,
+            th.policy,
+            cell("learned"),
+            cell("translation")
+        );
+    }
     if agg.iter().any(|a| a.setup == "translation-map") {
         let _ = writeln!(
             md,
@@ -483,18 +507,20 @@ fn paired_section(md: &mut String, stats: &crate::report::statistics::Statistics
         if !g.share.is_finite() {
             let _ = writeln!(
                 md,
-                "\nIteration {}: all-cameras is not closer to the path than center on these {} episodes, so there is no \
+                "\nIteration {}: {} is not closer to the path than center on these {} episodes, so there is no \
                  gap for equivariant to close (the share is undefined).",
-                g.iteration, g.episodes
+                g.iteration, g.upper, g.episodes
             );
             continue;
         }
-        let _ = writeln!(
+        let _ =
+            writeln!(
             md,
-            "\nIteration {}: equivariant closes {:.0} % of the center → all-cameras cross-track error gap \
+            "\nIteration {}: equivariant closes {:.0} % of the center → {} cross-track error gap \
              (95 % interval [{:.0} %, {:.0} %], {} episodes over {} seeds{}).",
             g.iteration,
             100.0 * g.share,
+            g.upper,
             100.0 * g.lo,
             100.0 * g.hi,
             g.episodes,
@@ -887,6 +913,35 @@ mod tests {
     use super::*;
     use crate::report::statistics::tests::{results, row};
     use crate::rollout::simpool::{QuarantineKind, Quarantined};
+
+    #[test]
+    fn the_report_gives_how_the_maps_carry_into_the_policy_theme() {
+        let mut r = results(vec![row("center", 0, &[0.4, 0.5])]);
+        r.config.families = vec![Family::Ground];
+        for (map, camera, ratio) in [
+            ("learned", "left", 0.66),
+            ("learned", "right", 1.83),
+            ("translation", "left", 0.3),
+            ("translation", "right", 0.41),
+        ] {
+            r.map_transfer
+                .push(crate::experiment::evaluation::MapTransfer {
+                    family: Family::Ground,
+                    fitted_in: "rural".into(),
+                    measured_in: "urban".into(),
+                    map: map.into(),
+                    camera: camera.into(),
+                    ratio,
+                    cos: 0.5,
+                });
+        }
+        let dir = tempfile::tempdir().unwrap();
+        let md = write_report(dir.path(), &r, &[], &[]).unwrap();
+        assert!(
+            md.contains("learned left 0.66, right 1.83; translation left 0.30, right 0.41."),
+            "{md}"
+        );
+    }
 
     #[test]
     fn the_report_says_how_many_steps_the_expert_drove_and_who_was_quarantined() {

@@ -60,6 +60,10 @@ impl PairedDifference {
 /// `(cte_center − cte_equivariant) / (cte_center − cte_all)`.
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 pub struct GapClosed {
+    /// The gap's upper end: [`UPPER`] (the measure), or the expert's own row (what
+    /// every setup imitates; where all-cameras is no better than center, the only gap left).
+    #[serde(default = "upper_default")]
+    pub upper: String,
     pub family: Family,
     pub iteration: u32,
     pub seeds: usize,
@@ -69,6 +73,10 @@ pub struct GapClosed {
     pub hi: f64,
     /// Resamples where the gap was not positive (the share is undefined there); left out.
     pub undefined_resamples: usize,
+}
+
+fn upper_default() -> String {
+    UPPER.to_string()
 }
 
 /// Everything [`compute`] finds, written into `results.json`.
@@ -193,8 +201,10 @@ pub fn compute(results: &Results, resamples: usize, seed: u64) -> Statistics {
         if subject != SUBJECT {
             continue;
         }
-        if let Some(g) = gap_closed(&all, su, *family, *it, resamples, &mut rng) {
-            stats.gap_closed.push(g);
+        for upper in [UPPER, crate::experiment::keys::EXPERT_ROW] {
+            if let Some(g) = gap_closed(&all, su, (*family, *it, upper), resamples, &mut rng) {
+                stats.gap_closed.push(g);
+            }
         }
     }
     stats
@@ -231,17 +241,16 @@ fn paired(
     })
 }
 
-/// The share of the center → all-cameras gap `subject` closes at iteration `it` of `family`.
+/// The share of the center → `upper` gap `subject` closes at iteration `it` of `family`.
 fn gap_closed(
     all: &BTreeMap<(Family, String, u32), Units>,
     subject: &Units,
-    family: Family,
-    it: u32,
+    (family, it, upper_name): (Family, u32, &str),
     resamples: usize,
     rng: &mut ChaCha8Rng,
 ) -> Option<GapClosed> {
     let lower = all.get(&(family, LOWER.to_string(), it))?;
-    let upper = all.get(&(family, UPPER.to_string(), it))?;
+    let upper = all.get(&(family, upper_name.to_string(), it))?;
     let groups = shared(&[subject, lower, upper]);
     let n: usize = groups.iter().map(|g| g.1.len()).sum();
     if n == 0 {
@@ -265,6 +274,7 @@ fn gap_closed(
         .collect();
     let (lo, hi) = interval(draws);
     Some(GapClosed {
+        upper: upper_name.to_string(),
         family,
         iteration: it,
         seeds: groups.len(),
@@ -312,6 +322,7 @@ pub(crate) mod tests {
             rows,
             param_changes: Vec::new(),
             quarantined: Vec::new(),
+            map_transfer: Vec::new(),
         }
     }
 
@@ -335,6 +346,11 @@ pub(crate) mod tests {
                 seed,
                 &base.iter().map(|c| c - 0.2).collect::<Vec<_>>(),
             ));
+            rows.push(row(
+                "expert",
+                seed,
+                &base.iter().map(|c| c - 0.25).collect::<Vec<_>>(),
+            ));
         }
         let s = compute(&results(rows), 500, 1);
         let d = s.paired.iter().find(|p| p.other == "center").unwrap();
@@ -344,11 +360,16 @@ pub(crate) mod tests {
         );
         assert!(d.separated());
         let g = &s.gap_closed[0];
+        assert_eq!(g.upper, "all-cameras");
         assert!(
             (g.share - 0.5).abs() < 1e-9 && (g.lo - 0.5).abs() < 1e-9,
             "{g:?}"
         );
         assert_eq!(g.undefined_resamples, 0);
+        // The gap to the expert's own row: 0.1 of 0.25.
+        let g = &s.gap_closed[1];
+        assert_eq!(g.upper, "expert");
+        assert!((g.share - 0.4).abs() < 1e-9, "{g:?}");
     }
 
     #[test]
