@@ -91,7 +91,9 @@ def test_rust_learner_runs_an_experiment_on_the_adapter(adapter: str) -> None:
         rows = results["rows"]
         setups = {r["setup"] for r in rows}
         # The adapter's own expert drives the held-out route too (the `expert` row).
-        expected = {"center", "equivariant", "expert"} | ({"equivariant-in-dist"} if rep_theme != policy_theme else set())
+        expected = {"center", "equivariant", "expert"}
+        if rep_theme != policy_theme:
+            expected.add("equivariant-in-dist")
         assert setups == expected, setups
         for r in rows:
             assert r["family"] == family
