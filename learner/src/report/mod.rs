@@ -259,8 +259,7 @@ fn family_tables(md: &mut String, results: &Results, agg: &[Aggregate], family: 
     {
         let _ = writeln!(
             md,
-            "
-`{}`: no policy; the simulators' own expert drives the same held-out routes and meets the same pushes. \
+            "\n`{}`: no policy; the simulators' own expert drives the same held-out routes and meets the same pushes. \
              It is what every row imitates, so its distance is the part of a row's error that imitation could still remove.",
             crate::experiment::keys::EXPERT_ROW
         );
@@ -327,33 +326,21 @@ fn open_loop_section(md: &mut String, results: &Results, family: Family) {
         .collect();
     let _ = writeln!(
         md,
-        "
-### Open loop on held-out expert frames
-
-{} frames the expert drove on the held-out routes, every camera, never trained on. \
+        "\n### Open loop on held-out expert frames\n\n{} frames the expert drove on the held-out routes, every camera, never trained on. \
          Error: root mean square of policy − expert on the center camera. Response to a camera: the mean change of the policy's action when it \
          is shown that camera's image of the same moment instead of the center's, i.e. the correction it learned for that displacement; \
-         the first row gives the corrections the simulators declared (the all-cameras labels).
-",
+         the first row gives the corrections the simulators declared (the all-cameras labels).\n",
         first.frames
     );
     let _ = write!(md, "| setup | iteration | seeds | error |");
     for &c in &cams {
         let _ = write!(md, " response to {} |", first.cameras[c]);
     }
-    let _ = write!(
-        md,
-        "
-|---|---|---|---|"
-    );
+    let _ = write!(md, "\n|---|---|---|---|");
     for _ in &cams {
         let _ = write!(md, "---|");
     }
-    let _ = write!(
-        md,
-        "
-| declared | | | |"
-    );
+    let _ = write!(md, "\n| declared | | | |");
     for &c in &cams {
         let _ = write!(md, " {} |", vector(&first.declared[c]));
     }
