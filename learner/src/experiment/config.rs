@@ -133,6 +133,20 @@ pub struct RepresentationSection {
     pub loss: LossWeights,
     /// The second stage that fits the maps out of the center camera to the frozen encoder.
     pub map_fit: MapFitConfig,
+    /// How the maps fitted in the representation's theme are applied to the policy theme's
+    /// embeddings.
+    pub align: MapAlignment,
+}
+
+/// How maps fitted on one theme's embeddings are used on another's.
+#[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq, Eq, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum MapAlignment {
+    /// As fitted (the paper).
+    #[default]
+    None,
+    /// Through [`crate::model::AlignedMap`], with the policy theme's center-camera moments.
+    CenterMoments,
 }
 
 /// How the embedded simulators are started (ignored with `--external`).

@@ -10,7 +10,7 @@ mod params;
 
 pub use config::ExperimentConfig;
 
-use config::FamilyThemes;
+use config::{FamilyThemes, MapAlignment};
 use keys::UnitKey;
 pub use params::learner_params;
 
@@ -413,12 +413,30 @@ impl Experiment {
         };
         pc.train.seed = seed;
         pc.setup.seed = seed;
+        // The policy theme's own expert data (the first part) places its embeddings; DAgger's
+        // data, gathered by the policies being trained, do not define the theme.
+        let target = match self.cfg.representation.align {
+            MapAlignment::None => None,
+            MapAlignment::CenterMoments => Some(setups::camera_moments(
+                parts[0].1,
+                parts[0].0,
+                &pc.setup.center_camera,
+            )?),
+        };
         let mut zs = Vec::new();
         let mut acts = Vec::new();
         let mut sample = Vec::new();
         let mut offset = 0usize;
         for (ds, cache) in parts {
-            let d: PolicyData = setups::build_policy_data(setup, repr, ds, cache, None, &pc.setup)?;
+            let d: PolicyData = setups::build_policy_data(
+                setup,
+                repr,
+                ds,
+                cache,
+                None,
+                &pc.setup,
+                target.as_ref(),
+            )?;
             zs.push(d.z);
             acts.push(d.actions);
             sample.extend(d.sample.iter().map(|s| s + offset));
@@ -618,6 +636,21 @@ impl Experiment {
                     "translation",
                     crate::model::losses::shift_agreement(t, &z, c),
                 ));
+            }
+            // Both again carried by the center camera's moments (`representation.align`),
+            // whichever the policies use, so the report shows what the alignment changes.
+            if let (Some(source), Some(t)) = (ood.center_moments(), ood.translation()) {
+                let target = crate::model::EmbeddingMoments::fit(&z.select(1, c as i64));
+                let maps: [(&str, &dyn crate::model::EmbeddingMap); 2] =
+                    [("learned-aligned", &ood), ("translation-aligned", t)];
+                for (name, inner) in maps {
+                    let a = crate::model::AlignedMap {
+                        inner,
+                        source,
+                        target: &target,
+                    };
+                    measured.push((name, crate::model::losses::shift_agreement(&a, &z, c)));
+                }
             }
             self.state.map_transfer.retain(|m| m.family != family);
             for (map, agreements) in measured {

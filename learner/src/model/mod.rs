@@ -598,6 +598,49 @@ impl EmbeddingMap for TranslationMap {
     }
 }
 
+/// Per-dimension mean and spread of one camera's embeddings `[N, D]` over a dataset: how a
+/// theme places the embeddings, measurable from the center camera alone.
+#[derive(Debug)]
+pub struct EmbeddingMoments {
+    pub mean: Tensor,
+    pub std: Tensor,
+}
+
+impl EmbeddingMoments {
+    pub fn fit(z: &Tensor) -> Self {
+        tch::no_grad(|| Self {
+            mean: z.mean_dim(0, false, Kind::Float),
+            // A dimension constant over the data would divide by zero when standardised.
+            std: z
+                .std_dim(0i64, false, false)
+                .clamp_min(1e-6)
+                .to_kind(Kind::Float),
+        })
+    }
+}
+
+/// A map fitted in one theme, used in another by matching the center camera's embedding
+/// moments: an embedding of the target theme is standardised with the target's moments and
+/// placed at the source's, mapped there, and the prediction brought back the same way. It needs
+/// nothing of the target theme but its center camera, the one camera the method assumes was
+/// mounted there; where source and target moments are equal it is the map itself.
+pub struct AlignedMap<'a> {
+    pub inner: &'a dyn EmbeddingMap,
+    pub source: &'a EmbeddingMoments,
+    pub target: &'a EmbeddingMoments,
+}
+
+impl EmbeddingMap for AlignedMap<'_> {
+    fn map(&self, z: &Tensor, from: usize, to: usize) -> Tensor {
+        let d = z.device();
+        let (ms, ss) = (self.source.mean.to_device(d), self.source.std.to_device(d));
+        let (mt, st) = (self.target.mean.to_device(d), self.target.std.to_device(d));
+        let at_source = (z - &mt) / &st * &ss + &ms;
+        let p = self.inner.map(&at_source, from, to);
+        (p - ms) / ss * st + mt
+    }
+}
+
 /// The policy MLP π: D → 100 → 50 → 10 → n_actions (ReLU between, linear output), between a
 /// fixed centring of its input and a fixed scaling of its output. Both are statistics saved
 /// with the weights, never trained.
@@ -719,6 +762,8 @@ pub struct RepresentationModel {
     /// The translation baseline, fitted on the data the learned maps were trained on (see
     /// [`Self::fit_translation`]); not a trained variable, so not in [`Self::vs`].
     translation: Option<TranslationMap>,
+    /// The center camera's embedding moments on that same data, for [`AlignedMap`].
+    center_moments: Option<EmbeddingMoments>,
 }
 
 impl fmt::Debug for RepresentationModel {
@@ -763,6 +808,7 @@ impl RepresentationModel {
             decoder,
             maps,
             translation: None,
+            center_moments: None,
         })
     }
 
@@ -770,13 +816,21 @@ impl RepresentationModel {
     /// data its maps were trained on). Fitted anywhere else, on the policy's own multi-camera
     /// data for instance, it would know the shift of cameras the method assumes were never
     /// mounted there, and stop being a baseline of the same information.
+    /// The center camera's embedding moments on the same data are kept with it.
     pub fn fit_translation(&mut self, z: &Tensor, center: usize) {
         self.translation = Some(TranslationMap::fit(z, center));
+        self.center_moments = Some(EmbeddingMoments::fit(&z.select(1, center as i64)));
     }
 
     /// The translation baseline, once [`Self::fit_translation`] ran.
     pub fn translation(&self) -> Option<&TranslationMap> {
         self.translation.as_ref()
+    }
+
+    /// The center camera's embedding moments on the representation's own data, once
+    /// [`Self::fit_translation`] ran.
+    pub fn center_moments(&self) -> Option<&EmbeddingMoments> {
+        self.center_moments.as_ref()
     }
 
     pub fn device(&self) -> Device {
@@ -1000,5 +1054,38 @@ mod tests {
             1e-6,
             false
         ));
+    }
+
+    #[test]
+    fn an_aligned_map_carries_a_shift_by_the_center_moments() {
+        let _g = crate::data::fixture::torch_lock();
+        // Source embeddings: mean 1, spread 2 per dimension (unbiased=false: values 1 ± 2).
+        let src = Tensor::from_slice(&[-1f32, -1., 3., 3.]).view([2, 2]);
+        // Target: mean (10, 0), spread (4, 1).
+        let tgt = Tensor::from_slice(&[6f32, -1., 14., 1.]).view([2, 2]);
+        let (ms, mt) = (EmbeddingMoments::fit(&src), EmbeddingMoments::fit(&tgt));
+        assert!(ms
+            .std
+            .allclose(&Tensor::from_slice(&[2f32, 2.]), 1e-6, 1e-6, false));
+        let zz = Tensor::from_slice(&[0f32, 0., 1., 1., 2., 2.]).view([1, 3, 2]);
+        let t = TranslationMap::fit(&zz, 1); // Δ_right = (1, 1)
+        let z = Tensor::from_slice(&[10f32, 0.]).view([1, 2]);
+        let a = AlignedMap {
+            inner: &t,
+            source: &ms,
+            target: &mt,
+        };
+        // The shift is scaled by target/source spread per dimension: (1·4/2, 1·1/2).
+        let want = Tensor::from_slice(&[12f32, 0.5]).view([1, 2]);
+        assert!(a.map(&z, 1, 2).allclose(&want, 1e-5, 1e-5, false));
+        // Equal moments: the map itself.
+        let same = AlignedMap {
+            inner: &t,
+            source: &ms,
+            target: &ms,
+        };
+        assert!(same
+            .map(&z, 1, 2)
+            .allclose(&t.map(&z, 1, 2), 1e-5, 1e-5, false));
     }
 }

@@ -175,6 +175,15 @@ fn header_section(md: &mut String, results: &Results, notes: &[String]) {
             fit.epochs, fit.adam.lr
         );
     }
+    if c.representation.align == crate::experiment::config::MapAlignment::CenterMoments {
+        let _ = writeln!(
+            md,
+            "Not in the paper: the maps fitted in the representation's theme (learned and translation) were applied to the \
+             policy theme's embeddings through its center camera's embedding moments (`representation.align = \"center-moments\"`): \
+             standardised with the policy theme's per-dimension mean and spread, placed at the representation theme's, mapped, \
+             and brought back. Only the center camera of the policy theme is used.\n"
+        );
+    }
     for n in notes {
         let _ = writeln!(md, "{n}\n");
     }
@@ -244,6 +253,19 @@ fn family_tables(md: &mut String, results: &Results, agg: &[Aggregate], family: 
             cell("learned"),
             cell("translation")
         );
+        if transfer.iter().any(|m| m.map == "learned-aligned") {
+            let used = results.config.representation.align
+                == crate::experiment::config::MapAlignment::CenterMoments;
+            let _ = writeln!(
+                md,
+                "Carried by the center camera's embedding moments (`representation.align = \"center-moments\"`, \
+                 the target's moments from the policy theme's center camera alone; {} by this run's policies): \
+                 learned {}; translation {}.",
+                if used { "used" } else { "not used" },
+                cell("learned-aligned"),
+                cell("translation-aligned")
+            );
+        }
     }
     if agg.iter().any(|a| a.setup == "translation-map") {
         let _ = writeln!(
@@ -910,6 +932,10 @@ mod tests {
             ("learned", "right", 1.83),
             ("translation", "left", 0.3),
             ("translation", "right", 0.41),
+            ("learned-aligned", "left", 0.2),
+            ("learned-aligned", "right", 0.25),
+            ("translation-aligned", "left", 0.5),
+            ("translation-aligned", "right", 0.6),
         ] {
             r.map_transfer
                 .push(crate::experiment::evaluation::MapTransfer {
@@ -926,6 +952,12 @@ mod tests {
         let md = write_report(dir.path(), &r, &[], &[]).unwrap();
         assert!(
             md.contains("learned left 0.66, right 1.83; translation left 0.30, right 0.41."),
+            "{md}"
+        );
+        assert!(
+            md.contains(
+                "not used by this run's policies): learned left 0.20, right 0.25; translation left 0.50, right 0.60."
+            ),
             "{md}"
         );
     }

@@ -833,7 +833,7 @@ pub fn train_policy(
             &owned
         }
     };
-    let data = setups::build_policy_data(setup, repr, dataset, cache, indices, &cfg.setup)?;
+    let data = setups::build_policy_data(setup, repr, dataset, cache, indices, &cfg.setup, None)?;
     tch::manual_seed(cfg.train.seed as i64);
     let mut policy =
         Policy::from_representation(repr, &dataset.action_ranges()?, &setup.to_string())?;

@@ -18,11 +18,15 @@
 //!   embeddings once per dataset; it is deterministic for a given seed.
 //! - `random-map`: like equivariant with a fixed random linear map per camera pair.
 //! - `translation-map`: like equivariant with `M_{c→j}(Z) = Z + Δ_j`, `Δ_j` the mean of
-//!   `Z_j − Z_c` over the setup's samples (the policy training set).
+//!   `Z_j − Z_c` over the representation's own data (where the learned maps were fitted).
+//!
+//! With a target's center-camera moments given ([`build_policy_data`]'s `align`), the learned
+//! and the translation maps, both fitted in the representation's theme, are applied through
+//! [`AlignedMap`]; the random map, fitted nowhere, is not.
 
 use crate::data::dataset::Dataset;
 use crate::error::{LearnerError, Result};
-use crate::model::{EmbeddingMap, RandomMap, RepresentationModel};
+use crate::model::{AlignedMap, EmbeddingMap, EmbeddingMoments, RandomMap, RepresentationModel};
 use crate::train::progress;
 use serde::{Deserialize, Serialize};
 use std::fmt;
@@ -263,6 +267,19 @@ fn cache_rows(cache: &EmbeddingCache, indices: Option<&[usize]>) -> Result<(Vec<
     })
 }
 
+/// The embedding moments of `camera` over every sample of `cache` (a dataset's).
+pub fn camera_moments(
+    cache: &EmbeddingCache,
+    dataset: &Dataset,
+    camera: &str,
+) -> Result<EmbeddingMoments> {
+    let c = dataset
+        .spec()
+        .camera_index(camera)
+        .ok_or_else(|| LearnerError::NotFound(format!("camera {camera:?} in the dataset")))?;
+    Ok(EmbeddingMoments::fit(&cache.z.select(1, c as i64)))
+}
+
 /// The center camera's embeddings of `samples` re-encoded from images with Gaussian pixel
 /// noise of `sigma`, one tensor per copy (`cfg.noise_copies`, default one per other camera, so
 /// the noise rows have as many samples as the augmented ones), seeded from `cfg.seed` and σ.
@@ -295,7 +312,8 @@ fn noisy_copies(
 }
 
 /// Builds the pairs of `setup` for `indices` (default: all samples of `cache`), which must all be
-/// in `cache`.
+/// in `cache`. `align`: the center-camera embedding moments of the policy's theme, to carry the
+/// representation's fitted maps there ([`AlignedMap`]); `None` applies them as fitted.
 pub fn build_policy_data(
     setup: &Setup,
     model: &RepresentationModel,
@@ -303,6 +321,7 @@ pub fn build_policy_data(
     cache: &EmbeddingCache,
     indices: Option<&[usize]>,
     cfg: &SetupConfig,
+    align: Option<&EmbeddingMoments>,
 ) -> Result<PolicyData> {
     let n_cams = dataset.spec().n_cams();
     let na = dataset.spec().n_actions as i64;
@@ -348,9 +367,34 @@ pub fn build_policy_data(
         Ok(())
     };
 
+    let fitted = |map: &dyn EmbeddingMap,
+                  zs: &mut Vec<Tensor>,
+                  acts: &mut Vec<Tensor>,
+                  src: &mut Vec<usize>|
+     -> Result<()> {
+        match align {
+            None => mapped(map, zs, acts, src),
+            Some(target) => {
+                let source = model.center_moments().ok_or_else(|| {
+                    LearnerError::Config(
+                        "aligned maps: the representation's center-camera moments were never \
+                         fitted (RepresentationModel::fit_translation)"
+                            .into(),
+                    )
+                })?;
+                let a = AlignedMap {
+                    inner: map,
+                    source,
+                    target,
+                };
+                mapped(&a, zs, acts, src)
+            }
+        }
+    };
+
     match setup {
         Setup::Center => {}
-        Setup::Equivariant => mapped(model, &mut zs, &mut acts, &mut src)?,
+        Setup::Equivariant => fitted(model, &mut zs, &mut acts, &mut src)?,
         Setup::RandomMap => {
             let r = RandomMap::new(
                 n_cams,
@@ -368,7 +412,7 @@ pub fn build_policy_data(
                         .into(),
                 )
             })?;
-            mapped(t, &mut zs, &mut acts, &mut src)?
+            fitted(t, &mut zs, &mut acts, &mut src)?
         }
         Setup::AllCameras => {
             for &j in &others {
@@ -435,21 +479,80 @@ mod tests {
         let sub: Vec<usize> = (2..8).collect();
         // Without its translation fitted, the representation refuses the translation setup
         // rather than fit one on the policy's data.
-        let e = build_policy_data(&Setup::TranslationMap, &m, &ds, &cache, Some(&sub), &cfg)
-            .unwrap_err()
-            .to_string();
+        let e = build_policy_data(
+            &Setup::TranslationMap,
+            &m,
+            &ds,
+            &cache,
+            Some(&sub),
+            &cfg,
+            None,
+        )
+        .unwrap_err()
+        .to_string();
         assert!(e.contains("never fitted"), "{e}");
         // Fitted on other data (samples 8..12 only), its shift is that data's, not the
         // policy rows' own.
         let other = cache.z.narrow(0, 8, 4);
         m.fit_translation(&other, 1);
-        let t =
-            build_policy_data(&Setup::TranslationMap, &m, &ds, &cache, Some(&sub), &cfg).unwrap();
+        let t = build_policy_data(
+            &Setup::TranslationMap,
+            &m,
+            &ds,
+            &cache,
+            Some(&sub),
+            &cfg,
+            None,
+        )
+        .unwrap();
         let shift = (other.select(1, 0) - other.select(1, 1)).mean_dim(0, false, Kind::Float);
         let want = cache.z.get(2).get(1) + &shift;
         assert!(t.z.get(6).allclose(&want, 1e-5, 1e-6, false));
+        // Aligned to the moments it was fitted with, the map is unchanged; to another theme's,
+        // the fitted maps move and the random map, fitted nowhere, does not.
+        let own = EmbeddingMoments::fit(&other.select(1, 1));
+        let same = build_policy_data(
+            &Setup::TranslationMap,
+            &m,
+            &ds,
+            &cache,
+            Some(&sub),
+            &cfg,
+            Some(&own),
+        )
+        .unwrap();
+        assert!(same.z.allclose(&t.z, 1e-4, 1e-5, false));
+        let elsewhere = EmbeddingMoments {
+            mean: &own.mean + 1.0,
+            std: &own.std * 2.0,
+        };
+        // The learned maps start as the identity, which any alignment leaves as it is: move
+        // them off it first.
+        tch::no_grad(|| {
+            for (name, mut v) in m.vs.variables() {
+                if name.starts_with("maps.") {
+                    let _ = v.f_add_(&(v.randn_like() * 0.1)).unwrap();
+                }
+            }
+        });
+        for s in [Setup::TranslationMap, Setup::Equivariant, Setup::RandomMap] {
+            let plain = build_policy_data(&s, &m, &ds, &cache, Some(&sub), &cfg, None).unwrap();
+            let moved =
+                build_policy_data(&s, &m, &ds, &cache, Some(&sub), &cfg, Some(&elsewhere)).unwrap();
+            let changed =
+                !moved
+                    .z
+                    .narrow(0, 6, 12)
+                    .allclose(&plain.z.narrow(0, 6, 12), 1e-4, 1e-5, false);
+            assert_eq!(changed, s != Setup::RandomMap, "{s}");
+            // The center rows are the real embeddings either way.
+            assert!(
+                moved.z.narrow(0, 0, 6).equal(&plain.z.narrow(0, 0, 6)),
+                "{s}"
+            );
+        }
         for s in Setup::all() {
-            let d = build_policy_data(&s, &m, &ds, &cache, Some(&sub), &cfg).unwrap();
+            let d = build_policy_data(&s, &m, &ds, &cache, Some(&sub), &cfg, None).unwrap();
             let rows = if s == Setup::Center { 6 } else { 18 };
             assert_eq!(d.len(), rows, "{s}");
             assert_eq!(d.z.size(), vec![rows as i64, m.cfg.embedding()]);
@@ -473,11 +576,12 @@ mod tests {
             }
         }
         // all-cameras uses the real side embeddings.
-        let d = build_policy_data(&Setup::AllCameras, &m, &ds, &cache, Some(&sub), &cfg).unwrap();
+        let d =
+            build_policy_data(&Setup::AllCameras, &m, &ds, &cache, Some(&sub), &cfg, None).unwrap();
         assert!(d.z.get(6).equal(&cache.z.get(2).get(0)));
         // Deterministic noise.
-        let n1 = build_policy_data(&Setup::Noise(0.1), &m, &ds, &cache, None, &cfg).unwrap();
-        let n2 = build_policy_data(&Setup::Noise(0.1), &m, &ds, &cache, None, &cfg).unwrap();
+        let n1 = build_policy_data(&Setup::Noise(0.1), &m, &ds, &cache, None, &cfg, None).unwrap();
+        let n2 = build_policy_data(&Setup::Noise(0.1), &m, &ds, &cache, None, &cfg, None).unwrap();
         assert!(n1.z.equal(&n2.z));
         assert!(!n1.z.get(12).equal(&n1.z.get(0)));
     }
