@@ -477,50 +477,27 @@ mod tests {
         assert_eq!(cache.z.size(), vec![12, 3, m.cfg.embedding()]);
         let cfg = SetupConfig::default();
         let sub: Vec<usize> = (2..8).collect();
+        let build = |s: &Setup, m: &RepresentationModel, align: Option<&EmbeddingMoments>| {
+            build_policy_data(s, m, &ds, &cache, Some(&sub), &cfg, align)
+        };
         // Without its translation fitted, the representation refuses the translation setup
         // rather than fit one on the policy's data.
-        let e = build_policy_data(
-            &Setup::TranslationMap,
-            &m,
-            &ds,
-            &cache,
-            Some(&sub),
-            &cfg,
-            None,
-        )
-        .unwrap_err()
-        .to_string();
+        let e = build(&Setup::TranslationMap, &m, None)
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("never fitted"), "{e}");
         // Fitted on other data (samples 8..12 only), its shift is that data's, not the
         // policy rows' own.
         let other = cache.z.narrow(0, 8, 4);
         m.fit_translation(&other, 1);
-        let t = build_policy_data(
-            &Setup::TranslationMap,
-            &m,
-            &ds,
-            &cache,
-            Some(&sub),
-            &cfg,
-            None,
-        )
-        .unwrap();
+        let t = build(&Setup::TranslationMap, &m, None).unwrap();
         let shift = (other.select(1, 0) - other.select(1, 1)).mean_dim(0, false, Kind::Float);
         let want = cache.z.get(2).get(1) + &shift;
         assert!(t.z.get(6).allclose(&want, 1e-5, 1e-6, false));
         // Aligned to the moments it was fitted with, the map is unchanged; to another theme's,
         // the fitted maps move and the random map, fitted nowhere, does not.
         let own = EmbeddingMoments::fit(&other.select(1, 1));
-        let same = build_policy_data(
-            &Setup::TranslationMap,
-            &m,
-            &ds,
-            &cache,
-            Some(&sub),
-            &cfg,
-            Some(&own),
-        )
-        .unwrap();
+        let same = build(&Setup::TranslationMap, &m, Some(&own)).unwrap();
         assert!(same.z.allclose(&t.z, 1e-4, 1e-5, false));
         let elsewhere = EmbeddingMoments {
             mean: &own.mean + 1.0,
@@ -536,14 +513,10 @@ mod tests {
             }
         });
         for s in [Setup::TranslationMap, Setup::Equivariant, Setup::RandomMap] {
-            let plain = build_policy_data(&s, &m, &ds, &cache, Some(&sub), &cfg, None).unwrap();
-            let moved =
-                build_policy_data(&s, &m, &ds, &cache, Some(&sub), &cfg, Some(&elsewhere)).unwrap();
-            let changed =
-                !moved
-                    .z
-                    .narrow(0, 6, 12)
-                    .allclose(&plain.z.narrow(0, 6, 12), 1e-4, 1e-5, false);
+            let plain = build(&s, &m, None).unwrap();
+            let moved = build(&s, &m, Some(&elsewhere)).unwrap();
+            let side = |d: &PolicyData| d.z.narrow(0, 6, 12);
+            let changed = !side(&moved).allclose(&side(&plain), 1e-4, 1e-5, false);
             assert_eq!(changed, s != Setup::RandomMap, "{s}");
             // The center rows are the real embeddings either way.
             assert!(
@@ -552,7 +525,7 @@ mod tests {
             );
         }
         for s in Setup::all() {
-            let d = build_policy_data(&s, &m, &ds, &cache, Some(&sub), &cfg, None).unwrap();
+            let d = build(&s, &m, None).unwrap();
             let rows = if s == Setup::Center { 6 } else { 18 };
             assert_eq!(d.len(), rows, "{s}");
             assert_eq!(d.z.size(), vec![rows as i64, m.cfg.embedding()]);
@@ -576,8 +549,7 @@ mod tests {
             }
         }
         // all-cameras uses the real side embeddings.
-        let d =
-            build_policy_data(&Setup::AllCameras, &m, &ds, &cache, Some(&sub), &cfg, None).unwrap();
+        let d = build(&Setup::AllCameras, &m, None).unwrap();
         assert!(d.z.get(6).equal(&cache.z.get(2).get(0)));
         // Deterministic noise.
         let n1 = build_policy_data(&Setup::Noise(0.1), &m, &ds, &cache, None, &cfg, None).unwrap();
