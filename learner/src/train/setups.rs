@@ -311,6 +311,30 @@ fn noisy_copies(
         .collect()
 }
 
+/// `map`, fitted in `model`'s theme, carried into the policy theme by `align` ([`AlignedMap`]);
+/// `None` without `align`.
+fn carried<'a>(
+    map: &'a dyn EmbeddingMap,
+    model: &'a RepresentationModel,
+    align: Option<&'a EmbeddingMoments>,
+) -> Result<Option<AlignedMap<'a>>> {
+    let Some(target) = align else {
+        return Ok(None);
+    };
+    let source = model.center_moments().ok_or_else(|| {
+        LearnerError::Config(
+            "aligned maps: the representation's center-camera moments were never fitted \
+             (RepresentationModel::fit_translation)"
+                .into(),
+        )
+    })?;
+    Ok(Some(AlignedMap {
+        inner: map,
+        source,
+        target,
+    }))
+}
+
 /// Builds the pairs of `setup` for `indices` (default: all samples of `cache`), which must all be
 /// in `cache`. `align`: the center-camera embedding moments of the policy's theme, to carry the
 /// representation's fitted maps there ([`AlignedMap`]); `None` applies them as fitted.
@@ -348,11 +372,19 @@ pub fn build_policy_data(
     )];
     let mut src: Vec<usize> = samples.clone();
 
+    // `fitted`: a map fitted in the representation's theme, which `align` carries.
     let mapped = |map: &dyn EmbeddingMap,
+                  fitted: bool,
                   zs: &mut Vec<Tensor>,
                   acts: &mut Vec<Tensor>,
                   src: &mut Vec<usize>|
      -> Result<()> {
+        let aligned = if fitted {
+            carried(map, model, align)?
+        } else {
+            None
+        };
+        let map: &dyn EmbeddingMap = aligned.as_ref().map_or(map, |a| a);
         let dev = model.device();
         for &j in &others {
             let p = tch::no_grad(|| map.map(&zc.to_device(dev), c, j).to_device(Device::Cpu));
@@ -367,34 +399,9 @@ pub fn build_policy_data(
         Ok(())
     };
 
-    let fitted = |map: &dyn EmbeddingMap,
-                  zs: &mut Vec<Tensor>,
-                  acts: &mut Vec<Tensor>,
-                  src: &mut Vec<usize>|
-     -> Result<()> {
-        match align {
-            None => mapped(map, zs, acts, src),
-            Some(target) => {
-                let source = model.center_moments().ok_or_else(|| {
-                    LearnerError::Config(
-                        "aligned maps: the representation's center-camera moments were never \
-                         fitted (RepresentationModel::fit_translation)"
-                            .into(),
-                    )
-                })?;
-                let a = AlignedMap {
-                    inner: map,
-                    source,
-                    target,
-                };
-                mapped(&a, zs, acts, src)
-            }
-        }
-    };
-
     match setup {
         Setup::Center => {}
-        Setup::Equivariant => fitted(model, &mut zs, &mut acts, &mut src)?,
+        Setup::Equivariant => mapped(model, true, &mut zs, &mut acts, &mut src)?,
         Setup::RandomMap => {
             let r = RandomMap::new(
                 n_cams,
@@ -402,7 +409,7 @@ pub fn build_policy_data(
                 cfg.seed ^ 0x5EED,
                 model.device(),
             );
-            mapped(&r, &mut zs, &mut acts, &mut src)?
+            mapped(&r, false, &mut zs, &mut acts, &mut src)?
         }
         Setup::TranslationMap => {
             let t = model.translation().ok_or_else(|| {
@@ -412,7 +419,7 @@ pub fn build_policy_data(
                         .into(),
                 )
             })?;
-            fitted(t, &mut zs, &mut acts, &mut src)?
+            mapped(t, true, &mut zs, &mut acts, &mut src)?
         }
         Setup::AllCameras => {
             for &j in &others {
