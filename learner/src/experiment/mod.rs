@@ -639,17 +639,14 @@ impl Experiment {
             }
             // Both again carried by the center camera's moments (`representation.align`),
             // whichever the policies use, so the report shows what the alignment changes.
-            if let (Some(source), Some(t)) = (ood.center_moments(), ood.translation()) {
-                let target = crate::model::EmbeddingMoments::fit(&z.select(1, c as i64));
+            if let Some(t) = ood.translation() {
+                let target = setups::camera_moments(&ood_cache, policy_data, POLICY_CAMERA)?;
                 let maps: [(&str, &dyn crate::model::EmbeddingMap); 2] =
                     [("learned-aligned", &ood), ("translation-aligned", t)];
                 for (name, inner) in maps {
-                    let a = crate::model::AlignedMap {
-                        inner,
-                        source,
-                        target: &target,
-                    };
-                    measured.push((name, crate::model::losses::shift_agreement(&a, &z, c)));
+                    if let Some(a) = setups::carried(inner, &ood, Some(&target))? {
+                        measured.push((name, crate::model::losses::shift_agreement(&a, &z, c)));
+                    }
                 }
             }
             self.state.map_transfer.retain(|m| m.family != family);

@@ -313,7 +313,7 @@ fn noisy_copies(
 
 /// `map`, fitted in `model`'s theme, carried into the policy theme by `align` ([`AlignedMap`]);
 /// `None` without `align`.
-fn carried<'a>(
+pub(crate) fn carried<'a>(
     map: &'a dyn EmbeddingMap,
     model: &'a RepresentationModel,
     align: Option<&'a EmbeddingMoments>,
