@@ -42,9 +42,9 @@ pub enum Fault {
 /// A ground simulator description like the built-in one's (3 cameras, one steering action).
 pub fn ground_info(id: &str, fault: Fault, width: u32, height: u32) -> SimInfo {
     let mut cams: Vec<(&str, f32, f32)> = vec![
-        ("left", 0.25, 0.0158),
+        ("left", 0.25, 0.0633),
         ("center", 0.0, 0.0),
-        ("right", -0.25, -0.0158),
+        ("right", -0.25, -0.0633),
     ];
     if fault == Fault::WrongRig {
         cams.remove(0);

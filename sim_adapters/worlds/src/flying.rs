@@ -5,7 +5,7 @@ use crate::render::{render_rig, render_rig_some, Camera, Scene, VehiclePose};
 use crate::rig::default_rig;
 use crate::scenery::{flying_scene, Theme};
 use crate::track::{wrap_angle, Projection, Trail3};
-use crate::vehicle::{build_cameras, gaussian, track_curvature};
+use crate::vehicle::{build_cameras, gaussian, track_curvature, Tracker};
 use bridge::wire::{ActionSpec, CameraInfo, Family, ImageEncoding, ImageSpec, Pose, VehicleState};
 use glam::{Vec2, Vec3};
 use rand::SeedableRng;
@@ -30,10 +30,18 @@ pub const OFF_COURSE_DISTANCE: f32 = 2.5;
 
 const THEMES: [&str; 2] = ["park", "city"];
 
+/// The flyer's lateral tracker: ω ≈ 0.9 rad/s, ζ ≈ 1.1. Its vertical correction (climb_law)
+/// is what the flying side cameras mostly teach; the lateral one is 0.004 rad per step for a
+/// 0.5 m camera.
+pub const TRACKER: Tracker = Tracker {
+    omega: 0.9,
+    heading_rate: 2.0,
+};
+
 /// The expert's yaw law: δyaw per step (rad, clockwise +) for a vehicle `lateral` m right of
 /// the trail, `heading_error` rad off its heading, where it curves by `kref` 1/m.
 pub fn yaw_law(speed: f32, lateral: f32, heading_error: f32, kref: f32) -> f32 {
-    let kappa = track_curvature(speed, lateral, heading_error, kref);
+    let kappa = track_curvature(TRACKER, speed, lateral, heading_error, kref);
     (-kappa * speed * DT).clamp(-MAX_DYAW, MAX_DYAW)
 }
 

@@ -5,7 +5,7 @@ use crate::render::{render_rig, render_rig_some, Camera, Scene, VehiclePose};
 use crate::rig::default_rig;
 use crate::scenery::{ground_scene, Theme};
 use crate::track::{wrap_angle, Projection, RoadTrack, LANE_WIDTH};
-use crate::vehicle::{build_cameras, gaussian, track_curvature};
+use crate::vehicle::{build_cameras, gaussian, track_curvature, Tracker};
 use bridge::wire::{ActionSpec, CameraInfo, Family, ImageEncoding, ImageSpec, Pose, VehicleState};
 use glam::Vec2;
 use rand::SeedableRng;
@@ -26,11 +26,23 @@ pub const HFOV_DEG: f32 = 65.0;
 /// The paper's label correction of the left camera (the right one gets the opposite).
 pub const PAPER_SIDE_CORRECTION: f32 = 0.05;
 
+/// The car's lane keeper: critically damped at ω = 1.8 rad/s, so its steering changes by
+/// ω²/(v²·MAX_CURVATURE) = 0.253 of the range per metre of lateral offset at 8 m/s and by
+/// 2.25 per radian of heading error. At ω = 0.9 (until 2026-12-21, the flyer's tracker) it
+/// answered an offset almost only through the heading (0.063 per metre), a 0.25 m side camera
+/// was declared 0.0158, and imitating that weak lateral loop left every policy drifting: the
+/// policies that learned it from real side cameras were the worst (README, Results).
+pub const TRACKER: Tracker = Tracker {
+    omega: 1.8,
+    heading_rate: 3.6,
+};
+
 /// The expert's steering law: normalised steering (+ = right) for a vehicle `lateral` m right of
 /// the lane centre, `heading_error` rad off the lane's heading, where the lane curves by
 /// `kref` 1/m.
 pub fn steering_law(speed: f32, lateral: f32, heading_error: f32, kref: f32) -> f32 {
-    (-track_curvature(speed, lateral, heading_error, kref) / MAX_CURVATURE).clamp(-1.0, 1.0)
+    (-track_curvature(TRACKER, speed, lateral, heading_error, kref) / MAX_CURVATURE)
+        .clamp(-1.0, 1.0)
 }
 
 /// Label correction of a camera `y` m left of the vehicle's axis (see [`LabelSource`]).

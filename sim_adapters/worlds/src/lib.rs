@@ -18,3 +18,4 @@ pub use ground::GroundSim;
 pub use rig::{builtin, default_rig, default_speed};
 pub use scenery::Theme;
 pub use snapshot::write_rig_snapshot;
+pub use vehicle::Tracker;
