@@ -72,6 +72,12 @@ pub fn scene(rng: &mut ChaCha8Rng) -> (Vec<u8>, f32) {
 
 /// A dataset of `n` fixture samples in `dir` (3 cameras, left +0.05, center 0, right −0.05).
 pub fn dataset(dir: &Path, n: usize, seed: u64) -> Dataset {
+    dataset_with(dir, n, seed, |v| v)
+}
+
+/// Like [`dataset`], every pixel value passed through `pixel`: another "theme" of the same
+/// scenes.
+pub fn dataset_with(dir: &Path, n: usize, seed: u64, pixel: fn(u8) -> u8) -> Dataset {
     let spec = DatasetSpec {
         camera_names: vec!["left".into(), "center".into(), "right".into()],
         height: H as u32,
@@ -88,7 +94,8 @@ pub fn dataset(dir: &Path, n: usize, seed: u64) -> Dataset {
     .expect("register");
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     for k in 0..n {
-        let (images, a) = scene(&mut rng);
+        let (mut images, a) = scene(&mut rng);
+        images.iter_mut().for_each(|v| *v = pixel(*v));
         ds.append(Sample {
             images,
             expert_action: vec![a],

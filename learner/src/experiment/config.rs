@@ -136,6 +136,11 @@ pub struct RepresentationSection {
     /// How the maps fitted in the representation's theme are applied to the policy theme's
     /// embeddings.
     pub align: MapAlignment,
+    /// Weight of L_rc on the policy theme's center-camera images, added to the loss of a
+    /// representation trained in another theme (0, the default: the paper, which trains it on
+    /// its own theme alone). Only the center camera: the policy theme's side cameras stay
+    /// unseen, as the out-of-distribution rows assume.
+    pub policy_theme_rc: f64,
 }
 
 /// How maps fitted on one theme's embeddings are used on another's.
@@ -380,6 +385,12 @@ impl ExperimentConfig {
             .disturbance
             .validate("eval.disturbance")
             .map_err(LearnerError::Config)?;
+        let w = self.representation.policy_theme_rc;
+        if !(w.is_finite() && w >= 0.0) {
+            return Err(LearnerError::Config(format!(
+                "representation.policy_theme_rc = {w}: must be a finite weight >= 0"
+            )));
+        }
         if !(0.0..=1.0).contains(&self.dagger.beta) {
             return Err(LearnerError::Config("dagger.beta must be in [0, 1]".into()));
         }
@@ -444,6 +455,11 @@ mod tests {
         assert!(ExperimentConfig::load(None, &["eval.routes=[1]".into()]).is_err());
         assert!(ExperimentConfig::load(None, &["setups=[\"bogus\"]".into()]).is_err());
         assert!(ExperimentConfig::load(None, &["nonsense=1".into()]).is_err());
+        let w = |v: &str| {
+            ExperimentConfig::load(None, &[format!("representation.policy_theme_rc={v}")])
+        };
+        assert!(w("-0.5").is_err() && w("nan").is_err());
+        assert_eq!(w("0.5").unwrap().representation.policy_theme_rc, 0.5);
         // One field of a table neither the defaults' file nor the preset spells out.
         let c2 =
             ExperimentConfig::load(None, &["themes.flying.representation=city".into()]).unwrap();

@@ -385,11 +385,12 @@ impl Experiment {
         family: Family,
         theme: &str,
         seed: u64,
-        data: &Dataset,
+        data: train::RepresentationData<'_>,
     ) -> Result<RepresentationModel> {
         self.apply_params(&format!("representation {family}/{theme}/seed {seed}"))?;
         let path = representation_path(&self.dir, family, theme, seed);
         if path.exists() {
+            let data = data.dataset;
             let mut model =
                 RepresentationModel::new(&self.cfg.model, data.spec().n_cams(), self.device)?;
             model.load(&path)?;
@@ -612,8 +613,21 @@ impl Experiment {
         needs_in_dist: bool,
     ) -> Result<SeedModels> {
         let ood = match rep_data {
-            Some(d) => self.representation(family, &themes.representation, rep_seed, d)?,
-            None => self.representation(family, &themes.policy, rep_seed, policy_data)?,
+            Some(dataset) => {
+                let weight = self.cfg.representation.policy_theme_rc;
+                let theme_rc = policy_data
+                    .spec()
+                    .camera_index(POLICY_CAMERA)
+                    .filter(|_| weight > 0.0)
+                    .map(|camera| train::ThemeRc {
+                        dataset: policy_data,
+                        camera,
+                        weight,
+                    });
+                let data = train::RepresentationData { dataset, theme_rc };
+                self.representation(family, &themes.representation, rep_seed, data)?
+            }
+            None => self.representation(family, &themes.policy, rep_seed, policy_data.into())?,
         };
         let all: Vec<usize> = (0..policy_data.len()).collect();
         let ood_cache = EmbeddingCache::compute(&ood, policy_data, &all, 256, true)?;
@@ -666,7 +680,7 @@ impl Experiment {
             self.save_state()?;
         }
         let in_dist = if needs_in_dist {
-            let m = self.representation(family, &themes.policy, rep_seed, policy_data)?;
+            let m = self.representation(family, &themes.policy, rep_seed, policy_data.into())?;
             let c = EmbeddingCache::compute(&m, policy_data, &all, 256, true)?;
             Some((m, c))
         } else {
@@ -844,15 +858,17 @@ impl Experiment {
 /// checkpoints under `dir`), measures it before and after ([`diagnostics`]), fits its maps when
 /// `representation.map_fit` asks for it, and writes the diagnostics and the map fit's report
 /// under `dir/models/` next to the model ([`representation_path`]).
-pub fn train_representation_stage(
+pub fn train_representation_stage<'a>(
     cfg: &ExperimentConfig,
     dir: &std::path::Path,
     device: tch::Device,
     family: Family,
     theme: &str,
     seed: u64,
-    data: &Dataset,
+    data: impl Into<train::RepresentationData<'a>>,
 ) -> Result<RepresentationModel> {
+    let data = data.into();
+    let (data, theme_rc) = (data.dataset, data.theme_rc);
     let name = representation_name(family, theme, seed);
     let path = representation_path(dir, family, theme, seed);
     let mut rc = RepresentationTrainConfig {
@@ -877,8 +893,13 @@ pub fn train_representation_stage(
         }
         None => None,
     };
-    tracing::info!(family = %family, theme, seed, samples = data.len(), "training representation");
-    let (model, report) = train::train_representation(&rc, data, None, Some(&ckpt), device)?;
+    tracing::info!(family = %family, theme, seed, samples = data.len(),
+        other_theme_center_images = theme_rc.map_or(0, |t| t.dataset.len()), "training representation");
+    let input = train::RepresentationData {
+        dataset: data,
+        theme_rc,
+    };
+    let (model, report) = train::train_representation(&rc, input, None, Some(&ckpt), device)?;
     if let Some(l) = report.final_losses() {
         tracing::info!(family = %family, theme, rc = l.rc, eq = l.eq, eq_rc = l.eq_rc,
             steps = report.steps, "representation trained");

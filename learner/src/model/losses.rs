@@ -240,6 +240,16 @@ pub(crate) fn representation_losses_terms(
     }
 }
 
+/// L_rc alone on `images: [B, n, 3, H, W]`, whatever cameras they are (no map is involved).
+pub fn reconstruction_loss(model: &RepresentationModel, images: &Tensor) -> Tensor {
+    let only_rc = Terms {
+        rc: true,
+        eq: false,
+        eq_rc: false,
+    };
+    representation_losses_terms(model, images, &LossWeights::default(), only_rc).rc
+}
+
 /// Policy loss `mean((a − π(Z))²)` (per-element mean of eq. 6).
 pub fn policy_loss(pred: &Tensor, actions: &Tensor) -> Tensor {
     pred.mse_loss(actions, Reduction::Mean)

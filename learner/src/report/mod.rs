@@ -184,6 +184,15 @@ fn header_section(md: &mut String, results: &Results, notes: &[String]) {
              and brought back. Only the center camera of the policy theme is used.\n"
         );
     }
+    let w = c.representation.policy_theme_rc;
+    if w > 0.0 {
+        let _ = writeln!(
+            md,
+            "Not in the paper: the representations trained out of distribution also reconstructed the policy theme's \
+             center-camera images (L_rc alone, weighted {w}; `representation.policy_theme_rc`), so that their encoder had \
+             seen the scenes the maps are carried into. The policy theme's side cameras were not used.\n"
+        );
+    }
     for n in notes {
         let _ = writeln!(md, "{n}\n");
     }

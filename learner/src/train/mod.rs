@@ -423,16 +423,47 @@ fn evaluate(items: &[usize], bs: usize, loss: &dyn Fn(&[usize]) -> LossTerms) ->
     })
 }
 
-/// Trains a representation model on `indices` of `dataset` (all samples when `None`) and
+/// Images of another theme that a representation also reconstructs (L_rc alone,
+/// `representation.policy_theme_rc`; not in the paper): the policy theme's center camera, so that
+/// the encoder has seen the scenes its maps are carried into.
+#[derive(Clone, Copy)]
+pub struct ThemeRc<'a> {
+    pub dataset: &'a Dataset,
+    /// The camera whose images are reconstructed.
+    pub camera: usize,
+    /// Weight of this reconstruction error in the total loss.
+    pub weight: f64,
+}
+
+/// What a representation is trained on: its dataset, and perhaps another theme's images it
+/// also reconstructs.
+#[derive(Clone, Copy)]
+pub struct RepresentationData<'a> {
+    pub dataset: &'a Dataset,
+    pub theme_rc: Option<ThemeRc<'a>>,
+}
+
+impl<'a> From<&'a Dataset> for RepresentationData<'a> {
+    fn from(dataset: &'a Dataset) -> Self {
+        Self {
+            dataset,
+            theme_rc: None,
+        }
+    }
+}
+
+/// Trains a representation model on `indices` of `data.dataset` (all samples when `None`) and
 /// returns it. With `ckpt_dir`, checkpoints there and resumes from the newest checkpoint found.
 /// Initial weights are drawn after `tch::manual_seed(cfg.train.seed)`.
-pub fn train_representation(
+pub fn train_representation<'a>(
     cfg: &RepresentationTrainConfig,
-    dataset: &Dataset,
+    data: impl Into<RepresentationData<'a>>,
     indices: Option<&[usize]>,
     ckpt_dir: Option<&Path>,
     device: tch::Device,
 ) -> Result<(RepresentationModel, TrainReport)> {
+    let data = data.into();
+    let dataset = data.dataset;
     let spec = dataset.spec();
     if (spec.height as i64, spec.width as i64) != (cfg.model.height(), cfg.model.width()) {
         return Err(LearnerError::Shape(format!(
@@ -444,7 +475,7 @@ pub fn train_representation(
         )));
     }
     let mut model = init_representation(&cfg.model, cfg.train.seed, dataset, device)?;
-    let report = train_representation_model(&mut model, cfg, dataset, indices, ckpt_dir)?;
+    let report = train_representation_model(&mut model, cfg, data, indices, ckpt_dir)?;
     fit_translation_on(&mut model, dataset, indices)?;
     Ok((model, report))
 }
@@ -496,13 +527,14 @@ pub fn init_representation(
 }
 
 /// Like [`train_representation`] on an existing model (e.g. to fine-tune).
-pub fn train_representation_model(
+pub fn train_representation_model<'a>(
     model: &mut RepresentationModel,
     cfg: &RepresentationTrainConfig,
-    dataset: &Dataset,
+    data: impl Into<RepresentationData<'a>>,
     indices: Option<&[usize]>,
     ckpt_dir: Option<&Path>,
 ) -> Result<TrainReport> {
+    let RepresentationData { dataset, theme_rc } = data.into();
     let all: Vec<usize> = match indices {
         Some(i) => i.to_vec(),
         None => (0..dataset.len()).collect(),
@@ -515,7 +547,21 @@ pub fn train_representation_model(
     let m: &RepresentationModel = model;
     let loss = |idx: &[usize]| {
         let x = dataset.batch_images(idx, &cams, device);
-        losses::representation_losses(m, &x, &weights)
+        let terms = losses::representation_losses(m, &x, &weights);
+        match theme_rc.filter(|t| !t.dataset.is_empty()) {
+            Some(t) => {
+                // As many of its images as the batch has samples, chosen by the batch's own
+                // indices so that a resumed run sees the same ones.
+                let j: Vec<usize> = idx.iter().map(|&i| i % t.dataset.len()).collect();
+                let other = t.dataset.batch_images(&j, &[t.camera], device);
+                let rc = losses::reconstruction_loss(m, &other);
+                LossTerms {
+                    total: terms.total + rc * t.weight,
+                    ..terms
+                }
+            }
+            None => terms,
+        }
     };
     // One fixed batch, so that the shares of successive epochs are comparable.
     let probe_batch: Vec<usize> = val
@@ -878,6 +924,43 @@ mod tests {
                 ..Default::default()
             },
         }
+    }
+
+    /// Reconstructing another theme's center images alongside (`ThemeRc`) teaches the decoder
+    /// those images, which the training data alone does not.
+    #[test]
+    fn theme_rc_teaches_the_other_themes_center_images() {
+        let _g = crate::data::fixture::torch_lock();
+        tch::set_num_threads(1);
+        let dir = tempfile::tempdir().unwrap();
+        let ds = fixture::dataset(&dir.path().join("a"), 48, 1);
+        let other = fixture::dataset_with(&dir.path().join("b"), 48, 2, |v| 255 - v);
+        let cfg = repr_cfg(16);
+        let (plain, _) = train_representation(&cfg, &ds, None, None, tch::Device::Cpu).unwrap();
+        let with = RepresentationData {
+            dataset: &ds,
+            theme_rc: Some(ThemeRc {
+                dataset: &other,
+                camera: 1,
+                weight: 1.0,
+            }),
+        };
+        let (seen, _) = train_representation(&cfg, with, None, None, tch::Device::Cpu).unwrap();
+        let all: Vec<usize> = (0..other.len()).collect();
+        let x = other.batch_images(&all, &[1], tch::Device::Cpu);
+        let err = |m: &RepresentationModel| {
+            tch::no_grad(|| losses::reconstruction_loss(m, &x).double_value(&[]))
+        };
+        let (e_plain, e_seen) = (err(&plain), err(&seen));
+        eprintln!("other theme's rc: plain {e_plain:.5}, with ThemeRc {e_seen:.5}");
+        assert!(
+            e_seen < 0.8 * e_plain,
+            "plain {e_plain}, with ThemeRc {e_seen}"
+        );
+        // Its own theme is still learned.
+        let own = ds.batch_images(&all, &[1], tch::Device::Cpu);
+        let own_err = tch::no_grad(|| losses::reconstruction_loss(&seen, &own).double_value(&[]));
+        assert!(own_err < e_plain, "own {own_err}");
     }
 
     #[test]
