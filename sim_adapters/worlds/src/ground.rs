@@ -30,8 +30,10 @@ pub const PAPER_SIDE_CORRECTION: f32 = 0.05;
 /// ω²/(v²·MAX_CURVATURE) = 0.253 of the range per metre of lateral offset at 8 m/s and by
 /// 2.25 per radian of heading error. At ω = 0.9 (until 2026-12-21, the flyer's tracker) it
 /// answered an offset almost only through the heading (0.063 per metre), a 0.25 m side camera
-/// was declared 0.0158, and imitating that weak lateral loop left every policy drifting: the
-/// policies that learned it from real side cameras were the worst (README, Results).
+/// was declared 0.0158, and the policy that learned that weak answer from the real side
+/// cameras was the worst ground row of the standard preset (all-cameras 0.27 m, center 0.21);
+/// at ω = 1.8 it is 0.11 against 0.16, and the expert's own error under the preset's pushes
+/// fell from 0.14 to 0.045 m (README, the standard preset).
 pub const TRACKER: Tracker = Tracker {
     omega: 1.8,
     heading_rate: 3.6,
