@@ -30,12 +30,12 @@ pub const OFF_COURSE_DISTANCE: f32 = 2.5;
 
 const THEMES: [&str; 2] = ["park", "city"];
 
-/// The flyer's lateral tracker: ω ≈ 0.9 rad/s, ζ ≈ 1.1. Its vertical correction (climb_law)
-/// is what the flying side cameras mostly teach; the lateral one is 0.004 rad per step for a
-/// 0.5 m camera.
+/// The flyer's lateral tracker: critically damped at ω = 1.8 rad/s like the car's
+/// (`ground::TRACKER`), so a 0.5 m side camera is declared 0.0162 rad of yaw per step. At
+/// ω = 0.9 (until 2026-12-21) it was 0.0040, a quarter of what the same reasoning gave the car.
 pub const TRACKER: Tracker = Tracker {
-    omega: 0.9,
-    heading_rate: 2.0,
+    omega: 1.8,
+    heading_rate: 3.6,
 };
 
 /// The expert's yaw law: δyaw per step (rad, clockwise +) for a vehicle `lateral` m right of
@@ -510,9 +510,13 @@ mod tests {
                 let [_, y, z] = c.pose.position;
                 sim.place_on_route(progress, -y, z);
                 let there = sim.expert_command();
+                // The label is the response on a straight trail at zero heading error; on a
+                // route the trail's curvature and the heading of the polyline segment the
+                // displaced vehicle projects onto move it by a few percent.
                 for k in 0..2 {
+                    let tolerance = 1e-3 + 0.1 * c.label_correction[k].abs();
                     assert!(
-                        (there[k] - on_path[k] - c.label_correction[k]).abs() < 1e-3,
+                        (there[k] - on_path[k] - c.label_correction[k]).abs() < tolerance,
                         "{} action {k}: expert {} vs label {}",
                         c.name,
                         there[k] - on_path[k],
@@ -521,10 +525,10 @@ mod tests {
                 }
             }
         }
-        // About 7.5× below the paper's 0.03 rad for a 0.5 m offset: the paper's vehicle is not ours.
+        // About 1.9× below the paper's 0.03 rad for a 0.5 m offset: the paper's vehicle is not ours.
         let left = &sim.cameras()[0];
         assert!(
-            (0.003..0.006).contains(&left.label_correction[0]),
+            (0.014..0.019).contains(&left.label_correction[0]),
             "{left:?}"
         );
     }

@@ -72,14 +72,13 @@ mod tests {
             .collect()
     }
 
-    /// Both experts return to the path without overshoot, the car's (ω = 1.8) in about half
-    /// the flyer's time (ω = 0.9), at any speed.
+    /// Both experts return to the path without overshoot at their bandwidth, at any speed.
     #[test]
     fn trackers_settle_without_overshoot_at_their_bandwidth() {
         for speed in [4.0f32, 8.0, 12.0] {
             for (tracker, omega) in [
                 (crate::ground::TRACKER, 1.8f32),
-                (crate::flying::TRACKER, 0.9),
+                (crate::flying::TRACKER, 1.8),
             ] {
                 let e = settle(tracker, speed, 10.0);
                 let min = e.iter().copied().fold(f32::INFINITY, f32::min);
