@@ -867,8 +867,8 @@ pub fn train_representation_stage<'a>(
     seed: u64,
     data: impl Into<train::RepresentationData<'a>>,
 ) -> Result<RepresentationModel> {
-    let data = data.into();
-    let (data, theme_rc) = (data.dataset, data.theme_rc);
+    let input = data.into();
+    let data = input.dataset;
     let name = representation_name(family, theme, seed);
     let path = representation_path(dir, family, theme, seed);
     let mut rc = RepresentationTrainConfig {
@@ -894,11 +894,7 @@ pub fn train_representation_stage<'a>(
         None => None,
     };
     tracing::info!(family = %family, theme, seed, samples = data.len(),
-        other_theme_center_images = theme_rc.map_or(0, |t| t.dataset.len()), "training representation");
-    let input = train::RepresentationData {
-        dataset: data,
-        theme_rc,
-    };
+        other_theme_center_images = input.theme_rc.map_or(0, |t| t.dataset.len()), "training representation");
     let (model, report) = train::train_representation(&rc, input, None, Some(&ckpt), device)?;
     if let Some(l) = report.final_losses() {
         tracing::info!(family = %family, theme, rc = l.rc, eq = l.eq, eq_rc = l.eq_rc,
