@@ -152,14 +152,16 @@ fn assert_expert_row_and_open_loop(r: &serde_json::Value, run_dir: &Path, report
         report.contains("### Open loop on held-out expert frames"),
         "{report}"
     );
-    // The rural maps, learned and translation, as fitted and aligned, on the urban data: both
-    // side cameras.
+    // The rural maps, learned and translation, as fitted and aligned both ways, on the urban
+    // data: both side cameras.
     let transfer = r["map_transfer"].as_array().unwrap();
     for map in [
         "learned",
         "translation",
         "learned-aligned",
         "translation-aligned",
+        "learned-covariance",
+        "translation-covariance",
     ] {
         let got: Vec<&serde_json::Value> = transfer.iter().filter(|m| m["map"] == map).collect();
         assert_eq!(got.len(), 2, "{map}: {transfer:?}");

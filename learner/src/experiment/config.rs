@@ -152,6 +152,9 @@ pub enum MapAlignment {
     None,
     /// Through [`crate::model::AlignedMap`], with the policy theme's center-camera moments.
     CenterMoments,
+    /// The same with the center camera's covariance: whitening and colouring (CORAL), which
+    /// also matches the correlations between dimensions.
+    CenterCovariance,
 }
 
 /// How the embedded simulators are started (ignored with `--external`).

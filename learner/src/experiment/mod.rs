@@ -418,10 +418,11 @@ impl Experiment {
         // data, gathered by the policies being trained, do not define the theme.
         let target = match self.cfg.representation.align {
             MapAlignment::None => None,
-            MapAlignment::CenterMoments => Some(setups::camera_moments(
+            align => Some(setups::camera_moments(
                 parts[0].1,
                 parts[0].0,
                 &pc.setup.center_camera,
+                align == MapAlignment::CenterCovariance,
             )?),
         };
         let mut zs = Vec::new();
@@ -644,22 +645,29 @@ impl Experiment {
             let agreement = agreement_lines(&learned, names);
             tracing::info!(family = %family, theme = %themes.policy, ?agreement,
                 "out-of-distribution maps from the center camera, on the policy's data");
-            let mut measured = vec![("learned", learned)];
+            let mut measured = vec![("learned".to_string(), learned)];
             if let Some(t) = ood.translation() {
                 measured.push((
-                    "translation",
+                    "translation".to_string(),
                     crate::model::losses::shift_agreement(t, &z, c),
                 ));
             }
-            // Both again carried by the center camera's moments (`representation.align`),
-            // whichever the policies use, so the report shows what the alignment changes.
+            // Both again carried by the center camera's moments and by its covariance
+            // (`representation.align`), whichever the policies use, so the report shows what
+            // each alignment changes.
             if let Some(t) = ood.translation() {
-                let target = setups::camera_moments(&ood_cache, policy_data, POLICY_CAMERA)?;
-                let maps: [(&str, &dyn crate::model::EmbeddingMap); 2] =
-                    [("learned-aligned", &ood), ("translation-aligned", t)];
-                for (name, inner) in maps {
-                    if let Some(a) = setups::carried(inner, &ood, Some(&target))? {
-                        measured.push((name, crate::model::losses::shift_agreement(&a, &z, c)));
+                for (covariance, suffix) in [(false, "aligned"), (true, "covariance")] {
+                    let target =
+                        setups::camera_moments(&ood_cache, policy_data, POLICY_CAMERA, covariance)?;
+                    let maps: [(&str, &dyn crate::model::EmbeddingMap); 2] =
+                        [("learned", &ood), ("translation", t)];
+                    for (name, inner) in maps {
+                        if let Some(a) = setups::carried(inner, &ood, Some(&target))? {
+                            measured.push((
+                                format!("{name}-{suffix}"),
+                                crate::model::losses::shift_agreement(&a, &z, c),
+                            ));
+                        }
                     }
                 }
             }
@@ -671,7 +679,7 @@ impl Experiment {
                         family,
                         fitted_in: themes.representation.clone(),
                         measured_in: themes.policy.clone(),
-                        map: map.to_string(),
+                        map: map.clone(),
                         camera: names[a.to].clone(),
                         ratio: a.ratio,
                         cos: a.cos,

@@ -599,12 +599,28 @@ impl EmbeddingMap for TranslationMap {
 }
 
 /// Per-dimension mean and spread of one camera's embeddings `[N, D]` over a dataset: how a
-/// theme places the embeddings, measurable from the center camera alone.
+/// theme places the embeddings, measurable from the center camera alone. Optionally also the
+/// square roots of its (shrunk) covariance, so that an [`AlignedMap`] can match correlations
+/// between dimensions too (CORAL, Sun, Feng & Saenko 2016).
 #[derive(Debug)]
 pub struct EmbeddingMoments {
     pub mean: Tensor,
     pub std: Tensor,
+    pub covariance: Option<CovarianceRoots>,
 }
+
+/// `C^{1/2}` and `C^{-1/2}` of a covariance `[D, D]` (both symmetric).
+#[derive(Debug)]
+pub struct CovarianceRoots {
+    pub sqrt: Tensor,
+    pub inv_sqrt: Tensor,
+}
+
+/// Shrinkage of a fitted covariance towards its mean eigenvalue: `(1 − α)·C + α·tr(C)/D·I`.
+/// Layer-normalised embeddings have an exactly singular covariance (each embedding's
+/// dimensions sum to zero), and its smallest eigenvalues are estimated worst; chosen once,
+/// before any measurement.
+pub const COVARIANCE_SHRINKAGE: f64 = 0.05;
 
 impl EmbeddingMoments {
     pub fn fit(z: &Tensor) -> Self {
@@ -615,7 +631,32 @@ impl EmbeddingMoments {
                 .std_dim(0i64, false, false)
                 .clamp_min(1e-6)
                 .to_kind(Kind::Float),
+            covariance: None,
         })
+    }
+
+    /// [`Self::fit`] and the roots of the covariance, shrunk by [`COVARIANCE_SHRINKAGE`].
+    pub fn fit_with_covariance(z: &Tensor) -> Self {
+        let mut m = Self::fit(z);
+        m.covariance = Some(tch::no_grad(|| {
+            let z = z.to_kind(Kind::Double);
+            let (n, d) = (z.size()[0], z.size()[1]);
+            let centred = &z - z.mean_dim(0, true, Kind::Double);
+            let cov = centred.tr().matmul(&centred) / (n.max(2) - 1) as f64;
+            let level = cov.trace().double_value(&[]) / d as f64;
+            let eye = Tensor::eye(d, (Kind::Double, z.device()));
+            let shrunk = cov * (1.0 - COVARIANCE_SHRINKAGE)
+                + eye * (COVARIANCE_SHRINKAGE * level).max(1e-12);
+            let (eigenvalues, vectors) = shrunk.linalg_eigh("L");
+            let root = |e: Tensor| (&vectors * e.unsqueeze(0)).matmul(&vectors.tr());
+            // The shrinkage keeps every eigenvalue ≥ α·tr/D > 0; the clamp only guards rounding.
+            let e = eigenvalues.clamp_min(1e-12);
+            CovarianceRoots {
+                sqrt: root(e.sqrt()).to_kind(Kind::Float),
+                inv_sqrt: root(e.rsqrt()).to_kind(Kind::Float),
+            }
+        }));
+        m
     }
 }
 
@@ -624,6 +665,10 @@ impl EmbeddingMoments {
 /// placed at the source's, mapped there, and the prediction brought back the same way. It needs
 /// nothing of the target theme but its center camera, the one camera the method assumes was
 /// mounted there; where source and target moments are equal it is the map itself.
+///
+/// Where both moments carry their covariance roots the transfer is whitening and colouring
+/// (`(z − μ_t)·C_t^{-1/2}·C_s^{1/2} + μ_s`, and its inverse on the way back), which matches the
+/// correlations as well; otherwise it is per dimension.
 pub struct AlignedMap<'a> {
     pub inner: &'a dyn EmbeddingMap,
     pub source: &'a EmbeddingMoments,
@@ -633,8 +678,14 @@ pub struct AlignedMap<'a> {
 impl EmbeddingMap for AlignedMap<'_> {
     fn map(&self, z: &Tensor, from: usize, to: usize) -> Tensor {
         let d = z.device();
-        let (ms, ss) = (self.source.mean.to_device(d), self.source.std.to_device(d));
-        let (mt, st) = (self.target.mean.to_device(d), self.target.std.to_device(d));
+        let (ms, mt) = (self.source.mean.to_device(d), self.target.mean.to_device(d));
+        if let (Some(cs), Some(ct)) = (&self.source.covariance, &self.target.covariance) {
+            let there = ct.inv_sqrt.to_device(d).matmul(&cs.sqrt.to_device(d));
+            let back = cs.inv_sqrt.to_device(d).matmul(&ct.sqrt.to_device(d));
+            let p = self.inner.map(&((z - &mt).matmul(&there) + &ms), from, to);
+            return (p - ms).matmul(&back) + mt;
+        }
+        let (ss, st) = (self.source.std.to_device(d), self.target.std.to_device(d));
         let at_source = (z - &mt) / &st * &ss + &ms;
         let p = self.inner.map(&at_source, from, to);
         (p - ms) / ss * st + mt
@@ -819,7 +870,9 @@ impl RepresentationModel {
     /// The center camera's embedding moments on the same data are kept with it.
     pub fn fit_translation(&mut self, z: &Tensor, center: usize) {
         self.translation = Some(TranslationMap::fit(z, center));
-        self.center_moments = Some(EmbeddingMoments::fit(&z.select(1, center as i64)));
+        self.center_moments = Some(EmbeddingMoments::fit_with_covariance(
+            &z.select(1, center as i64),
+        ));
     }
 
     /// The translation baseline, once [`Self::fit_translation`] ran.
@@ -1087,5 +1140,46 @@ mod tests {
         assert!(same
             .map(&z, 1, 2)
             .allclose(&t.map(&z, 1, 2), 1e-5, 1e-5, false));
+    }
+
+    /// A target theme whose embeddings are the source's mixed across dimensions (a symmetric
+    /// positive transform S, then an offset): the real shift there is Δ·S. Whitening and
+    /// colouring carries the source's translation map to it; per-dimension moments cannot,
+    /// since S mixes dimensions.
+    #[test]
+    fn a_covariance_aligned_map_carries_a_shift_across_mixed_dimensions() {
+        let _g = crate::data::fixture::torch_lock();
+        tch::manual_seed(11);
+        let (n, d) = (4000, 6);
+        let opts = (Kind::Float, Device::Cpu);
+        let src = Tensor::randn([n, d], opts);
+        let q = Tensor::linalg_qr(&Tensor::randn([d, d], opts), "reduced").0;
+        let eig = Tensor::from_slice(&[0.5f32, 0.7, 1.0, 1.3, 1.6, 2.0]);
+        let s = (&q * eig.unsqueeze(0)).matmul(&q.tr());
+        let tgt = src.matmul(&s) + 3.0;
+        let delta = Tensor::from_slice(&[1f32, -0.5, 0.25, 0.0, 0.5, -1.0]);
+        let zz = Tensor::stack(&[Tensor::zeros([d], opts), delta.shallow_clone()], 0).unsqueeze(0);
+        let t = TranslationMap::fit(&zz, 0);
+        let want = delta.unsqueeze(0).matmul(&s);
+        let shift_error = |source: &EmbeddingMoments, target: &EmbeddingMoments| {
+            let a = AlignedMap {
+                inner: &t,
+                source,
+                target,
+            };
+            let z = tgt.narrow(0, 0, 16);
+            let got = a.map(&z, 0, 1) - &z;
+            ((got - &want).norm() / (want.norm() * 4.0)).double_value(&[])
+        };
+        let full = shift_error(
+            &EmbeddingMoments::fit_with_covariance(&src),
+            &EmbeddingMoments::fit_with_covariance(&tgt),
+        );
+        let diagonal = shift_error(&EmbeddingMoments::fit(&src), &EmbeddingMoments::fit(&tgt));
+        assert!(full < 0.1, "covariance-aligned shift off by {full}");
+        assert!(
+            diagonal > 3.0 * full,
+            "per dimension {diagonal}, covariance {full}"
+        );
     }
 }

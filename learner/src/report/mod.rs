@@ -175,14 +175,28 @@ fn header_section(md: &mut String, results: &Results, notes: &[String]) {
             fit.epochs, fit.adam.lr
         );
     }
-    if c.representation.align == crate::experiment::config::MapAlignment::CenterMoments {
-        let _ = writeln!(
-            md,
-            "Not in the paper: the maps fitted in the representation's theme (learned and translation) were applied to the \
-             policy theme's embeddings through its center camera's embedding moments (`representation.align = \"center-moments\"`): \
-             standardised with the policy theme's per-dimension mean and spread, placed at the representation theme's, mapped, \
-             and brought back. Only the center camera of the policy theme is used.\n"
-        );
+    match c.representation.align {
+        crate::experiment::config::MapAlignment::None => {}
+        crate::experiment::config::MapAlignment::CenterMoments => {
+            let _ = writeln!(
+                md,
+                "Not in the paper: the maps fitted in the representation's theme (learned and translation) were applied to the \
+                 policy theme's embeddings through its center camera's embedding moments (`representation.align = \"center-moments\"`): \
+                 standardised with the policy theme's per-dimension mean and spread, placed at the representation theme's, mapped, \
+                 and brought back. Only the center camera of the policy theme is used.\n"
+            );
+        }
+        crate::experiment::config::MapAlignment::CenterCovariance => {
+            let _ = writeln!(
+                md,
+                "Not in the paper: the maps fitted in the representation's theme (learned and translation) were applied to the \
+                 policy theme's embeddings through its center camera's embedding covariance (`representation.align = \"center-covariance\"`, \
+                 CORAL): whitened with the policy theme's mean and covariance, coloured with the representation theme's, mapped, \
+                 and brought back (covariances shrunk by {} towards their mean eigenvalue). Only the center camera of the policy \
+                 theme is used.\n",
+                crate::model::COVARIANCE_SHRINKAGE
+            );
+        }
     }
     let w = c.representation.policy_theme_rc;
     if w > 0.0 {
@@ -195,6 +209,65 @@ fn header_section(md: &mut String, results: &Results, notes: &[String]) {
     }
     for n in notes {
         let _ = writeln!(md, "{n}\n");
+    }
+}
+
+/// How the maps fitted in the representation's theme carry into the policy's: as fitted and
+/// through each alignment, whichever the run's policies used.
+fn map_transfer_lines(md: &mut String, results: &Results, family: Family) {
+    let th = results.config.themes.of(family);
+    let transfer: Vec<_> = results
+        .map_transfer
+        .iter()
+        .filter(|m| m.family == family)
+        .collect();
+    if transfer.is_empty() {
+        return;
+    }
+    let cell = |map: &str| -> String {
+        let v: Vec<String> = transfer
+            .iter()
+            .filter(|m| m.map == map)
+            .map(|m| format!("{} {:.2} (cos {:.2})", m.camera, m.ratio, m.cos))
+            .collect();
+        v.join(", ")
+    };
+    let _ = writeln!(
+        md,
+        "\nThe maps fitted in `{}`, on the embeddings of the policy's theme `{}` (shift ratio ‖M(Z_c) − Z_j‖² / ‖Z_c − Z_j‖²; \
+         1: no better than predicting no change; cos: the mean cosine between the predicted and the real shift): learned {}; translation {}.",
+        th.representation,
+        th.policy,
+        cell("learned"),
+        cell("translation")
+    );
+    use crate::experiment::config::MapAlignment;
+    let align = results.config.representation.align;
+    for (suffix, by, setting) in [
+        ("aligned", "embedding moments", MapAlignment::CenterMoments),
+        (
+            "covariance",
+            "embedding covariance (whitening and colouring)",
+            MapAlignment::CenterCovariance,
+        ),
+    ] {
+        let (learned, translation) = (format!("learned-{suffix}"), format!("translation-{suffix}"));
+        if !transfer.iter().any(|m| m.map == learned) {
+            continue;
+        }
+        let name = serde_json::to_value(setting)
+            .ok()
+            .and_then(|v| v.as_str().map(str::to_string))
+            .unwrap_or_default();
+        let _ = writeln!(
+            md,
+            "Carried by the center camera's {by} (`representation.align = \"{name}\"`, \
+             the target's from the policy theme's center camera alone; {} by this run's policies): \
+             learned {}; translation {}.",
+            if align == setting { "used" } else { "not used" },
+            cell(&learned),
+            cell(&translation)
+        );
     }
 }
 
@@ -239,43 +312,7 @@ fn family_tables(md: &mut String, results: &Results, agg: &[Aggregate], family: 
          held-out steps, every setup and iteration.{}",
         if fallback > 0 { " **These rows partly measure the expert.**" } else { "" }
     );
-    let transfer: Vec<_> = results
-        .map_transfer
-        .iter()
-        .filter(|m| m.family == family)
-        .collect();
-    if !transfer.is_empty() {
-        let cell = |map: &str| -> String {
-            let v: Vec<String> = transfer
-                .iter()
-                .filter(|m| m.map == map)
-                .map(|m| format!("{} {:.2}", m.camera, m.ratio))
-                .collect();
-            v.join(", ")
-        };
-        let _ = writeln!(
-            md,
-            "\nThe maps fitted in `{}`, on the embeddings of the policy's theme `{}` (shift ratio ‖M(Z_c) − Z_j‖² / ‖Z_c − Z_j‖²; \
-             1: no better than predicting no change): learned {}; translation {}.",
-            th.representation,
-            th.policy,
-            cell("learned"),
-            cell("translation")
-        );
-        if transfer.iter().any(|m| m.map == "learned-aligned") {
-            let used = results.config.representation.align
-                == crate::experiment::config::MapAlignment::CenterMoments;
-            let _ = writeln!(
-                md,
-                "Carried by the center camera's embedding moments (`representation.align = \"center-moments\"`, \
-                 the target's moments from the policy theme's center camera alone; {} by this run's policies): \
-                 learned {}; translation {}.",
-                if used { "used" } else { "not used" },
-                cell("learned-aligned"),
-                cell("translation-aligned")
-            );
-        }
-    }
+    map_transfer_lines(md, results, family);
     if agg.iter().any(|a| a.setup == "translation-map") {
         let _ = writeln!(
             md,
@@ -945,6 +982,10 @@ mod tests {
             ("learned-aligned", "right", 0.25),
             ("translation-aligned", "left", 0.5),
             ("translation-aligned", "right", 0.6),
+            ("learned-covariance", "left", 0.1),
+            ("learned-covariance", "right", 0.15),
+            ("translation-covariance", "left", 0.4),
+            ("translation-covariance", "right", 0.45),
         ] {
             r.map_transfer
                 .push(crate::experiment::evaluation::MapTransfer {
@@ -960,12 +1001,19 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let md = write_report(dir.path(), &r, &[], &[]).unwrap();
         assert!(
-            md.contains("learned left 0.66, right 1.83; translation left 0.30, right 0.41."),
+            md.contains("learned left 0.66 (cos 0.50), right 1.83 (cos 0.50); translation left 0.30 (cos 0.50), right 0.41 (cos 0.50)."),
             "{md}"
         );
         assert!(
             md.contains(
-                "not used by this run's policies): learned left 0.20, right 0.25; translation left 0.50, right 0.60."
+                "not used by this run's policies): learned left 0.20 (cos 0.50), right 0.25 (cos 0.50); translation left 0.50 (cos 0.50), right 0.60 (cos 0.50)."
+            ),
+            "{md}"
+        );
+        assert!(
+            md.contains(
+                "(`representation.align = \"center-covariance\"`, the target's from the policy theme's center camera alone; \
+                 not used by this run's policies): learned left 0.10 (cos 0.50), right 0.15 (cos 0.50); translation left 0.40 (cos 0.50), right 0.45 (cos 0.50)."
             ),
             "{md}"
         );

@@ -268,16 +268,23 @@ fn cache_rows(cache: &EmbeddingCache, indices: Option<&[usize]>) -> Result<(Vec<
 }
 
 /// The embedding moments of `camera` over every sample of `cache` (a dataset's).
+/// `covariance`: also the roots of its covariance ([`EmbeddingMoments::fit_with_covariance`]).
 pub fn camera_moments(
     cache: &EmbeddingCache,
     dataset: &Dataset,
     camera: &str,
+    covariance: bool,
 ) -> Result<EmbeddingMoments> {
     let c = dataset
         .spec()
         .camera_index(camera)
         .ok_or_else(|| LearnerError::NotFound(format!("camera {camera:?} in the dataset")))?;
-    Ok(EmbeddingMoments::fit(&cache.z.select(1, c as i64)))
+    let z = cache.z.select(1, c as i64);
+    Ok(if covariance {
+        EmbeddingMoments::fit_with_covariance(&z)
+    } else {
+        EmbeddingMoments::fit(&z)
+    })
 }
 
 /// The center camera's embeddings of `samples` re-encoded from images with Gaussian pixel
@@ -509,6 +516,7 @@ mod tests {
         let elsewhere = EmbeddingMoments {
             mean: &own.mean + 1.0,
             std: &own.std * 2.0,
+            covariance: None,
         };
         // The learned maps start as the identity, which any alignment leaves as it is: move
         // them off it first.
