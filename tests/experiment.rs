@@ -162,6 +162,8 @@ fn assert_expert_row_and_open_loop(r: &serde_json::Value, run_dir: &Path, report
         "translation-aligned",
         "learned-covariance",
         "translation-covariance",
+        "learned-motion",
+        "translation-motion",
     ] {
         let got: Vec<&serde_json::Value> = transfer.iter().filter(|m| m["map"] == map).collect();
         assert_eq!(got.len(), 2, "{map}: {transfer:?}");

@@ -143,19 +143,7 @@ pub struct RepresentationSection {
     pub policy_theme_rc: f64,
 }
 
-/// How maps fitted on one theme's embeddings are used on another's.
-#[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq, Eq, Default)]
-#[serde(rename_all = "kebab-case")]
-pub enum MapAlignment {
-    /// As fitted (the paper).
-    #[default]
-    None,
-    /// Through [`crate::model::AlignedMap`], with the policy theme's center-camera moments.
-    CenterMoments,
-    /// The same with the center camera's covariance: whitening and colouring (CORAL), which
-    /// also matches the correlations between dimensions.
-    CenterCovariance,
-}
+pub use crate::train::setups::MapAlignment;
 
 /// How the embedded simulators are started (ignored with `--external`).
 #[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]

@@ -173,6 +173,10 @@ pub struct MapTransfer {
     pub ratio: f64,
     /// Mean cosine between the predicted and the real shift.
     pub cos: f64,
+    /// Mean length of the predicted shift over that of the real one (0 in results written
+    /// before it was measured).
+    #[serde(default)]
+    pub length: f64,
 }
 
 /// Everything `results.json` holds.

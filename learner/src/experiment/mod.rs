@@ -416,15 +416,12 @@ impl Experiment {
         pc.setup.seed = seed;
         // The policy theme's own expert data (the first part) places its embeddings; DAgger's
         // data, gathered by the policies being trained, do not define the theme.
-        let target = match self.cfg.representation.align {
-            MapAlignment::None => None,
-            align => Some(setups::camera_moments(
-                parts[0].1,
-                parts[0].0,
-                &pc.setup.center_camera,
-                align == MapAlignment::CenterCovariance,
-            )?),
-        };
+        let target = setups::camera_moments(
+            parts[0].1,
+            parts[0].0,
+            &pc.setup.center_camera,
+            self.cfg.representation.align,
+        )?;
         let mut zs = Vec::new();
         let mut acts = Vec::new();
         let mut sample = Vec::new();
@@ -656,13 +653,17 @@ impl Experiment {
             // (`representation.align`), whichever the policies use, so the report shows what
             // each alignment changes.
             if let Some(t) = ood.translation() {
-                for (covariance, suffix) in [(false, "aligned"), (true, "covariance")] {
+                for (align, suffix) in [
+                    (MapAlignment::CenterMoments, "aligned"),
+                    (MapAlignment::CenterCovariance, "covariance"),
+                    (MapAlignment::CenterMotion, "motion"),
+                ] {
                     let target =
-                        setups::camera_moments(&ood_cache, policy_data, POLICY_CAMERA, covariance)?;
+                        setups::camera_moments(&ood_cache, policy_data, POLICY_CAMERA, align)?;
                     let maps: [(&str, &dyn crate::model::EmbeddingMap); 2] =
                         [("learned", &ood), ("translation", t)];
                     for (name, inner) in maps {
-                        if let Some(a) = setups::carried(inner, &ood, Some(&target))? {
+                        if let Some(a) = setups::carried(inner, &ood, target.as_ref())? {
                             measured.push((
                                 format!("{name}-{suffix}"),
                                 crate::model::losses::shift_agreement(&a, &z, c),
@@ -683,6 +684,7 @@ impl Experiment {
                         camera: names[a.to].clone(),
                         ratio: a.ratio,
                         cos: a.cos,
+                        length: a.length,
                     }));
             }
             self.save_state()?;

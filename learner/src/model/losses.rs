@@ -260,12 +260,15 @@ pub fn policy_loss(pred: &Tensor, actions: &Tensor) -> Tensor {
 /// Per target camera `j ≠ from`, over a batch of samples:
 /// - `cos`: mean cosine between the predicted shift M(Z_from) − Z_from and the real shift
 ///   Z_j − Z_from (1: the map moves the embedding the way the camera does; 0 for an identity map);
-/// - `ratio`: ‖M(Z_from) − Z_j‖² / ‖Z_from − Z_j‖², below 1 when the map beats "no change".
+/// - `ratio`: ‖M(Z_from) − Z_j‖² / ‖Z_from − Z_j‖², below 1 when the map beats "no change";
+/// - `length`: mean ‖M(Z_from) − Z_from‖ / mean ‖Z_j − Z_from‖, how long the predicted shifts
+///   are against the real ones (1: as long).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct ShiftAgreement {
     pub to: usize,
     pub cos: f64,
     pub ratio: f64,
+    pub length: f64,
 }
 
 /// [`ShiftAgreement`] of `map` out of `from` (learned, translation, ...), on embeddings `z: [B, n, D]` of every camera
@@ -280,8 +283,11 @@ pub fn shift_agreement(map: &dyn EmbeddingMap, z: &Tensor, from: usize) -> Vec<S
                 let zj = z.select(1, j as i64);
                 let zp = map.map(&zf, from, j);
                 let (pred, real) = (&zp - &zf, &zj - &zf);
-                let norms = pred.norm_scalaropt_dim(2, [1i64].as_slice(), false)
-                    * real.norm_scalaropt_dim(2, [1i64].as_slice(), false);
+                let pred_norm = pred.norm_scalaropt_dim(2, [1i64].as_slice(), false);
+                let real_norm = real.norm_scalaropt_dim(2, [1i64].as_slice(), false);
+                let length = pred_norm.mean(Kind::Float).double_value(&[])
+                    / real_norm.mean(Kind::Float).double_value(&[]).max(1e-12);
+                let norms = pred_norm * real_norm;
                 let dots = (&pred * &real).sum_dim_intlist([1i64].as_slice(), false, Kind::Float);
                 // An unmoved prediction has no direction: it counts as 0, not as NaN.
                 let cos = dots / norms.clamp_min(1e-12);
@@ -291,6 +297,7 @@ pub fn shift_agreement(map: &dyn EmbeddingMap, z: &Tensor, from: usize) -> Vec<S
                     to: j,
                     cos: cos.mean(Kind::Float).double_value(&[]),
                     ratio: ratio.double_value(&[]),
+                    length,
                 }
             })
             .collect()

@@ -607,6 +607,10 @@ pub struct EmbeddingMoments {
     pub mean: Tensor,
     pub std: Tensor,
     pub covariance: Option<CovarianceRoots>,
+    /// Mean distance between the embeddings of consecutive steps of one episode: how far this
+    /// camera's embedding moves while the vehicle moves on by one step, a yardstick of the
+    /// encoder's sensitivity to camera translation in this theme (`train::setups::motion_yardstick`).
+    pub motion: Option<f64>,
 }
 
 /// `C^{1/2}` and `C^{-1/2}` of a covariance `[D, D]` (both symmetric).
@@ -632,6 +636,7 @@ impl EmbeddingMoments {
                 .clamp_min(1e-6)
                 .to_kind(Kind::Float),
             covariance: None,
+            motion: None,
         })
     }
 
@@ -666,9 +671,15 @@ impl EmbeddingMoments {
 /// nothing of the target theme but its center camera, the one camera the method assumes was
 /// mounted there; where source and target moments are equal it is the map itself.
 ///
-/// Where both moments carry their covariance roots the transfer is whitening and colouring
-/// (`(z − μ_t)·C_t^{-1/2}·C_s^{1/2} + μ_s`, and its inverse on the way back), which matches the
-/// correlations as well; otherwise it is per dimension.
+/// What the target's moments carry decides the transfer:
+/// - its covariance roots (and the source's): whitening and colouring
+///   (`(z − μ_t)·C_t^{-1/2}·C_s^{1/2} + μ_s`, and its inverse on the way back), which matches the
+///   correlations as well;
+/// - its motion yardstick (and the source's): the embedding is placed at the source per
+///   dimension, and the shift the map predicts there is added to the embedding as it is, scaled
+///   by `motion_t / motion_s`: its direction from the source's frame, its length by how far the
+///   target theme's embeddings move per step of motion against the source theme's;
+/// - neither: per dimension both ways.
 pub struct AlignedMap<'a> {
     pub inner: &'a dyn EmbeddingMap,
     pub source: &'a EmbeddingMoments,
@@ -688,6 +699,9 @@ impl EmbeddingMap for AlignedMap<'_> {
         let (ss, st) = (self.source.std.to_device(d), self.target.std.to_device(d));
         let at_source = (z - &mt) / &st * &ss + &ms;
         let p = self.inner.map(&at_source, from, to);
+        if let (Some(source), Some(target)) = (self.source.motion, self.target.motion) {
+            return z + (p - at_source) * (target / source.max(1e-12));
+        }
         (p - ms) / ss * st + mt
     }
 }
@@ -873,6 +887,14 @@ impl RepresentationModel {
         self.center_moments = Some(EmbeddingMoments::fit_with_covariance(
             &z.select(1, center as i64),
         ));
+    }
+
+    /// Records the center camera's motion yardstick on the data of [`Self::fit_translation`]
+    /// (which it must follow; `train::fit_translation_on` does both).
+    pub fn set_center_motion(&mut self, motion: Option<f64>) {
+        if let Some(m) = self.center_moments.as_mut() {
+            m.motion = motion;
+        }
     }
 
     /// The translation baseline, once [`Self::fit_translation`] ran.
@@ -1131,6 +1153,18 @@ mod tests {
         // The shift is scaled by target/source spread per dimension: (1·4/2, 1·1/2).
         let want = Tensor::from_slice(&[12f32, 0.5]).view([1, 2]);
         assert!(a.map(&z, 1, 2).allclose(&want, 1e-5, 1e-5, false));
+        // With motion yardsticks (the target's embeddings move 3× as far per step): the
+        // shift the map predicts at the source, (1, 1), scaled by 3, added to z as it is.
+        let (mut ms3, mut mt3) = (EmbeddingMoments::fit(&src), EmbeddingMoments::fit(&tgt));
+        ms3.motion = Some(0.5);
+        mt3.motion = Some(1.5);
+        let moved = AlignedMap {
+            inner: &t,
+            source: &ms3,
+            target: &mt3,
+        };
+        let want = Tensor::from_slice(&[13f32, 3.]).view([1, 2]);
+        assert!(moved.map(&z, 1, 2).allclose(&want, 1e-5, 1e-5, false));
         // Equal moments: the map itself.
         let same = AlignedMap {
             inner: &t,

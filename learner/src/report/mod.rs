@@ -197,6 +197,16 @@ fn header_section(md: &mut String, results: &Results, notes: &[String]) {
                 crate::model::COVARIANCE_SHRINKAGE
             );
         }
+        crate::experiment::config::MapAlignment::CenterMotion => {
+            let _ = writeln!(
+                md,
+                "Not in the paper: the maps fitted in the representation's theme (learned and translation) were applied to the \
+                 policy theme's embeddings placed at the representation theme's center-camera moments, and the shift they predict \
+                 there was added with its length scaled by how far the center camera's embedding moves per step of motion in the \
+                 policy theme against the representation theme (`representation.align = \"center-motion\"`). Only the center \
+                 camera of the policy theme is used.\n"
+            );
+        }
     }
     let w = c.representation.policy_theme_rc;
     if w > 0.0 {
@@ -228,14 +238,20 @@ fn map_transfer_lines(md: &mut String, results: &Results, family: Family) {
         let v: Vec<String> = transfer
             .iter()
             .filter(|m| m.map == map)
-            .map(|m| format!("{} {:.2} (cos {:.2})", m.camera, m.ratio, m.cos))
+            .map(|m| {
+                format!(
+                    "{} {:.2} (cos {:.2}, length ×{:.2})",
+                    m.camera, m.ratio, m.cos, m.length
+                )
+            })
             .collect();
         v.join(", ")
     };
     let _ = writeln!(
         md,
         "\nThe maps fitted in `{}`, on the embeddings of the policy's theme `{}` (shift ratio ‖M(Z_c) − Z_j‖² / ‖Z_c − Z_j‖²; \
-         1: no better than predicting no change; cos: the mean cosine between the predicted and the real shift): learned {}; translation {}.",
+         1: no better than predicting no change; cos: the mean cosine between the predicted and the real shift; \
+         length: the predicted shift's mean length over the real one's): learned {}; translation {}.",
         th.representation,
         th.policy,
         cell("learned"),
@@ -249,6 +265,11 @@ fn map_transfer_lines(md: &mut String, results: &Results, family: Family) {
             "covariance",
             "embedding covariance (whitening and colouring)",
             MapAlignment::CenterCovariance,
+        ),
+        (
+            "motion",
+            "embedding moments, the shift's length scaled by the motion yardstick",
+            MapAlignment::CenterMotion,
         ),
     ] {
         let (learned, translation) = (format!("learned-{suffix}"), format!("translation-{suffix}"));
@@ -996,24 +1017,25 @@ mod tests {
                     camera: camera.into(),
                     ratio,
                     cos: 0.5,
+                    length: 0.0,
                 });
         }
         let dir = tempfile::tempdir().unwrap();
         let md = write_report(dir.path(), &r, &[], &[]).unwrap();
         assert!(
-            md.contains("learned left 0.66 (cos 0.50), right 1.83 (cos 0.50); translation left 0.30 (cos 0.50), right 0.41 (cos 0.50)."),
+            md.contains("learned left 0.66 (cos 0.50, length ×0.00), right 1.83 (cos 0.50, length ×0.00); translation left 0.30 (cos 0.50, length ×0.00), right 0.41 (cos 0.50, length ×0.00)."),
             "{md}"
         );
         assert!(
             md.contains(
-                "not used by this run's policies): learned left 0.20 (cos 0.50), right 0.25 (cos 0.50); translation left 0.50 (cos 0.50), right 0.60 (cos 0.50)."
+                "not used by this run's policies): learned left 0.20 (cos 0.50, length ×0.00), right 0.25 (cos 0.50, length ×0.00); translation left 0.50 (cos 0.50, length ×0.00), right 0.60 (cos 0.50, length ×0.00)."
             ),
             "{md}"
         );
         assert!(
             md.contains(
                 "(`representation.align = \"center-covariance\"`, the target's from the policy theme's center camera alone; \
-                 not used by this run's policies): learned left 0.10 (cos 0.50), right 0.15 (cos 0.50); translation left 0.40 (cos 0.50), right 0.45 (cos 0.50)."
+                 not used by this run's policies): learned left 0.10 (cos 0.50, length ×0.00), right 0.15 (cos 0.50, length ×0.00); translation left 0.40 (cos 0.50, length ×0.00), right 0.45 (cos 0.50, length ×0.00)."
             ),
             "{md}"
         );

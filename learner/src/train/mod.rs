@@ -498,8 +498,9 @@ pub fn fit_translation_on(
         Some(i) => i.to_vec(),
         None => (0..dataset.len()).collect(),
     };
-    let z = EmbeddingCache::compute(model, dataset, &all, 256, true)?.z;
-    model.fit_translation(&z, c);
+    let cache = EmbeddingCache::compute(model, dataset, &all, 256, true)?;
+    model.fit_translation(&cache.z, c);
+    model.set_center_motion(setups::motion_yardstick(&cache, dataset, c));
     Ok(())
 }
 

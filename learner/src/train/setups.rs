@@ -20,9 +20,10 @@
 //! - `translation-map`: like equivariant with `M_{c→j}(Z) = Z + Δ_j`, `Δ_j` the mean of
 //!   `Z_j − Z_c` over the representation's own data (where the learned maps were fitted).
 //!
-//! With a target's center-camera moments given ([`build_policy_data`]'s `align`), the learned
-//! and the translation maps, both fitted in the representation's theme, are applied through
-//! [`AlignedMap`]; the random map, fitted nowhere, is not.
+//! With a target's center-camera moments given ([`build_policy_data`]'s `align`, fitted by
+//! [`camera_moments`] as [`MapAlignment`] says), the learned and the translation maps, both
+//! fitted in the representation's theme, are applied through [`AlignedMap`]; the random map,
+//! fitted nowhere, is not.
 
 use crate::data::dataset::Dataset;
 use crate::error::{LearnerError, Result};
@@ -268,23 +269,77 @@ fn cache_rows(cache: &EmbeddingCache, indices: Option<&[usize]>) -> Result<(Vec<
 }
 
 /// The embedding moments of `camera` over every sample of `cache` (a dataset's).
-/// `covariance`: also the roots of its covariance ([`EmbeddingMoments::fit_with_covariance`]).
+/// How maps fitted on one theme's embeddings are used on another's.
+#[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq, Eq, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum MapAlignment {
+    /// As fitted (the paper).
+    #[default]
+    None,
+    /// Through [`AlignedMap`], with the policy theme's center-camera moments.
+    CenterMoments,
+    /// The same with the center camera's covariance: whitening and colouring (CORAL), which
+    /// also matches the correlations between dimensions.
+    CenterCovariance,
+    /// Placed by the center camera's moments, the shift's length scaled by the center camera's
+    /// motion yardstick ([`motion_yardstick`]) in the two themes.
+    CenterMotion,
+}
+
+/// The moments `align` carries a fitted map with, of one camera's embeddings in `cache` (`None`
+/// for [`MapAlignment::None`]).
 pub fn camera_moments(
     cache: &EmbeddingCache,
     dataset: &Dataset,
     camera: &str,
-    covariance: bool,
-) -> Result<EmbeddingMoments> {
+    align: MapAlignment,
+) -> Result<Option<EmbeddingMoments>> {
     let c = dataset
         .spec()
         .camera_index(camera)
         .ok_or_else(|| LearnerError::NotFound(format!("camera {camera:?} in the dataset")))?;
     let z = cache.z.select(1, c as i64);
-    Ok(if covariance {
-        EmbeddingMoments::fit_with_covariance(&z)
-    } else {
-        EmbeddingMoments::fit(&z)
+    Ok(match align {
+        MapAlignment::None => None,
+        MapAlignment::CenterMoments => Some(EmbeddingMoments::fit(&z)),
+        MapAlignment::CenterCovariance => Some(EmbeddingMoments::fit_with_covariance(&z)),
+        MapAlignment::CenterMotion => {
+            let mut m = EmbeddingMoments::fit(&z);
+            m.motion = Some(motion_yardstick(cache, dataset, c).ok_or_else(|| {
+                LearnerError::Config(
+                    "center-motion alignment: no two consecutive steps of one episode in the \
+                     policy theme's data"
+                        .into(),
+                )
+            })?);
+            Some(m)
+        }
     })
+}
+
+/// Mean distance between camera `camera`'s embeddings of consecutive steps of one episode
+/// (same simulator, episode, step and step + 1, both in `cache`): how far the embedding moves
+/// while the vehicle moves on by one step. `None` without such a pair.
+pub fn motion_yardstick(cache: &EmbeddingCache, dataset: &Dataset, camera: usize) -> Option<f64> {
+    let (mut before, mut after) = (Vec::new(), Vec::new());
+    for (row, pair) in cache.indices.windows(2).enumerate() {
+        let (a, b) = (dataset.meta(pair[0]), dataset.meta(pair[1]));
+        if a.sim_id == b.sim_id && a.episode == b.episode && b.step == a.step + 1 {
+            before.push(row as i64);
+            after.push(row as i64 + 1);
+        }
+    }
+    if before.is_empty() {
+        return None;
+    }
+    let z = cache.z.select(1, camera as i64);
+    let step = z.index_select(0, &Tensor::from_slice(&after))
+        - z.index_select(0, &Tensor::from_slice(&before));
+    Some(
+        step.norm_scalaropt_dim(2, [1i64].as_slice(), false)
+            .mean(Kind::Float)
+            .double_value(&[]),
+    )
 }
 
 /// The center camera's embeddings of `samples` re-encoded from images with Gaussian pixel
@@ -335,6 +390,22 @@ pub(crate) fn carried<'a>(
                 .into(),
         )
     })?;
+    // Without the source's counterpart the map would silently fall back to the per-dimension
+    // transfer.
+    if target.motion.is_some() && source.motion.is_none() {
+        return Err(LearnerError::Config(
+            "center-motion alignment: the representation's motion yardstick was never measured \
+             (train::fit_translation_on)"
+                .into(),
+        ));
+    }
+    if target.covariance.is_some() && source.covariance.is_none() {
+        return Err(LearnerError::Config(
+            "center-covariance alignment: the representation's center-camera covariance was \
+             never fitted (RepresentationModel::fit_translation)"
+                .into(),
+        ));
+    }
     Ok(Some(AlignedMap {
         inner: map,
         source,
@@ -460,6 +531,32 @@ mod tests {
     use super::*;
     use crate::data::fixture;
 
+    /// The yardstick averages the center camera's step between consecutive steps of one
+    /// episode, and skips a pair with a step missing between them.
+    #[test]
+    fn the_motion_yardstick_measures_consecutive_steps_only() {
+        let dir = tempfile::tempdir().unwrap();
+        let ds = fixture::dataset(dir.path(), 6, 1);
+        let center: [[f32; 2]; 5] = [[0., 0.], [3., 4.], [6., 8.], [100., 100.], [100., 101.]];
+        let mut z = vec![0f32; 5 * 3 * 2];
+        for (row, c) in center.iter().enumerate() {
+            z[row * 6 + 2..row * 6 + 4].copy_from_slice(c);
+        }
+        let cache = EmbeddingCache {
+            indices: vec![0, 1, 2, 4, 5],
+            z: Tensor::from_slice(&z).view([5, 3, 2]),
+        };
+        let m = motion_yardstick(&cache, &ds, 1).unwrap();
+        assert!((m - 11.0 / 3.0).abs() < 1e-5, "{m}");
+        // The other cameras did not move.
+        assert_eq!(motion_yardstick(&cache, &ds, 0), Some(0.0));
+        let alone = EmbeddingCache {
+            indices: vec![0, 2, 4],
+            z: cache.z.narrow(0, 0, 3),
+        };
+        assert_eq!(motion_yardstick(&alone, &ds, 1), None);
+    }
+
     #[test]
     fn setup_names_roundtrip() {
         for s in Setup::all() {
@@ -517,6 +614,7 @@ mod tests {
             mean: &own.mean + 1.0,
             std: &own.std * 2.0,
             covariance: None,
+            motion: None,
         };
         // The learned maps start as the identity, which any alignment leaves as it is: move
         // them off it first.
