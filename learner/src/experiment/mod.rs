@@ -653,11 +653,8 @@ impl Experiment {
             // (`representation.align`), whichever the policies use, so the report shows what
             // each alignment changes.
             if let Some(t) = ood.translation() {
-                for (align, suffix) in [
-                    (MapAlignment::CenterMoments, "aligned"),
-                    (MapAlignment::CenterCovariance, "covariance"),
-                    (MapAlignment::CenterMotion, "motion"),
-                ] {
+                for align in MapAlignment::CARRIED {
+                    let suffix = align.transfer_suffix().unwrap_or_default();
                     let target =
                         setups::camera_moments(&ood_cache, policy_data, POLICY_CAMERA, align)?;
                     let maps: [(&str, &dyn crate::model::EmbeddingMap); 2] =

@@ -259,27 +259,20 @@ fn map_transfer_lines(md: &mut String, results: &Results, family: Family) {
     );
     use crate::experiment::config::MapAlignment;
     let align = results.config.representation.align;
-    for (suffix, by, setting) in [
-        ("aligned", "embedding moments", MapAlignment::CenterMoments),
-        (
-            "covariance",
-            "embedding covariance (whitening and colouring)",
-            MapAlignment::CenterCovariance,
-        ),
-        (
-            "motion",
-            "embedding moments, the shift's length scaled by the motion yardstick",
-            MapAlignment::CenterMotion,
-        ),
-    ] {
+    for setting in MapAlignment::CARRIED {
+        let by = match setting {
+            MapAlignment::CenterCovariance => "embedding covariance (whitening and colouring)",
+            MapAlignment::CenterMotion => {
+                "embedding moments, the shift's length scaled by the motion yardstick"
+            }
+            MapAlignment::CenterMoments | MapAlignment::None => "embedding moments",
+        };
+        let suffix = setting.transfer_suffix().unwrap_or_default();
         let (learned, translation) = (format!("learned-{suffix}"), format!("translation-{suffix}"));
         if !transfer.iter().any(|m| m.map == learned) {
             continue;
         }
-        let name = serde_json::to_value(setting)
-            .ok()
-            .and_then(|v| v.as_str().map(str::to_string))
-            .unwrap_or_default();
+        let name = setting.as_str();
         let _ = writeln!(
             md,
             "Carried by the center camera's {by} (`representation.align = \"{name}\"`, \

@@ -286,6 +286,37 @@ pub enum MapAlignment {
     CenterMotion,
 }
 
+impl MapAlignment {
+    /// The alignments every out-of-distribution run measures, whichever its policies use.
+    pub const CARRIED: [Self; 3] = [
+        Self::CenterMoments,
+        Self::CenterCovariance,
+        Self::CenterMotion,
+    ];
+
+    /// The name in a config (`representation.align`).
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::None => "none",
+            Self::CenterMoments => "center-moments",
+            Self::CenterCovariance => "center-covariance",
+            Self::CenterMotion => "center-motion",
+        }
+    }
+
+    /// What `results.json` appends to a map's name (`learned-aligned`, …) when it was carried
+    /// this way; `None` for maps as fitted.
+    pub fn transfer_suffix(self) -> Option<&'static str> {
+        match self {
+            Self::None => None,
+            // The first alignment's name, kept so older results read the same.
+            Self::CenterMoments => Some("aligned"),
+            Self::CenterCovariance => Some("covariance"),
+            Self::CenterMotion => Some("motion"),
+        }
+    }
+}
+
 /// The moments `align` carries a fitted map with, of one camera's embeddings in `cache` (`None`
 /// for [`MapAlignment::None`]).
 pub fn camera_moments(
@@ -555,6 +586,20 @@ mod tests {
             z: cache.z.narrow(0, 0, 3),
         };
         assert_eq!(motion_yardstick(&alone, &ds, 1), None);
+    }
+
+    #[test]
+    fn alignment_names_are_the_config_names() {
+        for a in [MapAlignment::None]
+            .into_iter()
+            .chain(MapAlignment::CARRIED)
+        {
+            assert_eq!(
+                serde_json::to_string(&a).unwrap(),
+                format!("\"{}\"", a.as_str())
+            );
+            assert_eq!(a.transfer_suffix().is_none(), a == MapAlignment::None);
+        }
     }
 
     #[test]
