@@ -136,6 +136,9 @@ pub struct RepresentationSection {
     /// How the maps fitted in the representation's theme are applied to the policy theme's
     /// embeddings.
     pub align: MapAlignment,
+    /// Where the equivariant setup's maps act: on the embeddings (the paper) or on the
+    /// encoder's feature maps (fitted with `map_fit`'s settings).
+    pub map_space: MapSpace,
     /// Weight of L_rc on the policy theme's center-camera images, added to the loss of a
     /// representation trained in another theme (0, the default: the paper, which trains it on
     /// its own theme alone). Only the center camera: the policy theme's side cameras stay
@@ -143,7 +146,7 @@ pub struct RepresentationSection {
     pub policy_theme_rc: f64,
 }
 
-pub use crate::train::setups::MapAlignment;
+pub use crate::train::setups::{MapAlignment, MapSpace};
 
 /// How the embedded simulators are started (ignored with `--external`).
 #[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]

@@ -10,7 +10,7 @@ mod params;
 
 pub use config::ExperimentConfig;
 
-use config::{FamilyThemes, MapAlignment};
+use config::{FamilyThemes, MapAlignment, MapSpace};
 use keys::UnitKey;
 pub use params::learner_params;
 
@@ -18,6 +18,7 @@ use crate::data::dataset::{write_atomic, Dataset, DatasetSpec, Sample};
 use crate::error::{IoContext, LearnerError, Result};
 use crate::experiment::evaluation::{EvalRow, MapTransfer, OpenLoop, ParamChangeRecord, Results};
 use crate::model::policy::Policy;
+use crate::model::warp::FeatureWarp;
 use crate::model::RepresentationModel;
 use crate::rollout::simpool::{
     EpisodeJob, EpisodeOutcome, Frame, PoolConfig, Quarantined, RigNeeds, SimPool, POLICY_CAMERA,
@@ -389,16 +390,31 @@ impl Experiment {
     ) -> Result<RepresentationModel> {
         self.apply_params(&format!("representation {family}/{theme}/seed {seed}"))?;
         let path = representation_path(&self.dir, family, theme, seed);
-        if path.exists() {
-            let data = data.dataset;
+        let dataset = data.dataset;
+        let mut model = if path.exists() {
             let mut model =
-                RepresentationModel::new(&self.cfg.model, data.spec().n_cams(), self.device)?;
+                RepresentationModel::new(&self.cfg.model, dataset.spec().n_cams(), self.device)?;
             model.load(&path)?;
             // As training left it: the translation baseline on the representation's own data.
-            train::fit_translation_on(&mut model, data, None)?;
-            return Ok(model);
+            train::fit_translation_on(&mut model, dataset, None)?;
+            model
+        } else {
+            train_representation_stage(
+                &self.cfg,
+                &self.dir,
+                self.device,
+                family,
+                theme,
+                seed,
+                data,
+            )?
+        };
+        if self.cfg.representation.map_space == MapSpace::Features {
+            attach_feature_warp(
+                &self.cfg, &self.dir, &mut model, family, theme, seed, dataset,
+            )?;
         }
-        train_representation_stage(&self.cfg, &self.dir, self.device, family, theme, seed, data)
+        Ok(model)
     }
 
     fn train_on(
@@ -643,6 +659,23 @@ impl Experiment {
             tracing::info!(family = %family, theme = %themes.policy, ?agreement,
                 "out-of-distribution maps from the center camera, on the policy's data");
             let mut measured = vec![("learned".to_string(), learned)];
+            // Feature-space maps need no carrying: applied to this theme's images as they are.
+            // (Out of camera `c` in both themes, as one family's rigs are.)
+            if let Some(w) = ood.warp().filter(|w| w.from_camera() == c) {
+                let predicted = setups::warp_predictions(w, &ood, policy_data, &all, 256);
+                let targets = w.targets();
+                let by_camera = |j: usize| {
+                    let k = targets.iter().position(|&t| t == j);
+                    // `predicted_shift_agreement` asks for every camera but `c`, and the warp
+                    // maps out of `c` to every other.
+                    predicted[k.expect("every camera but c is a target")].shallow_clone()
+                };
+                let warp = crate::model::losses::predicted_shift_agreement(&z, c, by_camera);
+                tracing::info!(family = %family, theme = %themes.policy,
+                    agreement = ?agreement_lines(&warp, names),
+                    "out-of-distribution feature-space maps from the center camera");
+                measured.push(("warp".to_string(), warp));
+            }
             if let Some(t) = ood.translation() {
                 measured.push((
                     "translation".to_string(),
@@ -969,6 +1002,51 @@ pub fn train_representation_stage<'a>(
     )?;
     model.save(&path)?;
     Ok(model)
+}
+
+/// Gives `model` its feature-space maps, fitted on its own `data` (`representation.map_fit`'s
+/// settings), so that its equivariant setup uses them: loaded from `rep-<name>-warp.ot` when an
+/// earlier seed or invocation fitted them, else fitted and saved there with the fit's report
+/// (`rep-<name>-warp-fit.json`). A dataset without the policy camera has nothing to map from.
+fn attach_feature_warp(
+    cfg: &ExperimentConfig,
+    dir: &std::path::Path,
+    model: &mut RepresentationModel,
+    family: Family,
+    theme: &str,
+    seed: u64,
+    data: &Dataset,
+) -> Result<()> {
+    let Some(c) = data.spec().camera_index(POLICY_CAMERA) else {
+        return Ok(());
+    };
+    let name = representation_name(family, theme, seed);
+    let path = dir.join("models").join(format!("rep-{name}-warp.ot"));
+    if path.exists() {
+        let mut warp = FeatureWarp::new(&model.cfg, model.n_cams, c, model.device())?;
+        warp.load(&path)?;
+        model.set_warp(warp);
+        return Ok(());
+    }
+    let (warp, r) = train::fit_feature_warp(model, data, c, &cfg.representation.map_fit, seed)?;
+    let names = &data.spec().camera_names;
+    let ratios: Vec<String> =
+        r.to.iter()
+            .zip(r.ratio_before.iter().zip(&r.ratio_after))
+            .map(|(&j, (b, a))| format!("{}: {b:.2} → {a:.2}", names[j]))
+            .collect();
+    tracing::info!(family = %family, theme, best_epoch = r.best_epoch, steps = r.steps,
+        elapsed_s = r.elapsed_s, ?ratios, "feature-space maps fitted to the frozen encoder (validation shift ratio)");
+    write_atomic(
+        &dir.join("models").join(format!("rep-{name}-warp-fit.json")),
+        &serde_json::to_vec_pretty(&r)?,
+    )?;
+    // Whole or not at all: a learner killed while saving must not leave maps it cannot load.
+    let partial = path.with_extension("ot.partial");
+    warp.save(&partial)?;
+    std::fs::rename(&partial, &path).at(&path)?;
+    model.set_warp(warp);
+    Ok(())
 }
 
 /// What a representation's files under `models/` are named after: `rep-<name>.ot`,

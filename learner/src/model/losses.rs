@@ -274,6 +274,17 @@ pub struct ShiftAgreement {
 /// [`ShiftAgreement`] of `map` out of `from` (learned, translation, ...), on embeddings `z: [B, n, D]` of every camera
 /// (on the model's device).
 pub fn shift_agreement(map: &dyn EmbeddingMap, z: &Tensor, from: usize) -> Vec<ShiftAgreement> {
+    let zf = z.select(1, from as i64);
+    predicted_shift_agreement(z, from, |j| map.map(&zf, from, j))
+}
+
+/// [`ShiftAgreement`] of the predictions `predict(j)` (`[B, D]`) of every camera `j ≠ from`'s
+/// embeddings in `z: [B, n, D]`, whatever made them.
+pub fn predicted_shift_agreement(
+    z: &Tensor,
+    from: usize,
+    predict: impl Fn(usize) -> Tensor,
+) -> Vec<ShiftAgreement> {
     tch::no_grad(|| {
         let n = z.size()[1] as usize;
         let zf = z.select(1, from as i64);
@@ -281,7 +292,7 @@ pub fn shift_agreement(map: &dyn EmbeddingMap, z: &Tensor, from: usize) -> Vec<S
             .filter(|&j| j != from)
             .map(|j| {
                 let zj = z.select(1, j as i64);
-                let zp = map.map(&zf, from, j);
+                let zp = predict(j).to_device(zf.device());
                 let (pred, real) = (&zp - &zf, &zj - &zf);
                 let pred_norm = pred.norm_scalaropt_dim(2, [1i64].as_slice(), false);
                 let real_norm = real.norm_scalaropt_dim(2, [1i64].as_slice(), false);

@@ -19,6 +19,7 @@
 pub mod device;
 pub mod losses;
 pub mod policy;
+pub mod warp;
 
 use crate::error::{LearnerError, Result};
 use rand::SeedableRng;
@@ -323,23 +324,29 @@ impl Encoder {
         })
     }
 
-    /// Conv features flattened, `[N, flat_dim]`.
-    pub fn features(&self, x: &Tensor) -> Tensor {
+    /// The last convolution's feature maps, `[N, C, h, w]`.
+    pub fn conv_features(&self, x: &Tensor) -> Tensor {
         let mut h = x * 2.0 - 1.0; // fixed PilotNet normalization to [-1, 1]
         for c in &self.convs {
             h = c.forward(&h).relu();
         }
-        h.flatten(1, -1)
+        h
     }
 
-    /// `[N, 3, H, W]` in `[0, 1]` → embeddings `[N, D]`.
-    pub fn forward(&self, x: &Tensor) -> Tensor {
-        let z = self.embed.forward(&self.features(x));
+    /// Feature maps `[N, C, h, w]` (of [`Self::conv_features`], or transformed like them) →
+    /// embeddings `[N, D]`: the embedding layer and the optional normalisation.
+    pub fn embed_features(&self, f: &Tensor) -> Tensor {
+        let z = self.embed.forward(&f.flatten(1, -1));
         if self.normalize {
             z.layer_norm([self.dim], None::<Tensor>, None::<Tensor>, 1e-5, false)
         } else {
             z
         }
+    }
+
+    /// `[N, 3, H, W]` in `[0, 1]` → embeddings `[N, D]`.
+    pub fn forward(&self, x: &Tensor) -> Tensor {
+        self.embed_features(&self.conv_features(x))
     }
 
     /// Every trainable tensor of the encoder (handles to the same variables).
@@ -829,6 +836,10 @@ pub struct RepresentationModel {
     translation: Option<TranslationMap>,
     /// The center camera's embedding moments on that same data, for [`AlignedMap`].
     center_moments: Option<EmbeddingMoments>,
+    /// Maps on the feature maps out of the center camera, when fitted
+    /// (`train::fit_feature_warp`); in a store of their own, so the model's files stay as
+    /// they were.
+    warp: Option<warp::FeatureWarp>,
 }
 
 impl fmt::Debug for RepresentationModel {
@@ -874,6 +885,7 @@ impl RepresentationModel {
             maps,
             translation: None,
             center_moments: None,
+            warp: None,
         })
     }
 
@@ -895,6 +907,17 @@ impl RepresentationModel {
         if let Some(m) = self.center_moments.as_mut() {
             m.motion = motion;
         }
+    }
+
+    /// Lets the equivariant setup predict the other cameras' embeddings with `warp` (maps on
+    /// the feature maps) instead of the learned embedding maps.
+    pub fn set_warp(&mut self, warp: warp::FeatureWarp) {
+        self.warp = Some(warp);
+    }
+
+    /// The feature-space maps, once [`Self::set_warp`] was given them.
+    pub fn warp(&self) -> Option<&warp::FeatureWarp> {
+        self.warp.as_ref()
     }
 
     /// The translation baseline, once [`Self::fit_translation`] ran.

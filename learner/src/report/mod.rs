@@ -175,6 +175,17 @@ fn header_section(md: &mut String, results: &Results, notes: &[String]) {
             fit.epochs, fit.adam.lr
         );
     }
+    if c.representation.map_space == crate::experiment::config::MapSpace::Features {
+        let _ = writeln!(
+            md,
+            "Not in the paper: the equivariant rows predicted the other cameras' embeddings with maps on the encoder's last \
+             feature maps (`representation.map_space = \"features\"`): per row of the feature maps one mixing of their columns, \
+             the same for every channel, plus a constant per feature, fitted to the frozen encoder on the representation's own \
+             data with `representation.map_fit`'s settings, and the encoder's own embedding layer on the result. A sideways move \
+             of the camera resamples the columns of translation-equivariant features whatever the scene, so these maps are \
+             applied in the policy theme as fitted, with no alignment; the learned embedding maps below are measured, not used.\n"
+        );
+    }
     match c.representation.align {
         crate::experiment::config::MapAlignment::None => {}
         crate::experiment::config::MapAlignment::CenterMoments => {
@@ -257,7 +268,17 @@ fn map_transfer_lines(md: &mut String, results: &Results, family: Family) {
         cell("learned"),
         cell("translation")
     );
-    use crate::experiment::config::MapAlignment;
+    use crate::experiment::config::{MapAlignment, MapSpace};
+    if transfer.iter().any(|m| m.map == "warp") {
+        let used = results.config.representation.map_space == MapSpace::Features;
+        let _ = writeln!(
+            md,
+            "On the feature maps (`representation.map_space = \"features\"`, applied as fitted; {} by this run's \
+             policies): {}.",
+            if used { "used" } else { "not used" },
+            cell("warp")
+        );
+    }
     let align = results.config.representation.align;
     for setting in MapAlignment::CARRIED {
         let by = match setting {

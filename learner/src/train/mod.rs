@@ -19,6 +19,7 @@ use crate::data::dataset::Dataset;
 use crate::error::{LearnerError, Result};
 use crate::model::losses::{self, LossTerms, LossValues, LossWeights};
 use crate::model::policy::Policy;
+use crate::model::warp::FeatureWarp;
 use crate::model::{ModelConfig, RepresentationModel};
 use crate::train::optim::{Adam, AdamConfig};
 use checkpoint::{CheckpointState, EpochLog};
@@ -684,15 +685,7 @@ pub fn fit_maps_from(
             .collect()
     };
     let score = |r: &[f64]| r.iter().sum::<f64>() / r.len().max(1) as f64;
-    let snapshot = || -> Vec<(String, Tensor)> {
-        model
-            .vs
-            .variables()
-            .into_iter()
-            .filter(|(name, _)| mine(name))
-            .map(|(name, t)| (name, t.detach().copy()))
-            .collect()
-    };
+    let snapshot = || snapshot_variables(&model.vs, mine);
     let ratio_before = ratios();
     let (mut best, mut best_epoch, mut best_w) = (score(&ratio_before), 0, snapshot());
     let bs = cfg.batch_size.max(1);
@@ -719,15 +712,7 @@ pub fn fit_maps_from(
             (best, best_epoch, best_w) = (r, epoch + 1, snapshot());
         }
     }
-    // Put back the best epoch's weights.
-    let mut vars = model.vs.variables();
-    tch::no_grad(|| {
-        for (name, w) in &best_w {
-            if let Some(v) = vars.get_mut(name) {
-                v.copy_(w);
-            }
-        }
-    });
+    restore_variables(&model.vs, &best_w);
     Ok(MapFitReport {
         from,
         to,
@@ -739,6 +724,139 @@ pub fn fit_maps_from(
         n_val,
         elapsed_s: t0.elapsed().as_secs_f64(),
     })
+}
+
+/// Copies of the variables of `vs` whose names `keep` accepts.
+fn snapshot_variables(vs: &VarStore, keep: impl Fn(&str) -> bool) -> Vec<(String, Tensor)> {
+    vs.variables()
+        .into_iter()
+        .filter(|(name, _)| keep(name))
+        .map(|(name, t)| (name, t.detach().copy()))
+        .collect()
+}
+
+/// Puts the weights of [`snapshot_variables`] back.
+fn restore_variables(vs: &VarStore, saved: &[(String, Tensor)]) {
+    let mut vars = vs.variables();
+    tch::no_grad(|| {
+        for (name, w) in saved {
+            if let Some(v) = vars.get_mut(name) {
+                v.copy_(w);
+            }
+        }
+    });
+}
+
+/// Fits feature-space maps out of camera `from` ([`FeatureWarp`]) to `model`'s frozen encoder
+/// on every sample of `dataset` (the representation's own data), with `cfg`'s settings: the
+/// squared error of the embeddings they predict, through the encoder's own embedding layer,
+/// against the real ones of every other camera; the epoch with the best validation shift
+/// ratio is kept. Deterministic for a given `seed`.
+pub fn fit_feature_warp(
+    model: &mut RepresentationModel,
+    dataset: &Dataset,
+    from: usize,
+    cfg: &MapFitConfig,
+    seed: u64,
+) -> Result<(FeatureWarp, MapFitReport)> {
+    let t0 = Instant::now();
+    let n = model.n_cams;
+    if dataset.spec().n_cams() != n {
+        return Err(LearnerError::Shape(format!(
+            "feature maps: dataset has {} cameras, model {n}",
+            dataset.spec().n_cams()
+        )));
+    }
+    let device = model.device();
+    let warp = FeatureWarp::new(&model.cfg, n, from, device)?;
+    let to = warp.targets();
+    // The encoder is frozen: its feature maps of the `from` camera and every camera's
+    // embeddings are computed once.
+    let cams: Vec<usize> = (0..n).collect();
+    let all: Vec<usize> = (0..dataset.len()).collect();
+    let (fs, zs): (Vec<Tensor>, Vec<Tensor>) = tch::no_grad(|| {
+        all.chunks(256)
+            .map(|b| {
+                let x = dataset.batch_images(b, &cams, device);
+                let s = x.size();
+                let f = model
+                    .encoder
+                    .conv_features(&x.view([s[0] * n as i64, s[2], s[3], s[4]]));
+                let z = model.encoder.embed_features(&f).view([s[0], n as i64, -1]);
+                let fsz = f.size();
+                let own = f
+                    .view([s[0], n as i64, fsz[1], fsz[2], fsz[3]])
+                    .select(1, from as i64);
+                (own, z)
+            })
+            .unzip()
+    });
+    if fs.is_empty() {
+        return Err(LearnerError::Config(
+            "feature maps: no samples to fit on".into(),
+        ));
+    }
+    let (f, z) = (Tensor::cat(&fs, 0), Tensor::cat(&zs, 0));
+    let positions: Vec<usize> = (0..all.len()).collect();
+    let (train, mut val) = split_indices(&positions, cfg.val_fraction, seed);
+    let n_val = val.len();
+    if val.is_empty() {
+        val = train.clone();
+    }
+    let rows = |t: &Tensor, idx: &[usize]| {
+        let i: Vec<i64> = idx.iter().map(|&i| i as i64).collect();
+        t.index_select(0, &Tensor::from_slice(&i).to_device(t.device()))
+    };
+    let (fval, zval) = (rows(&f, &val), rows(&z, &val));
+    // Only the maps learn: the embedding layer they predict through stays as trained.
+    model.vs.freeze();
+    let encoder = &model.encoder;
+    let ratios = || -> Vec<f64> {
+        losses::predicted_shift_agreement(&zval, from, |j| warp.predict(encoder, &fval, j))
+            .iter()
+            .map(|s| s.ratio)
+            .collect()
+    };
+    let score = |r: &[f64]| r.iter().sum::<f64>() / r.len().max(1) as f64;
+    let mut adam = Adam::new_matching(&warp.vs, cfg.adam, |_| true);
+    let ratio_before = ratios();
+    let (mut best, mut best_epoch) = (score(&ratio_before), 0);
+    let mut best_w = snapshot_variables(&warp.vs, |_| true);
+    for epoch in 0..cfg.epochs {
+        for batch in epoch_order(&train, seed, epoch).chunks(cfg.batch_size.max(1)) {
+            let (fb, zb) = (rows(&f, batch), rows(&z, batch));
+            let per_target: Vec<Tensor> = to
+                .iter()
+                .map(|&j| {
+                    warp.predict(encoder, &fb, j)
+                        .mse_loss(&zb.select(1, j as i64), Reduction::Mean)
+                })
+                .collect();
+            adam.zero_grad();
+            Tensor::stack(&per_target, 0).sum(Kind::Float).backward();
+            adam.step();
+        }
+        let r = score(&ratios());
+        if r < best {
+            (best, best_epoch) = (r, epoch + 1);
+            best_w = snapshot_variables(&warp.vs, |_| true);
+        }
+    }
+    restore_variables(&warp.vs, &best_w);
+    let ratio_after = ratios();
+    model.vs.unfreeze();
+    let report = MapFitReport {
+        from,
+        to,
+        ratio_before,
+        ratio_after,
+        best_epoch,
+        steps: adam.step,
+        n_train: train.len(),
+        n_val,
+        elapsed_s: t0.elapsed().as_secs_f64(),
+    };
+    Ok((warp, report))
 }
 
 /// Trains the policy MLP on prepared embedding–action pairs (the encoder is not involved).
@@ -1135,5 +1253,83 @@ mod tests {
         // The kept weights are those of the best epoch: refitting from them cannot start worse.
         let again = fit_maps_from(&model, &cache, 1, &off, 0).expect("fit");
         assert_eq!(again.ratio_before, r.ratio_after);
+    }
+
+    /// The fixture's cameras see one wider image at three horizontal offsets. Feature-space
+    /// maps fitted on one theme predict the side cameras' embeddings in another theme (the same
+    /// scenes with inverted colours) better than the embedding maps fitted on the same data,
+    /// and the fit leaves the encoder as it was, and trainable.
+    #[test]
+    fn feature_maps_fitted_in_one_theme_carry_into_another() {
+        let _g = crate::data::fixture::torch_lock();
+        tch::set_num_threads(2);
+        let dir = tempfile::tempdir().unwrap();
+        let own = fixture::dataset(&dir.path().join("a"), 240, 1);
+        let other = fixture::dataset_with(&dir.path().join("b"), 120, 2, |v| 255 - v);
+        tch::manual_seed(5);
+        let mut model = RepresentationModel::new(&fixture::test_model_cfg(), 3, tch::Device::Cpu)
+            .expect("a valid model");
+        let before = snapshot_variables(&model.vs, |_| true);
+        // Both kinds of maps start at the identity; a faster rate than the presets' lets them
+        // get far from it in a test's few steps.
+        let cfg = MapFitConfig {
+            epochs: 60,
+            adam: AdamConfig {
+                lr: 1e-2,
+                ..AdamConfig::default()
+            },
+            ..MapFitConfig::default()
+        };
+        let (warp, r) = fit_feature_warp(&mut model, &own, 1, &cfg, 0).expect("fit");
+        assert_eq!(r.to, [0, 2]);
+        for (&b, &a) in r.ratio_before.iter().zip(&r.ratio_after) {
+            assert!((b - 1.0).abs() < 1e-5, "identity maps score 1, got {b}");
+            assert!(a < 0.3, "the fit explains too little of the shift: {r:?}");
+        }
+        for (name, old) in &before {
+            assert!(model.vs.variables()[name].equal(old), "{name} changed");
+        }
+        assert!(model
+            .vs
+            .trainable_variables()
+            .iter()
+            .all(|t| t.requires_grad()));
+
+        let all_own: Vec<usize> = (0..own.len()).collect();
+        let cache = EmbeddingCache::compute(&model, &own, &all_own, 64, true).unwrap();
+        fit_maps_from(&model, &cache, 1, &cfg, 0).expect("fit");
+        let all: Vec<usize> = (0..other.len()).collect();
+        let z = EmbeddingCache::compute(&model, &other, &all, 64, true)
+            .unwrap()
+            .z;
+        let embedding = losses::shift_agreement(&model, &z, 1);
+        let predicted = setups::warp_predictions(&warp, &model, &other, &all, 64);
+        let features = losses::predicted_shift_agreement(&z, 1, |j| {
+            predicted[usize::from(j == 2)].shallow_clone()
+        });
+        for (e, f) in embedding.iter().zip(&features) {
+            assert!(
+                f.ratio < e.ratio && f.cos > e.cos,
+                "camera {}: feature maps {f:?}, embedding maps {e:?}",
+                f.to
+            );
+        }
+        // Applied to the images of the equivariant setup, they are the predictions again.
+        model.set_warp(warp);
+        let data = setups::build_policy_data(
+            &Setup::Equivariant,
+            &model,
+            &other,
+            &EmbeddingCache::compute(&model, &other, &all, 64, true).unwrap(),
+            None,
+            &SetupConfig::default(),
+            None,
+        )
+        .unwrap();
+        let n = all.len() as i64;
+        assert!(data
+            .z
+            .narrow(0, n, n)
+            .allclose(&predicted[0], 1e-5, 1e-6, false));
     }
 }

@@ -27,6 +27,7 @@
 
 use crate::data::dataset::Dataset;
 use crate::error::{LearnerError, Result};
+use crate::model::warp::FeatureWarp;
 use crate::model::{AlignedMap, EmbeddingMap, EmbeddingMoments, RandomMap, RepresentationModel};
 use crate::train::progress;
 use serde::{Deserialize, Serialize};
@@ -317,6 +318,55 @@ impl MapAlignment {
     }
 }
 
+/// Where the equivariant setup's maps act.
+#[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq, Eq, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum MapSpace {
+    /// On the embeddings: the learned maps M_{c→j} (the paper), carried by `align` out of
+    /// distribution.
+    #[default]
+    Embedding,
+    /// On the encoder's last feature maps ([`FeatureWarp`]), fitted to the frozen encoder on
+    /// the representation's own data and applied in any theme as they are (not in the paper).
+    Features,
+}
+
+impl MapSpace {
+    /// The name in a config (`representation.map_space`).
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::Embedding => "embedding",
+            Self::Features => "features",
+        }
+    }
+}
+
+/// The embeddings that `warp` predicts for each of its target cameras ([`FeatureWarp::targets`],
+/// in that order) from the images of its own camera, for `samples` of `dataset`; on the CPU.
+pub fn warp_predictions(
+    warp: &FeatureWarp,
+    model: &RepresentationModel,
+    dataset: &Dataset,
+    samples: &[usize],
+    batch: usize,
+) -> Vec<Tensor> {
+    let targets = warp.targets();
+    let dev = model.device();
+    let mut parts: Vec<Vec<Tensor>> = targets.iter().map(|_| Vec::new()).collect();
+    tch::no_grad(|| {
+        for b in samples.chunks(batch.max(1)) {
+            let x = dataset
+                .batch_images(b, &[warp.from_camera()], dev)
+                .squeeze_dim(1);
+            let f = model.encoder.conv_features(&x);
+            for (part, &j) in parts.iter_mut().zip(&targets) {
+                part.push(warp.predict(&model.encoder, &f, j).to_device(Device::Cpu));
+            }
+        }
+    });
+    parts.iter().map(|p| Tensor::cat(p, 0)).collect()
+}
+
 /// The moments `align` carries a fitted map with, of one camera's embeddings in `cache` (`None`
 /// for [`MapAlignment::None`]).
 pub fn camera_moments(
@@ -444,6 +494,34 @@ pub(crate) fn carried<'a>(
     }))
 }
 
+/// With feature-space maps in `model`, the embeddings they predict from camera `c`'s images of
+/// `samples` for every other camera, in rig order; `None` without them.
+fn warped_side(
+    model: &RepresentationModel,
+    dataset: &Dataset,
+    samples: &[usize],
+    c: usize,
+    cfg: &SetupConfig,
+) -> Result<Option<Vec<Tensor>>> {
+    let Some(warp) = model.warp() else {
+        return Ok(None);
+    };
+    // Its targets are then every camera but `c`, in order.
+    if warp.from_camera() != c {
+        return Err(LearnerError::Config(format!(
+            "feature maps out of camera {} for policy data out of camera {c}",
+            warp.from_camera()
+        )));
+    }
+    Ok(Some(warp_predictions(
+        warp,
+        model,
+        dataset,
+        samples,
+        cfg.encode_batch,
+    )))
+}
+
 /// Builds the pairs of `setup` for `indices` (default: all samples of `cache`), which must all be
 /// in `cache`. `align`: the center-camera embedding moments of the policy's theme, to carry the
 /// representation's fitted maps there ([`AlignedMap`]); `None` applies them as fitted.
@@ -481,6 +559,21 @@ pub fn build_policy_data(
     )];
     let mut src: Vec<usize> = samples.clone();
 
+    // Rows of every other camera: `side[k]` holds `others[k]`'s embeddings, labelled with its
+    // corrections.
+    let push_side = |side: Vec<Tensor>,
+                     zs: &mut Vec<Tensor>,
+                     acts: &mut Vec<Tensor>,
+                     src: &mut Vec<usize>|
+     -> Result<()> {
+        for (p, &j) in side.into_iter().zip(&others) {
+            zs.push(p);
+            let labels = corrected_labels(dataset, &samples, j)?;
+            acts.push(actions_tensor(labels, n, na));
+            src.extend_from_slice(&samples);
+        }
+        Ok(())
+    };
     // `fitted`: a map fitted in the representation's theme, which `align` carries.
     let mapped = |map: &dyn EmbeddingMap,
                   fitted: bool,
@@ -495,22 +588,19 @@ pub fn build_policy_data(
         };
         let map: &dyn EmbeddingMap = aligned.as_ref().map_or(map, |a| a);
         let dev = model.device();
-        for &j in &others {
-            let p = tch::no_grad(|| map.map(&zc.to_device(dev), c, j).to_device(Device::Cpu));
-            zs.push(p);
-            acts.push(actions_tensor(
-                corrected_labels(dataset, &samples, j)?,
-                n,
-                na,
-            ));
-            src.extend_from_slice(&samples);
-        }
-        Ok(())
+        let side = others
+            .iter()
+            .map(|&j| tch::no_grad(|| map.map(&zc.to_device(dev), c, j).to_device(Device::Cpu)))
+            .collect();
+        push_side(side, zs, acts, src)
     };
 
     match setup {
         Setup::Center => {}
-        Setup::Equivariant => mapped(model, true, &mut zs, &mut acts, &mut src)?,
+        Setup::Equivariant => match warped_side(model, dataset, &samples, c, cfg)? {
+            Some(side) => push_side(side, &mut zs, &mut acts, &mut src)?,
+            None => mapped(model, true, &mut zs, &mut acts, &mut src)?,
+        },
         Setup::RandomMap => {
             let r = RandomMap::new(
                 n_cams,
@@ -531,15 +621,8 @@ pub fn build_policy_data(
             mapped(t, true, &mut zs, &mut acts, &mut src)?
         }
         Setup::AllCameras => {
-            for &j in &others {
-                zs.push(z.select(1, j as i64));
-                acts.push(actions_tensor(
-                    corrected_labels(dataset, &samples, j)?,
-                    n,
-                    na,
-                ));
-                src.extend_from_slice(&samples);
-            }
+            let side = others.iter().map(|&j| z.select(1, j as i64)).collect();
+            push_side(side, &mut zs, &mut acts, &mut src)?
         }
         Setup::Noise(sigma) => {
             let labels = actions_tensor(corrected_labels(dataset, &samples, c)?, n, na);
