@@ -45,6 +45,9 @@ pub enum BenchCommand {
         /// Lay the per-layer timings' activations and weights out in NHWC.
         #[arg(long)]
         channels_last: bool,
+        /// L_eq-rc on this many ordered camera pairs drawn per batch (`representation.loss.eq_rc_pairs`; default: all).
+        #[arg(long)]
+        eq_rc_pairs: Option<usize>,
         /// Print the figures as JSON (for scripts/bench-pytorch).
         #[arg(long)]
         json: bool,
@@ -68,6 +71,7 @@ impl BenchCommand {
                 variants,
                 layers,
                 channels_last,
+                eq_rc_pairs,
                 json,
             } => {
                 let device = learner::parse_device(&device)?;
@@ -81,6 +85,7 @@ impl BenchCommand {
                     variants,
                     layers,
                     channels_last,
+                    eq_rc_pairs,
                     ..Default::default()
                 };
                 let report =

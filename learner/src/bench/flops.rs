@@ -100,6 +100,16 @@ impl Layer {
 /// with all three loss terms: `n` encodes, `n` decodes for L_rc, one map and one decode per
 /// ordered camera pair for L_eq and L_eq-rc.
 pub fn representation_layers(cfg: &ModelConfig, n_cams: usize) -> Result<Vec<Layer>> {
+    representation_layers_drawn(cfg, n_cams, None)
+}
+
+/// [`representation_layers`] with L_eq-rc decoding only `eq_rc_pairs` of the pairs
+/// (`LossWeights::eq_rc_pairs`; `None`: all).
+pub fn representation_layers_drawn(
+    cfg: &ModelConfig,
+    n_cams: usize,
+    eq_rc_pairs: Option<usize>,
+) -> Result<Vec<Layer>> {
     let n = n_cams as u64;
     let pairs = n * n.saturating_sub(1);
     let convs = cfg.encoder_convs()?;
@@ -148,7 +158,7 @@ pub fn representation_layers(cfg: &ModelConfig, n_cams: usize) -> Result<Vec<Lay
             input_grad: true,
         });
     }
-    let decodes = n + pairs;
+    let decodes = n + eq_rc_pairs.map_or(pairs, |k| (k as u64).clamp(1, pairs.max(1)));
     layers.push(Layer {
         name: "decoder fc".into(),
         op: Op::Linear {

@@ -7,7 +7,7 @@
 pub mod flops;
 
 use crate::error::Result;
-use crate::model::losses::{policy_loss, representation_losses, LossWeights};
+use crate::model::losses::{policy_loss, representation_losses_drawn, LossWeights};
 use crate::model::policy::Policy;
 use crate::model::{u8_hwc_to_float, ModelConfig, RepresentationModel, Variant};
 use crate::train::optim::{Adam, AdamConfig};
@@ -41,6 +41,8 @@ pub struct BenchOptions {
     pub channels_last: bool,
     /// Side of the square fp32 matrix product that measures the machine's rate (0: skip).
     pub matmul_n: i64,
+    /// L_eq-rc on this many drawn pairs per batch (`LossWeights::eq_rc_pairs`; `None`: all).
+    pub eq_rc_pairs: Option<usize>,
 }
 
 impl Default for BenchOptions {
@@ -59,6 +61,7 @@ impl Default for BenchOptions {
             layers: false,
             channels_last: false,
             matmul_n: 1536,
+            eq_rc_pairs: None,
         }
     }
 }
@@ -196,12 +199,17 @@ pub fn bench_variant(variant: Variant, o: &BenchOptions) -> Result<VariantBench>
     let n = o.n_cams as i64;
     let bytes = random_bytes((b * n * h * w * 3) as usize, 1);
     let raw = Tensor::from_slice(&bytes).view([b, n, h, w, 3]);
-    let weights = LossWeights::default();
+    let weights = LossWeights {
+        eq_rc_pairs: o.eq_rc_pairs,
+        ..LossWeights::default()
+    };
+    let mut draw = 0u64;
     let mut repr_step = || {
         // Includes the u8 → float conversion and transfer, as in training.
         let x = u8_hwc_to_float(&raw, dev);
         adam.zero_grad();
-        let l = representation_losses(&model, &x, &weights);
+        draw += 1;
+        let l = representation_losses_drawn(&model, &x, &weights, draw);
         l.total.backward();
         adam.step();
     };
@@ -254,7 +262,7 @@ pub fn bench_variant(variant: Variant, o: &BenchOptions) -> Result<VariantBench>
     };
     let l1 = lat(1)?;
     let l16 = lat(16)?;
-    let flops_per_sample: u64 = flops::representation_layers(&cfg, o.n_cams)?
+    let flops_per_sample: u64 = flops::representation_layers_drawn(&cfg, o.n_cams, o.eq_rc_pairs)?
         .iter()
         .map(flops::Layer::train_flops)
         .sum();

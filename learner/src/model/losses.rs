@@ -29,6 +29,12 @@ pub struct LossWeights {
     pub eq_rc: f64,
     /// How each pair's L_eq term is scaled (see [`EqForm`]).
     pub eq_form: EqForm,
+    /// L_eq-rc on this many ordered camera pairs per batch, drawn anew for each batch
+    /// ([`representation_losses_drawn`]) and their sum scaled by (all pairs / drawn), an
+    /// unbiased estimate of the paper's sum over every pair. Not in the paper (`None`, the
+    /// default: every pair): each pair costs a decoder pass, and with five cameras the twenty
+    /// pairs' decodes are most of the training's time.
+    pub eq_rc_pairs: Option<usize>,
 }
 
 /// The form of L_eq's per-pair term.
@@ -57,6 +63,7 @@ impl Default for LossWeights {
             eq: 10.0,
             eq_rc: 1.0,
             eq_form: EqForm::default(),
+            eq_rc_pairs: None,
         }
     }
 }
@@ -135,14 +142,39 @@ pub fn representation_losses(
     images: &Tensor,
     w: &LossWeights,
 ) -> LossTerms {
-    representation_losses_terms(model, images, w, Terms::ALL)
+    representation_losses_terms(model, images, w, Terms::ALL, None)
 }
 
+/// [`representation_losses`] with L_eq-rc on `w.eq_rc_pairs` ordered pairs drawn by `draw` (a
+/// seed: the same draw gives the same pairs), or on every pair when that is unset or not
+/// fewer than all of them.
+pub fn representation_losses_drawn(
+    model: &RepresentationModel,
+    images: &Tensor,
+    w: &LossWeights,
+    draw: u64,
+) -> LossTerms {
+    let all = model.pairs().len();
+    match w.eq_rc_pairs.filter(|&k| k < all) {
+        Some(k) => {
+            use rand::seq::SliceRandom;
+            use rand::SeedableRng;
+            let mut order: Vec<usize> = (0..all).collect();
+            order.shuffle(&mut rand_chacha::ChaCha8Rng::seed_from_u64(draw));
+            order.truncate(k.max(1));
+            representation_losses_terms(model, images, w, Terms::ALL, Some(&order))
+        }
+        None => representation_losses(model, images, w),
+    }
+}
+
+/// `eq_rc_subset`: L_eq-rc on these indices of `model.pairs()` only, scaled up to all pairs.
 pub(crate) fn representation_losses_terms(
     model: &RepresentationModel,
     images: &Tensor,
     w: &LossWeights,
     terms: Terms,
+    eq_rc_subset: Option<&[usize]>,
 ) -> LossTerms {
     let s = images.size();
     let (b, n) = (s[0], s[1]);
@@ -215,20 +247,26 @@ pub(crate) fn representation_losses_terms(
             eq = Tensor::stack(&per_pair, 0).sum(Kind::Float);
         }
         if terms.eq_rc {
-            // Decode all mapped embeddings in one call: [P*B, D] → [P, B, 3, H, W].
-            let p = pairs.len() as i64;
+            let chosen: Vec<usize> = match eq_rc_subset {
+                Some(k) => k.to_vec(),
+                None => (0..pairs.len()).collect(),
+            };
+            // Decode the chosen mapped embeddings in one call: [P*B, D] → [P, B, 3, H, W].
+            let p = chosen.len() as i64;
+            let inputs: Vec<&Tensor> = chosen.iter().map(|&k| &mapped[k]).collect();
             let dec = model
                 .decoder
-                .forward(&Tensor::cat(&mapped, 0))
+                .forward(&Tensor::cat(&inputs, 0))
                 .view([p, b, s[2], s[3], s[4]]);
-            let js: Vec<i64> = pairs.iter().map(|&(_, j)| j as i64).collect();
+            let js: Vec<i64> = chosen.iter().map(|&k| pairs[k].1 as i64).collect();
             let idx = Tensor::from_slice(&js).to_device(images.device());
             let targets = images.index_select(1, &idx).transpose(0, 1); // [P, B, 3, H, W]
-            eq_rc = (dec - targets)
+            let drawn = (dec - targets)
                 .square()
                 .view([p, -1])
                 .mean_dim(1, false, Kind::Float)
                 .sum(Kind::Float);
+            eq_rc = drawn * (pairs.len() as f64 / chosen.len().max(1) as f64);
         }
     }
     let total = &rc * w.rc + &eq * w.eq + &eq_rc * w.eq_rc;
@@ -247,7 +285,7 @@ pub fn reconstruction_loss(model: &RepresentationModel, images: &Tensor) -> Tens
         eq: false,
         eq_rc: false,
     };
-    representation_losses_terms(model, images, &LossWeights::default(), only_rc).rc
+    representation_losses_terms(model, images, &LossWeights::default(), only_rc, None).rc
 }
 
 /// Policy loss `mean((a − π(Z))²)` (per-element mean of eq. 6).
@@ -369,6 +407,35 @@ mod tests {
             .collect();
         out.sort();
         out
+    }
+
+    /// Drawn pairs leave L_rc and L_eq alone, give every pair's L_eq-rc when they are all
+    /// drawn, and on average (one pair per batch) the sum over every pair.
+    #[test]
+    fn drawn_eq_rc_pairs_estimate_the_sum_over_every_pair() {
+        let _g = crate::data::fixture::torch_lock();
+        tch::manual_seed(9);
+        let m = RepresentationModel::new(&small_cfg(), 3, Device::Cpu).unwrap();
+        let x = batch(&m, 4);
+        let value = |k: Option<usize>, draw: u64| {
+            let w = LossWeights {
+                eq_rc_pairs: k,
+                ..LossWeights::default()
+            };
+            let t = tch::no_grad(|| representation_losses_drawn(&m, &x, &w, draw));
+            [t.rc, t.eq, t.eq_rc].map(|v| v.double_value(&[]))
+        };
+        let full = value(None, 0);
+        assert_eq!(value(Some(6), 1), full);
+        assert_eq!(value(Some(9), 2), full);
+        assert_eq!(value(Some(2), 7), value(Some(2), 7));
+        let draws: Vec<[f64; 3]> = (0..240).map(|d| value(Some(1), d)).collect();
+        for d in &draws {
+            assert_eq!(d[..2], full[..2]);
+        }
+        let mean = draws.iter().map(|d| d[2]).sum::<f64>() / draws.len() as f64;
+        assert!((mean / full[2] - 1.0).abs() < 0.05, "{mean} vs {}", full[2]);
+        assert!(draws.iter().any(|d| (d[2] - draws[0][2]).abs() > 1e-9));
     }
 
     #[test]
@@ -546,7 +613,7 @@ mod tests {
                 .cloned()
                 .collect()
         };
-        let t = |terms| representation_losses_terms(&m, &x, &w, terms).total;
+        let t = |terms| representation_losses_terms(&m, &x, &w, terms, None).total;
         let rc = t(Terms {
             rc: true,
             eq: false,

@@ -166,6 +166,22 @@ fn header_section(md: &mut String, results: &Results, notes: &[String]) {
             d.interval_s, d.duration_s, d.magnitude, d.seed
         );
     }
+    method_departures(md, c);
+    for n in notes {
+        let _ = writeln!(md, "{n}\n");
+    }
+}
+
+/// The departures from the paper's method this run's configuration chose, one paragraph each.
+fn method_departures(md: &mut String, c: &crate::experiment::config::ExperimentConfig) {
+    if let Some(k) = c.representation.loss.eq_rc_pairs {
+        let _ = writeln!(
+            md,
+            "Not in the paper: L_eq-rc was computed on {k} ordered camera pairs drawn anew for every batch, its sum scaled \
+             up to all pairs (an unbiased estimate of the paper's sum over every pair; `representation.loss.eq_rc_pairs`), \
+             because each pair costs a decoder pass.\n"
+        );
+    }
     let fit = &c.representation.map_fit;
     if fit.epochs > 0 {
         let _ = writeln!(
@@ -227,9 +243,6 @@ fn header_section(md: &mut String, results: &Results, notes: &[String]) {
              center-camera images (L_rc alone, weighted {w}; `representation.policy_theme_rc`), so that their encoder had \
              seen the scenes the maps are carried into. The policy theme's side cameras were not used.\n"
         );
-    }
-    for n in notes {
-        let _ = writeln!(md, "{n}\n");
     }
 }
 

@@ -549,7 +549,11 @@ pub fn train_representation_model<'a>(
     let m: &RepresentationModel = model;
     let loss = |idx: &[usize]| {
         let x = dataset.batch_images(idx, &cams, device);
-        let terms = losses::representation_losses(m, &x, &weights);
+        // The batch's own samples draw its L_eq-rc pairs, so a resumed run draws the same.
+        let draw = idx
+            .iter()
+            .fold(cfg.train.seed, |h, &i| splitmix(h ^ i as u64));
+        let terms = losses::representation_losses_drawn(m, &x, &weights, draw);
         match theme_rc.filter(|t| !t.dataset.is_empty()) {
             Some(t) => {
                 // As many of its images as the batch has samples, chosen by the batch's own
