@@ -312,7 +312,13 @@ fn map_transfer_lines(md: &mut String, results: &Results, family: Family) {
             "Carried by the center camera's {by} (`representation.align = \"{name}\"`, \
              the target's from the policy theme's center camera alone; {} by this run's policies): \
              learned {}; translation {}.",
-            if align == setting { "used" } else { "not used" },
+            match (align == setting, results.config.representation.map_space) {
+                (false, _) => "not used",
+                (true, MapSpace::Embedding) => "used",
+                // The equivariant rows use the feature maps then, and only the translation map
+                // is carried.
+                (true, MapSpace::Features) => "used for the translation map",
+            },
             cell(&learned),
             cell(&translation)
         );
