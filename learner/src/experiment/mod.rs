@@ -950,17 +950,8 @@ pub fn train_representation_stage<'a>(
         let maps_joint = diagnostics::MapRatios::measure(&model, &z, c, &held_out, names);
         let maps_fitted = if fit.epochs > 0 {
             let r = train::fit_maps_from(&model, &cache, c, fit, seed)?;
-            let ratios: Vec<String> =
-                r.to.iter()
-                    .zip(r.ratio_before.iter().zip(&r.ratio_after))
-                    .map(|(&j, (b, a))| format!("{}: {b:.2} → {a:.2}", names[j]))
-                    .collect();
-            tracing::info!(family = %family, theme, best_epoch = r.best_epoch, steps = r.steps,
-                elapsed_s = r.elapsed_s, ?ratios, "maps fitted to the frozen encoder (validation shift ratio)");
-            write_atomic(
-                &dir.join("models").join(format!("rep-{name}-map-fit.json")),
-                &serde_json::to_vec_pretty(&r)?,
-            )?;
+            let file = dir.join("models").join(format!("rep-{name}-map-fit.json"));
+            record_map_fit(&r, names, (family, theme), "maps", &file)?;
             Some(diagnostics::MapRatios::measure(
                 &model, &z, c, &held_out, names,
             ))
@@ -1004,6 +995,25 @@ pub fn train_representation_stage<'a>(
     Ok(model)
 }
 
+/// Logs what a fit of `what` to the frozen encoder did (validation shift ratio per camera,
+/// before → after) and writes its report to `file`.
+fn record_map_fit(
+    r: &train::MapFitReport,
+    names: &[String],
+    (family, theme): (Family, &str),
+    what: &str,
+    file: &std::path::Path,
+) -> Result<()> {
+    let ratios: Vec<String> =
+        r.to.iter()
+            .zip(r.ratio_before.iter().zip(&r.ratio_after))
+            .map(|(&j, (b, a))| format!("{}: {b:.2} → {a:.2}", names[j]))
+            .collect();
+    tracing::info!(family = %family, theme, best_epoch = r.best_epoch, steps = r.steps,
+        elapsed_s = r.elapsed_s, ?ratios, "{what} fitted to the frozen encoder (validation shift ratio)");
+    write_atomic(file, &serde_json::to_vec_pretty(r)?)
+}
+
 /// Gives `model` its feature-space maps, fitted on its own `data` (`representation.map_fit`'s
 /// settings), so that its equivariant setup uses them: loaded from `rep-<name>-warp.ot` when an
 /// earlier seed or invocation fitted them, else fitted and saved there with the fit's report
@@ -1029,18 +1039,9 @@ fn attach_feature_warp(
         return Ok(());
     }
     let (warp, r) = train::fit_feature_warp(model, data, c, &cfg.representation.map_fit, seed)?;
+    let file = dir.join("models").join(format!("rep-{name}-warp-fit.json"));
     let names = &data.spec().camera_names;
-    let ratios: Vec<String> =
-        r.to.iter()
-            .zip(r.ratio_before.iter().zip(&r.ratio_after))
-            .map(|(&j, (b, a))| format!("{}: {b:.2} → {a:.2}", names[j]))
-            .collect();
-    tracing::info!(family = %family, theme, best_epoch = r.best_epoch, steps = r.steps,
-        elapsed_s = r.elapsed_s, ?ratios, "feature-space maps fitted to the frozen encoder (validation shift ratio)");
-    write_atomic(
-        &dir.join("models").join(format!("rep-{name}-warp-fit.json")),
-        &serde_json::to_vec_pretty(&r)?,
-    )?;
+    record_map_fit(&r, names, (family, theme), "feature-space maps", &file)?;
     // Whole or not at all: a learner killed while saving must not leave maps it cannot load.
     let partial = path.with_extension("ot.partial");
     warp.save(&partial)?;

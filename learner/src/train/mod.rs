@@ -688,35 +688,28 @@ pub fn fit_maps_from(
             .map(|s| s.ratio)
             .collect()
     };
-    let score = |r: &[f64]| r.iter().sum::<f64>() / r.len().max(1) as f64;
-    let snapshot = || snapshot_variables(&model.vs, mine);
-    let ratio_before = ratios();
-    let (mut best, mut best_epoch, mut best_w) = (score(&ratio_before), 0, snapshot());
-    let bs = cfg.batch_size.max(1);
-    for epoch in 0..cfg.epochs {
-        for batch in epoch_order(&train, seed, epoch).chunks(bs) {
-            let zb = rows(batch);
-            let zf = zb.select(1, from as i64);
-            let per_target: Vec<Tensor> = to
-                .iter()
-                .filter_map(|&j| {
-                    let m = model.learned_map(from, j)?;
-                    Some(
-                        m.forward(&zf)
-                            .mse_loss(&zb.select(1, j as i64), Reduction::Mean),
-                    )
-                })
-                .collect();
-            adam.zero_grad();
-            Tensor::stack(&per_target, 0).sum(Kind::Float).backward();
-            adam.step();
-        }
-        let r = score(&ratios());
-        if r < best {
-            (best, best_epoch, best_w) = (r, epoch + 1, snapshot());
-        }
-    }
-    restore_variables(&model.vs, &best_w);
+    let batch_loss = |batch: &[usize]| {
+        let zb = rows(batch);
+        let zf = zb.select(1, from as i64);
+        let per_target: Vec<Tensor> = to
+            .iter()
+            .filter_map(|&j| {
+                let m = model.learned_map(from, j)?;
+                Some(
+                    m.forward(&zf)
+                        .mse_loss(&zb.select(1, j as i64), Reduction::Mean),
+                )
+            })
+            .collect();
+        Tensor::stack(&per_target, 0).sum(Kind::Float)
+    };
+    let (ratio_before, best_epoch) = fit_keeping_best(
+        (&model.vs, &mine),
+        &mut adam,
+        (&train, cfg, seed),
+        batch_loss,
+        ratios,
+    );
     Ok(MapFitReport {
         from,
         to,
@@ -749,6 +742,39 @@ fn restore_variables(vs: &VarStore, saved: &[(String, Tensor)]) {
             }
         }
     });
+}
+
+/// The epochs of a fit to the frozen encoder: `adam` steps on `batch_loss` over `train` in
+/// `cfg.batch_size` batches (`cfg.epochs` passes, each in its seeded order), and the weights of
+/// `vs` that `keep` names put back to those of the epoch with the lowest mean of `ratios` (the
+/// validation shift ratios; epoch 0: the weights before fitting). Returns the ratios before
+/// fitting and the epoch kept.
+fn fit_keeping_best(
+    (vs, keep): (&VarStore, &dyn Fn(&str) -> bool),
+    adam: &mut Adam,
+    (train, cfg, seed): (&[usize], &MapFitConfig, u64),
+    batch_loss: impl Fn(&[usize]) -> Tensor,
+    ratios: impl Fn() -> Vec<f64>,
+) -> (Vec<f64>, usize) {
+    let score = |r: &[f64]| r.iter().sum::<f64>() / r.len().max(1) as f64;
+    let ratio_before = ratios();
+    let (mut best, mut best_epoch) = (score(&ratio_before), 0);
+    let mut best_w = snapshot_variables(vs, keep);
+    for epoch in 0..cfg.epochs {
+        for batch in epoch_order(train, seed, epoch).chunks(cfg.batch_size.max(1)) {
+            let loss = batch_loss(batch);
+            adam.zero_grad();
+            loss.backward();
+            adam.step();
+        }
+        let r = score(&ratios());
+        if r < best {
+            (best, best_epoch) = (r, epoch + 1);
+            best_w = snapshot_variables(vs, keep);
+        }
+    }
+    restore_variables(vs, &best_w);
+    (ratio_before, best_epoch)
 }
 
 /// Fits feature-space maps out of camera `from` ([`FeatureWarp`]) to `model`'s frozen encoder
@@ -821,32 +847,25 @@ pub fn fit_feature_warp(
             .map(|s| s.ratio)
             .collect()
     };
-    let score = |r: &[f64]| r.iter().sum::<f64>() / r.len().max(1) as f64;
     let mut adam = Adam::new_matching(&warp.vs, cfg.adam, |_| true);
-    let ratio_before = ratios();
-    let (mut best, mut best_epoch) = (score(&ratio_before), 0);
-    let mut best_w = snapshot_variables(&warp.vs, |_| true);
-    for epoch in 0..cfg.epochs {
-        for batch in epoch_order(&train, seed, epoch).chunks(cfg.batch_size.max(1)) {
-            let (fb, zb) = (rows(&f, batch), rows(&z, batch));
-            let per_target: Vec<Tensor> = to
-                .iter()
-                .map(|&j| {
-                    warp.predict(encoder, &fb, j)
-                        .mse_loss(&zb.select(1, j as i64), Reduction::Mean)
-                })
-                .collect();
-            adam.zero_grad();
-            Tensor::stack(&per_target, 0).sum(Kind::Float).backward();
-            adam.step();
-        }
-        let r = score(&ratios());
-        if r < best {
-            (best, best_epoch) = (r, epoch + 1);
-            best_w = snapshot_variables(&warp.vs, |_| true);
-        }
-    }
-    restore_variables(&warp.vs, &best_w);
+    let batch_loss = |batch: &[usize]| {
+        let (fb, zb) = (rows(&f, batch), rows(&z, batch));
+        let per_target: Vec<Tensor> = to
+            .iter()
+            .map(|&j| {
+                warp.predict(encoder, &fb, j)
+                    .mse_loss(&zb.select(1, j as i64), Reduction::Mean)
+            })
+            .collect();
+        Tensor::stack(&per_target, 0).sum(Kind::Float)
+    };
+    let (ratio_before, best_epoch) = fit_keeping_best(
+        (&warp.vs, &|_: &str| true),
+        &mut adam,
+        (&train, cfg, seed),
+        batch_loss,
+        ratios,
+    );
     let ratio_after = ratios();
     model.vs.unfreeze();
     let report = MapFitReport {
