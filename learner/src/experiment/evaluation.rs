@@ -5,9 +5,11 @@ use crate::data::dataset::Dataset;
 use crate::error::Result;
 use crate::experiment::config::ExperimentConfig;
 use crate::model::policy::Policy;
+use crate::model::PolicyNet;
 use crate::rollout::simpool::{autonomy_pct, EpisodeOutcome};
 use bridge::wire::Family;
 use serde::{Deserialize, Serialize};
+use tch::{Kind, Tensor};
 
 /// Metrics of one policy on the held-out routes.
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
@@ -44,6 +46,61 @@ pub struct OpenLoop {
     pub response: Vec<Vec<f64>>,
     /// Per camera: the mean declared label correction, per action.
     pub declared: Vec<Vec<f64>>,
+    /// For the setups that add rows for the other cameras: how the policy answers those rows of
+    /// the same frames.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub side: Option<SideAnswer>,
+}
+
+/// How a policy's head answers the rows its setup adds for the other cameras (the maps'
+/// predictions, or the real embeddings for `all-cameras`), made from held-out frames: did it
+/// learn the declared correction on them (`predicted`), and how much of a real camera's shift
+/// lies along the predicted one (`along`). A head answering its predicted rows with the declared
+/// correction and the real cameras with much less has learned what it was taught on a shift
+/// that the real one does not follow (the maps' direction or length), not too little.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct SideAnswer {
+    /// Per camera, in the dataset's order (zero for the center): mean over frames of
+    /// π(predicted z_j) − π(z_c), per action.
+    pub predicted: Vec<Vec<f64>>,
+    /// Per camera: mean of π(z_c + P d) − π(z_c), with d = z_j − z_c the real shift and P the
+    /// projection on the predicted shift's direction.
+    pub along: Vec<Vec<f64>>,
+}
+
+impl SideAnswer {
+    /// `z`: `[N, n_cams, D]`, the real embeddings of the frames; `side`: the setup's rows for
+    /// every camera but `center`, in the dataset's order, `[N, D]` each.
+    pub fn measure(head: &PolicyNet, z: &Tensor, side: &[Tensor], center: usize) -> SideAnswer {
+        let dev = head.device();
+        let n_cams = z.size()[1] as usize;
+        let zc = z.select(1, center as i64).to_device(dev);
+        let act = |x: &Tensor| tch::no_grad(|| head.forward(x));
+        let at_center = act(&zc);
+        let n_act = at_center.size()[1] as usize;
+        let mean_change = |x: &Tensor| -> Vec<f64> {
+            let d = (act(x) - &at_center).mean_dim(0i64, false, Kind::Double);
+            (0..n_act).map(|k| d.double_value(&[k as i64])).collect()
+        };
+        let (mut predicted, mut along) = (
+            vec![vec![0.0; n_act]; n_cams],
+            vec![vec![0.0; n_act]; n_cams],
+        );
+        let others = (0..n_cams).filter(|&j| j != center);
+        for (j, p) in others.zip(side) {
+            let p = p.to_device(dev);
+            let real = z.select(1, j as i64).to_device(dev) - &zc;
+            let shift = &p - &zc;
+            let unit = &shift
+                / shift
+                    .norm_scalaropt_dim(2, [1i64].as_slice(), true)
+                    .clamp_min(1e-12);
+            let length = (&real * &unit).sum_dim_intlist([1i64].as_slice(), true, Kind::Float);
+            predicted[j] = mean_change(&p);
+            along[j] = mean_change(&(&zc + length * unit));
+        }
+        SideAnswer { predicted, along }
+    }
 }
 
 impl OpenLoop {
@@ -95,6 +152,7 @@ impl OpenLoop {
             center_rmse: sq.into_iter().map(|x| (x / n).sqrt()).collect(),
             response: mean(response),
             declared: mean(declared),
+            side: None,
         })
     }
 }
@@ -308,6 +366,40 @@ mod tests {
         }
         assert_eq!(o.response[1], [0.0]);
         assert_eq!(o.declared[1], [0.0]);
+    }
+
+    /// With a linear head the answers are its weights times the shifts: a predicted shift twice
+    /// the real one's length is answered twice as much as the real shift along it, and a real
+    /// shift perpendicular to the predicted one gets nothing along it.
+    #[test]
+    fn side_answer_takes_the_real_shift_along_the_predicted_one() {
+        let _g = crate::data::fixture::torch_lock();
+        tch::manual_seed(5);
+        let vs = tch::nn::VarStore::new(tch::Device::Cpu);
+        let head = PolicyNet::new(&vs.root(), 4, &[], 1);
+        let unit = |k: i64| {
+            Tensor::eye(4, (Kind::Float, tch::Device::Cpu))
+                .get(k)
+                .unsqueeze(0)
+        };
+        let zc = Tensor::randn([50, 4], (Kind::Float, tch::Device::Cpu));
+        // Real shifts: the left camera along e0, the right one along e1.
+        let z = Tensor::stack(&[&zc + unit(0), zc.shallow_clone(), &zc + unit(1)], 1);
+        let side = [&zc + unit(0) * 2.0, &zc + unit(2) * 0.5];
+        let a = SideAnswer::measure(&head, &z, &side, 1);
+        let w = |k: i64| {
+            tch::no_grad(|| head.forward(&unit(k)) - head.forward(&unit(k).zeros_like()))
+                .double_value(&[0, 0])
+        };
+        let close = |x: f64, y: f64| (x - y).abs() < 1e-5;
+        assert!(close(a.predicted[0][0], 2.0 * w(0)), "{a:?}");
+        assert!(close(a.along[0][0], w(0)), "{a:?}");
+        assert!(close(a.predicted[2][0], 0.5 * w(2)), "{a:?}");
+        assert!(close(a.along[2][0], 0.0), "{a:?}");
+        assert_eq!(
+            (a.predicted[1].clone(), a.along[1].clone()),
+            (vec![0.0], vec![0.0])
+        );
     }
 
     #[test]

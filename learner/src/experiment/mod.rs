@@ -16,10 +16,12 @@ pub use params::learner_params;
 
 use crate::data::dataset::{write_atomic, Dataset, DatasetSpec, Sample};
 use crate::error::{IoContext, LearnerError, Result};
-use crate::experiment::evaluation::{EvalRow, MapTransfer, OpenLoop, ParamChangeRecord, Results};
+use crate::experiment::evaluation::{
+    EvalRow, MapTransfer, OpenLoop, ParamChangeRecord, Results, SideAnswer,
+};
 use crate::model::policy::Policy;
 use crate::model::warp::FeatureWarp;
-use crate::model::RepresentationModel;
+use crate::model::{EmbeddingMoments, RepresentationModel};
 use crate::rollout::simpool::{
     EpisodeJob, EpisodeOutcome, Frame, PoolConfig, Quarantined, RigNeeds, SimPool, POLICY_CAMERA,
 };
@@ -83,18 +85,48 @@ struct SetupRow {
     in_dist: bool,
 }
 
-/// One seed's representations and the embeddings of the policy data under each.
+/// One family's expert data: the policy theme's, the representation theme's (when it is
+/// another), and the held-out frames of the open-loop measurement.
+#[derive(Clone, Copy)]
+struct FamilyData<'a> {
+    policy: &'a Dataset,
+    representation: Option<&'a Dataset>,
+    heldout: Option<&'a Dataset>,
+}
+
+/// A representation and its embeddings of the policy data and of the held-out frames.
+struct Encoded {
+    model: RepresentationModel,
+    cache: EmbeddingCache,
+    heldout: Option<EmbeddingCache>,
+}
+
+impl Encoded {
+    fn new(model: RepresentationModel, data: &Dataset, heldout: Option<&Dataset>) -> Result<Self> {
+        let all = |d: &Dataset| (0..d.len()).collect::<Vec<usize>>();
+        let cache = EmbeddingCache::compute(&model, data, &all(data), 256, true)?;
+        let heldout = heldout
+            .map(|h| EmbeddingCache::compute(&model, h, &all(h), 256, true))
+            .transpose()?;
+        Ok(Self {
+            model,
+            cache,
+            heldout,
+        })
+    }
+}
+
+/// One seed's representations, encoded.
 struct SeedModels {
-    ood: RepresentationModel,
-    ood_cache: EmbeddingCache,
-    in_dist: Option<(RepresentationModel, EmbeddingCache)>,
+    ood: Encoded,
+    in_dist: Option<Encoded>,
 }
 
 impl SeedModels {
-    fn for_row(&self, row: &SetupRow) -> (&RepresentationModel, &EmbeddingCache) {
+    fn for_row(&self, row: &SetupRow) -> &Encoded {
         match (&self.in_dist, row.in_dist) {
-            (Some((m, c)), true) => (m, c),
-            _ => (&self.ood, &self.ood_cache),
+            (Some(e), true) => e,
+            _ => &self.ood,
         }
     }
 }
@@ -107,8 +139,9 @@ struct SetupRun<'a> {
     cache: &'a EmbeddingCache,
     data: &'a Dataset,
     theme: &'a str,
-    /// Held-out expert frames for the open-loop measurement, and their center camera.
-    heldout: Option<&'a Dataset>,
+    /// Held-out expert frames for the open-loop measurement, their embeddings, and their
+    /// center camera.
+    heldout: Option<(&'a Dataset, &'a EmbeddingCache)>,
     center: usize,
 }
 
@@ -417,6 +450,56 @@ impl Experiment {
         Ok(model)
     }
 
+    /// The policy training settings of a policy trained with `seed`.
+    fn policy_config(&self, seed: u64) -> PolicyTrainConfig {
+        let mut pc = PolicyTrainConfig {
+            train: self.cfg.policy.clone(),
+            ..Default::default()
+        };
+        pc.train.seed = seed;
+        pc.setup.seed = seed;
+        pc
+    }
+
+    /// Where `representation.align` carries the fitted maps: the center camera's embedding
+    /// moments on the policy theme's expert data `data` (embedded in `cache`).
+    fn align_target(
+        &self,
+        data: &Dataset,
+        cache: &EmbeddingCache,
+        pc: &PolicyTrainConfig,
+    ) -> Result<Option<EmbeddingMoments>> {
+        setups::camera_moments(
+            cache,
+            data,
+            &pc.setup.center_camera,
+            self.cfg.representation.align,
+        )
+    }
+
+    /// How `policy` (of `ctx` at DAgger iteration `it`) answers its setup's rows for the other
+    /// cameras, made from the held-out frames; `None` for the setups without such rows.
+    fn side_answer(
+        &self,
+        ctx: &SetupRun<'_>,
+        policy: &Policy,
+        (frames, cache): (&Dataset, &EmbeddingCache),
+        it: u32,
+    ) -> Result<Option<SideAnswer>> {
+        let pc = self.policy_config(policy_seed(ctx.unit, it));
+        let target = self.align_target(ctx.data, ctx.cache, &pc)?;
+        let side = setups::side_embeddings(
+            ctx.setup,
+            ctx.repr,
+            frames,
+            (&cache.z, &cache.indices),
+            ctx.center,
+            &pc.setup,
+            target.as_ref(),
+        )?;
+        Ok(side.map(|s| SideAnswer::measure(&policy.head, &cache.z, &s, ctx.center)))
+    }
+
     fn train_on(
         &self,
         setup: &Setup,
@@ -424,20 +507,10 @@ impl Experiment {
         parts: &[(&Dataset, &EmbeddingCache)],
         seed: u64,
     ) -> Result<Policy> {
-        let mut pc = PolicyTrainConfig {
-            train: self.cfg.policy.clone(),
-            ..Default::default()
-        };
-        pc.train.seed = seed;
-        pc.setup.seed = seed;
+        let pc = self.policy_config(seed);
         // The policy theme's own expert data (the first part) places its embeddings; DAgger's
         // data, gathered by the policies being trained, do not define the theme.
-        let target = setups::camera_moments(
-            parts[0].1,
-            parts[0].0,
-            &pc.setup.center_camera,
-            self.cfg.representation.align,
-        )?;
+        let target = self.align_target(parts[0].0, parts[0].1, &pc)?;
         let mut zs = Vec::new();
         let mut acts = Vec::new();
         let mut sample = Vec::new();
@@ -539,21 +612,24 @@ impl Experiment {
                 family,
                 &themes,
                 (seed, rep_seed),
-                &policy_data,
-                rep_data.as_ref(),
+                FamilyData {
+                    policy: &policy_data,
+                    representation: rep_data.as_ref(),
+                    heldout: heldout.as_ref(),
+                },
                 needs_in_dist,
             )?;
             for row in &rows {
-                let (repr, cache) = reps.for_row(row);
+                let enc = reps.for_row(row);
                 let unit = UnitKey::new(family, &row.name, seed);
                 let ctx = SetupRun {
                     unit: &unit,
                     setup: &row.setup,
-                    repr,
-                    cache,
+                    repr: &enc.model,
+                    cache: &enc.cache,
                     data: &policy_data,
                     theme: &themes.policy,
-                    heldout: heldout.as_ref(),
+                    heldout: heldout.as_ref().zip(enc.heldout.as_ref()),
                     center,
                 };
                 self.run_setup(&mut pool, &ctx).await?;
@@ -622,10 +698,14 @@ impl Experiment {
         family: Family,
         themes: &FamilyThemes,
         (seed, rep_seed): (u64, u64),
-        policy_data: &Dataset,
-        rep_data: Option<&Dataset>,
+        data: FamilyData<'_>,
         needs_in_dist: bool,
     ) -> Result<SeedModels> {
+        let FamilyData {
+            policy: policy_data,
+            representation: rep_data,
+            heldout,
+        } = data;
         let ood = match rep_data {
             Some(dataset) => {
                 let weight = self.cfg.representation.policy_theme_rc;
@@ -644,7 +724,8 @@ impl Experiment {
             None => self.representation(family, &themes.policy, rep_seed, policy_data.into())?,
         };
         let all: Vec<usize> = (0..policy_data.len()).collect();
-        let ood_cache = EmbeddingCache::compute(&ood, policy_data, &all, 256, true)?;
+        let encoded = Encoded::new(ood, policy_data, heldout)?;
+        let (ood, ood_cache) = (&encoded.model, &encoded.cache);
         // Once per representation: every seed after the first reuses a shared one.
         if let (Some(c), true, true) = (
             policy_data.spec().camera_index(POLICY_CAMERA),
@@ -654,7 +735,7 @@ impl Experiment {
             // The maps were fitted in another theme: how far do they carry into this one?
             let z = ood_cache.z.to_device(ood.device());
             let names = &policy_data.spec().camera_names;
-            let learned = crate::model::losses::shift_agreement(&ood, &z, c);
+            let learned = crate::model::losses::shift_agreement(ood, &z, c);
             let agreement = agreement_lines(&learned, names);
             tracing::info!(family = %family, theme = %themes.policy, ?agreement,
                 "out-of-distribution maps from the center camera, on the policy's data");
@@ -662,7 +743,7 @@ impl Experiment {
             // Feature-space maps need no carrying: applied to this theme's images as they are.
             // (Out of camera `c` in both themes, as one family's rigs are.)
             if let Some(w) = ood.warp().filter(|w| w.from_camera() == c) {
-                let predicted = setups::warp_predictions(w, &ood, policy_data, &all, 256);
+                let predicted = setups::warp_predictions(w, ood, policy_data, &all, 256);
                 let targets = w.targets();
                 let by_camera = |j: usize| {
                     let k = targets.iter().position(|&t| t == j);
@@ -689,11 +770,11 @@ impl Experiment {
                 for align in MapAlignment::CARRIED {
                     let suffix = align.transfer_suffix().unwrap_or_default();
                     let target =
-                        setups::camera_moments(&ood_cache, policy_data, POLICY_CAMERA, align)?;
+                        setups::camera_moments(ood_cache, policy_data, POLICY_CAMERA, align)?;
                     let maps: [(&str, &dyn crate::model::EmbeddingMap); 2] =
-                        [("learned", &ood), ("translation", t)];
+                        [("learned", ood), ("translation", t)];
                     for (name, inner) in maps {
-                        if let Some(a) = setups::carried(inner, &ood, target.as_ref())? {
+                        if let Some(a) = setups::carried(inner, ood, target.as_ref())? {
                             measured.push((
                                 format!("{name}-{suffix}"),
                                 crate::model::losses::shift_agreement(&a, &z, c),
@@ -721,14 +802,12 @@ impl Experiment {
         }
         let in_dist = if needs_in_dist {
             let m = self.representation(family, &themes.policy, rep_seed, policy_data.into())?;
-            let c = EmbeddingCache::compute(&m, policy_data, &all, 256, true)?;
-            Some((m, c))
+            Some(Encoded::new(m, policy_data, heldout)?)
         } else {
             None
         };
         Ok(SeedModels {
-            ood,
-            ood_cache,
+            ood: encoded,
             in_dist,
         })
     }
@@ -762,8 +841,10 @@ impl Experiment {
                 .await?;
             let (family, name, seed) = (ctx.unit.family, ctx.unit.setup.as_str(), ctx.unit.seed);
             let mut row = EvalRow::from_outcomes(family, name, seed, it, &outcomes, train_s);
-            if let Some(h) = ctx.heldout {
-                row.open_loop = Some(OpenLoop::measure(&policy, h, ctx.center)?);
+            if let Some((frames, cache)) = ctx.heldout {
+                let mut open = OpenLoop::measure(&policy, frames, ctx.center)?;
+                open.side = self.side_answer(ctx, &policy, (frames, cache), it)?;
+                row.open_loop = Some(open);
             }
             let (fallback, steps) = row.fallback_steps();
             tracing::info!(family = %family, setup = name, seed, iteration = it, cte = row.mean_cte_m, interventions = row.interventions, autonomy = row.autonomy_pct, fallback, steps, "evaluated");
@@ -870,8 +951,7 @@ impl Experiment {
         if let (Some(d), Some(c)) = (dagger, parts_owned.first()) {
             parts.push((d, c));
         }
-        let seed = ctx.unit.seed.wrapping_mul(1000).wrapping_add(upto as u64);
-        self.train_on(ctx.setup, ctx.repr, &parts, seed)
+        self.train_on(ctx.setup, ctx.repr, &parts, policy_seed(ctx.unit, upto))
     }
 
     /// Everything recorded so far.
@@ -1071,6 +1151,12 @@ pub fn representation_path(
 
 /// Who drives DAgger iteration `it`'s rollouts: the expert with probability β_i = β^i, else
 /// the previous iteration's policy (the paper's schedule; iteration 0 is the expert's data).
+/// The seed of `unit`'s policy at DAgger iteration `it` (its head's initialisation, its batches,
+/// its setup's noise and random map).
+fn policy_seed(unit: &UnitKey, it: u32) -> u64 {
+    unit.seed.wrapping_mul(1000).wrapping_add(u64::from(it))
+}
+
 fn dagger_mixture(beta: f32, it: u32) -> DriverMode {
     DriverMode::Mixed {
         beta: beta.powi(it as i32),

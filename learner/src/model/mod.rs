@@ -751,6 +751,10 @@ impl PolicyNet {
         }
     }
 
+    pub fn device(&self) -> Device {
+        self.in_mean.device()
+    }
+
     /// Sets the input centring from the embeddings the head is trained on (`[N, D]`).
     pub fn fit_input(&mut self, z: &Tensor) {
         tch::no_grad(|| {

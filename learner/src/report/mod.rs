@@ -5,7 +5,7 @@ pub mod statistics;
 
 use crate::data::dataset::Dataset;
 use crate::error::{IoContext, LearnerError, Result};
-use crate::experiment::evaluation::{aggregate, Aggregate, EvalRow, OpenLoop, Results};
+use crate::experiment::evaluation::{aggregate, Aggregate, EvalRow, OpenLoop, Results, SideAnswer};
 use crate::experiment::keys::dataset_name;
 use crate::experiment::{representation_name, representation_path, ExperimentConfig};
 use crate::model::RepresentationModel;
@@ -495,6 +495,72 @@ fn open_loop_section(md: &mut String, results: &Results, family: Family) {
         );
         for &c in &cams {
             let _ = write!(md, " {} |", vector(&mean(&|o| o.response[c].clone())));
+        }
+        let _ = writeln!(md);
+    }
+    side_answer_table(md, &rows, &cams, &first.cameras, &agg);
+}
+
+/// Each setup's answer to the rows it was trained on for the other cameras, made from the same
+/// held-out frames, beside the real camera's shift taken along the predicted one: where the
+/// policies answer real cameras with less than the declared correction, it tells a head that
+/// learned too little from maps that point elsewhere.
+fn side_answer_table(
+    md: &mut String,
+    rows: &[&EvalRow],
+    cams: &[usize],
+    names: &[String],
+    agg: &[Aggregate],
+) {
+    if !rows
+        .iter()
+        .any(|r| r.open_loop.as_ref().is_some_and(|o| o.side.is_some()))
+    {
+        return;
+    }
+    let _ = writeln!(
+        md,
+        "\nThe same frames through each setup's own rows for the other cameras (the maps' predictions from the center camera's embedding; \
+         the real embeddings for all-cameras): \"predicted\" is the policy's mean change of action on them, what its labels taught it; \
+         \"along\" is its change when the center embedding is moved by the real camera's shift projected on the predicted shift's direction. \
+         A policy answering its predicted rows with the declared correction and the real camera with less learned its labels; \
+         its maps' shift is not the real one.\n"
+    );
+    let _ = write!(md, "| setup | iteration | seeds |");
+    for &c in cams {
+        let _ = write!(md, " predicted {0} | real {0} along it |", names[c]);
+    }
+    let _ = write!(md, "\n|---|---|---|");
+    for _ in cams {
+        let _ = write!(md, "---|---|");
+    }
+    let _ = writeln!(md);
+    for (it, setup) in agg.iter().map(|a| (a.iteration, a.setup.as_str())) {
+        let group: Vec<&SideAnswer> = rows
+            .iter()
+            .filter(|r| r.iteration == it && r.setup == setup)
+            .filter_map(|r| r.open_loop.as_ref().and_then(|o| o.side.as_ref()))
+            .collect();
+        if group.is_empty() {
+            continue;
+        }
+        let mean = |f: &dyn Fn(&SideAnswer) -> &Vec<f64>| -> Vec<f64> {
+            let mut acc = vec![0.0; f(group[0]).len()];
+            for s in &group {
+                for (a, v) in acc.iter_mut().zip(f(s)) {
+                    *a += v / group.len() as f64;
+                }
+            }
+            acc
+        };
+        let _ = write!(md, "| {setup} | {it} | {} |", group.len());
+        for &c in cams {
+            let _ = write!(
+                md,
+                " {} | {} |",
+                vector(&mean(&|s| &s.predicted[c])),
+                vector(&mean(&|s| &s.along[c]))
+            );
         }
         let _ = writeln!(md);
     }

@@ -522,6 +522,66 @@ fn warped_side(
     )))
 }
 
+/// The rows `setup` adds for every camera but `c` (in rig order), from `z` (`[N, n_cams, D]`,
+/// the embeddings of `samples`): the maps' predictions from the center camera's embeddings
+/// (`equivariant`, `random-map`, `translation-map`; `align` carries the fitted ones as in
+/// [`build_policy_data`]) or the real ones (`all-cameras`); `None` for the setups that add no
+/// camera's rows (`center`, `noise-σ`).
+pub fn side_embeddings(
+    setup: &Setup,
+    model: &RepresentationModel,
+    dataset: &Dataset,
+    (z, samples): (&Tensor, &[usize]),
+    c: usize,
+    cfg: &SetupConfig,
+    align: Option<&EmbeddingMoments>,
+) -> Result<Option<Vec<Tensor>>> {
+    let n_cams = dataset.spec().n_cams();
+    let others: Vec<usize> = (0..n_cams).filter(|&j| j != c).collect();
+    let zc = z.select(1, c as i64);
+    // `fitted`: a map fitted in the representation's theme, which `align` carries.
+    let mapped = |map: &dyn EmbeddingMap, fitted: bool| -> Result<Vec<Tensor>> {
+        let aligned = if fitted {
+            carried(map, model, align)?
+        } else {
+            None
+        };
+        let map: &dyn EmbeddingMap = aligned.as_ref().map_or(map, |a| a);
+        let dev = model.device();
+        Ok(others
+            .iter()
+            .map(|&j| tch::no_grad(|| map.map(&zc.to_device(dev), c, j).to_device(Device::Cpu)))
+            .collect())
+    };
+    Ok(Some(match setup {
+        Setup::Center | Setup::Noise(_) => return Ok(None),
+        Setup::Equivariant => match warped_side(model, dataset, samples, c, cfg)? {
+            Some(side) => side,
+            None => mapped(model, true)?,
+        },
+        Setup::RandomMap => {
+            let r = RandomMap::new(
+                n_cams,
+                model.cfg.embedding(),
+                cfg.seed ^ 0x5EED,
+                model.device(),
+            );
+            mapped(&r, false)?
+        }
+        Setup::TranslationMap => {
+            let t = model.translation().ok_or_else(|| {
+                LearnerError::Config(
+                    "translation-map: the representation's translation map was never fitted \
+                     (RepresentationModel::fit_translation, on the representation's own data)"
+                        .into(),
+                )
+            })?;
+            mapped(t, true)?
+        }
+        Setup::AllCameras => others.iter().map(|&j| z.select(1, j as i64)).collect(),
+    }))
+}
+
 /// Builds the pairs of `setup` for `indices` (default: all samples of `cache`), which must all be
 /// in `cache`. `align`: the center-camera embedding moments of the policy's theme, to carry the
 /// representation's fitted maps there ([`AlignedMap`]); `None` applies them as fitted.
@@ -559,78 +619,21 @@ pub fn build_policy_data(
     )];
     let mut src: Vec<usize> = samples.clone();
 
-    // Rows of every other camera: `side[k]` holds `others[k]`'s embeddings, labelled with its
-    // corrections.
-    let push_side = |side: Vec<Tensor>,
-                     zs: &mut Vec<Tensor>,
-                     acts: &mut Vec<Tensor>,
-                     src: &mut Vec<usize>|
-     -> Result<()> {
+    if let Setup::Noise(sigma) = setup {
+        let labels = actions_tensor(corrected_labels(dataset, &samples, c)?, n, na);
+        for z in noisy_copies(*sigma, model, dataset, &samples, c, cfg) {
+            zs.push(z);
+            acts.push(labels.shallow_clone());
+            src.extend_from_slice(&samples);
+        }
+    }
+    if let Some(side) = side_embeddings(setup, model, dataset, (&z, &samples), c, cfg, align)? {
+        // `side[k]` holds `others[k]`'s embeddings, labelled with its corrections.
         for (p, &j) in side.into_iter().zip(&others) {
             zs.push(p);
             let labels = corrected_labels(dataset, &samples, j)?;
             acts.push(actions_tensor(labels, n, na));
             src.extend_from_slice(&samples);
-        }
-        Ok(())
-    };
-    // `fitted`: a map fitted in the representation's theme, which `align` carries.
-    let mapped = |map: &dyn EmbeddingMap,
-                  fitted: bool,
-                  zs: &mut Vec<Tensor>,
-                  acts: &mut Vec<Tensor>,
-                  src: &mut Vec<usize>|
-     -> Result<()> {
-        let aligned = if fitted {
-            carried(map, model, align)?
-        } else {
-            None
-        };
-        let map: &dyn EmbeddingMap = aligned.as_ref().map_or(map, |a| a);
-        let dev = model.device();
-        let side = others
-            .iter()
-            .map(|&j| tch::no_grad(|| map.map(&zc.to_device(dev), c, j).to_device(Device::Cpu)))
-            .collect();
-        push_side(side, zs, acts, src)
-    };
-
-    match setup {
-        Setup::Center => {}
-        Setup::Equivariant => match warped_side(model, dataset, &samples, c, cfg)? {
-            Some(side) => push_side(side, &mut zs, &mut acts, &mut src)?,
-            None => mapped(model, true, &mut zs, &mut acts, &mut src)?,
-        },
-        Setup::RandomMap => {
-            let r = RandomMap::new(
-                n_cams,
-                model.cfg.embedding(),
-                cfg.seed ^ 0x5EED,
-                model.device(),
-            );
-            mapped(&r, false, &mut zs, &mut acts, &mut src)?
-        }
-        Setup::TranslationMap => {
-            let t = model.translation().ok_or_else(|| {
-                LearnerError::Config(
-                    "translation-map: the representation's translation map was never fitted \
-                     (RepresentationModel::fit_translation, on the representation's own data)"
-                        .into(),
-                )
-            })?;
-            mapped(t, true, &mut zs, &mut acts, &mut src)?
-        }
-        Setup::AllCameras => {
-            let side = others.iter().map(|&j| z.select(1, j as i64)).collect();
-            push_side(side, &mut zs, &mut acts, &mut src)?
-        }
-        Setup::Noise(sigma) => {
-            let labels = actions_tensor(corrected_labels(dataset, &samples, c)?, n, na);
-            for z in noisy_copies(*sigma, model, dataset, &samples, c, cfg) {
-                zs.push(z);
-                acts.push(labels.shallow_clone());
-                src.extend_from_slice(&samples);
-            }
         }
     }
     Ok(PolicyData {
