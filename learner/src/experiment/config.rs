@@ -139,6 +139,10 @@ pub struct RepresentationSection {
     /// Where the equivariant setup's maps act: on the embeddings (the paper) or on the
     /// encoder's feature maps (fitted with `map_fit`'s settings).
     pub map_space: MapSpace,
+    /// Not in the paper: the shifts of the carried maps (learned and translation) kept in the
+    /// principal subspace that holds this share of the policy theme's center-camera embedding
+    /// variance (`None`, the default: not projected). Needs `align`.
+    pub subspace: Option<f64>,
     /// Weight of L_rc on the policy theme's center-camera images, added to the loss of a
     /// representation trained in another theme (0, the default: the paper, which trains it on
     /// its own theme alone). Only the center camera: the policy theme's side cameras stay
@@ -385,6 +389,20 @@ impl ExperimentConfig {
                 "representation.policy_theme_rc = {w}: must be a finite weight >= 0"
             )));
         }
+        if let Some(share) = self.representation.subspace {
+            if !(share > 0.0 && share <= 1.0) {
+                return Err(LearnerError::Config(format!(
+                    "representation.subspace = {share}: must be a share of variance in (0, 1]"
+                )));
+            }
+            if self.representation.align == MapAlignment::None {
+                return Err(LearnerError::Config(
+                    "representation.subspace projects the carried maps' shifts: it needs \
+                     representation.align"
+                        .into(),
+                ));
+            }
+        }
         if !(0.0..=1.0).contains(&self.dagger.beta) {
             return Err(LearnerError::Config("dagger.beta must be in [0, 1]".into()));
         }
@@ -454,6 +472,20 @@ mod tests {
         };
         assert!(w("-0.5").is_err() && w("nan").is_err());
         assert_eq!(w("0.5").unwrap().representation.policy_theme_rc, 0.5);
+        // A share of variance, and only with an alignment to carry the maps by.
+        let sub = |v: &str, align: &str| {
+            ExperimentConfig::load(
+                None,
+                &[
+                    format!("representation.subspace={v}"),
+                    format!("representation.align=\"{align}\""),
+                ],
+            )
+        };
+        assert!(sub("0", "center-moments").is_err() && sub("1.5", "center-moments").is_err());
+        assert!(sub("0.95", "none").is_err());
+        let ok = sub("0.95", "center-moments").unwrap();
+        assert_eq!(ok.representation.subspace, Some(0.95));
         // One field of a table neither the defaults' file nor the preset spells out.
         let c2 =
             ExperimentConfig::load(None, &["themes.flying.representation=city".into()]).unwrap();

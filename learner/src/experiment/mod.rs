@@ -474,6 +474,7 @@ impl Experiment {
             data,
             &pc.setup.center_camera,
             self.cfg.representation.align,
+            self.cfg.representation.subspace,
         )
     }
 
@@ -763,26 +764,7 @@ impl Experiment {
                     crate::model::losses::shift_agreement(t, &z, c),
                 ));
             }
-            // Both again carried by the center camera's moments and by its covariance
-            // (`representation.align`), whichever the policies use, so the report shows what
-            // each alignment changes.
-            if let Some(t) = ood.translation() {
-                for align in MapAlignment::CARRIED {
-                    let suffix = align.transfer_suffix().unwrap_or_default();
-                    let target =
-                        setups::camera_moments(ood_cache, policy_data, POLICY_CAMERA, align)?;
-                    let maps: [(&str, &dyn crate::model::EmbeddingMap); 2] =
-                        [("learned", ood), ("translation", t)];
-                    for (name, inner) in maps {
-                        if let Some(a) = setups::carried(inner, ood, target.as_ref())? {
-                            measured.push((
-                                format!("{name}-{suffix}"),
-                                crate::model::losses::shift_agreement(&a, &z, c),
-                            ));
-                        }
-                    }
-                }
-            }
+            measured.extend(self.carried_transfer(ood, ood_cache, policy_data, &z, c)?);
             self.state.map_transfer.retain(|m| m.family != family);
             for (map, agreements) in measured {
                 self.state
@@ -810,6 +792,50 @@ impl Experiment {
             ood: encoded,
             in_dist,
         })
+    }
+
+    /// The learned and translation maps of `ood` carried into the policy theme by every
+    /// alignment (whichever the policies use, so the report shows what each changes), and the
+    /// used one again with its shifts projected when `representation.subspace` asks for it:
+    /// their agreement with the real shifts of `z` (the policy data's embeddings) out of `c`.
+    fn carried_transfer(
+        &self,
+        ood: &RepresentationModel,
+        ood_cache: &EmbeddingCache,
+        policy_data: &Dataset,
+        z: &Tensor,
+        c: usize,
+    ) -> Result<Vec<(String, Vec<crate::model::losses::ShiftAgreement>)>> {
+        let mut out = Vec::new();
+        let rep = &self.cfg.representation;
+        let projected = rep.subspace.map(|share| (rep.align, share));
+        if let Some(t) = ood.translation() {
+            for align in MapAlignment::CARRIED {
+                let suffix = align.transfer_suffix().unwrap_or_default();
+                let share = projected.filter(|&(a, _)| a == align).map(|(_, s)| s);
+                for subspace in std::iter::once(None).chain(share.map(Some)) {
+                    let target = setups::camera_moments(
+                        ood_cache,
+                        policy_data,
+                        POLICY_CAMERA,
+                        align,
+                        subspace,
+                    )?;
+                    let maps: [(&str, &dyn crate::model::EmbeddingMap); 2] =
+                        [("learned", ood), ("translation", t)];
+                    for (name, inner) in maps {
+                        if let Some(a) = setups::carried(inner, ood, target.as_ref())? {
+                            let tail = if subspace.is_some() { "-subspace" } else { "" };
+                            out.push((
+                                format!("{name}-{suffix}{tail}"),
+                                crate::model::losses::shift_agreement(&a, z, c),
+                            ));
+                        }
+                    }
+                }
+            }
+        }
+        Ok(out)
     }
 
     /// One setup of one seed: its policy at every DAgger iteration, each evaluated; the

@@ -618,6 +618,29 @@ pub struct EmbeddingMoments {
     /// camera's embedding moves while the vehicle moves on by one step, a yardstick of the
     /// encoder's sensitivity to camera translation in this theme (`train::setups::motion_yardstick`).
     pub motion: Option<f64>,
+    /// An orthonormal basis `[D, k]` of the principal directions that hold a given share of
+    /// these embeddings' variance ([`Self::with_subspace`]): where an [`AlignedMap`] into this
+    /// theme keeps its predicted shifts.
+    pub subspace: Option<Tensor>,
+}
+
+/// The leading principal directions of `z` (`[N, D]`) holding at least `share` of its
+/// variance (at least one), as the columns of `[D, k]`.
+pub fn principal_subspace(z: &Tensor, share: f64) -> Result<Tensor> {
+    tch::no_grad(|| {
+        let z = z.to_kind(Kind::Double);
+        let centred = &z - z.mean_dim(0, true, Kind::Double);
+        let (_, s, v) = centred.f_svd(true, true)?;
+        let var = Vec::<f64>::try_from(s.square())?;
+        let total: f64 = var.iter().sum::<f64>().max(1e-300);
+        let mut k = 0;
+        let mut held = 0.0;
+        while k < var.len() && held / total < share {
+            held += var[k];
+            k += 1;
+        }
+        Ok(v.narrow(1, 0, k.max(1) as i64).to_kind(Kind::Float))
+    })
 }
 
 /// `C^{1/2}` and `C^{-1/2}` of a covariance `[D, D]` (both symmetric).
@@ -644,7 +667,18 @@ impl EmbeddingMoments {
                 .to_kind(Kind::Float),
             covariance: None,
             motion: None,
+            subspace: None,
         })
+    }
+
+    /// The same with the principal subspace of `z` (`[N, D]`, the embeddings these moments
+    /// were fitted to) holding at least `share` of its variance. Another camera's view of a
+    /// scene is a view the center camera could have had, so its embedding lies where center
+    /// embeddings do; a shift out of that subspace is an error of the map (and one a policy
+    /// head can key on instead of the real shift).
+    pub fn with_subspace(mut self, z: &Tensor, share: f64) -> Result<Self> {
+        self.subspace = Some(principal_subspace(z, share)?);
+        Ok(self)
     }
 
     /// [`Self::fit`] and the roots of the covariance, shrunk by [`COVARIANCE_SHRINKAGE`].
@@ -693,8 +727,8 @@ pub struct AlignedMap<'a> {
     pub target: &'a EmbeddingMoments,
 }
 
-impl EmbeddingMap for AlignedMap<'_> {
-    fn map(&self, z: &Tensor, from: usize, to: usize) -> Tensor {
+impl AlignedMap<'_> {
+    fn carry(&self, z: &Tensor, from: usize, to: usize) -> Tensor {
         let d = z.device();
         let (ms, mt) = (self.source.mean.to_device(d), self.target.mean.to_device(d));
         if let (Some(cs), Some(ct)) = (&self.source.covariance, &self.target.covariance) {
@@ -710,6 +744,19 @@ impl EmbeddingMap for AlignedMap<'_> {
             return z + (p - at_source) * (target / source.max(1e-12));
         }
         (p - ms) / ss * st + mt
+    }
+}
+
+impl EmbeddingMap for AlignedMap<'_> {
+    fn map(&self, z: &Tensor, from: usize, to: usize) -> Tensor {
+        let p = self.carry(z, from, to);
+        match &self.target.subspace {
+            Some(v) => {
+                let v = v.to_device(z.device());
+                z + (p - z).matmul(&v).matmul(&v.tr())
+            }
+            None => p,
+        }
     }
 }
 
@@ -1242,5 +1289,46 @@ mod tests {
             diagonal > 3.0 * full,
             "per dimension {diagonal}, covariance {full}"
         );
+    }
+
+    /// Target embeddings that vary in the first two of four dimensions only (and a little in
+    /// the others): the subspace holding 95 % of their variance is those two, and a map's
+    /// shift carried there keeps its part in them and loses the rest.
+    #[test]
+    fn a_subspace_keeps_the_carried_shift_where_the_target_embeddings_vary() {
+        let _g = crate::data::fixture::torch_lock();
+        tch::manual_seed(4);
+        let opts = (Kind::Float, Device::Cpu);
+        let spread = Tensor::from_slice(&[3f32, 2., 0.05, 0.05]);
+        let tgt = Tensor::randn([2000, 4], opts) * spread.unsqueeze(0);
+        let basis = principal_subspace(&tgt, 0.95).unwrap();
+        assert_eq!(basis.size(), [4, 2]);
+        // The same share of every dimension asks for all of them.
+        assert_eq!(principal_subspace(&tgt, 1.0).unwrap().size(), [4, 4]);
+        let delta = Tensor::from_slice(&[1f32, -0.5, 0.8, 0.6]);
+        let zz = Tensor::stack(&[Tensor::zeros([4], opts), delta.shallow_clone()], 0).unsqueeze(0);
+        let t = TranslationMap::fit(&zz, 0);
+        let own = EmbeddingMoments::fit(&tgt);
+        let projected = EmbeddingMoments::fit(&tgt)
+            .with_subspace(&tgt, 0.95)
+            .unwrap();
+        let z = tgt.narrow(0, 0, 8);
+        let shift = |target: &EmbeddingMoments| {
+            let a = AlignedMap {
+                inner: &t,
+                source: &own,
+                target,
+            };
+            a.map(&z, 0, 1) - &z
+        };
+        let full = Tensor::from_slice(&[1f32, -0.5, 0.8, 0.6])
+            .unsqueeze(0)
+            .expand([8, 4], false);
+        assert!(shift(&own).allclose(&full, 1e-4, 1e-4, false));
+        let kept = Tensor::from_slice(&[1f32, -0.5, 0., 0.])
+            .unsqueeze(0)
+            .expand([8, 4], false);
+        let got = shift(&projected);
+        assert!(got.allclose(&kept, 0.0, 0.02, false), "{got}");
     }
 }

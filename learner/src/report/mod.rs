@@ -235,6 +235,17 @@ fn method_departures(md: &mut String, c: &crate::experiment::config::ExperimentC
             );
         }
     }
+    if let Some(share) = c.representation.subspace {
+        let _ = writeln!(
+            md,
+            "Not in the paper: the shifts the carried maps predict (learned and translation) were kept in the principal \
+             subspace holding {:.0} % of the policy theme's center-camera embedding variance (`representation.subspace`). \
+             Another camera's view is one the center camera could have had, so its embedding lies where center embeddings \
+             vary; a predicted shift out of that subspace is the map's error, and one the policy head can learn its \
+             correction from instead of the real shift. Only the center camera of the policy theme is used.\n",
+            share * 100.0
+        );
+    }
     let w = c.representation.policy_theme_rc;
     if w > 0.0 {
         let _ = writeln!(
@@ -322,6 +333,24 @@ fn map_transfer_lines(md: &mut String, results: &Results, family: Family) {
             cell(&learned),
             cell(&translation)
         );
+        let (learned, translation) = (
+            format!("{learned}-subspace"),
+            format!("{translation}-subspace"),
+        );
+        if let (true, Some(share)) = (
+            transfer.iter().any(|m| m.map == learned),
+            results.config.representation.subspace,
+        ) {
+            let _ = writeln!(
+                md,
+                "Not in the paper: the same with the shifts kept in the principal subspace holding {:.0} % of the policy theme's \
+                 center-camera embedding variance (`representation.subspace = {share}`; used by this run's policies): \
+                 learned {}; translation {}.",
+                share * 100.0,
+                cell(&learned),
+                cell(&translation)
+            );
+        }
     }
 }
 

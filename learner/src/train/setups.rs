@@ -368,19 +368,21 @@ pub fn warp_predictions(
 }
 
 /// The moments `align` carries a fitted map with, of one camera's embeddings in `cache` (`None`
-/// for [`MapAlignment::None`]).
+/// for [`MapAlignment::None`]); with `subspace`, also the principal subspace that holds that
+/// share of their variance ([`EmbeddingMoments::with_subspace`]).
 pub fn camera_moments(
     cache: &EmbeddingCache,
     dataset: &Dataset,
     camera: &str,
     align: MapAlignment,
+    subspace: Option<f64>,
 ) -> Result<Option<EmbeddingMoments>> {
     let c = dataset
         .spec()
         .camera_index(camera)
         .ok_or_else(|| LearnerError::NotFound(format!("camera {camera:?} in the dataset")))?;
     let z = cache.z.select(1, c as i64);
-    Ok(match align {
+    let moments = match align {
         MapAlignment::None => None,
         MapAlignment::CenterMoments => Some(EmbeddingMoments::fit(&z)),
         MapAlignment::CenterCovariance => Some(EmbeddingMoments::fit_with_covariance(&z)),
@@ -395,7 +397,13 @@ pub fn camera_moments(
             })?);
             Some(m)
         }
-    })
+    };
+    moments
+        .map(|m| match subspace {
+            Some(share) => m.with_subspace(&z, share),
+            None => Ok(m),
+        })
+        .transpose()
 }
 
 /// Mean distance between camera `camera`'s embeddings of consecutive steps of one episode
@@ -746,6 +754,7 @@ mod tests {
             std: &own.std * 2.0,
             covariance: None,
             motion: None,
+            subspace: None,
         };
         // The learned maps start as the identity, which any alignment leaves as it is: move
         // them off it first.
