@@ -139,9 +139,10 @@ pub struct RepresentationSection {
     /// Where the equivariant setup's maps act: on the embeddings (the paper) or on the
     /// encoder's feature maps (fitted with `map_fit`'s settings).
     pub map_space: MapSpace,
-    /// Not in the paper: the shifts of the carried maps (learned and translation) kept in the
-    /// principal subspace that holds this share of the policy theme's center-camera embedding
-    /// variance (`None`, the default: not projected). Needs `align`.
+    /// Not in the paper: the shifts of the carried maps (learned and translation, and the
+    /// feature maps with `map_space = "features"`) kept in the principal subspace that holds
+    /// this share of the policy theme's center-camera embedding variance (`None`, the default:
+    /// not projected). Needs `align`.
     pub subspace: Option<f64>,
     /// Weight of L_rc on the policy theme's center-camera images, added to the loss of a
     /// representation trained in another theme (0, the default: the paper, which trains it on

@@ -643,6 +643,13 @@ pub fn principal_subspace(z: &Tensor, share: f64) -> Result<Tensor> {
     })
 }
 
+/// `p` (`[N, D]`, predicted from `z`) with its shift from `z` kept in the span of `basis`'s
+/// columns (`[D, k]`, orthonormal): `z + (p − z)·V·Vᵀ`.
+pub fn shift_in_subspace(z: &Tensor, p: &Tensor, basis: &Tensor) -> Tensor {
+    let v = basis.to_device(z.device());
+    z + (p - z).matmul(&v).matmul(&v.tr())
+}
+
 /// `C^{1/2}` and `C^{-1/2}` of a covariance `[D, D]` (both symmetric).
 #[derive(Debug)]
 pub struct CovarianceRoots {
@@ -751,10 +758,7 @@ impl EmbeddingMap for AlignedMap<'_> {
     fn map(&self, z: &Tensor, from: usize, to: usize) -> Tensor {
         let p = self.carry(z, from, to);
         match &self.target.subspace {
-            Some(v) => {
-                let v = v.to_device(z.device());
-                z + (p - z).matmul(&v).matmul(&v.tr())
-            }
+            Some(basis) => shift_in_subspace(z, &p, basis),
             None => p,
         }
     }

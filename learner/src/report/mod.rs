@@ -238,11 +238,16 @@ fn method_departures(md: &mut String, c: &crate::experiment::config::ExperimentC
     if let Some(share) = c.representation.subspace {
         let _ = writeln!(
             md,
-            "Not in the paper: the shifts the carried maps predict (learned and translation) were kept in the principal \
+            "Not in the paper: the shifts the carried maps predict (learned and translation{}) were kept in the principal \
              subspace holding {:.0} % of the policy theme's center-camera embedding variance (`representation.subspace`). \
              Another camera's view is one the center camera could have had, so its embedding lies where center embeddings \
              vary; a predicted shift out of that subspace is the map's error, and one the policy head can learn its \
              correction from instead of the real shift. Only the center camera of the policy theme is used.\n",
+            if c.representation.map_space == crate::experiment::config::MapSpace::Features {
+                ", and the feature maps' predictions"
+            } else {
+                ""
+            },
             share * 100.0
         );
     }

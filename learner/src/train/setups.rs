@@ -564,7 +564,15 @@ pub fn side_embeddings(
     Ok(Some(match setup {
         Setup::Center | Setup::Noise(_) => return Ok(None),
         Setup::Equivariant => match warped_side(model, dataset, samples, c, cfg)? {
-            Some(side) => side,
+            // Feature maps are applied as fitted; with a subspace their shifts are kept in it
+            // like the carried maps'.
+            Some(side) => match align.and_then(|a| a.subspace.as_ref()) {
+                Some(basis) => side
+                    .iter()
+                    .map(|p| crate::model::shift_in_subspace(&zc, p, basis))
+                    .collect(),
+                None => side,
+            },
             None => mapped(model, true)?,
         },
         Setup::RandomMap => {
