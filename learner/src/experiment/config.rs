@@ -144,6 +144,9 @@ pub struct RepresentationSection {
     /// this share of the policy theme's center-camera embedding variance (`None`, the default:
     /// not projected). Needs `align`.
     pub subspace: Option<f64>,
+    /// Not in the paper: strength of a colour jitter on the representation's training samples,
+    /// the same for every camera of a sample (`train::colour_jitter`; 0, the default: none).
+    pub colour_jitter: f32,
     /// Weight of L_rc on the policy theme's center-camera images, added to the loss of a
     /// representation trained in another theme (0, the default: the paper, which trains it on
     /// its own theme alone). Only the center camera: the policy theme's side cameras stay
@@ -404,6 +407,12 @@ impl ExperimentConfig {
                 ));
             }
         }
+        let jitter = self.representation.colour_jitter;
+        if !(0.0..1.0).contains(&jitter) {
+            return Err(LearnerError::Config(format!(
+                "representation.colour_jitter = {jitter}: must be in [0, 1)"
+            )));
+        }
         if !(0.0..=1.0).contains(&self.dagger.beta) {
             return Err(LearnerError::Config("dagger.beta must be in [0, 1]".into()));
         }
@@ -487,6 +496,10 @@ mod tests {
         assert!(sub("0.95", "none").is_err());
         let ok = sub("0.95", "center-moments").unwrap();
         assert_eq!(ok.representation.subspace, Some(0.95));
+        let jitter =
+            |v: &str| ExperimentConfig::load(None, &[format!("representation.colour_jitter={v}")]);
+        assert!(jitter("-0.1").is_err() && jitter("1.0").is_err() && jitter("nan").is_err());
+        assert_eq!(jitter("0.2").unwrap().representation.colour_jitter, 0.2);
         // One field of a table neither the defaults' file nor the preset spells out.
         let c2 =
             ExperimentConfig::load(None, &["themes.flying.representation=city".into()]).unwrap();

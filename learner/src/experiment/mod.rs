@@ -1021,6 +1021,7 @@ pub fn train_representation_stage<'a>(
         model: cfg.model.clone(),
         loss: cfg.representation.loss,
         train: cfg.representation.train.clone(),
+        colour_jitter: cfg.representation.colour_jitter,
     };
     rc.train.seed = seed;
     let ckpt = dir.join("checkpoints").join(format!("rep-{name}"));

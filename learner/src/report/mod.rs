@@ -235,6 +235,17 @@ fn method_departures(md: &mut String, c: &crate::experiment::config::ExperimentC
             );
         }
     }
+    let jitter = c.representation.colour_jitter;
+    if jitter > 0.0 {
+        let _ = writeln!(
+            md,
+            "Not in the paper: each representation training sample was re-coloured the same way in all its cameras \
+             (per-channel gains (1 ± {jitter})(1 ± {jitter}) and an offset ± {}, drawn per sample and batch; \
+             `representation.colour_jitter`), so that the maps learn a viewpoint change that does not depend on the \
+             scene's colouring; validation samples were left as they are.\n",
+            jitter / 2.0
+        );
+    }
     if let Some(share) = c.representation.subspace {
         let _ = writeln!(
             md,

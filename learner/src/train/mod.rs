@@ -85,6 +85,39 @@ pub struct RepresentationTrainConfig {
     pub model: ModelConfig,
     pub loss: LossWeights,
     pub train: TrainConfig,
+    /// Strength of the colour jitter on training samples ([`colour_jitter`]; 0: none).
+    pub colour_jitter: f32,
+}
+
+/// Each sample of `x` (`[B, n_cams, 3, H, W]` in `[0, 1]`) re-coloured the same way in every
+/// camera: `clamp(x · g_c + b)` with per-channel gains `g_c = (1 + s·u)(1 + s·u_c)` and an
+/// offset `b = s·u_b / 2`, every `u` uniform in `[−1, 1]` drawn from `seeds[k]` (none for a
+/// sample whose seed is `None`). The cameras' images keep their relation, a viewpoint change;
+/// what changes is the scene's colouring, which a map fitted in one theme must not depend on.
+pub fn colour_jitter(x: &Tensor, strength: f32, seeds: &[Option<u64>]) -> Tensor {
+    let (mut gains, mut offsets) = (Vec::with_capacity(seeds.len() * 3), Vec::new());
+    for seed in seeds {
+        let mut h = seed.unwrap_or(0);
+        let mut u = || {
+            h = splitmix(h);
+            (h >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0
+        };
+        let s = if seed.is_some() { strength } else { 0.0 };
+        let common = 1.0 + s * u();
+        offsets.push(0.5 * s * u());
+        for _ in 0..3 {
+            gains.push(common * (1.0 + s * u()));
+        }
+    }
+    let b = seeds.len() as i64;
+    let dev = x.device();
+    let g = Tensor::from_slice(&gains)
+        .view([b, 1, 3, 1, 1])
+        .to_device(dev);
+    let o = Tensor::from_slice(&offsets)
+        .view([b, 1, 1, 1, 1])
+        .to_device(dev);
+    (x * g + o).clamp(0.0, 1.0)
 }
 
 /// Policy learning: loop and setup-specific data construction. The policy MLP's widths come from
@@ -547,12 +580,23 @@ pub fn train_representation_model<'a>(
     let weights = cfg.loss;
     let mut vs = std::mem::replace(&mut model.vs, VarStore::new(device));
     let m: &RepresentationModel = model;
+    let held: std::collections::HashSet<usize> = val.iter().copied().collect();
     let loss = |idx: &[usize]| {
         let x = dataset.batch_images(idx, &cams, device);
         // The batch's own samples draw its L_eq-rc pairs, so a resumed run draws the same.
         let draw = idx
             .iter()
             .fold(cfg.train.seed, |h, &i| splitmix(h ^ i as u64));
+        // Training samples only: validation measures the representation on the theme as it is.
+        let x = if cfg.colour_jitter > 0.0 {
+            let seeds: Vec<Option<u64>> = idx
+                .iter()
+                .map(|&i| (!held.contains(&i)).then(|| splitmix(draw ^ (i as u64) << 1)))
+                .collect();
+            colour_jitter(&x, cfg.colour_jitter, &seeds)
+        } else {
+            x
+        };
         let terms = losses::representation_losses_drawn(m, &x, &weights, draw);
         match theme_rc.filter(|t| !t.dataset.is_empty()) {
             Some(t) => {
@@ -1050,6 +1094,25 @@ mod tests {
         assert_eq!(split_indices(&[7], 1.0, 0).0, vec![7]);
     }
 
+    /// Every camera of a sample gets the same colouring, samples without a seed none, and a
+    /// seed always the same.
+    #[test]
+    fn colour_jitter_recolours_a_sample_alike_in_every_camera() {
+        let _g = fixture::torch_lock();
+        tch::manual_seed(2);
+        let one = Tensor::rand([3, 1, 3, 4, 5], (Kind::Float, tch::Device::Cpu));
+        let x = Tensor::cat(&[&one, &one], 1); // two cameras with the same image
+        let seeds = [Some(1), None, Some(2)];
+        let y = colour_jitter(&x, 0.2, &seeds);
+        assert!(y.select(1, 0).allclose(&y.select(1, 1), 0.0, 0.0, false));
+        assert!(y.get(1).equal(&x.get(1)));
+        assert!(!y.get(0).allclose(&x.get(0), 1e-3, 1e-3, false));
+        assert!(!y.get(0).allclose(&y.get(2), 1e-3, 1e-3, false));
+        assert!(y.equal(&colour_jitter(&x, 0.2, &seeds)));
+        let (lo, hi) = (y.min().double_value(&[]), y.max().double_value(&[]));
+        assert!((0.0..=1.0).contains(&lo) && (0.0..=1.0).contains(&hi));
+    }
+
     fn repr_cfg(epochs: usize) -> RepresentationTrainConfig {
         RepresentationTrainConfig {
             model: fixture::test_model_cfg(),
@@ -1065,6 +1128,7 @@ mod tests {
                 seed: 5,
                 ..Default::default()
             },
+            colour_jitter: 0.0,
         }
     }
 
