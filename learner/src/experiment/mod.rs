@@ -94,24 +94,35 @@ struct FamilyData<'a> {
     heldout: Option<&'a Dataset>,
 }
 
-/// A representation and its embeddings of the policy data and of the held-out frames.
+/// A representation, its embeddings of the policy data and of the held-out frames, and where
+/// `representation.align` carries its fitted maps in the policy theme.
 struct Encoded {
     model: RepresentationModel,
     cache: EmbeddingCache,
     heldout: Option<EmbeddingCache>,
+    target: Option<EmbeddingMoments>,
 }
 
 impl Encoded {
-    fn new(model: RepresentationModel, data: &Dataset, heldout: Option<&Dataset>) -> Result<Self> {
+    /// `data`: the policy theme's own expert data, which places its embeddings (DAgger's data,
+    /// gathered by the policies being trained, do not define the theme).
+    fn new(
+        model: RepresentationModel,
+        data: &Dataset,
+        heldout: Option<&Dataset>,
+        rep: &config::RepresentationSection,
+    ) -> Result<Self> {
         let all = |d: &Dataset| (0..d.len()).collect::<Vec<usize>>();
         let cache = EmbeddingCache::compute(&model, data, &all(data), 256, true)?;
         let heldout = heldout
             .map(|h| EmbeddingCache::compute(&model, h, &all(h), 256, true))
             .transpose()?;
+        let target = setups::camera_moments(&cache, data, POLICY_CAMERA, rep.align, rep.subspace)?;
         Ok(Self {
             model,
             cache,
             heldout,
+            target,
         })
     }
 }
@@ -137,6 +148,8 @@ struct SetupRun<'a> {
     setup: &'a Setup,
     repr: &'a RepresentationModel,
     cache: &'a EmbeddingCache,
+    /// Where `representation.align` carries `repr`'s fitted maps (`Encoded::target`).
+    target: Option<&'a EmbeddingMoments>,
     data: &'a Dataset,
     theme: &'a str,
     /// Held-out expert frames for the open-loop measurement, their embeddings, and their
@@ -461,23 +474,6 @@ impl Experiment {
         pc
     }
 
-    /// Where `representation.align` carries the fitted maps: the center camera's embedding
-    /// moments on the policy theme's expert data `data` (embedded in `cache`).
-    fn align_target(
-        &self,
-        data: &Dataset,
-        cache: &EmbeddingCache,
-        pc: &PolicyTrainConfig,
-    ) -> Result<Option<EmbeddingMoments>> {
-        setups::camera_moments(
-            cache,
-            data,
-            &pc.setup.center_camera,
-            self.cfg.representation.align,
-            self.cfg.representation.subspace,
-        )
-    }
-
     /// How `policy` (of `ctx` at DAgger iteration `it`) answers its setup's rows for the other
     /// cameras, made from the held-out frames; `None` for the setups without such rows.
     fn side_answer(
@@ -488,7 +484,6 @@ impl Experiment {
         it: u32,
     ) -> Result<Option<SideAnswer>> {
         let pc = self.policy_config(policy_seed(ctx.unit, it));
-        let target = self.align_target(ctx.data, ctx.cache, &pc)?;
         let side = setups::side_embeddings(
             ctx.setup,
             ctx.repr,
@@ -496,7 +491,7 @@ impl Experiment {
             (&cache.z, &cache.indices),
             ctx.center,
             &pc.setup,
-            target.as_ref(),
+            ctx.target,
         )?;
         Ok(side.map(|s| SideAnswer::measure(&policy.head, &cache.z, &s, ctx.center)))
     }
@@ -506,26 +501,16 @@ impl Experiment {
         setup: &Setup,
         repr: &RepresentationModel,
         parts: &[(&Dataset, &EmbeddingCache)],
-        seed: u64,
+        (seed, target): (u64, Option<&EmbeddingMoments>),
     ) -> Result<Policy> {
         let pc = self.policy_config(seed);
-        // The policy theme's own expert data (the first part) places its embeddings; DAgger's
-        // data, gathered by the policies being trained, do not define the theme.
-        let target = self.align_target(parts[0].0, parts[0].1, &pc)?;
         let mut zs = Vec::new();
         let mut acts = Vec::new();
         let mut sample = Vec::new();
         let mut offset = 0usize;
         for (ds, cache) in parts {
-            let d: PolicyData = setups::build_policy_data(
-                setup,
-                repr,
-                ds,
-                cache,
-                None,
-                &pc.setup,
-                target.as_ref(),
-            )?;
+            let d: PolicyData =
+                setups::build_policy_data(setup, repr, ds, cache, None, &pc.setup, target)?;
             zs.push(d.z);
             acts.push(d.actions);
             sample.extend(d.sample.iter().map(|s| s + offset));
@@ -628,6 +613,7 @@ impl Experiment {
                     setup: &row.setup,
                     repr: &enc.model,
                     cache: &enc.cache,
+                    target: enc.target.as_ref(),
                     data: &policy_data,
                     theme: &themes.policy,
                     heldout: heldout.as_ref().zip(enc.heldout.as_ref()),
@@ -725,7 +711,7 @@ impl Experiment {
             None => self.representation(family, &themes.policy, rep_seed, policy_data.into())?,
         };
         let all: Vec<usize> = (0..policy_data.len()).collect();
-        let encoded = Encoded::new(ood, policy_data, heldout)?;
+        let encoded = Encoded::new(ood, policy_data, heldout, &self.cfg.representation)?;
         let (ood, ood_cache) = (&encoded.model, &encoded.cache);
         // Once per representation: every seed after the first reuses a shared one.
         if let (Some(c), true, true) = (
@@ -784,7 +770,12 @@ impl Experiment {
         }
         let in_dist = if needs_in_dist {
             let m = self.representation(family, &themes.policy, rep_seed, policy_data.into())?;
-            Some(Encoded::new(m, policy_data, heldout)?)
+            Some(Encoded::new(
+                m,
+                policy_data,
+                heldout,
+                &self.cfg.representation,
+            )?)
         } else {
             None
         };
@@ -977,7 +968,8 @@ impl Experiment {
         if let (Some(d), Some(c)) = (dagger, parts_owned.first()) {
             parts.push((d, c));
         }
-        self.train_on(ctx.setup, ctx.repr, &parts, policy_seed(ctx.unit, upto))
+        let seed = policy_seed(ctx.unit, upto);
+        self.train_on(ctx.setup, ctx.repr, &parts, (seed, ctx.target))
     }
 
     /// Everything recorded so far.

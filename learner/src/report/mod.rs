@@ -523,27 +523,30 @@ fn open_loop_section(md: &mut String, results: &Results, family: Family) {
         if group.is_empty() {
             continue;
         }
-        let mean = |f: &dyn Fn(&OpenLoop) -> Vec<f64>| -> Vec<f64> {
-            let mut acc = vec![0.0; f(group[0]).len()];
-            for o in &group {
-                for (a, v) in acc.iter_mut().zip(f(o)) {
-                    *a += v / group.len() as f64;
-                }
-            }
-            acc
-        };
+        let mean = |f: &dyn Fn(&OpenLoop) -> &[f64]| elementwise_mean(&group, f);
         let _ = write!(
             md,
             "| {setup} | {it} | {} | {} |",
             group.len(),
-            vector(&mean(&|o| o.center_rmse.clone()))
+            vector(&mean(&|o| &o.center_rmse))
         );
         for &c in &cams {
-            let _ = write!(md, " {} |", vector(&mean(&|o| o.response[c].clone())));
+            let _ = write!(md, " {} |", vector(&mean(&|o| &o.response[c])));
         }
         let _ = writeln!(md);
     }
     side_answer_table(md, &rows, &cams, &first.cameras, &agg);
+}
+
+/// The mean over `group` (one entry per seed) of the vector `f` picks from each.
+fn elementwise_mean<T>(group: &[&T], f: &dyn Fn(&T) -> &[f64]) -> Vec<f64> {
+    let mut acc = vec![0.0; group.first().map_or(0, |g| f(g).len())];
+    for g in group {
+        for (a, v) in acc.iter_mut().zip(f(g)) {
+            *a += v / group.len() as f64;
+        }
+    }
+    acc
 }
 
 /// Each setup's answer to the rows it was trained on for the other cameras, made from the same
@@ -589,15 +592,7 @@ fn side_answer_table(
         if group.is_empty() {
             continue;
         }
-        let mean = |f: &dyn Fn(&SideAnswer) -> &Vec<f64>| -> Vec<f64> {
-            let mut acc = vec![0.0; f(group[0]).len()];
-            for s in &group {
-                for (a, v) in acc.iter_mut().zip(f(s)) {
-                    *a += v / group.len() as f64;
-                }
-            }
-            acc
-        };
+        let mean = |f: &dyn Fn(&SideAnswer) -> &[f64]| elementwise_mean(&group, f);
         let _ = write!(md, "| {setup} | {it} | {} |", group.len());
         for &c in cams {
             let _ = write!(
