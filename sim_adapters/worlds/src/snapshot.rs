@@ -132,11 +132,13 @@ mod tests {
     use super::*;
     use crate::rig::default_rig;
 
-    /// Regenerates the pictures in `docs/`: `cargo test --release -p equibridge-worlds -- --ignored`.
+    /// Regenerates the pictures in the repository's `docs/`: `cargo test --release --workspace
+    /// --lib write_docs_snapshots -- --ignored` (the workspace's features, so nothing rebuilds).
     #[test]
     #[ignore]
     fn write_docs_snapshots() {
-        let docs = Path::new(env!("CARGO_MANIFEST_DIR")).join("../docs");
+        // This crate lives in `sim_adapters/worlds`; `docs/` is at the repository's root.
+        let docs = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../docs");
         std::fs::create_dir_all(&docs).expect("docs folder");
         for (family, theme, seed, progress) in [
             (Family::Ground, "rural", 1u64, 0.1f32),

@@ -18,7 +18,25 @@ struct Nearest {
     mb: usize,
 }
 
-/// Uniform 2-D grid of primitive indices (compressed rows).
+/// A primitive as a cell lists it: what the walk tests before the exact intersection, inline,
+/// so a cell's candidates are read from one run of memory rather than through an index into
+/// separate bound arrays (most candidates are rejected by these numbers alone).
+#[derive(Clone, Copy, Debug, Default)]
+pub(super) struct Entry {
+    /// Centre of its horizontal bounding circle.
+    cx: f32,
+    cy: f32,
+    /// The circle's radius and its square.
+    r: f32,
+    r2: f32,
+    /// Lowest and highest point.
+    bottom: f32,
+    ztop: f32,
+    /// Index into the scene's primitives.
+    k: u32,
+}
+
+/// Uniform 2-D grid of primitive entries (compressed rows).
 #[derive(Clone, Debug, Default)]
 pub(super) struct Grid {
     pub(super) x0: f32,
@@ -29,7 +47,7 @@ pub(super) struct Grid {
     pub(super) ny: i32,
     pub(super) zmax: f32,
     pub(super) start: Vec<u32>,
-    pub(super) items: Vec<u32>,
+    pub(super) items: Vec<Entry>,
     /// Highest point of anything in each cell: a ray passing above it skips the cell's tests.
     pub(super) top: Vec<f32>,
     /// Per level, Chebyshev distance (in cells, capped) from each cell to the nearest cell with
@@ -37,14 +55,10 @@ pub(super) struct Grid {
     /// horizontally without missing anything. Lets rays cross fields, forests and low streets
     /// in a few steps.
     pub(super) skip: [Vec<u8>; SKIP_LEVELS.len()],
-    /// Bounding circle and top of each primitive (cx, cy, r, ztop), tested before the exact
-    /// intersection because most candidates are misses.
-    pub(super) bound: Vec<[f32; 4]>,
-    /// Bottom of each primitive; each cell lists its items lowest first, so a ray that stays
-    /// below an item along the whole cell stops reading the cell there. In flight the trail runs
-    /// through the cells every forward ray walks, at the camera's height, while most rays
-    /// descend to the ground beneath it: 44 candidates per ray read before, in both themes.
-    pub(super) bottom: Vec<f32>,
+    // Each cell lists its entries lowest first, so a ray that stays below an entry along the
+    // whole cell stops reading the cell there. In flight the trail runs through the cells every
+    // forward ray walks, at the camera's height, while most rays descend to the ground beneath
+    // it: 44 candidates per ray read before, in both themes.
 }
 
 impl Grid {
@@ -92,32 +106,42 @@ impl Grid {
         }
         let start = count.clone();
         let mut fill = count;
-        let mut items = vec![0u32; start[ncell] as usize];
-        for (k, (a, b, _)) in bounds.iter().enumerate() {
+        let entries: Vec<Entry> = bounds
+            .iter()
+            .zip(prims)
+            .enumerate()
+            .map(|(k, ((a, b, z), prim))| {
+                let c = (*a + *b) * 0.5;
+                let r = (*b - *a).length() * 0.5;
+                Entry {
+                    cx: c.x,
+                    cy: c.y,
+                    r,
+                    r2: r * r,
+                    bottom: prim.bottom(),
+                    ztop: *z,
+                    k: k as u32,
+                }
+            })
+            .collect();
+        let mut items = vec![Entry::default(); start[ncell] as usize];
+        for (e, (a, b, _)) in entries.iter().zip(&bounds) {
             let (i0, i1, j0, j1) = cell_range(*a, *b);
             for j in j0..=j1 {
                 for i in i0..=i1 {
                     let c = (j * nx + i) as usize;
-                    items[fill[c] as usize] = k as u32;
+                    items[fill[c] as usize] = *e;
                     fill[c] += 1;
                 }
             }
         }
-        // Lowest first, so a walk stops reading a cell at the first item above the ray.
-        let bottoms: Vec<f32> = prims.iter().map(Prim::bottom).collect();
+        // Lowest first, so a walk stops reading a cell at the first entry above the ray (ties in
+        // the order of the primitives, as before the entries were inline).
         for c in 0..ncell {
             items[start[c] as usize..start[c + 1] as usize]
-                .sort_by(|&p, &q| bottoms[p as usize].total_cmp(&bottoms[q as usize]));
+                .sort_by(|p, q| p.bottom.total_cmp(&q.bottom).then(p.k.cmp(&q.k)));
         }
-        let bound = bounds
-            .iter()
-            .map(|(a, b, z)| {
-                let c = (*a + *b) * 0.5;
-                [c.x, c.y, (*b - *a).length() * 0.5, *z]
-            })
-            .collect();
         Grid {
-            bottom: bottoms,
             x0: lo.x,
             y0: lo.y,
             cs,
@@ -129,7 +153,6 @@ impl Grid {
             items,
             top,
             skip,
-            bound,
         }
     }
 
@@ -203,23 +226,26 @@ impl Grid {
         &self,
         prims: &[Prim],
         (o, d): (Vec3, Vec3),
-        items: &[u32],
+        items: &[Entry],
         (z_low, z_high): (f32, f32),
         near: &mut Nearest,
     ) {
         let len2 = d.x * d.x + d.y * d.y;
         let lh = len2.sqrt();
-        for &k in items {
-            if z_high < self.bottom[k as usize] {
+        for e in items {
+            if z_high < e.bottom {
                 break;
             }
-            let [cx, cy, r, ztop] = self.bound[k as usize];
-            let wx = cx - o.x;
-            let wy = cy - o.y;
+            let wx = e.cx - o.x;
+            let wy = e.cy - o.y;
             let tca = wx * d.x + wy * d.y;
             // Scaled by |d_xy|² to avoid divisions.
-            let miss = (wx * wx + wy * wy) * len2 - tca * tca > r * r * len2;
-            if miss || tca - r * lh > near.best * len2 || z_low > ztop || near.mailbox.contains(&k)
+            let miss = (wx * wx + wy * wy) * len2 - tca * tca > e.r2 * len2;
+            let k = e.k;
+            if miss
+                || tca - e.r * lh > near.best * len2
+                || z_low > e.ztop
+                || near.mailbox.contains(&k)
             {
                 continue;
             }
