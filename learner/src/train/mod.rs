@@ -591,7 +591,7 @@ pub fn train_representation_model<'a>(
         let x = if cfg.colour_jitter > 0.0 {
             let seeds: Vec<Option<u64>> = idx
                 .iter()
-                .map(|&i| (!held.contains(&i)).then(|| splitmix(draw ^ (i as u64) << 1)))
+                .map(|&i| (!held.contains(&i)).then(|| splitmix(draw ^ ((i as u64) << 1))))
                 .collect();
             colour_jitter(&x, cfg.colour_jitter, &seeds)
         } else {

@@ -47,6 +47,10 @@ pub(super) struct Grid {
     pub(super) ny: i32,
     pub(super) zmax: f32,
     pub(super) start: Vec<u32>,
+    /// Cell `c`'s entries are `items[start[c]..start[c + 1]]`, lowest first, so a ray that stays
+    /// below an entry along the whole cell stops reading the cell there. In flight the trail runs
+    /// through the cells every forward ray walks, at the camera's height, while most rays descend
+    /// to the ground beneath it: 44 candidates per ray read before, in both themes.
     pub(super) items: Vec<Entry>,
     /// Highest point of anything in each cell: a ray passing above it skips the cell's tests.
     pub(super) top: Vec<f32>,
@@ -55,10 +59,6 @@ pub(super) struct Grid {
     /// horizontally without missing anything. Lets rays cross fields, forests and low streets
     /// in a few steps.
     pub(super) skip: [Vec<u8>; SKIP_LEVELS.len()],
-    // Each cell lists its entries lowest first, so a ray that stays below an entry along the
-    // whole cell stops reading the cell there. In flight the trail runs through the cells every
-    // forward ray walks, at the camera's height, while most rays descend to the ground beneath
-    // it: 44 candidates per ray read before, in both themes.
 }
 
 impl Grid {
