@@ -59,6 +59,34 @@ pub struct TrainConfig {
     pub max_steps: Option<u64>,
     /// Stop (with a checkpoint) at the first batch boundary after this many seconds in total.
     pub time_budget_s: Option<f64>,
+    /// How the learning rate moves over the `epochs` (default constant, as in the paper).
+    pub lr_schedule: LrSchedule,
+}
+
+/// The learning rate over a training of `epochs` passes.
+#[derive(Serialize, Deserialize, Clone, Copy, Debug, Default, PartialEq, Eq)]
+#[serde(rename_all = "lowercase")]
+pub enum LrSchedule {
+    /// `adam.lr` at every step (the paper).
+    #[default]
+    Constant,
+    /// `adam.lr · ½(1 + cos(π t / T))` at step `t` of the `T` that `epochs` make: the same
+    /// start, and steps that shrink to nothing at the last epoch's end (not in the paper).
+    Cosine,
+}
+
+impl LrSchedule {
+    /// The learning rate of the step after `step` completed ones, out of `total`. Derived from
+    /// the step alone, so a resumed training continues the same curve.
+    pub fn lr(self, base: f64, step: u64, total: u64) -> f64 {
+        match self {
+            LrSchedule::Constant => base,
+            LrSchedule::Cosine => {
+                let t = (step as f64 / total.max(1) as f64).min(1.0);
+                base * 0.5 * (1.0 + (std::f64::consts::PI * t).cos())
+            }
+        }
+    }
 }
 
 impl Default for TrainConfig {
@@ -74,6 +102,7 @@ impl Default for TrainConfig {
             quiet: false,
             max_steps: None,
             time_budget_s: None,
+            lr_schedule: LrSchedule::Constant,
         }
     }
 }
@@ -379,6 +408,8 @@ impl Run<'_, '_> {
             self.adam.zero_grad();
             let terms = loss(idx);
             terms.total.backward();
+            let total = (cfg.epochs * n_batches) as u64;
+            self.adam.cfg.lr = cfg.lr_schedule.lr(cfg.adam.lr, self.st.step, total);
             self.adam.step();
             let v = terms.values();
             if !v.total.is_finite() {
@@ -1170,12 +1201,31 @@ mod tests {
     }
 
     #[test]
+    fn cosine_schedule_starts_at_the_rate_and_ends_at_zero() {
+        let c = LrSchedule::Cosine;
+        assert_eq!(c.lr(1e-3, 0, 100), 1e-3);
+        assert!((c.lr(1e-3, 50, 100) - 5e-4).abs() < 1e-12);
+        assert!(c.lr(1e-3, 99, 100) < 1e-6 && c.lr(1e-3, 99, 100) > 0.0);
+        assert_eq!(c.lr(1e-3, 150, 100), 0.0);
+        assert_eq!(LrSchedule::Constant.lr(1e-3, 99, 100), 1e-3);
+        let t: TrainConfig = toml::from_str("lr_schedule = \"cosine\"").unwrap();
+        assert_eq!(t.lr_schedule, LrSchedule::Cosine);
+    }
+
+    #[test]
     fn checkpoint_resume_is_bit_identical() {
+        for schedule in [LrSchedule::Constant, LrSchedule::Cosine] {
+            resume_is_bit_identical(schedule);
+        }
+    }
+
+    fn resume_is_bit_identical(schedule: LrSchedule) {
         let _g = crate::data::fixture::torch_lock();
         tch::set_num_threads(1);
         let dir = tempfile::tempdir().unwrap();
         let ds = fixture::dataset(&dir.path().join("data"), 48, 1);
-        let cfg = repr_cfg(2);
+        let mut cfg = repr_cfg(2);
+        cfg.train.lr_schedule = schedule;
         // Reference: straight through.
         let (_, full) = train_representation(&cfg, &ds, None, None, tch::Device::Cpu).unwrap();
         assert!(full.completed);
