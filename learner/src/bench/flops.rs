@@ -163,12 +163,12 @@ pub fn representation_layers_drawn(
         name: "decoder fc".into(),
         op: Op::Linear {
             inputs: d,
-            outputs: flat,
+            outputs: cfg.decoder_start()?.iter().product(),
         },
         uses: decodes,
         input_grad: true,
     });
-    for (l, &g) in convs.iter().rev().enumerate() {
+    for (l, &g) in cfg.decoder_convs()?.iter().rev().enumerate() {
         layers.push(Layer {
             name: format!("decoder deconv{l}"),
             op: Op::ConvT(g),

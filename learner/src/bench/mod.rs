@@ -209,7 +209,7 @@ pub fn bench_variant(variant: Variant, o: &BenchOptions) -> Result<VariantBench>
         let x = u8_hwc_to_float(&raw, dev);
         adam.zero_grad();
         draw += 1;
-        let l = representation_losses_drawn(&model, &x, &weights, draw);
+        let l = representation_losses_drawn(&model, (&x, &x), &weights, draw);
         l.total.backward();
         adam.step();
     };

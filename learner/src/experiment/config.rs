@@ -7,7 +7,7 @@ use crate::model::losses::LossWeights;
 use crate::model::ModelConfig;
 use crate::rollout::disturbance::Disturbance;
 use crate::train::setups::Setup;
-use crate::train::{MapFitConfig, TrainConfig};
+use crate::train::{JitterTarget, MapFitConfig, TrainConfig};
 use bridge::wire::Family;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
@@ -147,6 +147,9 @@ pub struct RepresentationSection {
     /// Not in the paper: strength of a colour jitter on the representation's training samples,
     /// the same for every camera of a sample (`train::colour_jitter`; 0, the default: none).
     pub colour_jitter: f32,
+    /// With the colour jitter, what the decoder draws: `"jittered"` (the default) or
+    /// `"original"`, the images as recorded (`train::JitterTarget`; not in the paper).
+    pub jitter_target: JitterTarget,
     /// Weight of L_rc on the policy theme's center-camera images, added to the loss of a
     /// representation trained in another theme (0, the default: the paper, which trains it on
     /// its own theme alone). Only the center camera: the policy theme's side cameras stay

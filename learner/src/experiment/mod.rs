@@ -1014,6 +1014,7 @@ pub fn train_representation_stage<'a>(
         loss: cfg.representation.loss,
         train: cfg.representation.train.clone(),
         colour_jitter: cfg.representation.colour_jitter,
+        jitter_target: cfg.representation.jitter_target,
     };
     rc.train.seed = seed;
     let ckpt = dir.join("checkpoints").join(format!("rep-{name}"));

@@ -142,15 +142,16 @@ pub fn representation_losses(
     images: &Tensor,
     w: &LossWeights,
 ) -> LossTerms {
-    representation_losses_terms(model, images, w, Terms::ALL, None)
+    representation_losses_terms(model, (images, images), w, Terms::ALL, None)
 }
 
 /// [`representation_losses`] with L_eq-rc on `w.eq_rc_pairs` ordered pairs drawn by `draw` (a
 /// seed: the same draw gives the same pairs), or on every pair when that is unset or not
-/// fewer than all of them.
+/// fewer than all of them. `(inputs, targets)`: the images encoded and those the decoder must
+/// draw (the same tensor but where a training re-colours the inputs alone).
 pub fn representation_losses_drawn(
     model: &RepresentationModel,
-    images: &Tensor,
+    images: (&Tensor, &Tensor),
     w: &LossWeights,
     draw: u64,
 ) -> LossTerms {
@@ -164,14 +165,15 @@ pub fn representation_losses_drawn(
             order.truncate(k.max(1));
             representation_losses_terms(model, images, w, Terms::ALL, Some(&order))
         }
-        None => representation_losses(model, images, w),
+        None => representation_losses_terms(model, images, w, Terms::ALL, None),
     }
 }
 
 /// `eq_rc_subset`: L_eq-rc on these indices of `model.pairs()` only, scaled up to all pairs.
+/// `(images, targets)`: what is encoded, and what the decoder's outputs are compared with.
 pub(crate) fn representation_losses_terms(
     model: &RepresentationModel,
-    images: &Tensor,
+    (images, target_images): (&Tensor, &Tensor),
     w: &LossWeights,
     terms: Terms,
     eq_rc_subset: Option<&[usize]>,
@@ -187,7 +189,7 @@ pub(crate) fn representation_losses_terms(
     // Σ_i mean_i: per-camera means over batch and pixels, then summed over cameras.
     let rc = if terms.rc {
         let rec = model.decoder.forward(&z);
-        (rec - &flat)
+        (rec - target_images.view([b * n, s[2], s[3], s[4]]))
             .square()
             .view([b, n, -1])
             .mean_dim([0i64, 2].as_slice(), false, Kind::Float)
@@ -260,7 +262,7 @@ pub(crate) fn representation_losses_terms(
                 .view([p, b, s[2], s[3], s[4]]);
             let js: Vec<i64> = chosen.iter().map(|&k| pairs[k].1 as i64).collect();
             let idx = Tensor::from_slice(&js).to_device(images.device());
-            let targets = images.index_select(1, &idx).transpose(0, 1); // [P, B, 3, H, W]
+            let targets = target_images.index_select(1, &idx).transpose(0, 1); // [P, B, 3, H, W]
             let drawn = (dec - targets)
                 .square()
                 .view([p, -1])
@@ -285,7 +287,14 @@ pub fn reconstruction_loss(model: &RepresentationModel, images: &Tensor) -> Tens
         eq: false,
         eq_rc: false,
     };
-    representation_losses_terms(model, images, &LossWeights::default(), only_rc, None).rc
+    representation_losses_terms(
+        model,
+        (images, images),
+        &LossWeights::default(),
+        only_rc,
+        None,
+    )
+    .rc
 }
 
 /// Policy loss `mean((a − π(Z))²)` (per-element mean of eq. 6).
@@ -389,6 +398,33 @@ mod tests {
         )
     }
 
+    /// The decoder is compared with the targets, the encoder sees the inputs: L_rc by hand,
+    /// and L_eq (embeddings only) the same whatever the targets.
+    #[test]
+    fn decoded_images_are_compared_with_the_targets() {
+        let _g = crate::data::fixture::torch_lock();
+        tch::manual_seed(6);
+        let m = RepresentationModel::new(&small_cfg(), 3, Device::Cpu).unwrap();
+        generic_maps(&m);
+        let (x, y) = (batch(&m, 3), batch(&m, 3));
+        let w = LossWeights::default();
+        let t = tch::no_grad(|| representation_losses_drawn(&m, (&x, &y), &w, 1));
+        let same = tch::no_grad(|| representation_losses_drawn(&m, (&x, &x), &w, 1));
+        let s = x.size();
+        let flat = |t: &Tensor| t.view([s[0] * s[1], s[2], s[3], s[4]]);
+        let rec = tch::no_grad(|| m.decoder.forward(&m.encode(&flat(&x))));
+        // Σ over cameras of each camera's mean: the mean over everything times the cameras.
+        let by_hand = (rec - flat(&y))
+            .square()
+            .mean(Kind::Float)
+            .double_value(&[])
+            * s[1] as f64;
+        let rc = t.rc.double_value(&[]);
+        assert!((rc - by_hand).abs() < 1e-5 * by_hand, "{rc} vs {by_hand}");
+        assert_eq!(t.eq.double_value(&[]), same.eq.double_value(&[]));
+        assert_ne!(t.eq_rc.double_value(&[]), same.eq_rc.double_value(&[]));
+    }
+
     /// Names of variables whose gradient is defined and non-zero after `loss.backward()`.
     fn reached(vs: &nn::VarStore, loss: &Tensor) -> Vec<String> {
         for t in vs.trainable_variables() {
@@ -422,7 +458,7 @@ mod tests {
                 eq_rc_pairs: k,
                 ..LossWeights::default()
             };
-            let t = tch::no_grad(|| representation_losses_drawn(&m, &x, &w, draw));
+            let t = tch::no_grad(|| representation_losses_drawn(&m, (&x, &x), &w, draw));
             [t.rc, t.eq, t.eq_rc].map(|v| v.double_value(&[]))
         };
         let full = value(None, 0);
@@ -613,7 +649,7 @@ mod tests {
                 .cloned()
                 .collect()
         };
-        let t = |terms| representation_losses_terms(&m, &x, &w, terms, None).total;
+        let t = |terms| representation_losses_terms(&m, (&x, &x), &w, terms, None).total;
         let rc = t(Terms {
             rc: true,
             eq: false,

@@ -117,6 +117,11 @@ pub struct ModelConfig {
     /// set to the mean image and its last layer starts at zero, so the untrained decoder draws
     /// the mean image (error / spread 1) and learns only what differs from it. Default true.
     pub decoder_mean_init: bool,
+    /// Mirrors of the encoder's last convolutions that the decoder leaves out (default 0: it
+    /// mirrors every one, as the paper's). With `n` its first layer draws, from the embedding,
+    /// the feature maps that the encoder's last `n` convolutions take in: the quick encoder ends
+    /// at 1 × 17, so a mirror has to grow every image row out of one (not in the paper).
+    pub decoder_skips: usize,
 }
 
 impl Default for ModelConfig {
@@ -131,6 +136,7 @@ impl Default for ModelConfig {
             policy_hidden: vec![100, 50, 10],
             normalize_embedding: false,
             decoder_mean_init: true,
+            decoder_skips: 0,
         }
     }
 }
@@ -203,6 +209,28 @@ impl ModelConfig {
             })
             .collect())
     }
+    /// The encoder convolutions that the decoder inverts, in the encoder's order (all but the
+    /// last `decoder_skips`).
+    pub fn decoder_convs(&self) -> Result<Vec<ConvGeom>> {
+        let mut convs = self.encoder_convs()?;
+        if self.decoder_skips >= convs.len() {
+            return Err(LearnerError::Config(format!(
+                "model.decoder_skips = {} leaves the decoder no layer (the {} encoder has {} convolutions)",
+                self.decoder_skips,
+                self.variant,
+                convs.len()
+            )));
+        }
+        convs.truncate(convs.len() - self.decoder_skips);
+        Ok(convs)
+    }
+    /// Channels × height × width of the feature maps the decoder starts from.
+    pub fn decoder_start(&self) -> Result<[i64; 3]> {
+        let convs = self.decoder_convs()?;
+        let last = convs.last().expect("decoder_convs keeps at least one");
+        let (h, w) = last.out_size();
+        Ok([last.cout, h, w])
+    }
     /// Channels × height × width of the flattened conv output (1152 for PilotNet at 66×200).
     pub fn flat_dim(&self) -> Result<i64> {
         let (h, w) = *self.feature_sizes()?.last().expect("non-empty");
@@ -212,6 +240,7 @@ impl ModelConfig {
     /// Checks that the configuration describes a buildable network.
     pub fn validate(&self) -> Result<()> {
         self.feature_sizes()?;
+        self.decoder_convs()?;
         if self.embedding() < 1 || self.map_hidden_dim() < 1 {
             return Err(LearnerError::Config(
                 "embedding and map sizes must be ≥ 1".into(),
@@ -393,14 +422,12 @@ pub struct Decoder {
 
 impl Decoder {
     pub fn new(p: &nn::Path, cfg: &ModelConfig) -> Result<Self> {
-        let convs = cfg.encoder_convs()?;
-        let last = convs.last().expect("every variant has convolutions");
-        let (h_last, w_last) = last.out_size();
-        let c_last = last.cout;
+        let convs = cfg.decoder_convs()?;
+        let start = cfg.decoder_start()?;
         let fc = nn::linear(
             p / "fc",
             cfg.embedding(),
-            c_last * h_last * w_last,
+            start.iter().product(),
             Default::default(),
         );
         // Layer l of the decoder inverts encoder conv (n-1-l).
@@ -431,7 +458,7 @@ impl Decoder {
         );
         Ok(Self {
             fc,
-            start: [c_last, h_last, w_last],
+            start,
             layers,
             image_bias,
         })
@@ -1110,15 +1137,39 @@ mod tests {
     /// Adam step moves it: the zeroed last layer still receives gradient.
     #[test]
     fn decoder_started_at_the_mean_image_draws_it_and_learns() {
+        // Every decoder the quick encoder allows: the mirror, and those that skip the mirrors
+        // of its last 1–3 convolutions.
+        for skips in 0..4 {
+            decoder_draws_the_mean_image_and_learns(skips);
+        }
+        let too_many = ModelConfig {
+            decoder_skips: 4,
+            ..ModelConfig::quick()
+        };
+        assert!(too_many.validate().is_err());
+        // Skipping two mirrors starts from the second convolution's 32 × 5 × 21 output.
+        let two = ModelConfig {
+            decoder_skips: 2,
+            ..ModelConfig::quick()
+        };
+        assert_eq!(two.decoder_start().unwrap(), [32, 5, 21]);
+        assert_eq!(ModelConfig::quick().decoder_start().unwrap(), [48, 1, 17]);
+    }
+
+    fn decoder_draws_the_mean_image_and_learns(skips: usize) {
         let _g = crate::data::fixture::torch_lock();
         tch::manual_seed(3);
-        let cfg = ModelConfig::quick();
+        let cfg = ModelConfig {
+            decoder_skips: skips,
+            ..ModelConfig::quick()
+        };
         let mut m = RepresentationModel::new(&cfg, 3, Device::Cpu).unwrap();
         let (h, w) = (cfg.height(), cfg.width());
         let mean = Tensor::rand([3, h, w], (Kind::Float, Device::Cpu)) * 0.8 + 0.1;
         m.decoder.set_output_mean(&mean);
         let z = Tensor::randn([4, cfg.embedding()], (Kind::Float, Device::Cpu));
         let y = tch::no_grad(|| m.decoder.forward(&z));
+        assert_eq!(y.size(), [4, 3, h, w], "decoder_skips = {skips}");
         let err = (y - mean.unsqueeze(0)).abs().max().double_value(&[]);
         assert!(err < 1e-5, "{err}");
         let x = Tensor::rand([4, 3, h, w], (Kind::Float, Device::Cpu));

@@ -116,6 +116,21 @@ pub struct RepresentationTrainConfig {
     pub train: TrainConfig,
     /// Strength of the colour jitter on training samples ([`colour_jitter`]; 0: none).
     pub colour_jitter: f32,
+    /// What the decoder draws from a re-coloured sample (default: the re-coloured images).
+    pub jitter_target: JitterTarget,
+}
+
+/// The images the decoder's L_rc and L_eq-rc compare with when [`colour_jitter`] re-colours the
+/// encoder's inputs.
+#[derive(Serialize, Deserialize, Clone, Copy, Debug, Default, PartialEq, Eq)]
+#[serde(rename_all = "lowercase")]
+pub enum JitterTarget {
+    /// The re-coloured images themselves: the embedding must also carry each sample's colouring.
+    #[default]
+    Jittered,
+    /// The images as recorded (not in the paper): the encoder is asked to see through the
+    /// colouring, so nothing of the embedding is spent on it.
+    Original,
 }
 
 /// Each sample of `x` (`[B, n_cams, 3, H, W]` in `[0, 1]`) re-coloured the same way in every
@@ -619,16 +634,19 @@ pub fn train_representation_model<'a>(
             .iter()
             .fold(cfg.train.seed, |h, &i| splitmix(h ^ i as u64));
         // Training samples only: validation measures the representation on the theme as it is.
-        let x = if cfg.colour_jitter > 0.0 {
+        let jittered = (cfg.colour_jitter > 0.0).then(|| {
             let seeds: Vec<Option<u64>> = idx
                 .iter()
                 .map(|&i| (!held.contains(&i)).then(|| splitmix(draw ^ ((i as u64) << 1))))
                 .collect();
             colour_jitter(&x, cfg.colour_jitter, &seeds)
-        } else {
-            x
+        });
+        let inputs = jittered.as_ref().unwrap_or(&x);
+        let targets = match cfg.jitter_target {
+            JitterTarget::Jittered => inputs,
+            JitterTarget::Original => &x,
         };
-        let terms = losses::representation_losses_drawn(m, &x, &weights, draw);
+        let terms = losses::representation_losses_drawn(m, (inputs, targets), &weights, draw);
         match theme_rc.filter(|t| !t.dataset.is_empty()) {
             Some(t) => {
                 // As many of its images as the batch has samples, chosen by the batch's own
@@ -1160,6 +1178,7 @@ mod tests {
                 ..Default::default()
             },
             colour_jitter: 0.0,
+            jitter_target: JitterTarget::Jittered,
         }
     }
 
