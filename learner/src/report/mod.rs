@@ -172,6 +172,27 @@ fn header_section(md: &mut String, results: &Results, notes: &[String]) {
     }
 }
 
+/// The colour jitter's paragraph of [`method_departures`], when a jitter ran.
+fn colour_jitter_departure(md: &mut String, c: &crate::experiment::config::ExperimentConfig) {
+    let jitter = c.representation.colour_jitter;
+    if jitter > 0.0 {
+        let _ = writeln!(
+            md,
+            "Not in the paper: each representation training sample was re-coloured the same way in all its cameras \
+             (per-channel gains (1 ± {jitter})(1 ± {jitter}) and an offset ± {}, drawn per sample and batch; \
+             `representation.colour_jitter`), so that the maps learn a viewpoint change that does not depend on the \
+             scene's colouring; validation samples were left as they are. {}\n",
+            jitter / 2.0,
+            match c.representation.jitter_target {
+                crate::train::JitterTarget::Jittered => "The decoder drew the re-coloured images.",
+                crate::train::JitterTarget::Original =>
+                    "The decoder drew the images as recorded (`representation.jitter_target = \"original\"`): the \
+                     encoder saw them re-coloured, and was asked to see through the colouring.",
+            }
+        );
+    }
+}
+
 /// The departures from the paper's method this run's configuration chose, one paragraph each.
 fn method_departures(md: &mut String, c: &crate::experiment::config::ExperimentConfig) {
     if let Some(k) = c.representation.loss.eq_rc_pairs {
@@ -235,17 +256,7 @@ fn method_departures(md: &mut String, c: &crate::experiment::config::ExperimentC
             );
         }
     }
-    let jitter = c.representation.colour_jitter;
-    if jitter > 0.0 {
-        let _ = writeln!(
-            md,
-            "Not in the paper: each representation training sample was re-coloured the same way in all its cameras \
-             (per-channel gains (1 ± {jitter})(1 ± {jitter}) and an offset ± {}, drawn per sample and batch; \
-             `representation.colour_jitter`), so that the maps learn a viewpoint change that does not depend on the \
-             scene's colouring; validation samples were left as they are.\n",
-            jitter / 2.0
-        );
-    }
+    colour_jitter_departure(md, c);
     if let Some(share) = c.representation.subspace {
         let _ = writeln!(
             md,
