@@ -113,17 +113,11 @@ fn bad_simulators_are_quarantined_and_the_run_completes_with_clean_data() {
     let ks = KeySpace::new(&prefix).unwrap();
     let session = rt.block_on(client_args(&prefix, port).open()).unwrap();
     // The rogues and the bogus tokens come first, so they are there when collection starts.
-    // Each rogue has a session of its own, as a simulator process would: on one shared
-    // session the 48 MiB bundles filled the transmit queue that every rogue's droppable
-    // frames went through, and a rogue's whole short episode could be dropped there (CI on
-    // 2026-12-22: the forged-done rogue's second episode never left, and it was quarantined
-    // as unresponsive instead of invalid).
-    let _rogues: Vec<(rogue::Rogue, zenoh::Session)> = rt.block_on(async {
+    // Each on a session of its own (`rogue::Rogue`).
+    let _rogues: Vec<rogue::Rogue> = rt.block_on(async {
         let mut v = Vec::new();
         for (id, fault, _) in ROGUES {
-            let own = client_args(&prefix, port).open().await.unwrap();
-            let r = rogue::start(&own, &ks, id, fault).await;
-            v.push((r, own));
+            v.push(rogue::start(&client_args(&prefix, port), &ks, id, fault).await);
         }
         v
     });

@@ -105,6 +105,12 @@ pub struct Rogue {
     _token: zenoh::liveliness::LivelinessToken,
     /// Resets it received.
     pub resets: Arc<AtomicU64>,
+    /// Its own Zenoh session, as a simulator process has: on a session shared with other
+    /// rogues the 48 MiB bundles filled the transmit queue their droppable frames went
+    /// through, and a rogue's whole short episode could be dropped there (CI on 2026-12-22:
+    /// the forged-done rogue was quarantined as unresponsive instead of invalid). Declared
+    /// last, so it closes after everything declared on it.
+    _session: Session,
 }
 
 impl Drop for Rogue {
@@ -159,9 +165,12 @@ fn bundle_bytes(info: &SimInfo, fault: Fault, episode: u64, step: u64, done: boo
     codec::encode(&b)
 }
 
-/// Starts a rogue simulator `id` on `session`: info and control queryables, a frame
-/// publisher, then its liveliness token, as a real simulator declares them.
-pub async fn start(session: &Session, ks: &KeySpace, id: &str, fault: Fault) -> Rogue {
+/// Starts a rogue simulator `id` on a session of its own opened with `zenoh`: info and
+/// control queryables, a frame publisher, then its liveliness token, as a real simulator
+/// declares them.
+pub async fn start(zenoh: &bridge::ZenohArgs, ks: &KeySpace, id: &str, fault: Fault) -> Rogue {
+    let own = zenoh.open().await.unwrap();
+    let session = &own;
     let node = NodeId::new(id).unwrap();
     let info = ground_info(id, fault, 96, 32);
     let info_q = session
@@ -255,6 +264,7 @@ pub async fn start(session: &Session, ks: &KeySpace, id: &str, fault: Fault) -> 
         _actions: actions,
         _token: token,
         resets,
+        _session: own,
     }
 }
 

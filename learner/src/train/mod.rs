@@ -408,6 +408,8 @@ impl Run<'_, '_> {
             format!("{kind} epoch {}/{}", self.st.epoch + 1, cfg.epochs),
         );
         pb.set_position(self.st.batch_in_epoch as u64);
+        // Every epoch has the same batches: the schedule's length.
+        let total_steps = (cfg.epochs * n_batches) as u64;
         while self.st.batch_in_epoch < n_batches {
             let elapsed = self.elapsed0 + self.started.elapsed().as_secs_f64();
             let over_steps = cfg.max_steps.is_some_and(|m| self.st.step >= m);
@@ -423,8 +425,7 @@ impl Run<'_, '_> {
             self.adam.zero_grad();
             let terms = loss(idx);
             terms.total.backward();
-            let total = (cfg.epochs * n_batches) as u64;
-            self.adam.cfg.lr = cfg.lr_schedule.lr(cfg.adam.lr, self.st.step, total);
+            self.adam.cfg.lr = cfg.lr_schedule.lr(cfg.adam.lr, self.st.step, total_steps);
             self.adam.step();
             let v = terms.values();
             if !v.total.is_finite() {
