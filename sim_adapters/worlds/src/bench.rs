@@ -208,7 +208,6 @@ mod workload {
                 vec![],
                 vec![],
                 sc.atmosphere.clone(),
-                8.0,
             );
             let cpu = pool.install(|| {
                 let c0 = thread_cpu_ns().unwrap_or(0);

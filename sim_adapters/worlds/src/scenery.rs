@@ -313,7 +313,6 @@ pub fn ground_scene(track: &RoadTrack, theme: Theme, seed: u64) -> Scene {
                 prims,
                 Vec::new(),
                 atmosphere,
-                8.0,
             )
         }
         _ => {
@@ -341,7 +340,6 @@ pub fn ground_scene(track: &RoadTrack, theme: Theme, seed: u64) -> Scene {
                 prims,
                 Vec::new(),
                 atmosphere,
-                8.0,
             )
         }
     }
@@ -461,7 +459,6 @@ pub fn flying_scene(trail: &Trail3, theme: Theme, seed: u64) -> Scene {
                 prims,
                 Vec::new(),
                 atmosphere,
-                10.0,
             )
         }
         _ => {
@@ -494,14 +491,7 @@ pub fn flying_scene(trail: &Trail3, theme: Theme, seed: u64) -> Scene {
                 hills: Some(hill_table(&mut rng)),
                 hill_colour: Vec3::new(0.28, 0.40, 0.30),
             };
-            Scene::new(
-                GroundStyle::Park,
-                Some(raster),
-                prims,
-                ponds,
-                atmosphere,
-                10.0,
-            )
+            Scene::new(GroundStyle::Park, Some(raster), prims, ponds, atmosphere)
         }
     }
 }

@@ -1,5 +1,6 @@
 //! Pinhole cameras on the vehicle and the rig renderer (rows in parallel on the rayon pool).
 
+use super::bins::FrameBins;
 use super::Scene;
 use bridge::wire::Pose;
 use glam::{Mat3, Vec3};
@@ -50,8 +51,8 @@ pub struct Camera {
     pub width: u32,
     pub height: u32,
     pub(super) dirs: Vec<Vec3>,
-    tan_h: f32,
-    tan_v: f32,
+    pub(super) tan_h: f32,
+    pub(super) tan_v: f32,
 }
 
 impl Camera {
@@ -86,6 +87,13 @@ impl Camera {
         vp.position + Vec3::new(c * p.x - s * p.y, s * p.x + c * p.y, p.z)
     }
 
+    /// World direction → this camera's frame (x forward, y left, z up) on a vehicle turned by
+    /// `yaw`, as one matrix: for binning, which allows for rounding, not for the rays.
+    pub(super) fn world_to_camera(&self, yaw: f32) -> Mat3 {
+        let r = PoseRotation::new(&self.pose);
+        r.roll.transpose() * r.pitch.transpose() * r.yaw.transpose() * Mat3::from_rotation_z(-yaw)
+    }
+
     /// Pixel coordinates (column, row; pixel centres at +0.5) where a world point appears, or
     /// `None` behind the camera.
     pub fn project(&self, vp: &VehiclePose, world: Vec3) -> Option<(f32, f32)> {
@@ -103,8 +111,26 @@ impl Camera {
         Some((col, row))
     }
 
+    /// The frame's screen-space bins of `scene`'s primitives.
+    pub(super) fn bins(&self, scene: &Scene, vp: &VehiclePose) -> FrameBins {
+        FrameBins::build(
+            &scene.boxes,
+            self,
+            self.origin(vp),
+            vp.yaw,
+            scene.prim_reach(),
+        )
+    }
+
     /// Render rows `row0..` into `chunk` (whole rows of RGB8).
-    fn render_rows(&self, scene: &Scene, vp: &VehiclePose, row0: usize, chunk: &mut [u8]) {
+    fn render_rows(
+        &self,
+        scene: &Scene,
+        vp: &VehiclePose,
+        bins: &FrameBins,
+        row0: usize,
+        chunk: &mut [u8],
+    ) {
         let o = self.origin(vp);
         let (s, c) = vp.yaw.sin_cos();
         let w = self.width as usize;
@@ -112,7 +138,9 @@ impl Camera {
         for (i, px) in chunk.chunks_exact_mut(3).enumerate() {
             let b = self.dirs[first + i];
             let d = Vec3::new(c * b.x - s * b.y, s * b.x + c * b.y, b.z);
-            let col = scene.trace(o, d) * 255.0 + Vec3::splat(0.5);
+            let (row, column) = (row0 + i / w, i % w);
+            let col =
+                scene.trace(o, d, bins.tile(column, row), (column, row)) * 255.0 + Vec3::splat(0.5);
             let col = col.clamp(Vec3::ZERO, Vec3::splat(255.0));
             px[0] = col.x as u8;
             px[1] = col.y as u8;
@@ -152,10 +180,11 @@ pub fn render_rig_some(
         .filter(|(k, _)| want(*k))
         .for_each(|(_, (buf, cam))| {
             let row_bytes = cam.width as usize * 3;
+            let bins = cam.bins(scene, vp);
             buf.par_chunks_mut(row_bytes * ROWS_PER_TASK)
                 .enumerate()
                 .for_each(|(k, chunk)| {
-                    cam.render_rows(scene, vp, k * ROWS_PER_TASK, chunk);
+                    cam.render_rows(scene, vp, &bins, k * ROWS_PER_TASK, chunk);
                 });
         });
 }

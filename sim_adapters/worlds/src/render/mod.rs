@@ -2,15 +2,15 @@
 //!
 //! One primary ray per pixel, no recursion: a ground plane (z = 0) with procedural textures looked
 //! up through a precomputed road raster (O(1) per pixel), primitives (boxes rotated about z,
-//! vertical cylinders and cones, spheres) found through a uniform 2-D grid walked with a DDA that
-//! stops at the ground hit or the fog distance, Lambert shading, distance fog, a sky gradient and
-//! distant hills as an azimuth → elevation table.
+//! vertical cylinders and cones, spheres) binned per frame into screen tiles nearest first and
+//! tested up to the ground hit or the fog distance, Lambert shading, distance fog, a sky gradient
+//! and distant hills as an azimuth → elevation table.
 //!
 //! Everything is f32 and every pixel depends only on the scene and its own ray, so a frame is
 //! byte-identical whatever the number of threads or the order rows are rendered in.
 
+mod bins;
 mod camera;
-mod grid;
 mod prims;
 mod raster;
 
@@ -19,8 +19,8 @@ pub use prims::{Material, Prim, Shape};
 pub use raster::RoadRaster;
 
 use crate::track::ROAD_HALF_WIDTH;
+use bins::{Aabb, Candidate};
 use glam::{Vec2, Vec3};
-use grid::Grid;
 use std::f32::consts::{FRAC_PI_2, PI, TAU};
 
 /// Lateral offset reported for points outside the road raster's band.
@@ -62,7 +62,8 @@ pub struct Scene {
     pub prims: Vec<Prim>,
     pub ponds: Vec<(Vec2, f32)>,
     pub atmosphere: Atmosphere,
-    grid: Grid,
+    /// Each primitive's bounding box, for the frames' bins.
+    boxes: Vec<Aabb>,
     inv_fog: f32,
 }
 
@@ -138,9 +139,8 @@ impl Scene {
         prims: Vec<Prim>,
         ponds: Vec<(Vec2, f32)>,
         atmosphere: Atmosphere,
-        cell_size: f32,
     ) -> Self {
-        let grid = Grid::build(&prims, cell_size);
+        let boxes = prims.iter().map(Aabb::of).collect();
         let inv_fog = 1.0 / atmosphere.fog_far;
         Scene {
             style,
@@ -148,9 +148,16 @@ impl Scene {
             prims,
             ponds,
             atmosphere,
-            grid,
+            boxes,
             inv_fog,
         }
+    }
+
+    /// How far primitives are looked for: those beyond 85 % of the fog distance are over 94 %
+    /// fog, invisible in 8-bit colour next to the fogged ground.
+    #[inline]
+    fn prim_reach(&self) -> f32 {
+        0.85 * self.atmosphere.fog_far
     }
 
     #[inline]
@@ -313,17 +320,44 @@ impl Scene {
         } else {
             f32::INFINITY
         };
-        // Objects beyond 85% of the fog distance are over 94% fog: not tracing them there saves
-        // a sixth of the grid walk and is invisible in 8-bit colour next to the fogged ground.
-        (t_ground, t_ground.min(0.85 * self.atmosphere.fog_far))
+        (t_ground, t_ground.min(self.prim_reach()))
     }
 
-    /// Colour seen along the unit ray `o + t·d`.
+    /// Nearest primitive hit before `t_max` among a tile's candidates (nearest first) for the
+    /// ray through pixel (`col`, `row`): (t, normal, primitive index).
     #[inline]
-    pub fn trace(&self, o: Vec3, d: Vec3) -> Vec3 {
+    fn nearest(
+        &self,
+        o: Vec3,
+        d: Vec3,
+        cands: &[Candidate],
+        (col, row): (usize, usize),
+        t_max: f32,
+    ) -> Option<(f32, Vec3, u32)> {
+        let (col, row) = (col as u16, row as u16);
+        let mut best = t_max;
+        let mut hit = None;
+        for c in cands {
+            if c.t_near >= best {
+                break;
+            }
+            if col < c.c0 || col > c.c1 || row < c.r0 || row > c.r1 {
+                continue;
+            }
+            if let Some((t, n)) = self.prims[c.k as usize].intersect(o, d, best) {
+                best = t;
+                hit = Some((n, c.k));
+            }
+        }
+        hit.map(|(n, k)| (best, n, k))
+    }
+
+    /// Colour seen along the unit ray `o + t·d` through pixel `px`, given its tile's candidates.
+    #[inline]
+    fn trace(&self, o: Vec3, d: Vec3, cands: &[Candidate], px: (usize, usize)) -> Vec3 {
         let far = self.atmosphere.fog_far;
         let (t_ground, t_lim) = self.ground_and_limit(o, d);
-        if let Some((t, n, k)) = self.grid.trace(&self.prims, o, d, t_lim) {
+        if let Some((t, n, k)) = self.nearest(o, d, cands, px, t_lim) {
             let p = o + d * t;
             self.fog(self.shade_prim(k, p, n), t)
         } else if t_ground < far {
@@ -339,7 +373,6 @@ impl Scene {
 
 #[cfg(test)]
 mod tests {
-    use super::grid::SKIP_LEVELS;
     use super::*;
     use bridge::wire::Pose;
     use rand::{Rng, SeedableRng};
@@ -359,7 +392,6 @@ mod tests {
                 hills: None,
                 hill_colour: Vec3::ZERO,
             },
-            8.0,
         )
     }
 
@@ -442,8 +474,72 @@ mod tests {
         assert!(px[0] > 100 && px[1] < 40 && px[2] < 40, "{px:?}");
     }
 
+    /// Nearest hit among every primitive: what the bins must reproduce.
+    fn brute_force(scene: &Scene, o: Vec3, d: Vec3, t_max: f32) -> Option<f32> {
+        scene
+            .prims
+            .iter()
+            .filter_map(|p| p.intersect(o, d, t_max).map(|h| h.0))
+            .fold(None, |m: Option<f32>, t| Some(m.map_or(t, |m| m.min(t))))
+    }
+
+    /// Every pixel of `cam` at `vp`: the binned nearest hit equals the brute-force one.
+    fn check_frame(name: &str, scene: &Scene, cam: &Camera, vp: &VehiclePose) -> usize {
+        let bins = cam.bins(scene, vp);
+        let o = cam.origin(vp);
+        let (s, c) = vp.yaw.sin_cos();
+        let w = cam.width as usize;
+        let mut hits = 0;
+        for (i, b) in cam.dirs.iter().enumerate() {
+            let d = Vec3::new(c * b.x - s * b.y, s * b.x + c * b.y, b.z);
+            let (_, t_lim) = scene.ground_and_limit(o, d);
+            let px = (i % w, i / w);
+            let binned = scene
+                .nearest(o, d, bins.tile(px.0, px.1), px, t_lim)
+                .map(|h| h.0);
+            match (binned, brute_force(scene, o, d, t_lim)) {
+                (Some(g), Some(b)) => {
+                    assert!(
+                        (g - b).abs() < 1e-3,
+                        "{name} {vp:?} pixel {px:?}: {g} vs {b}"
+                    );
+                    hits += 1;
+                }
+                (None, None) => {}
+                other => panic!("{name} {vp:?} {:?} pixel {px:?}: {other:?}", cam.pose),
+            }
+        }
+        hits
+    }
+
+    /// Cameras as a rig may mount them: level, pitched either way, rolled, turned sideways.
+    fn test_cameras(width: u32, height: u32) -> Vec<Camera> {
+        [
+            (0.0, 0.02, 0.0, 60.0),
+            (0.4, -0.3, 0.0, 65.0),
+            (-1.2, 0.5, 0.2, 90.0),
+            (0.1, 1.3, -0.1, 60.0),
+            (2.8, -1.0, 0.4, 75.0),
+        ]
+        .iter()
+        .map(|&(yaw, pitch, roll, hfov)| {
+            Camera::new(
+                Pose {
+                    position: [0.5, -0.25, 1.2],
+                    yaw,
+                    pitch,
+                    roll,
+                },
+                hfov,
+                width,
+                height,
+            )
+        })
+        .collect()
+    }
+
     #[test]
-    fn grid_trace_equals_brute_force() {
+    fn bins_find_the_nearest_hit_in_a_dense_scene() {
         let mut prims = Vec::new();
         for i in 0..40 {
             let x = (i % 8) as f32 * 9.0 - 30.0;
@@ -461,17 +557,6 @@ mod tests {
                 _ => Prim::cone(Vec2::new(x, y), 2.0, 1.0, 8.0, Vec3::ONE),
             });
         }
-        // Sparse low objects far out, so empty-space and above-the-treetops jumps happen.
-        for i in 0..30 {
-            let p = Vec2::new(60.0 + (i % 6) as f32 * 23.0, -60.0 + (i / 6) as f32 * 31.0);
-            prims.push(Prim::cylinder(
-                p,
-                0.6,
-                0.0,
-                2.0 + (i % 5) as f32 * 3.0,
-                Vec3::ONE,
-            ));
-        }
         prims.push(Prim::boxed(
             Vec3::new(120.0, 40.0, 15.0),
             Vec3::new(4.0, 4.0, 15.0),
@@ -479,36 +564,81 @@ mod tests {
             Vec3::ONE,
             Material::Building,
         ));
-        let scene = plain_scene(prims.clone());
-        for k in 0..2000 {
-            let (o, d) = if k < 1000 {
-                let a = k as f32 * 0.0031;
-                (
-                    Vec3::new(-45.0, -35.0, 2.0),
-                    Vec3::new(a.cos(), a.sin() + 0.2, -0.02 + 0.0001 * k as f32),
-                )
-            } else {
-                let a = (k - 1000) as f32 * 0.0017 - 0.9;
-                (
-                    Vec3::new(-40.0, 0.0, 22.0),
-                    Vec3::new(a.cos(), a.sin(), -0.03 - 0.00012 * (k - 1000) as f32),
-                )
-            };
-            let d = d.normalize();
-            let grid = scene.grid.trace(&scene.prims, o, d, 200.0).map(|h| h.0);
-            let brute = prims
-                .iter()
-                .filter_map(|p| p.intersect(o, d, 200.0).map(|h| h.0))
-                .fold(None, |m: Option<f32>, t| Some(m.map_or(t, |m| m.min(t))));
-            match (grid, brute) {
-                (Some(g), Some(b)) => assert!((g - b).abs() < 1e-3, "ray {k}: {g} vs {b}"),
-                (None, None) => {}
-                other => panic!("ray {k}: {other:?}"),
+        let scene = plain_scene(prims);
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let mut hits = 0;
+        // Full-size frames (tiles at the image edges are partial at 66 rows) and an odd size.
+        for (w, h) in [(200, 66), (37, 13)] {
+            for cam in test_cameras(w, h) {
+                for k in 0..6 {
+                    let vp = VehiclePose {
+                        // The last pose stands inside the first box: near-plane clipping.
+                        position: if k == 5 {
+                            Vec3::new(-30.5, -20.0, 1.0)
+                        } else {
+                            Vec3::new(
+                                rng.gen_range(-45.0f32..45.0),
+                                rng.gen_range(-35.0f32..35.0),
+                                rng.gen_range(-0.5f32..25.0),
+                            )
+                        },
+                        yaw: rng.gen_range(-3.2f32..3.2),
+                    };
+                    hits += check_frame("dense", &scene, &cam, &vp);
+                }
             }
+        }
+        assert!(hits > 20_000, "only {hits} hits: the check saw little");
+    }
+
+    /// The real flying and ground scenes, every theme.
+    fn built_in_scenes() -> Vec<(&'static str, Scene)> {
+        use crate::scenery::{flying_scene, ground_scene, Theme};
+        use crate::track::{RoadTrack, Trail3};
+        let mut v = Vec::new();
+        for seed in [1u64, 6] {
+            let trail = Trail3::generate(seed);
+            v.push(("park", flying_scene(&trail, Theme::Park, seed)));
+            v.push(("city", flying_scene(&trail, Theme::City, seed)));
+            let road = RoadTrack::generate(seed);
+            v.push(("rural", ground_scene(&road, Theme::Rural, seed)));
+            v.push(("urban", ground_scene(&road, Theme::Urban, seed)));
+        }
+        v
+    }
+
+    /// Lowest and highest corner of everything in a scene.
+    fn extent(scene: &Scene) -> (Vec3, Vec3) {
+        scene.boxes.iter().fold(
+            (Vec3::splat(f32::MAX), Vec3::splat(f32::MIN)),
+            |(lo, hi), b| (lo.min(b.lo), hi.max(b.hi)),
+        )
+    }
+
+    #[test]
+    fn bins_find_the_nearest_hit_in_the_built_in_scenes() {
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        for (name, scene) in built_in_scenes() {
+            let (lo, hi) = extent(&scene);
+            let mut hits = 0;
+            for cam in test_cameras(48, 16) {
+                for _ in 0..4 {
+                    let vp = VehiclePose {
+                        position: Vec3::new(
+                            rng.gen_range(lo.x..hi.x),
+                            rng.gen_range(lo.y..hi.y),
+                            rng.gen_range(0.3f32..30.0),
+                        ),
+                        yaw: rng.gen_range(-3.2f32..3.2),
+                    };
+                    hits += check_frame(name, &scene, &cam, &vp);
+                }
+            }
+            assert!(hits > 200, "{name}: only {hits} hits");
         }
     }
 
-    /// Where the walk spends its time in the simulators' own frames: `cargo test --release -p
+    /// Where a frame spends its time in the simulators' own views: `cargo test --release -p
     /// equibridge-worlds ray_statistics -- --ignored --nocapture`.
     #[test]
     #[ignore]
@@ -556,84 +686,48 @@ mod tests {
                 }
             };
             let cam = &cams[0];
+            let bins = cam.bins(&scene, &pose);
             let o = cam.origin(&pose);
             let (s, c) = pose.yaw.sin_cos();
-            let (mut steps, mut rays, mut hits, mut sky) = (0u64, 0u64, 0u64, 0u64);
-            for b in &cam.dirs {
+            let w = cam.width as usize;
+            let (mut read, mut tested, mut rays, mut hits) = (0u64, 0u64, 0u64, 0u64);
+            for (i, b) in cam.dirs.iter().enumerate() {
                 let d = Vec3::new(c * b.x - s * b.y, s * b.x + c * b.y, b.z);
                 let (_, t_lim) = scene.ground_and_limit(o, d);
-                let (h, n) = scene.grid.walk(&scene.prims, o, d, t_lim);
-                steps += n as u64;
+                let (col, row) = (i % w, i / w);
+                let mut best = t_lim;
+                for e in bins.tile(col, row) {
+                    read += 1;
+                    if e.t_near >= best {
+                        break;
+                    }
+                    let (cc, rr) = (col as u16, row as u16);
+                    if cc < e.c0 || cc > e.c1 || rr < e.r0 || rr > e.r1 {
+                        continue;
+                    }
+                    tested += 1;
+                    if let Some((t, _)) = scene.prims[e.k as usize].intersect(o, d, best) {
+                        best = t;
+                    }
+                }
                 rays += 1;
-                hits += h.is_some() as u64;
-                sky += (d.z >= 0.0) as u64;
+                hits += (best < t_lim) as u64;
             }
             println!(
-                "{theme}: {} prims, grid {}x{} cells of {} m; per ray: {:.1} steps; {:.0}% hit a prim, {:.0}% look up",
-                scene.prims.len(), scene.grid.nx, scene.grid.ny, scene.grid.cs,
-                steps as f64 / rays as f64,
-                100.0 * hits as f64 / rays as f64, 100.0 * sky as f64 / rays as f64
+                "{theme}: {} prims, {} in view; per ray: {:.1} candidates read, {:.1} tested; {:.0}% hit a prim",
+                scene.prims.len(),
+                bins.visible,
+                read as f64 / rays as f64,
+                tested as f64 / rays as f64,
+                100.0 * hits as f64 / rays as f64,
             );
         }
     }
 
-    /// The real flying and ground scenes, every theme.
-    fn built_in_scenes() -> Vec<(&'static str, Scene)> {
-        use crate::scenery::{flying_scene, ground_scene, Theme};
-        use crate::track::{RoadTrack, Trail3};
-        let mut v = Vec::new();
-        for seed in [1u64, 6] {
-            let trail = Trail3::generate(seed);
-            v.push(("park", flying_scene(&trail, Theme::Park, seed)));
-            v.push(("city", flying_scene(&trail, Theme::City, seed)));
-            let road = RoadTrack::generate(seed);
-            v.push(("rural", ground_scene(&road, Theme::Rural, seed)));
-            v.push(("urban", ground_scene(&road, Theme::Urban, seed)));
-        }
-        v
-    }
-
-    /// Descending rays aimed at the points where a skip level's height meets a cell boundary:
-    /// the walk jumps there (clamped to the level's crossing) and, when the point rounds into the
-    /// cell behind the boundary, used to jump to the same parameter forever (the flying hang:
-    /// every rayon thread spinning in the grid walk).
+    /// Any pose a policy can reach — far off the trail, outside the scene, under the ground, at
+    /// absurd heights, NaN or infinite — renders a whole frame.
     #[test]
-    fn walks_through_level_crossings_on_cell_boundaries_end() {
-        let mut rng = ChaCha8Rng::seed_from_u64(7);
-        for (name, scene) in built_in_scenes() {
-            let g = &scene.grid;
-            let budget = g.walk_budget();
-            let mut worst = 0;
-            for _ in 0..40_000 {
-                let level = SKIP_LEVELS[rng.gen_range(1..SKIP_LEVELS.len())];
-                let along_x = rng.gen_bool(0.5);
-                let i = rng.gen_range(1..g.nx.max(2)) as f32;
-                let j = rng.gen_range(1..g.ny.max(2)) as f32;
-                let (bx, by) = (g.x0 + i * g.cs, g.y0 + j * g.cs);
-                let p = if along_x {
-                    Vec3::new(bx, by + rng.gen::<f32>() * g.cs, level)
-                } else {
-                    Vec3::new(bx + rng.gen::<f32>() * g.cs, by, level)
-                };
-                let a = rng.gen::<f32>() * TAU;
-                let dz = -rng.gen_range(0.005f32..0.4);
-                let d = Vec3::new(a.cos(), a.sin(), dz).normalize();
-                let o = p - d * rng.gen_range(5.0f32..120.0);
-                let (_, steps) = g.walk(&scene.prims, o, d, 400.0);
-                worst = worst.max(steps);
-                assert!(
-                    steps < budget,
-                    "{name}: ray {o:?} {d:?} ran out of its budget"
-                );
-            }
-            assert!(worst > 0, "{name}: no ray entered the grid");
-        }
-    }
-
-    /// Any pose a policy can reach — far off the trail, outside the grid, under the ground, at
-    /// absurd heights, NaN or infinite — renders in bounded time: no walk needs its budget.
-    #[test]
-    fn random_and_absurd_poses_render_in_bounded_time() {
+    fn random_and_absurd_poses_render() {
         let mut rng = ChaCha8Rng::seed_from_u64(11);
         let cam = Camera::new(
             Pose {
@@ -647,21 +741,22 @@ mod tests {
             14,
         );
         for (name, scene) in built_in_scenes() {
-            let g = &scene.grid;
-            let (w, h) = (g.nx as f32 * g.cs, g.ny as f32 * g.cs);
+            let (lo, hi) = extent(&scene);
+            let size = hi - lo;
             let mut poses: Vec<VehiclePose> = (0..150)
                 .map(|_| VehiclePose {
                     position: Vec3::new(
-                        g.x0 + rng.gen_range(-0.5f32..1.5) * w,
-                        g.y0 + rng.gen_range(-0.5f32..1.5) * h,
+                        lo.x + rng.gen_range(-0.5f32..1.5) * size.x,
+                        lo.y + rng.gen_range(-0.5f32..1.5) * size.y,
                         rng.gen_range(-10.0f32..80.0),
                     ),
                     yaw: rng.gen_range(-10.0f32..10.0),
                 })
                 .collect();
+            let mid = Vec3::new(lo.x + 0.5 * size.x, lo.y + 0.5 * size.y, 3.0);
             for v in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY, 1e9, -1e9, 1e30] {
                 for axis in 0..3 {
-                    let mut p = Vec3::new(g.x0 + 0.5 * w, g.y0 + 0.5 * h, 3.0);
+                    let mut p = mid;
                     p[axis] = v;
                     poses.push(VehiclePose {
                         position: p,
@@ -669,26 +764,14 @@ mod tests {
                     });
                 }
                 poses.push(VehiclePose {
-                    position: Vec3::new(g.x0 + 0.5 * w, g.y0 + 0.5 * h, 3.0),
+                    position: mid,
                     yaw: v,
                 });
             }
-            let budget = g.walk_budget();
             for vp in &poses {
-                let o = cam.origin(vp);
-                let (s, c) = vp.yaw.sin_cos();
-                for b in &cam.dirs {
-                    let d = Vec3::new(c * b.x - s * b.y, s * b.x + c * b.y, b.z);
-                    let (_, steps) = g.walk(&scene.prims, o, d, 0.85 * scene.atmosphere.fog_far);
-                    assert!(
-                        steps < budget,
-                        "{name}: pose {vp:?} ray {d:?} hit the budget"
-                    );
-                }
-                // And the whole frame, shading included, comes back.
                 let mut out = vec![Vec::new()];
                 render_rig(&scene, std::slice::from_ref(&cam), vp, &mut out);
-                assert_eq!(out[0].len(), 40 * 14 * 3);
+                assert_eq!(out[0].len(), 40 * 14 * 3, "{name} {vp:?}");
             }
         }
     }
