@@ -160,30 +160,26 @@ impl Scene {
         0.85 * self.atmosphere.fog_far
     }
 
-    #[inline]
-    fn road(&self, x: f32, y: f32) -> (f32, f32) {
-        match &self.raster {
-            Some(r) => r.sample(x, y),
-            None => (FAR_OFFSET, 0.0),
-        }
-    }
-
     /// Colour of the ground at (x, y) seen from distance `t`.
     #[inline]
     fn ground(&self, x: f32, y: f32, t: f32) -> Vec3 {
-        let (d, s) = self.road(x, y);
-        let ad = d.abs();
+        let spot = self.raster.as_ref().and_then(|r| r.locate(x, y));
+        let ad = spot.map_or(FAR_OFFSET, |p| p.offset()).abs();
+        // The arclength and the coarse patches only where a texture uses them: most ground
+        // pixels need neither.
+        let s = || spot.map_or(0.0, |p| p.arclength());
+        let patch = || hash2(ifloor(x * 0.2), ifloor(y * 0.2), 11) - 0.5;
         // Fine texture fades with distance: it would only alias into flicker far away.
         let fine_amp = (1.0 - t * (1.0 / 40.0)).max(0.0);
         let fine = (hash2(ifloor(x * 2.0), ifloor(y * 2.0), 7) - 0.5) * fine_amp;
-        let patch = hash2(ifloor(x * 0.2), ifloor(y * 0.2), 11) - 0.5;
         let grass = |shade: f32| {
+            let patch = patch();
             Vec3::new(0.30 + 0.06 * patch, 0.48 + 0.07 * patch, 0.18) * (1.0 + 0.18 * fine + shade)
         };
         let asphalt =
             |base: f32| Vec3::splat(base * (1.0 + 0.12 * fine)) * Vec3::new(1.0, 1.0, 1.06);
         let lanes = |half: f32, base: f32| {
-            let centre_dash = ad < 0.08 && fract(s * (1.0 / 9.0)) < 0.34;
+            let centre_dash = ad < 0.08 && fract(s() * (1.0 / 9.0)) < 0.34;
             let edge = ad > half - 0.35 && ad < half - 0.2;
             if centre_dash || edge {
                 WHITE
@@ -207,10 +203,10 @@ impl Scene {
                 } else if ad < ROAD_HALF_WIDTH + 0.25 {
                     Vec3::splat(0.78)
                 } else if ad < ROAD_HALF_WIDTH + 3.0 {
-                    let joint = fract(s * (1.0 / 1.5)) < 0.06 || fract(ad * (1.0 / 1.5)) < 0.06;
+                    let joint = fract(s() * (1.0 / 1.5)) < 0.06 || fract(ad * (1.0 / 1.5)) < 0.06;
                     Vec3::new(0.63, 0.61, 0.58) * if joint { 0.8 } else { 1.0 + 0.1 * fine }
                 } else {
-                    Vec3::new(0.45, 0.45, 0.46) * (1.0 + 0.25 * patch + 0.1 * fine)
+                    Vec3::new(0.45, 0.45, 0.46) * (1.0 + 0.25 * patch() + 0.1 * fine)
                 }
             }
             GroundStyle::Park => {
@@ -233,7 +229,7 @@ impl Scene {
                     Vec3::new(0.63, 0.61, 0.58) * (1.0 + 0.1 * fine)
                 } else {
                     let joint = fract(x * 0.25) < 0.03 || fract(y * 0.25) < 0.03;
-                    Vec3::new(0.52, 0.51, 0.49) * if joint { 0.82 } else { 1.0 + 0.15 * patch }
+                    Vec3::new(0.52, 0.51, 0.49) * if joint { 0.82 } else { 1.0 + 0.15 * patch() }
                 }
             }
         }

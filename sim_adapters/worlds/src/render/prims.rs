@@ -2,7 +2,7 @@
 //! cones, spheres) and their ray intersections.
 
 use super::EPS;
-use glam::{Vec2, Vec3};
+use glam::{Vec2, Vec3, Vec3A};
 
 /// Surface look of a primitive beyond its base colour.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -183,8 +183,10 @@ fn hit_box(
     (cos, sin): (f32, f32),
 ) -> Option<(f32, Vec3)> {
     let p = o - centre;
-    let lo = Vec3::new(cos * p.x + sin * p.y, -sin * p.x + cos * p.y, p.z);
-    let ld = Vec3::new(cos * d.x + sin * d.y, -sin * d.x + cos * d.y, d.z);
+    // In SIMD lanes (Vec3A): one division and one min / max for all three slabs.
+    let lo = Vec3A::new(cos * p.x + sin * p.y, -sin * p.x + cos * p.y, p.z);
+    let ld = Vec3A::new(cos * d.x + sin * d.y, -sin * d.x + cos * d.y, d.z);
+    let half = Vec3A::from(half);
     let inv = ld.recip();
     let t1 = (-half - lo) * inv;
     let t2 = (half - lo) * inv;

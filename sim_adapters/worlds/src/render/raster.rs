@@ -79,36 +79,72 @@ impl RoadRaster {
     /// at least several metres beyond the band) far from the path.
     #[inline]
     pub fn sample(&self, x: f32, y: f32) -> (f32, f32) {
+        self.locate(x, y)
+            .map_or((FAR_OFFSET, 0.0), |s| (s.offset(), s.arclength()))
+    }
+
+    /// The raster cell and weights at a ground point inside the raster, from which the offset
+    /// and, only where a texture needs it, the arclength are interpolated.
+    #[inline]
+    pub(super) fn locate(&self, x: f32, y: f32) -> Option<Spot<'_>> {
         let fx = (x - self.x0) * self.inv_res;
         let fy = (y - self.y0) * self.inv_res;
         if !(fx >= 0.0 && fy >= 0.0 && fx < (self.nx - 1) as f32 && fy < (self.ny - 1) as f32) {
-            return (FAR_OFFSET, 0.0);
+            return None;
         }
         let ix = fx as usize;
         let iy = fy as usize;
-        let tx = fx - ix as f32;
-        let ty = fy - iy as f32;
-        let i = iy * self.nx + ix;
-        let a = self.data[i];
-        let b = self.data[i + 1];
-        let c = self.data[i + self.nx];
-        let d = self.data[i + self.nx + 1];
-        let off =
-            (a[0] * (1.0 - tx) + b[0] * tx) * (1.0 - ty) + (c[0] * (1.0 - tx) + d[0] * tx) * ty;
-        // Arclength jumps by the loop length where the loop closes: interpolate differences.
-        let half = 0.5 * self.length;
+        Some(Spot {
+            raster: self,
+            i: iy * self.nx + ix,
+            tx: fx - ix as f32,
+            ty: fy - iy as f32,
+        })
+    }
+}
+
+/// A ground point located in a [`RoadRaster`].
+#[derive(Clone, Copy)]
+pub(super) struct Spot<'a> {
+    raster: &'a RoadRaster,
+    i: usize,
+    tx: f32,
+    ty: f32,
+}
+
+impl Spot<'_> {
+    /// Signed lateral offset, bilinear.
+    #[inline]
+    pub(super) fn offset(&self) -> f32 {
+        let r = self.raster;
+        let (i, tx, ty) = (self.i, self.tx, self.ty);
+        let (a, b) = (r.data[i][0], r.data[i + 1][0]);
+        let (c, d) = (r.data[i + r.nx][0], r.data[i + r.nx + 1][0]);
+        (a * (1.0 - tx) + b * tx) * (1.0 - ty) + (c * (1.0 - tx) + d * tx) * ty
+    }
+
+    /// Arclength, bilinear in differences: it jumps by the loop length where the loop closes.
+    #[inline]
+    pub(super) fn arclength(&self) -> f32 {
+        let r = self.raster;
+        let (i, tx, ty) = (self.i, self.tx, self.ty);
+        let a = r.data[i][1];
+        let half = 0.5 * r.length;
         let rel = |v: f32| {
-            let dd = v - a[1];
+            let dd = v - a;
             if dd > half {
-                dd - self.length
+                dd - r.length
             } else if dd < -half {
-                dd + self.length
+                dd + r.length
             } else {
                 dd
             }
         };
-        let s =
-            a[1] + (rel(b[1]) * tx) * (1.0 - ty) + (rel(c[1]) * (1.0 - tx) + rel(d[1]) * tx) * ty;
-        (off, s)
+        let (b, c, d) = (
+            r.data[i + 1][1],
+            r.data[i + r.nx][1],
+            r.data[i + r.nx + 1][1],
+        );
+        a + (rel(b) * tx) * (1.0 - ty) + (rel(c) * (1.0 - tx) + rel(d) * tx) * ty
     }
 }
