@@ -10,7 +10,7 @@
 //! test of every primitive would.
 
 use super::camera::Camera;
-use super::prims::Prim;
+use super::prims::{Prepared, Prim, Shape};
 use glam::{Mat3, Vec3};
 
 /// Tile size in pixels: a list read by 32 rays, small enough that a primitive's rectangle fills
@@ -27,19 +27,49 @@ const NEAR: f32 = 0.5 * super::EPS;
 /// are computed along different float paths.
 const SLACK: f32 = 0.25;
 
-/// A primitive's axis-aligned bounding box, precomputed per scene.
+/// A primitive's bounds, precomputed per scene: its axis-aligned box, for the distance, and the
+/// tightest box around it, for the projection (a building turned 30° fills a third less of the
+/// screen than its axis-aligned box).
 #[derive(Clone, Copy, Debug)]
 pub(super) struct Aabb {
     pub(super) lo: Vec3,
     pub(super) hi: Vec3,
+    /// One corner of the tight box and its three edges from there.
+    corner: Vec3,
+    edges: [Vec3; 3],
 }
 
 impl Aabb {
     pub(super) fn of(prim: &Prim) -> Self {
         let (a, b, top) = prim.bounds();
+        let (lo, hi) = (a.extend(prim.bottom()), b.extend(top));
+        let (corner, edges) = match prim.shape {
+            Shape::Box {
+                centre,
+                half,
+                cos,
+                sin,
+            } => {
+                let turn = |x: f32, y: f32| Vec3::new(cos * x - sin * y, sin * x + cos * y, 0.0);
+                (
+                    centre + turn(-half.x, -half.y) - Vec3::Z * half.z,
+                    [
+                        turn(2.0 * half.x, 0.0),
+                        turn(0.0, 2.0 * half.y),
+                        Vec3::Z * (2.0 * half.z),
+                    ],
+                )
+            }
+            _ => {
+                let e = hi - lo;
+                (lo, [Vec3::X * e.x, Vec3::Y * e.y, Vec3::Z * e.z])
+            }
+        };
         Aabb {
-            lo: a.extend(prim.bottom()),
-            hi: b.extend(top),
+            lo,
+            hi,
+            corner,
+            edges,
         }
     }
 
@@ -64,6 +94,8 @@ pub(super) struct Candidate {
     pub(super) r1: u16,
     /// Index into the scene's primitives.
     pub(super) k: u32,
+    /// Its intersection terms for this frame's ray origin.
+    pub(super) prep: Prepared,
 }
 
 /// The tiles of one frame.
@@ -80,7 +112,14 @@ pub(super) struct FrameBins {
 impl FrameBins {
     /// Bins for `cam` with its origin at `o` and its rays turned by the vehicle's `yaw`,
     /// keeping only primitives nearer than `t_cap` (no ray looks further).
-    pub(super) fn build(boxes: &[Aabb], cam: &Camera, o: Vec3, yaw: f32, t_cap: f32) -> Self {
+    pub(super) fn build(
+        prims: &[Prim],
+        boxes: &[Aabb],
+        cam: &Camera,
+        o: Vec3,
+        yaw: f32,
+        t_cap: f32,
+    ) -> Self {
         let (w, h) = (cam.width as usize, cam.height as usize);
         let tiles_x = w.div_ceil(TILE_W);
         let tiles_y = h.div_ceil(TILE_H);
@@ -125,6 +164,7 @@ impl FrameBins {
                 r0: pr0 as u16,
                 r1: pr1 as u16,
                 k: k as u32,
+                prep: prims[k].prepare(o),
             });
         }
         // Nearest first; ties in primitive order, so frames do not depend on the sort.
@@ -173,7 +213,7 @@ impl FrameBins {
     }
 }
 
-/// Pixel-coordinate bounds (column min, max, row min, max) of a box's projection, or `None`
+/// Pixel-coordinate bounds (column min, max, row min, max) of a tight box's projection, or `None`
 /// when it lies wholly behind the camera. The part of the box behind the near plane is cut off:
 /// its bound is that of the corners in front and of the points where its edges cross the plane.
 #[inline]
@@ -184,13 +224,8 @@ fn project_box(
     (sx, sy): (f32, f32),
     (cx, cy): (f32, f32),
 ) -> Option<(f32, f32, f32, f32)> {
-    let base = *to_cam * (b.lo - o);
-    let ext = b.hi - b.lo;
-    let axes = [
-        to_cam.x_axis * ext.x,
-        to_cam.y_axis * ext.y,
-        to_cam.z_axis * ext.z,
-    ];
+    let base = *to_cam * (b.corner - o);
+    let axes = b.edges.map(|e| *to_cam * e);
     let corner = |i: usize| {
         let mut p = base;
         for (bit, a) in axes.iter().enumerate() {

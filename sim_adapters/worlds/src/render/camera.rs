@@ -114,6 +114,7 @@ impl Camera {
     /// The frame's screen-space bins of `scene`'s primitives.
     pub(super) fn bins(&self, scene: &Scene, vp: &VehiclePose) -> FrameBins {
         FrameBins::build(
+            &scene.prims,
             &scene.boxes,
             self,
             self.origin(vp),

@@ -340,7 +340,7 @@ impl Scene {
             if col < c.c0 || col > c.c1 || row < c.r0 || row > c.r1 {
                 continue;
             }
-            if let Some((t, n)) = self.prims[c.k as usize].intersect(o, d, best) {
+            if let Some((t, n)) = self.prims[c.k as usize].intersect_from(&c.prep, o, d, best) {
                 best = t;
                 hit = Some((n, c.k));
             }

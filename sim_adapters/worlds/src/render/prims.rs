@@ -145,29 +145,112 @@ impl Prim {
         }
     }
 
-    /// Nearest hit with EPS < t < t_max: distance and outward unit normal.
-    #[inline]
+    /// Nearest hit with EPS < t < t_max: distance and outward unit normal (frames use
+    /// [`Self::intersect_from`]; the tests' brute force uses this).
+    #[cfg(test)]
     pub(super) fn intersect(&self, o: Vec3, d: Vec3, t_max: f32) -> Option<(f32, Vec3)> {
+        self.intersect_from(&self.prepare(o), o, d, t_max)
+    }
+
+    /// What every ray from `o` needs and that does not depend on its direction: a frame's rays
+    /// share their origin, so this is computed once per frame and primitive in view.
+    #[inline]
+    pub(super) fn prepare(&self, o: Vec3) -> Prepared {
         match self.shape {
             Shape::Box {
                 centre,
                 half,
                 cos,
                 sin,
-            } => hit_box(o, d, t_max, centre, half, (cos, sin)),
-            Shape::Cylinder {
-                centre,
-                radius,
-                z0,
-                z1,
-            } => hit_cylinder(o, d, t_max, centre, radius, (z0, z1)),
-            Shape::Sphere { centre, radius } => hit_sphere(o, d, t_max, centre, radius),
+            } => {
+                let p = o - centre;
+                let lo = Vec3::new(cos * p.x + sin * p.y, -sin * p.x + cos * p.y, p.z);
+                Prepared::Box {
+                    near: -half - lo,
+                    far: half - lo,
+                }
+            }
+            Shape::Cylinder { centre, radius, .. } => {
+                let p = o.truncate() - centre;
+                Prepared::Cylinder {
+                    p,
+                    c: p.length_squared() - radius * radius,
+                }
+            }
+            Shape::Sphere { centre, radius } => {
+                let p = o - centre;
+                Prepared::Sphere {
+                    p,
+                    c: p.length_squared() - radius * radius,
+                }
+            }
             Shape::Cone {
                 centre,
                 radius,
                 z0,
                 z1,
-            } => hit_cone(o, d, t_max, centre, radius, (z0, z1)),
+            } => {
+                let h = z1 - z0;
+                let k2 = (radius / h) * (radius / h);
+                let p = o.truncate() - centre;
+                let top = z1 - o.z;
+                Prepared::Cone {
+                    p,
+                    top,
+                    k2,
+                    c: p.length_squared() - k2 * top * top,
+                }
+            }
+        }
+    }
+
+    /// [`Self::intersect`] with the ray's origin already [`Self::prepare`]d.
+    #[inline(always)]
+    pub(super) fn intersect_from(
+        &self,
+        prep: &Prepared,
+        o: Vec3,
+        d: Vec3,
+        t_max: f32,
+    ) -> Option<(f32, Vec3)> {
+        match (*prep, self.shape) {
+            (Prepared::Box { near, far }, Shape::Box { cos, sin, .. }) => {
+                hit_box(d, t_max, (near, far), (cos, sin))
+            }
+            (Prepared::Cylinder { p, c }, Shape::Cylinder { radius, z0, z1, .. }) => {
+                hit_cylinder(o, d, t_max, (p, c), radius, (z0, z1))
+            }
+            (Prepared::Sphere { p, c }, Shape::Sphere { radius, .. }) => {
+                hit_sphere(d, t_max, (p, c), radius)
+            }
+            (Prepared::Cone { p, top, k2, c }, Shape::Cone { radius, z0, z1, .. }) => {
+                hit_cone(o, d, t_max, (p, top, k2, c), radius, z1 - z0, z0)
+            }
+            // Prepared for another primitive: cannot happen, every preparation is made from
+            // the primitive it is used with; answering "no hit" keeps a frame drawable.
+            _ => None,
+        }
+    }
+}
+
+/// A primitive's direction-independent intersection terms for one ray origin.
+#[derive(Clone, Copy, Debug)]
+pub(super) enum Prepared {
+    /// Slab distances in the box's own frame: −half − origin and half − origin.
+    Box { near: Vec3, far: Vec3 },
+    /// Horizontal offset from the axis and its squared length minus the squared radius.
+    Cylinder { p: Vec2, c: f32 },
+    /// Offset from the centre and its squared length minus the squared radius.
+    Sphere { p: Vec3, c: f32 },
+    /// Horizontal offset, height below the apex, squared slope and the quadric's constant.
+    Cone { p: Vec2, top: f32, k2: f32, c: f32 },
+}
+
+impl Default for Prepared {
+    fn default() -> Self {
+        Prepared::Sphere {
+            p: Vec3::ZERO,
+            c: 0.0,
         }
     }
 }
@@ -175,21 +258,16 @@ impl Prim {
 /// A box turned by (cos, sin) about the vertical: slabs in its own frame.
 #[inline(always)]
 fn hit_box(
-    o: Vec3,
     d: Vec3,
     t_max: f32,
-    centre: Vec3,
-    half: Vec3,
+    (near, far): (Vec3, Vec3),
     (cos, sin): (f32, f32),
 ) -> Option<(f32, Vec3)> {
-    let p = o - centre;
     // In SIMD lanes (Vec3A): one division and one min / max for all three slabs.
-    let lo = Vec3A::new(cos * p.x + sin * p.y, -sin * p.x + cos * p.y, p.z);
     let ld = Vec3A::new(cos * d.x + sin * d.y, -sin * d.x + cos * d.y, d.z);
-    let half = Vec3A::from(half);
     let inv = ld.recip();
-    let t1 = (-half - lo) * inv;
-    let t2 = (half - lo) * inv;
+    let t1 = Vec3A::from(near) * inv;
+    let t2 = Vec3A::from(far) * inv;
     let tmin = t1.min(t2);
     let tmax = t1.max(t2);
     let t_near = tmin.max_element();
@@ -216,17 +294,15 @@ fn hit_cylinder(
     o: Vec3,
     d: Vec3,
     t_max: f32,
-    centre: Vec2,
+    (p, c): (Vec2, f32),
     radius: f32,
     (z0, z1): (f32, f32),
 ) -> Option<(f32, Vec3)> {
-    let p = o.truncate() - centre;
     let dd = d.truncate();
     let a = dd.length_squared();
     let mut best: Option<(f32, Vec3)> = None;
     if a > 1e-12 {
         let b = p.dot(dd);
-        let c = p.length_squared() - radius * radius;
         let disc = b * b - a * c;
         if disc < 0.0 {
             return None;
@@ -250,10 +326,8 @@ fn hit_cylinder(
 }
 
 #[inline(always)]
-fn hit_sphere(o: Vec3, d: Vec3, t_max: f32, centre: Vec3, radius: f32) -> Option<(f32, Vec3)> {
-    let p = o - centre;
+fn hit_sphere(d: Vec3, t_max: f32, (p, c): (Vec3, f32), radius: f32) -> Option<(f32, Vec3)> {
     let b = p.dot(d);
-    let c = p.length_squared() - radius * radius;
     let disc = b * b - c;
     if disc < 0.0 {
         return None;
@@ -266,24 +340,20 @@ fn hit_sphere(o: Vec3, d: Vec3, t_max: f32, centre: Vec3, radius: f32) -> Option
     }
 }
 
-/// An upright cone (apex at z1) and its base disc (seen from below).
+/// An upright cone (apex `h` above its base at z0) and its base disc (seen from below).
 #[inline(always)]
 fn hit_cone(
     o: Vec3,
     d: Vec3,
     t_max: f32,
-    centre: Vec2,
+    (p, top, k2, c): (Vec2, f32, f32, f32),
     radius: f32,
-    (z0, z1): (f32, f32),
+    h: f32,
+    z0: f32,
 ) -> Option<(f32, Vec3)> {
-    let h = z1 - z0;
-    let k2 = (radius / h) * (radius / h);
-    let p = o.truncate() - centre;
     let dd = d.truncate();
-    let top = z1 - o.z;
     let a = dd.length_squared() - k2 * d.z * d.z;
     let b = p.dot(dd) + k2 * top * d.z;
-    let c = p.length_squared() - k2 * top * top;
     let mut best: Option<(f32, Vec3)> = None;
     if a.abs() > 1e-9 {
         let disc = b * b - a * c;
