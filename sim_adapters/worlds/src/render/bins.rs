@@ -87,7 +87,8 @@ impl Aabb {
 pub(super) struct Candidate {
     /// No hit on it is nearer than this.
     pub(super) t_near: f32,
-    /// Inclusive pixel rectangle its projection can cover.
+    /// Inclusive pixel rectangle its projection can cover (a rig is at most 4,096 pixels a side,
+    /// `RigConfig::validate`).
     pub(super) c0: u16,
     pub(super) c1: u16,
     pub(super) r0: u16,
