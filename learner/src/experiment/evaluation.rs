@@ -235,6 +235,11 @@ pub struct MapTransfer {
     /// before it was measured).
     #[serde(default)]
     pub length: f64,
+    /// Seed of the representation the maps belong to: one per policy seed without
+    /// `share_representation` (`None` in results written before it was recorded, which kept
+    /// the last representation's only).
+    #[serde(default)]
+    pub seed: Option<u64>,
 }
 
 /// Everything `results.json` holds.

@@ -751,7 +751,10 @@ impl Experiment {
                 ));
             }
             measured.extend(self.carried_transfer(ood, ood_cache, policy_data, &z, c)?);
-            self.state.map_transfer.retain(|m| m.family != family);
+            // One set per representation: a rerun of this one (a resume) replaces its own.
+            self.state
+                .map_transfer
+                .retain(|m| m.family != family || m.seed.is_some_and(|s| s != rep_seed));
             for (map, agreements) in measured {
                 self.state
                     .map_transfer
@@ -764,6 +767,7 @@ impl Experiment {
                         ratio: a.ratio,
                         cos: a.cos,
                         length: a.length,
+                        seed: Some(rep_seed),
                     }));
             }
             self.save_state()?;

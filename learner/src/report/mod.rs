@@ -288,10 +288,13 @@ fn method_departures(md: &mut String, c: &crate::experiment::config::ExperimentC
 /// through each alignment, whichever the run's policies used.
 fn map_transfer_lines(md: &mut String, results: &Results, family: Family) {
     let th = results.config.themes.of(family);
+    // The first seed's representation, as in the diagnostics below; the others, when each
+    // seed trained its own, in the per-draw table.
+    let first = results.config.seeds.first().copied();
     let transfer: Vec<_> = results
         .map_transfer
         .iter()
-        .filter(|m| m.family == family)
+        .filter(|m| m.family == family && (m.seed.is_none() || m.seed == first))
         .collect();
     if transfer.is_empty() {
         return;
@@ -378,6 +381,97 @@ fn map_transfer_lines(md: &mut String, results: &Results, family: Family) {
                 cell(&translation)
             );
         }
+    }
+    map_draws_table(md, results, family);
+}
+
+/// Mean cross-track error of one setup's policies of `seed` at `iteration`.
+fn seed_cte(
+    results: &Results,
+    family: Family,
+    (setup, seed, iteration): (&str, u64, u32),
+) -> Option<f64> {
+    results
+        .rows
+        .iter()
+        .find(|r| {
+            r.family == family && r.setup == setup && r.seed == seed && r.iteration == iteration
+        })
+        .map(|r| r.mean_cte_m)
+}
+
+/// When every seed trained its own representation: per draw, how its maps carry into the
+/// policy theme next to the share of the center → all-cameras gap its equivariant policy closed
+/// (the draws' spread, which a shared representation hides from the intervals).
+fn map_draws_table(md: &mut String, results: &Results, family: Family) {
+    let mut seeds: Vec<u64> = results
+        .map_transfer
+        .iter()
+        .filter(|m| m.family == family)
+        .filter_map(|m| m.seed)
+        .collect();
+    seeds.sort_unstable();
+    seeds.dedup();
+    if seeds.len() < 2 {
+        return;
+    }
+    let used = results.config.representation.align.transfer_suffix();
+    let name = |map: &str| used.map_or(map.to_string(), |s| format!("{map}-{s}"));
+    let ratios = |seed: u64, map: &str| -> String {
+        let v: Vec<String> = results
+            .map_transfer
+            .iter()
+            .filter(|m| m.family == family && m.seed == Some(seed) && m.map == map)
+            .map(|m| format!("{} {:.2}", m.camera, m.ratio))
+            .collect();
+        if v.is_empty() {
+            "–".into()
+        } else {
+            v.join(", ")
+        }
+    };
+    let mut iterations: Vec<u32> = results
+        .rows
+        .iter()
+        .filter(|r| r.family == family)
+        .map(|r| r.iteration)
+        .collect();
+    iterations.sort_unstable();
+    iterations.dedup();
+    let its: Vec<String> = iterations
+        .iter()
+        .map(|i| format!("gap share it {i}"))
+        .collect();
+    let _ = writeln!(
+        md,
+        "\nPer representation draw (each seed trained its own; shift ratio on the policy theme's embeddings, 1: no better \
+         than predicting no change; gap share: (center − equivariant) / (center − all-cameras) of that seed's mean \
+         cross-track error):\n\n| seed | learned, as fitted | learned, as used | translation, as used | {} |\n|---|---|---|---|{}",
+        its.join(" | "),
+        "---|".repeat(its.len())
+    );
+    for seed in seeds {
+        let shares: Vec<String> = iterations
+            .iter()
+            .map(|&it| {
+                let cte = |setup| seed_cte(results, family, (setup, seed, it));
+                match (cte("center"), cte("equivariant"), cte("all-cameras")) {
+                    (Some(c), Some(e), Some(a)) if c - a > 1e-9 => {
+                        format!("{:.0} %", 100.0 * (c - e) / (c - a))
+                    }
+                    (Some(_), Some(_), Some(_)) => "no gap".into(),
+                    _ => "–".into(),
+                }
+            })
+            .collect();
+        let _ = writeln!(
+            md,
+            "| {seed} | {} | {} | {} | {} |",
+            ratios(seed, "learned"),
+            ratios(seed, &name("learned")),
+            ratios(seed, &name("translation")),
+            shares.join(" | ")
+        );
     }
 }
 
@@ -1168,6 +1262,7 @@ mod tests {
                     ratio,
                     cos: 0.5,
                     length: 0.0,
+                    seed: None,
                 });
         }
         let dir = tempfile::tempdir().unwrap();
@@ -1189,6 +1284,63 @@ mod tests {
             ),
             "{md}"
         );
+    }
+
+    #[test]
+    fn with_a_representation_per_seed_the_report_gives_each_draws_maps_and_gap_share() {
+        let mut r = results(vec![
+            row("center", 0, &[0.4, 0.4]),
+            row("equivariant", 0, &[0.3, 0.3]),
+            row("all-cameras", 0, &[0.2, 0.2]),
+            row("center", 1, &[0.4, 0.4]),
+            row("equivariant", 1, &[0.5, 0.5]),
+            row("all-cameras", 1, &[0.2, 0.2]),
+        ]);
+        r.config.families = vec![Family::Ground];
+        r.config.seeds = vec![0, 1];
+        r.config.share_representation = false;
+        r.config.representation.align = crate::experiment::config::MapAlignment::CenterMoments;
+        for (seed, map, ratio) in [
+            (0, "learned", 0.11),
+            (0, "learned-aligned", 0.44),
+            (0, "translation-aligned", 0.51),
+            (1, "learned", 0.70),
+            (1, "learned-aligned", 2.86),
+            (1, "translation-aligned", 0.94),
+        ] {
+            r.map_transfer
+                .push(crate::experiment::evaluation::MapTransfer {
+                    family: Family::Ground,
+                    fitted_in: "rural".into(),
+                    measured_in: "urban".into(),
+                    map: map.into(),
+                    camera: "right".into(),
+                    ratio,
+                    cos: 0.5,
+                    length: 1.0,
+                    seed: Some(seed),
+                });
+        }
+        let dir = tempfile::tempdir().unwrap();
+        let md = write_report(dir.path(), &r, &[], &[]).unwrap();
+        // The sentences describe the first seed's maps only.
+        assert!(
+            md.contains("learned right 0.11 (cos 0.50, length ×1.00);"),
+            "{md}"
+        );
+        assert!(!md.contains("right 0.70 (cos"), "{md}");
+        assert!(
+            md.contains("| 0 | right 0.11 | right 0.44 | right 0.51 | 50 % |"),
+            "{md}"
+        );
+        assert!(
+            md.contains("| 1 | right 0.70 | right 2.86 | right 0.94 | -50 % |"),
+            "{md}"
+        );
+        // One shared representation: no per-draw table.
+        r.map_transfer.retain(|m| m.seed == Some(0));
+        let md = write_report(dir.path(), &r, &[], &[]).unwrap();
+        assert!(!md.contains("Per representation draw"), "{md}");
     }
 
     #[test]
