@@ -404,14 +404,12 @@ fn seed_cte(
 /// policy theme next to the share of the center → all-cameras gap its equivariant policy closed
 /// (the draws' spread, which a shared representation hides from the intervals).
 fn map_draws_table(md: &mut String, results: &Results, family: Family) {
-    let mut seeds: Vec<u64> = results
+    let seeds: std::collections::BTreeSet<u64> = results
         .map_transfer
         .iter()
         .filter(|m| m.family == family)
         .filter_map(|m| m.seed)
         .collect();
-    seeds.sort_unstable();
-    seeds.dedup();
     if seeds.len() < 2 {
         return;
     }
@@ -430,14 +428,12 @@ fn map_draws_table(md: &mut String, results: &Results, family: Family) {
             v.join(", ")
         }
     };
-    let mut iterations: Vec<u32> = results
+    let iterations: std::collections::BTreeSet<u32> = results
         .rows
         .iter()
         .filter(|r| r.family == family)
         .map(|r| r.iteration)
         .collect();
-    iterations.sort_unstable();
-    iterations.dedup();
     let its: Vec<String> = iterations
         .iter()
         .map(|i| format!("gap share it {i}"))
