@@ -137,8 +137,9 @@ pub struct RepresentationSection {
     /// embeddings.
     pub align: MapAlignment,
     /// Where the equivariant setup's maps act: on the embeddings (the paper) or on the
-    /// encoder's feature maps (fitted with `map_fit`'s settings).
-    pub map_space: MapSpace,
+    /// encoder's feature maps (fitted with `map_fit`'s settings); for every family or per
+    /// family.
+    pub map_space: MapSpaces,
     /// Not in the paper: the shifts of the carried maps (learned and translation, and the
     /// feature maps with `map_space = "features"`) kept in the principal subspace that holds
     /// this share of the policy theme's center-camera embedding variance (`None`, the default:
@@ -158,6 +159,46 @@ pub struct RepresentationSection {
 }
 
 pub use crate::train::setups::{MapAlignment, MapSpace};
+
+/// `representation.map_space`: one space for every family (`"embedding"`, `"features"`) or one
+/// per family (`{ ground = "features", flying = "embedding" }`, each `"embedding"` unless set).
+#[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq, Eq)]
+#[serde(untagged)]
+pub enum MapSpaces {
+    Every(MapSpace),
+    PerFamily(FamilyMapSpaces),
+}
+
+/// The per-family form of [`MapSpaces`].
+#[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq, Eq, Default)]
+#[serde(default, deny_unknown_fields)]
+pub struct FamilyMapSpaces {
+    pub ground: MapSpace,
+    pub flying: MapSpace,
+}
+
+impl Default for MapSpaces {
+    fn default() -> Self {
+        Self::Every(MapSpace::Embedding)
+    }
+}
+
+impl From<MapSpace> for MapSpaces {
+    fn from(s: MapSpace) -> Self {
+        Self::Every(s)
+    }
+}
+
+impl MapSpaces {
+    /// Where `family`'s equivariant maps act.
+    pub fn of(&self, family: Family) -> MapSpace {
+        match (self, family) {
+            (Self::Every(s), _) => *s,
+            (Self::PerFamily(p), Family::Ground) => p.ground,
+            (Self::PerFamily(p), Family::Flying) => p.flying,
+        }
+    }
+}
 
 /// How the embedded simulators are started (ignored with `--external`).
 #[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
@@ -509,6 +550,30 @@ mod tests {
         assert_eq!(c2.themes.flying.representation, "city");
         assert_eq!(c2.themes.flying.policy, c.themes.flying.policy);
         // The defaults survive a round trip through TOML, so runs can record their config.
+        let again: ExperimentConfig = toml::from_str(&c.to_toml()).unwrap();
+        assert_eq!(again, c);
+    }
+
+    #[test]
+    fn the_map_space_is_set_for_every_family_or_per_family() {
+        let space = |v: &str| {
+            ExperimentConfig::load(None, &[format!("representation.map_space={v}")])
+                .map(|c| c.representation.map_space)
+        };
+        let every = space("features").unwrap();
+        assert_eq!(every.of(Family::Ground), MapSpace::Features);
+        assert_eq!(every.of(Family::Flying), MapSpace::Features);
+        let per = space("{ ground = \"features\" }").unwrap();
+        assert_eq!(per.of(Family::Ground), MapSpace::Features);
+        assert_eq!(per.of(Family::Flying), MapSpace::Embedding);
+        assert!(space("\"sideways\"").is_err());
+        assert!(space("{ ground = \"features\", boat = \"features\" }").is_err());
+        // Recorded in a run's config.toml and read back the same.
+        let c = ExperimentConfig::load(
+            None,
+            &["representation.map_space={ ground = \"features\" }".into()],
+        )
+        .unwrap();
         let again: ExperimentConfig = toml::from_str(&c.to_toml()).unwrap();
         assert_eq!(again, c);
     }

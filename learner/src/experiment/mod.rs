@@ -455,7 +455,7 @@ impl Experiment {
                 data,
             )?
         };
-        if self.cfg.representation.map_space == MapSpace::Features {
+        if self.cfg.representation.map_space.of(family) == MapSpace::Features {
             attach_feature_warp(
                 &self.cfg, &self.dir, &mut model, family, theme, seed, dataset,
             )?;

@@ -212,15 +212,24 @@ fn method_departures(md: &mut String, c: &crate::experiment::config::ExperimentC
             fit.epochs, fit.adam.lr
         );
     }
-    if c.representation.map_space == crate::experiment::config::MapSpace::Features {
+    let featured: Vec<&str> = c
+        .families
+        .iter()
+        .filter(|&&f| {
+            c.representation.map_space.of(f) == crate::experiment::config::MapSpace::Features
+        })
+        .map(|f| f.as_str())
+        .collect();
+    if !featured.is_empty() {
         let _ = writeln!(
             md,
-            "Not in the paper: the equivariant rows predicted the other cameras' embeddings with maps on the encoder's last \
+            "Not in the paper ({}): the equivariant rows predicted the other cameras' embeddings with maps on the encoder's last \
              feature maps (`representation.map_space = \"features\"`): per row of the feature maps one mixing of their columns, \
              the same for every channel, plus a constant per feature, fitted to the frozen encoder on the representation's own \
              data with `representation.map_fit`'s settings, and the encoder's own embedding layer on the result. A sideways move \
              of the camera resamples the columns of translation-equivariant features whatever the scene, so these maps are \
-             applied in the policy theme as fitted, with no alignment; the learned embedding maps below are measured, not used.\n"
+             applied in the policy theme as fitted, with no alignment; the learned embedding maps below are measured, not used.\n",
+            featured.join(", ")
         );
     }
     match c.representation.align {
@@ -265,7 +274,7 @@ fn method_departures(md: &mut String, c: &crate::experiment::config::ExperimentC
              Another camera's view is one the center camera could have had, so its embedding lies where center embeddings \
              vary; a predicted shift out of that subspace is the map's error, and one the policy head can learn its \
              correction from instead of the real shift. Only the center camera of the policy theme is used.\n",
-            if c.representation.map_space == crate::experiment::config::MapSpace::Features {
+            if !featured.is_empty() {
                 ", and the feature maps' predictions"
             } else {
                 ""
@@ -324,7 +333,7 @@ fn map_transfer_lines(md: &mut String, results: &Results, family: Family) {
     );
     use crate::experiment::config::{MapAlignment, MapSpace};
     if transfer.iter().any(|m| m.map == "warp") {
-        let used = results.config.representation.map_space == MapSpace::Features;
+        let used = results.config.representation.map_space.of(family) == MapSpace::Features;
         let _ = writeln!(
             md,
             "On the feature maps (`representation.map_space = \"features\"`, applied as fitted; {} by this run's \
@@ -353,7 +362,10 @@ fn map_transfer_lines(md: &mut String, results: &Results, family: Family) {
             "Carried by the center camera's {by} (`representation.align = \"{name}\"`, \
              the target's from the policy theme's center camera alone; {} by this run's policies): \
              learned {}; translation {}.",
-            match (align == setting, results.config.representation.map_space) {
+            match (
+                align == setting,
+                results.config.representation.map_space.of(family)
+            ) {
                 (false, _) => "not used",
                 (true, MapSpace::Embedding) => "used",
                 // The equivariant rows use the feature maps then, and only the translation map
@@ -415,6 +427,11 @@ fn map_draws_table(md: &mut String, results: &Results, family: Family) {
     }
     let used = results.config.representation.align.transfer_suffix();
     let name = |map: &str| used.map_or(map.to_string(), |s| format!("{map}-{s}"));
+    // With maps on the feature maps the equivariant rows use those, applied as fitted.
+    let learned_used = match results.config.representation.map_space.of(family) {
+        crate::experiment::config::MapSpace::Features => "warp".to_string(),
+        crate::experiment::config::MapSpace::Embedding => name("learned"),
+    };
     let ratios = |seed: u64, map: &str| -> String {
         let v: Vec<String> = results
             .map_transfer
@@ -464,7 +481,7 @@ fn map_draws_table(md: &mut String, results: &Results, family: Family) {
             md,
             "| {seed} | {} | {} | {} | {} |",
             ratios(seed, "learned"),
-            ratios(seed, &name("learned")),
+            ratios(seed, &learned_used),
             ratios(seed, &name("translation")),
             shares.join(" | ")
         );
@@ -1331,6 +1348,18 @@ mod tests {
         );
         assert!(
             md.contains("| 1 | right 0.70 | right 2.86 | right 0.94 | -50 % |"),
+            "{md}"
+        );
+        // With maps on the feature maps the equivariant rows use those: the table says so.
+        r.config.representation.map_space = crate::experiment::config::MapSpace::Features.into();
+        for (seed, ratio) in [(0, 0.23), (1, 0.31)] {
+            let mut m = r.map_transfer[0].clone();
+            (m.map, m.ratio, m.seed) = ("warp".into(), ratio, Some(seed));
+            r.map_transfer.push(m);
+        }
+        let md = write_report(dir.path(), &r, &[], &[]).unwrap();
+        assert!(
+            md.contains("| 1 | right 0.70 | right 0.31 | right 0.94 | -50 % |"),
             "{md}"
         );
         // One shared representation: no per-draw table.
