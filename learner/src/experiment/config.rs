@@ -21,16 +21,30 @@ pub struct FamilyThemes {
     pub policy: String,
 }
 
-#[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
+/// A setting with one value per vehicle family (`[themes]`, a per-family
+/// `representation.map_space`).
+#[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq, Eq)]
 #[serde(default, deny_unknown_fields)]
-pub struct ThemesConfig {
-    pub ground: FamilyThemes,
-    pub flying: FamilyThemes,
+pub struct PerFamily<T> {
+    pub ground: T,
+    pub flying: T,
 }
+
+impl<T> PerFamily<T> {
+    pub fn of(&self, f: Family) -> &T {
+        match f {
+            Family::Ground => &self.ground,
+            Family::Flying => &self.flying,
+        }
+    }
+}
+
+/// Where each family's representation and policies are trained.
+pub type ThemesConfig = PerFamily<FamilyThemes>;
 
 impl Default for ThemesConfig {
     fn default() -> Self {
-        ThemesConfig {
+        PerFamily {
             ground: FamilyThemes {
                 representation: "rural".into(),
                 policy: "urban".into(),
@@ -42,15 +56,6 @@ impl Default for ThemesConfig {
                 representation: "city".into(),
                 policy: "park".into(),
             },
-        }
-    }
-}
-
-impl ThemesConfig {
-    pub fn of(&self, f: Family) -> &FamilyThemes {
-        match f {
-            Family::Ground => &self.ground,
-            Family::Flying => &self.flying,
         }
     }
 }
@@ -166,15 +171,16 @@ pub use crate::train::setups::{MapAlignment, MapSpace};
 #[serde(untagged)]
 pub enum MapSpaces {
     Every(MapSpace),
-    PerFamily(FamilyMapSpaces),
+    PerFamily(PerFamily<MapSpace>),
 }
 
-/// The per-family form of [`MapSpaces`].
-#[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq, Eq, Default)]
-#[serde(default, deny_unknown_fields)]
-pub struct FamilyMapSpaces {
-    pub ground: MapSpace,
-    pub flying: MapSpace,
+impl Default for PerFamily<MapSpace> {
+    fn default() -> Self {
+        PerFamily {
+            ground: MapSpace::default(),
+            flying: MapSpace::default(),
+        }
+    }
 }
 
 impl Default for MapSpaces {
@@ -192,10 +198,9 @@ impl From<MapSpace> for MapSpaces {
 impl MapSpaces {
     /// Where `family`'s equivariant maps act.
     pub fn of(&self, family: Family) -> MapSpace {
-        match (self, family) {
-            (Self::Every(s), _) => *s,
-            (Self::PerFamily(p), Family::Ground) => p.ground,
-            (Self::PerFamily(p), Family::Flying) => p.flying,
+        match self {
+            Self::Every(s) => *s,
+            Self::PerFamily(p) => *p.of(family),
         }
     }
 }

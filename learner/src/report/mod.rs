@@ -332,8 +332,9 @@ fn map_transfer_lines(md: &mut String, results: &Results, family: Family) {
         cell("translation")
     );
     use crate::experiment::config::{MapAlignment, MapSpace};
+    let space = results.config.representation.map_space.of(family);
     if transfer.iter().any(|m| m.map == "warp") {
-        let used = results.config.representation.map_space.of(family) == MapSpace::Features;
+        let used = space == MapSpace::Features;
         let _ = writeln!(
             md,
             "On the feature maps (`representation.map_space = \"features\"`, applied as fitted; {} by this run's \
@@ -362,10 +363,7 @@ fn map_transfer_lines(md: &mut String, results: &Results, family: Family) {
             "Carried by the center camera's {by} (`representation.align = \"{name}\"`, \
              the target's from the policy theme's center camera alone; {} by this run's policies): \
              learned {}; translation {}.",
-            match (
-                align == setting,
-                results.config.representation.map_space.of(family)
-            ) {
+            match (align == setting, space) {
                 (false, _) => "not used",
                 (true, MapSpace::Embedding) => "used",
                 // The equivariant rows use the feature maps then, and only the translation map
