@@ -145,6 +145,11 @@ pub struct RepresentationSection {
     /// encoder's feature maps (fitted with `map_fit`'s settings); for every family or per
     /// family.
     pub map_space: MapSpaces,
+    /// Not in the paper: with `map_space = "features"`, how many of the encoder's convolutions
+    /// come before the feature maps' maps (1 to their number; `None`, the default: all, the
+    /// last feature maps). An earlier layer has more rows, so a sideways move of the camera
+    /// can move the near ground further than the horizon.
+    pub warp_layer: Option<usize>,
     /// Not in the paper: the shifts of the carried maps (learned and translation, and the
     /// feature maps with `map_space = "features"`) kept in the principal subspace that holds
     /// this share of the policy theme's center-camera embedding variance (`None`, the default:
@@ -456,6 +461,15 @@ impl ExperimentConfig {
                 ));
             }
         }
+        if let Some(k) = self.representation.warp_layer {
+            let n = self.model.variant.conv_layers().len();
+            if !(1..=n).contains(&k) {
+                return Err(LearnerError::Config(format!(
+                    "representation.warp_layer = {k}: the {} encoder has convolutions 1 to {n}",
+                    self.model.variant
+                )));
+            }
+        }
         let jitter = self.representation.colour_jitter;
         if !(0.0..1.0).contains(&jitter) {
             return Err(LearnerError::Config(format!(
@@ -549,6 +563,11 @@ mod tests {
             |v: &str| ExperimentConfig::load(None, &[format!("representation.colour_jitter={v}")]);
         assert!(jitter("-0.1").is_err() && jitter("1.0").is_err() && jitter("nan").is_err());
         assert_eq!(jitter("0.2").unwrap().representation.colour_jitter, 0.2);
+        let layer =
+            |v: &str| ExperimentConfig::load(None, &[format!("representation.warp_layer={v}")]);
+        let n = c.model.variant.conv_layers().len();
+        assert!(layer("0").is_err() && layer(&(n + 1).to_string()).is_err());
+        assert_eq!(layer("2").unwrap().representation.warp_layer, Some(2));
         // One field of a table neither the defaults' file nor the preset spells out.
         let c2 =
             ExperimentConfig::load(None, &["themes.flying.representation=city".into()]).unwrap();

@@ -1119,7 +1119,8 @@ fn record_map_fit(
 }
 
 /// Gives `model` its feature-space maps, fitted on its own `data` (`representation.map_fit`'s
-/// settings), so that its equivariant setup uses them: loaded from `rep-<name>-warp.ot` when an
+/// settings), so that its equivariant setup uses them: loaded from `rep-<name>-warp.ot`
+/// (`-warp<k>.ot` with `representation.warp_layer = k`) when an
 /// earlier seed or invocation fitted them, else fitted and saved there with the fit's report
 /// (`rep-<name>-warp-fit.json`). A dataset without the policy camera has nothing to map from.
 fn attach_feature_warp(
@@ -1135,15 +1136,22 @@ fn attach_feature_warp(
         return Ok(());
     };
     let name = representation_name(family, theme, seed);
-    let path = dir.join("models").join(format!("rep-{name}-warp.ot"));
+    let layers = cfg.representation.warp_layer;
+    // Maps on another layer have other shapes: each layer's have their own files.
+    let stem = match layers {
+        Some(k) => format!("rep-{name}-warp{k}"),
+        None => format!("rep-{name}-warp"),
+    };
+    let path = dir.join("models").join(format!("{stem}.ot"));
     if path.exists() {
-        let mut warp = FeatureWarp::new(&model.cfg, model.n_cams, c, model.device())?;
+        let mut warp = FeatureWarp::new(&model.cfg, model.n_cams, c, layers, model.device())?;
         warp.load(&path)?;
         model.set_warp(warp);
         return Ok(());
     }
-    let (warp, r) = train::fit_feature_warp(model, data, c, &cfg.representation.map_fit, seed)?;
-    let file = dir.join("models").join(format!("rep-{name}-warp-fit.json"));
+    let (warp, r) =
+        train::fit_feature_warp(model, data, (c, layers), &cfg.representation.map_fit, seed)?;
+    let file = dir.join("models").join(format!("{stem}-fit.json"));
     let names = &data.spec().camera_names;
     record_map_fit(&r, names, (family, theme), "feature-space maps", &file)?;
     // Whole or not at all: a learner killed while saving must not leave maps it cannot load.

@@ -355,11 +355,33 @@ impl Encoder {
 
     /// The last convolution's feature maps, `[N, C, h, w]`.
     pub fn conv_features(&self, x: &Tensor) -> Tensor {
+        self.features_through(x, self.convs.len())
+    }
+
+    /// The feature maps `[N, C, h, w]` after the first `layers` convolutions (all of them for
+    /// `layers` ≥ their number).
+    pub fn features_through(&self, x: &Tensor, layers: usize) -> Tensor {
         let mut h = x * 2.0 - 1.0; // fixed PilotNet normalization to [-1, 1]
-        for c in &self.convs {
+        for c in self.convs.iter().take(layers) {
             h = c.forward(&h).relu();
         }
         h
+    }
+
+    /// Feature maps `[N, C, h, w]` after the first `layers` convolutions (of
+    /// [`Self::features_through`], or transformed like them) → embeddings `[N, D]`: the
+    /// remaining convolutions, then [`Self::embed_features`].
+    pub fn embed_from(&self, f: &Tensor, layers: usize) -> Tensor {
+        let mut h = f.shallow_clone();
+        for c in self.convs.iter().skip(layers) {
+            h = c.forward(&h).relu();
+        }
+        self.embed_features(&h)
+    }
+
+    /// How many convolutions the encoder has.
+    pub fn conv_count(&self) -> usize {
+        self.convs.len()
     }
 
     /// Feature maps `[N, C, h, w]` (of [`Self::conv_features`], or transformed like them) →

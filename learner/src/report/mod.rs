@@ -193,6 +193,41 @@ fn colour_jitter_departure(md: &mut String, c: &crate::experiment::config::Exper
     }
 }
 
+/// The paragraph on the feature-space maps, for the families whose equivariant rows used them;
+/// whether there were any.
+fn feature_maps_departure(
+    md: &mut String,
+    c: &crate::experiment::config::ExperimentConfig,
+) -> bool {
+    let featured: Vec<&str> = c
+        .families
+        .iter()
+        .filter(|&&f| {
+            c.representation.map_space.of(f) == crate::experiment::config::MapSpace::Features
+        })
+        .map(|f| f.as_str())
+        .collect();
+    if !featured.is_empty() {
+        let layer = match c.representation.warp_layer {
+            Some(k) => {
+                format!("feature maps after its convolution {k} (`representation.warp_layer`)")
+            }
+            None => "last feature maps".to_string(),
+        };
+        let _ = writeln!(
+            md,
+            "Not in the paper ({}): the equivariant rows predicted the other cameras' embeddings with maps on the encoder's \
+             {layer} (`representation.map_space = \"features\"`): per row of the feature maps one mixing of their columns, \
+             the same for every channel, plus a constant per feature, fitted to the frozen encoder on the representation's own \
+             data with `representation.map_fit`'s settings, and the rest of the encoder on the result. A sideways move \
+             of the camera resamples the columns of translation-equivariant features whatever the scene, so these maps are \
+             applied in the policy theme as fitted, with no alignment; the learned embedding maps below are measured, not used.\n",
+            featured.join(", ")
+        );
+    }
+    !featured.is_empty()
+}
+
 /// The departures from the paper's method this run's configuration chose, one paragraph each.
 fn method_departures(md: &mut String, c: &crate::experiment::config::ExperimentConfig) {
     if let Some(k) = c.representation.loss.eq_rc_pairs {
@@ -212,26 +247,7 @@ fn method_departures(md: &mut String, c: &crate::experiment::config::ExperimentC
             fit.epochs, fit.adam.lr
         );
     }
-    let featured: Vec<&str> = c
-        .families
-        .iter()
-        .filter(|&&f| {
-            c.representation.map_space.of(f) == crate::experiment::config::MapSpace::Features
-        })
-        .map(|f| f.as_str())
-        .collect();
-    if !featured.is_empty() {
-        let _ = writeln!(
-            md,
-            "Not in the paper ({}): the equivariant rows predicted the other cameras' embeddings with maps on the encoder's last \
-             feature maps (`representation.map_space = \"features\"`): per row of the feature maps one mixing of their columns, \
-             the same for every channel, plus a constant per feature, fitted to the frozen encoder on the representation's own \
-             data with `representation.map_fit`'s settings, and the encoder's own embedding layer on the result. A sideways move \
-             of the camera resamples the columns of translation-equivariant features whatever the scene, so these maps are \
-             applied in the policy theme as fitted, with no alignment; the learned embedding maps below are measured, not used.\n",
-            featured.join(", ")
-        );
-    }
+    let featured = feature_maps_departure(md, c);
     match c.representation.align {
         crate::experiment::config::MapAlignment::None => {}
         crate::experiment::config::MapAlignment::CenterMoments => {
@@ -274,7 +290,7 @@ fn method_departures(md: &mut String, c: &crate::experiment::config::ExperimentC
              Another camera's view is one the center camera could have had, so its embedding lies where center embeddings \
              vary; a predicted shift out of that subspace is the map's error, and one the policy head can learn its \
              correction from instead of the real shift. Only the center camera of the policy theme is used.\n",
-            if !featured.is_empty() {
+            if featured {
                 ", and the feature maps' predictions"
             } else {
                 ""

@@ -871,15 +871,15 @@ fn fit_keeping_best(
     (ratio_before, best_epoch)
 }
 
-/// Fits feature-space maps out of camera `from` ([`FeatureWarp`]) to `model`'s frozen encoder
-/// on every sample of `dataset` (the representation's own data), with `cfg`'s settings: the
-/// squared error of the embeddings they predict, through the encoder's own embedding layer,
-/// against the real ones of every other camera; the epoch with the best validation shift
-/// ratio is kept. Deterministic for a given `seed`.
+/// Fits feature-space maps out of camera `from` ([`FeatureWarp`], after the encoder's first
+/// `layers` convolutions, `None`: all) to `model`'s frozen encoder on every sample of `dataset`
+/// (the representation's own data), with `cfg`'s settings: the squared error of the embeddings
+/// they predict, through the rest of the encoder, against the real ones of every other camera;
+/// the epoch with the best validation shift ratio is kept. Deterministic for a given `seed`.
 pub fn fit_feature_warp(
     model: &mut RepresentationModel,
     dataset: &Dataset,
-    from: usize,
+    (from, layers): (usize, Option<usize>),
     cfg: &MapFitConfig,
     seed: u64,
 ) -> Result<(FeatureWarp, MapFitReport)> {
@@ -892,7 +892,7 @@ pub fn fit_feature_warp(
         )));
     }
     let device = model.device();
-    let warp = FeatureWarp::new(&model.cfg, n, from, device)?;
+    let warp = FeatureWarp::new(&model.cfg, n, from, layers, device)?;
     let to = warp.targets();
     // The encoder is frozen: its feature maps of the `from` camera and every camera's
     // embeddings are computed once.
@@ -903,10 +903,11 @@ pub fn fit_feature_warp(
             .map(|b| {
                 let x = dataset.batch_images(b, &cams, device);
                 let s = x.size();
-                let f = model
+                let f = warp.features(&model.encoder, &x.view([s[0] * n as i64, s[2], s[3], s[4]]));
+                let z = model
                     .encoder
-                    .conv_features(&x.view([s[0] * n as i64, s[2], s[3], s[4]]));
-                let z = model.encoder.embed_features(&f).view([s[0], n as i64, -1]);
+                    .embed_from(&f, warp.layers())
+                    .view([s[0], n as i64, -1]);
                 let fsz = f.size();
                 let own = f
                     .view([s[0], n as i64, fsz[1], fsz[2], fsz[3]])
@@ -1437,11 +1438,17 @@ mod tests {
             },
             ..MapFitConfig::default()
         };
-        let (warp, r) = fit_feature_warp(&mut model, &own, 1, &cfg, 0).expect("fit");
-        assert_eq!(r.to, [0, 2]);
-        for (&b, &a) in r.ratio_before.iter().zip(&r.ratio_after) {
-            assert!((b - 1.0).abs() < 1e-5, "identity maps score 1, got {b}");
-            assert!(a < 0.3, "the fit explains too little of the shift: {r:?}");
+        let (warp, r) = fit_feature_warp(&mut model, &own, (1, None), &cfg, 0).expect("fit");
+        // The same fit on the feature maps after the second convolution.
+        let (early, r_early) =
+            fit_feature_warp(&mut model, &own, (1, Some(2)), &cfg, 0).expect("fit");
+        assert_eq!(early.layers(), 2);
+        for r in [&r, &r_early] {
+            assert_eq!(r.to, [0, 2]);
+            for (&b, &a) in r.ratio_before.iter().zip(&r.ratio_after) {
+                assert!((b - 1.0).abs() < 1e-5, "identity maps score 1, got {b}");
+                assert!(a < 0.3, "the fit explains too little of the shift: {r:?}");
+            }
         }
         for (name, old) in &before {
             assert!(model.vs.variables()[name].equal(old), "{name} changed");

@@ -326,7 +326,7 @@ pub enum MapSpace {
     /// distribution.
     #[default]
     Embedding,
-    /// On the encoder's last feature maps ([`FeatureWarp`]), fitted to the frozen encoder on
+    /// On the encoder's feature maps ([`FeatureWarp`]), fitted to the frozen encoder on
     /// the representation's own data and applied in any theme as they are (not in the paper).
     Features,
 }
@@ -358,7 +358,7 @@ pub fn warp_predictions(
             let x = dataset
                 .batch_images(b, &[warp.from_camera()], dev)
                 .squeeze_dim(1);
-            let f = model.encoder.conv_features(&x);
+            let f = warp.features(&model.encoder, &x);
             for (part, &j) in parts.iter_mut().zip(&targets) {
                 part.push(warp.predict(&model.encoder, &f, j).to_device(Device::Cpu));
             }
