@@ -1,6 +1,7 @@
 //! The benchmark commands end to end: `bench loop` drives real simulators over a real Zenoh
 //! session and reports every row; `bench train` shows the allocator settings of
-//! `learner::alloc` at work (page faults with and without them).
+//! `learner::alloc` at work (page faults with and without them); the closed-loop commands set
+//! libgomp's spin count for themselves (`learner::omp`).
 #![allow(clippy::unwrap_used, clippy::too_many_lines)] // tests: a panic is how they fail, a scenario reads top to bottom
 
 use equibridge_e2e::{bin, prefix};
@@ -9,6 +10,10 @@ use std::process::Command;
 fn run(args: &[&str], env: &[(&str, &str)]) -> String {
     let out = Command::new(bin())
         .args(args)
+        // What `learner::omp` reads comes from the test alone.
+        .env_remove("GOMP_SPINCOUNT")
+        .env_remove("OMP_WAIT_POLICY")
+        .env_remove("EQUIBRIDGE_GOMP")
         .envs(env.iter().copied())
         .output()
         .expect("start equibridge");
@@ -69,6 +74,49 @@ fn bench_loop_runs_every_simulator_count() {
     }
 }
 
+/// The closed-loop commands re-execute themselves with libgomp's spin count shortened unless
+/// the user set it or opted out (`learner::omp`); the header says what the process ran with.
+#[test]
+fn bench_loop_runs_with_the_spin_count_it_set_or_was_given() {
+    let p = prefix("bench-spin");
+    let header = |env: &[(&str, &str)]| -> String {
+        let args = [
+            "bench",
+            "loop",
+            "--sims",
+            "1",
+            "--variant",
+            "quick",
+            "--episodes",
+            "1",
+            "--steps",
+            "5",
+            "--device",
+            "cpu",
+            "--no-multicast-scouting",
+            "--prefix",
+            &p,
+        ];
+        let out = run(&args, env);
+        let line = out
+            .lines()
+            .find(|l| l.starts_with("closed loop: "))
+            .unwrap_or_else(|| panic!("no header in {out}"))
+            .to_string();
+        assert_eq!(rows(&out).len(), 1, "{out}");
+        line
+    };
+    let set = header(&[]);
+    assert!(set.contains("GOMP_SPINCOUNT 10000)"), "{set}");
+    let given = header(&[("GOMP_SPINCOUNT", "500")]);
+    assert!(given.contains("GOMP_SPINCOUNT 500)"), "{given}");
+    let opted_out = header(&[("EQUIBRIDGE_GOMP", "default")]);
+    assert!(
+        opted_out.contains("GOMP_SPINCOUNT libgomp default)"),
+        "{opted_out}"
+    );
+}
+
 #[test]
 fn training_keeps_freed_memory_instead_of_faulting_it_in_again() {
     let faults = |env: &[(&str, &str)]| -> (i64, String) {
@@ -102,6 +150,11 @@ fn training_keeps_freed_memory_instead_of_faulting_it_in_again() {
     let (kept, kept_line) = faults(&[]);
     let (default, default_line) = faults(&[("EQUIBRIDGE_MALLOC", "default")]);
     assert!(kept_line.contains("freed memory kept"), "{kept_line}");
+    // Training keeps libgomp's spinning (`learner::omp`: it trains faster with it).
+    assert!(
+        kept_line.ends_with("GOMP_SPINCOUNT libgomp default"),
+        "{kept_line}"
+    );
     assert!(default_line.contains("glibc defaults"), "{default_line}");
     // Measured: about 0.45 M against 6.4 M for the full benchmark.
     assert!(

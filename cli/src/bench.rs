@@ -98,12 +98,13 @@ impl BenchCommand {
                     if let Some((faults, sys)) = learner::alloc::process_faults() {
                         let kept = learner::alloc::keeps_freed_memory();
                         println!(
-                        "process: {faults} minor page faults, {sys:.1} s system time; allocator: {}",
+                        "process: {faults} minor page faults, {sys:.1} s system time; allocator: {}; GOMP_SPINCOUNT {}",
                         if kept {
                             "freed memory kept (learner::alloc)"
                         } else {
                             "glibc defaults"
-                        }
+                        },
+                        learner::omp::spincount()
                     );
                     }
                 }
@@ -177,12 +178,13 @@ pub async fn run(args: LoopArgs) -> Result<()> {
         .await
         .map_err(|e| anyhow::anyhow!("closing session: {e}"))?;
     println!(
-        "closed loop: {} simulators in lockstep, {} at {}×{} on {device:?} ({} torch threads), {} episodes × {} steps per simulator, batch window {} ms",
+        "closed loop: {} simulators in lockstep, {} at {}×{} on {device:?} ({} torch threads, GOMP_SPINCOUNT {}), {} episodes × {} steps per simulator, batch window {} ms",
         args.family,
         args.variant,
         model.height(),
         model.width(),
         tch::get_num_threads(),
+        learner::omp::spincount(),
         args.episodes,
         args.steps,
         args.batch_window_ms

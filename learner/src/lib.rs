@@ -16,6 +16,8 @@
 //!   diagnostics (gradient shares, probes, decoder error, maps), the markdown report and plots.
 //! - [`bench`]: training and inference throughput, analytic FLOPs, the machine's matmul rate.
 //! - [`alloc`]: glibc settings that stop every training step from page-faulting.
+//! - [`omp`]: a shorter spin of libtorch's idle OpenMP workers for the closed-loop commands,
+//!   so they leave the cores to the renderers.
 
 pub mod alloc;
 pub mod bench;
@@ -23,6 +25,7 @@ pub mod data;
 pub mod error;
 pub mod experiment;
 pub mod model;
+pub mod omp;
 pub mod report;
 pub mod rollout;
 pub mod train;

@@ -44,9 +44,22 @@ enum Command {
 }
 
 fn main() -> std::process::ExitCode {
-    // Before any thread exists (glibc's settings are only safe then).
-    learner::alloc::keep_freed_memory();
+    // Parsing starts no thread; what follows must come before any does.
     let cli = Cli::parse();
+    // Only the commands that answer a closed loop and train nothing: the shorter spin gives
+    // `bench loop` a fifth more steps/s and costs representation training a fifth or more of
+    // its speed (`learner::omp`). The process may be replaced by itself here.
+    if matches!(
+        cli.command,
+        Command::Drive(_)
+            | Command::Bench {
+                what: bench::BenchCommand::Loop(_)
+            }
+    ) {
+        learner::omp::limit_spinning();
+    }
+    // glibc's settings are only safe before other threads exist.
+    learner::alloc::keep_freed_memory();
     cli::process::main_with(async move {
         match cli.command {
             Command::Run { args, external } => run::run(args, external).await,
