@@ -461,15 +461,7 @@ impl ExperimentConfig {
                 ));
             }
         }
-        if let Some(k) = self.representation.warp_layer {
-            let n = self.model.variant.conv_layers().len();
-            if !(1..=n).contains(&k) {
-                return Err(LearnerError::Config(format!(
-                    "representation.warp_layer = {k}: the {} encoder has convolutions 1 to {n}",
-                    self.model.variant
-                )));
-            }
-        }
+        self.model.conv_prefix(self.representation.warp_layer)?;
         let jitter = self.representation.colour_jitter;
         if !(0.0..1.0).contains(&jitter) {
             return Err(LearnerError::Config(format!(

@@ -238,6 +238,21 @@ impl ModelConfig {
         Ok(c * h * w)
     }
     /// Checks that the configuration describes a buildable network.
+    /// `layers` (`None`: all) as a count of the encoder's first convolutions, checked to be
+    /// 1 to their number: where `representation.warp_layer` puts the feature maps' maps.
+    pub fn conv_prefix(&self, layers: Option<usize>) -> Result<usize> {
+        let n = self.variant.conv_layers().len();
+        let k = layers.unwrap_or(n);
+        if (1..=n).contains(&k) {
+            Ok(k)
+        } else {
+            Err(LearnerError::Config(format!(
+                "representation.warp_layer = {k}: the {} encoder has convolutions 1 to {n}",
+                self.variant
+            )))
+        }
+    }
+
     pub fn validate(&self) -> Result<()> {
         self.feature_sizes()?;
         self.decoder_convs()?;
@@ -377,11 +392,6 @@ impl Encoder {
             h = c.forward(&h).relu();
         }
         self.embed_features(&h)
-    }
-
-    /// How many convolutions the encoder has.
-    pub fn conv_count(&self) -> usize {
-        self.convs.len()
     }
 
     /// Feature maps `[N, C, h, w]` (of [`Self::conv_features`], or transformed like them) →

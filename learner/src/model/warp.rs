@@ -60,18 +60,10 @@ impl FeatureWarp {
                 "feature maps out of camera {from} of {n_cams}"
             )));
         }
-        let convs = cfg.variant.conv_layers();
-        let layers = layers.unwrap_or(convs.len());
-        if !(1..=convs.len()).contains(&layers) {
-            return Err(LearnerError::Config(format!(
-                "representation.warp_layer = {layers}: the {} encoder has convolutions 1 to {}",
-                cfg.variant,
-                convs.len()
-            )));
-        }
+        let layers = cfg.conv_prefix(layers)?;
         // feature_sizes()[0] is the image, [k] the output of convolution k.
         let (h, w) = cfg.feature_sizes()?[layers];
-        let c = convs[layers - 1].0;
+        let c = cfg.variant.conv_layers()[layers - 1].0;
         let vs = nn::VarStore::new(device);
         let root = vs.root();
         let eye = Tensor::eye(w, (Kind::Float, device))
