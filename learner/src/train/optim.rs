@@ -96,17 +96,23 @@ impl Adam {
         let t = self.step as i32;
         let bc1 = 1.0 - beta1.powi(t);
         let bc2_sqrt = (1.0 - beta2.powi(t)).sqrt();
-        let step_size = lr / bc1;
+        // m / (√v / bc2 + ε) · lr / bc1 rewritten as m / (√v + ε·bc2) · lr·bc2 / bc1, and the
+        // moments updated by lerp: 7 tensor operations per variable instead of 13. A policy
+        // head's step is a few microseconds of arithmetic, so its cost is the number of
+        // operations dispatched (`equibridge bench train`, policy samples/s).
+        let step_size = lr * bc2_sqrt / bc1;
+        let eps_hat = eps * bc2_sqrt;
         tch::no_grad(|| {
             for (((_, p), m), v) in self.params.iter_mut().zip(&mut self.m).zip(&mut self.v) {
                 let g = p.grad();
                 if !g.defined() {
                     continue;
                 }
-                let _ = m.g_mul_scalar_(beta1).g_add_(&(&g * (1.0 - beta1)));
-                let _ = v.g_mul_scalar_(beta2).g_add_(&(g.square() * (1.0 - beta2)));
-                let denom = v.sqrt() / bc2_sqrt + eps;
-                let _ = p.g_sub_(&(&*m / denom * step_size));
+                let _ = m.lerp_(&g, 1.0 - beta1);
+                let _ = v.lerp_(&g.square(), 1.0 - beta2);
+                let mut denom = v.sqrt();
+                let _ = denom.g_add_scalar_(eps_hat);
+                let _ = p.addcdiv_(&(&*m * -step_size), &denom);
             }
         });
     }
@@ -161,6 +167,44 @@ impl Adam {
 mod tests {
     use super::*;
     use tch::{nn, Device, Kind};
+
+    /// The rearranged update against Adam's textbook form, step by step.
+    #[test]
+    fn matches_the_textbook_update() {
+        tch::set_num_threads(1);
+        let vs = nn::VarStore::new(Device::Cpu);
+        let x = vs.root().var("x", &[4], nn::Init::Const(0.5));
+        let cfg = AdamConfig {
+            lr: 0.01,
+            ..Default::default()
+        };
+        let mut opt = Adam::new(&vs, cfg);
+        let target = Tensor::from_slice(&[1.0f32, -2.0, 0.25, 3.0]);
+        let (mut m, mut v) = (vec![0f64; 4], vec![0f64; 4]);
+        let mut want: Vec<f64> = vec![0.5; 4];
+        for t in 1..=30 {
+            opt.zero_grad();
+            ((&x - &target).square() * (&target + 4.0))
+                .sum(Kind::Float)
+                .backward();
+            let g = Vec::<f64>::try_from(x.grad().to_kind(Kind::Double)).unwrap();
+            opt.step();
+            for i in 0..4 {
+                m[i] = cfg.beta1 * m[i] + (1.0 - cfg.beta1) * g[i];
+                v[i] = cfg.beta2 * v[i] + (1.0 - cfg.beta2) * g[i] * g[i];
+                let mh = m[i] / (1.0 - cfg.beta1.powi(t));
+                let vh = v[i] / (1.0 - cfg.beta2.powi(t));
+                want[i] -= cfg.lr * mh / (vh.sqrt() + cfg.eps);
+            }
+            let got = Vec::<f64>::try_from(x.to_kind(Kind::Double)).unwrap();
+            for i in 0..4 {
+                assert!(
+                    (got[i] - want[i]).abs() < 1e-5,
+                    "step {t}: {got:?} vs {want:?}"
+                );
+            }
+        }
+    }
 
     #[test]
     fn minimises_a_quadratic_and_roundtrips_state() {
