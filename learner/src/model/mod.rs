@@ -237,7 +237,6 @@ impl ModelConfig {
         let c = self.variant.conv_layers().last().expect("non-empty").0;
         Ok(c * h * w)
     }
-    /// Checks that the configuration describes a buildable network.
     /// `layers` (`None`: all) as a count of the encoder's first convolutions, checked to be
     /// 1 to their number: where `representation.warp_layer` puts the feature maps' maps.
     pub fn conv_prefix(&self, layers: Option<usize>) -> Result<usize> {
@@ -253,6 +252,7 @@ impl ModelConfig {
         }
     }
 
+    /// Checks that the configuration describes a buildable network.
     pub fn validate(&self) -> Result<()> {
         self.feature_sizes()?;
         self.decoder_convs()?;
