@@ -2,8 +2,8 @@
 //! decoder p_φ mirroring it, the equivariant maps M_{i→j} for every ordered camera pair, the two
 //! non-learned baseline maps (random, translation) and the policy MLP π(Z).
 //!
-//! Image tensors entering the networks are `[N, 3, H, W]` floats in `[0, 1]` (bytes / 255, see
-//! [`images_to_tensor`]). The encoder then applies PilotNet's *fixed* normalization layer
+//! Image tensors entering the networks are `[N, 3, H, W]` floats in `[0, 1]` (bytes / 255). The
+//! encoder then applies PilotNet's *fixed* normalization layer
 //! `x ↦ 2x − 1` (to `[−1, 1]`, no parameters, so it adds nothing to the parameter count), its
 //! convolutions (ReLU after each), flattens, and a linear embedding layer to `R^D` (no
 //! activation; optionally a parameter-free layer norm over D, `normalize_embedding`, off by
@@ -305,19 +305,43 @@ impl ConvGeom {
     }
 }
 
-/// Converts a batch of RGB8 HWC images (`n × H × W × 3` bytes, concatenated) into the model's
-/// `[n, 3, H, W]` float tensor in `[0, 1]` on `device`.
-pub fn images_to_tensor(bytes: &[u8], n: i64, h: i64, w: i64, device: Device) -> Result<Tensor> {
-    if bytes.len() as i64 != n * h * w * 3 {
+/// RGB8 HWC images of `w × h` → the encoder's input already in PilotNet's `[−1, 1]` (what
+/// [`Encoder::forward_signed`] takes): `[n, 3, H, W]` on `device`, laid out channels-last, the
+/// images' own order. Inference takes this path: oneDNN's convolutions run on channels-last
+/// input without reordering it, and on the CPU the bytes are converted in one pass here instead
+/// of four tensor passes (permute, to float, / 255, 2x − 1). PilotNet at b = 16, 2 threads:
+/// 0.64–0.75 of the time of `[0, 1]` NCHW input (README, Speed).
+pub fn images_to_signed_tensor(
+    images: &[&[u8]],
+    h: usize,
+    w: usize,
+    device: Device,
+) -> Result<Tensor> {
+    let len = h * w * 3;
+    if let Some((k, im)) = images.iter().enumerate().find(|(_, im)| im.len() != len) {
         return Err(LearnerError::Shape(format!(
-            "{} bytes for {n} images of {h}x{w}x3",
-            bytes.len()
+            "image {k} has {} bytes, expected {w}x{h}x3",
+            im.len()
         )));
     }
-    Ok(u8_hwc_to_float(
-        &Tensor::from_slice(bytes).view([n, h, w, 3]),
-        device,
-    ))
+    let shape = [images.len() as i64, h as i64, w as i64, 3];
+    let nhwc = if device == Device::Cpu {
+        let mut f = Vec::with_capacity(images.len() * len);
+        for im in images {
+            f.extend(im.iter().map(|&b| f32::from(b) * (2.0 / 255.0) - 1.0));
+        }
+        Tensor::from_slice(&f).view(shape)
+    } else {
+        // One byte per pixel channel crosses to the device; it converts there.
+        let bytes: Vec<u8> = images.concat();
+        Tensor::from_slice(&bytes)
+            .view(shape)
+            .to_device(device)
+            .to_kind(Kind::Float)
+            * (2.0 / 255.0)
+            - 1.0
+    };
+    Ok(nhwc.permute([0, 3, 1, 2]))
 }
 
 /// `[..., H, W, 3]` u8 → `[..., 3, H, W]` float in `[0, 1]` on `device` (the byte transfer happens
@@ -376,9 +400,16 @@ impl Encoder {
     /// The feature maps `[N, C, h, w]` after the first `layers` convolutions (all of them for
     /// `layers` ≥ their number).
     pub fn features_through(&self, x: &Tensor, layers: usize) -> Tensor {
-        let mut h = x * 2.0 - 1.0; // fixed PilotNet normalization to [-1, 1]
+        // The fixed PilotNet normalization to [-1, 1].
+        self.signed_features_through(&(x * 2.0 - 1.0), layers)
+    }
+
+    /// [`Self::features_through`] for input already in `[−1, 1]`.
+    fn signed_features_through(&self, x: &Tensor, layers: usize) -> Tensor {
+        let mut h = x.shallow_clone();
         for c in self.convs.iter().take(layers) {
-            h = c.forward(&h).relu();
+            // In place: the convolution's backward needs its input, not its output.
+            h = c.forward(&h).relu_();
         }
         h
     }
@@ -408,6 +439,11 @@ impl Encoder {
     /// `[N, 3, H, W]` in `[0, 1]` → embeddings `[N, D]`.
     pub fn forward(&self, x: &Tensor) -> Tensor {
         self.embed_features(&self.conv_features(x))
+    }
+
+    /// `[N, 3, H, W]` already in `[−1, 1]` (of [`images_to_signed_tensor`]) → embeddings `[N, D]`.
+    pub fn forward_signed(&self, x: &Tensor) -> Tensor {
+        self.embed_features(&self.signed_features_through(x, self.convs.len()))
     }
 
     /// Every trainable tensor of the encoder (handles to the same variables).

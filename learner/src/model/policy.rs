@@ -7,7 +7,7 @@
 
 use crate::data::dataset::{resize_rgb8, write_atomic};
 use crate::error::{IoContext, LearnerError, Result};
-use crate::model::{images_to_tensor, Encoder, ModelConfig, PolicyNet, RepresentationModel};
+use crate::model::{images_to_signed_tensor, Encoder, ModelConfig, PolicyNet, RepresentationModel};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 use tch::nn::VarStore;
@@ -107,18 +107,8 @@ impl Policy {
             return Ok(Vec::new());
         }
         let (h, w) = self.image_size();
-        let mut buf = Vec::with_capacity(images.len() * h * w * 3);
-        for (k, im) in images.iter().enumerate() {
-            if im.len() != h * w * 3 {
-                return Err(LearnerError::Shape(format!(
-                    "image {k} has {} bytes, expected {w}x{h}x3",
-                    im.len()
-                )));
-            }
-            buf.extend_from_slice(im);
-        }
-        let x = images_to_tensor(&buf, images.len() as i64, h as i64, w as i64, self.device())?;
-        let out = tch::no_grad(|| self.head.forward(&self.encoder.forward(&x)))
+        let x = images_to_signed_tensor(images, h, w, self.device())?;
+        let out = tch::no_grad(|| self.head.forward(&self.encoder.forward_signed(&x)))
             .to_kind(Kind::Float)
             .to_device(Device::Cpu)
             .contiguous();
@@ -201,7 +191,7 @@ impl Policy {
             "height": self.meta.model.height(),
             "width": self.meta.model.width(),
             "layout": "a batch of RGB8 images, HWC, top row first, resized to height × width",
-            "scaling": "bytes / 255 as the model's images_to_tensor does, then the encoder, then the policy MLP",
+            "scaling": "bytes / 255 (then the encoder's fixed 2x - 1), then the encoder, then the policy MLP",
             "output": "one value per action, in the simulator's declared action units",
         });
         let meta = std::collections::HashMap::from([
@@ -278,6 +268,7 @@ impl safetensors::View for RawView {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use tch::Tensor;
 
     #[test]
     fn an_exported_policy_loads_back_and_acts_the_same() {
@@ -319,5 +310,44 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("other.safetensors"), "{e}");
+    }
+
+    #[test]
+    fn acting_on_bytes_matches_the_encoder_on_unit_images() {
+        // `act` converts the bytes itself, channels-last and already in [-1, 1]; training feeds
+        // the encoder [0, 1] NCHW tensors. Both must give the same actions.
+        let _g = crate::data::fixture::torch_lock();
+        tch::manual_seed(5);
+        let model = ModelConfig::quick();
+        let p = Policy::new(&model, 2, "center", Device::Cpu).unwrap();
+        let (h, w) = (model.height() as usize, model.width() as usize);
+        let imgs: Vec<Vec<u8>> = (0..4)
+            .map(|k| {
+                (0..h * w * 3)
+                    .map(|i| ((i * 13 + k * 101) % 256) as u8)
+                    .collect()
+            })
+            .collect();
+        let refs: Vec<&[u8]> = imgs.iter().map(Vec::as_slice).collect();
+        let acted = p.act(&refs).unwrap();
+        let unit = Tensor::from_slice(&imgs.concat())
+            .view([4, h as i64, w as i64, 3])
+            .permute([0, 3, 1, 2])
+            .to_kind(Kind::Float)
+            / 255.0;
+        let expected = tch::no_grad(|| p.head.forward(&p.encoder.forward(&unit)));
+        for (k, a) in acted.iter().enumerate() {
+            for (j, &v) in a.iter().enumerate() {
+                let e = expected.double_value(&[k as i64, j as i64]) as f32;
+                assert!(
+                    (v - e).abs() <= 1e-4 * (1.0 + e.abs()),
+                    "image {k}, action {j}: {v} vs {e}"
+                );
+            }
+        }
+        // A wrong-sized image is refused, naming it.
+        let short = vec![0u8; 10];
+        let e = p.act(&[refs[0], &short]).unwrap_err().to_string();
+        assert!(e.contains("image 1"), "{e}");
     }
 }
