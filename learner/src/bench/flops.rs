@@ -192,6 +192,9 @@ pub struct LayerTiming {
     /// Milliseconds for one training batch's worth of this layer (forward + backward).
     pub ms_per_batch: f64,
     pub gflops: f64,
+    /// For a transposed convolution: the same map from input to output size done the other
+    /// way ([`time_resize_conv`]), milliseconds per batch, forward + backward.
+    pub resize_conv_ms_per_batch: Option<f64>,
 }
 
 /// Waits for queued CUDA work, so that timings cover it (nothing to wait for on the CPU).
@@ -277,6 +280,51 @@ pub fn time_layer(
     time_median(1, reps, step, device)
 }
 
+/// A transposed convolution's job done as a plain convolution, forward + backward on
+/// `batch · uses` inputs, seconds (median of `reps`): at stride 1 the convolution with padding
+/// k − 1 (the transposed one's own arithmetic, the same multiply-adds); at stride s > 1 a
+/// nearest-neighbour resize to the output size, then a k×k convolution with "same" padding
+/// (resize-convolution; s² times the multiply-adds, on the fast convolution path).
+pub fn time_resize_conv(
+    g: ConvGeom,
+    batch: usize,
+    uses: u64,
+    device: Device,
+    reps: usize,
+    channels_last: bool,
+) -> f64 {
+    let m = batch as i64 * uses as i64;
+    let opts = (Kind::Float, device);
+    let nhwc = |t: Tensor| {
+        if channels_last {
+            t.permute([0, 2, 3, 1]).contiguous().permute([0, 3, 1, 2])
+        } else {
+            t
+        }
+    };
+    let (h, w) = g.out_size();
+    let x = nhwc(Tensor::rand([m, g.cout, h, w], opts)).set_requires_grad(true);
+    let wt = nhwc(Tensor::randn([g.cin, g.cout, g.k, g.k], opts) * 0.05).set_requires_grad(true);
+    let b = Tensor::zeros([g.cin], opts).set_requires_grad(true);
+    let (k, s) = (g.k, g.s);
+    let step = move || {
+        let y = if s == 1 {
+            x.conv2d(&wt, Some(&b), [1, 1], [k - 1, k - 1], [1, 1], 1)
+        } else {
+            x.upsample_nearest2d([g.h, g.w], None, None).conv2d(
+                &wt,
+                Some(&b),
+                [1, 1],
+                [(k - 1) / 2, (k - 1) / 2],
+                [1, 1],
+                1,
+            )
+        };
+        y.sum(Kind::Float).backward();
+    };
+    time_median(1, reps, step, device)
+}
+
 /// Per-layer table for one model and camera count.
 pub fn layer_timings(
     cfg: &ModelConfig,
@@ -301,6 +349,12 @@ pub fn layer_timings(
                 share: l.train_flops() as f64 / total as f64,
                 ms_per_batch: s * 1e3,
                 gflops: flops / s / 1e9,
+                resize_conv_ms_per_batch: match l.op {
+                    Op::ConvT(g) => {
+                        Some(time_resize_conv(g, batch, l.uses, device, reps, channels_last) * 1e3)
+                    }
+                    _ => None,
+                },
             }
         })
         .collect())
@@ -381,6 +435,32 @@ mod tests {
     }
 
     #[test]
+    fn resize_conv_builds_the_transposed_convolutions_output_size() {
+        let _g = crate::data::fixture::torch_lock();
+        for cfg in [ModelConfig::pilotnet(), ModelConfig::quick()] {
+            for g in cfg.decoder_convs().unwrap() {
+                let (h, w) = g.out_size();
+                let x = Tensor::zeros([1, g.cout, h, w], (Kind::Float, Device::Cpu));
+                let wt = Tensor::zeros([g.cin, g.cout, g.k, g.k], (Kind::Float, Device::Cpu));
+                let y = if g.s == 1 {
+                    x.conv2d(&wt, None::<Tensor>, [1, 1], [g.k - 1, g.k - 1], [1, 1], 1)
+                } else {
+                    let p = (g.k - 1) / 2;
+                    x.upsample_nearest2d([g.h, g.w], None, None).conv2d(
+                        &wt,
+                        None::<Tensor>,
+                        [1, 1],
+                        [p, p],
+                        [1, 1],
+                        1,
+                    )
+                };
+                assert_eq!(y.size(), vec![1, g.cin, g.h, g.w], "{g:?}");
+            }
+        }
+    }
+
+    #[test]
     fn timings_and_matmul_rate_are_measured() {
         let _g = crate::data::fixture::torch_lock();
         let cfg = ModelConfig {
@@ -392,6 +472,15 @@ mod tests {
             assert!(t
                 .iter()
                 .all(|l| l.ms_per_batch > 0.0 && l.gflops.is_finite()));
+            // Every transposed convolution, and nothing else, has its resize-conv timing.
+            for l in &t {
+                assert_eq!(
+                    l.resize_conv_ms_per_batch.is_some_and(|v| v > 0.0),
+                    l.name.contains("deconv"),
+                    "{}",
+                    l.name
+                );
+            }
             let share: f64 = t.iter().map(|l| l.share).sum();
             assert!((share - 1.0).abs() < 1e-9);
         }

@@ -153,13 +153,16 @@ impl fmt::Display for BenchReport {
             )?;
             writeln!(
                 f,
-                "| layer | op | uses | MFLOP/sample | share | ms/batch | GFLOP/s |"
+                "| layer | op | uses | MFLOP/sample | share | ms/batch | GFLOP/s | as resize + conv, ms/batch |"
             )?;
-            writeln!(f, "|---|---|---:|---:|---:|---:|---:|")?;
+            writeln!(f, "|---|---|---:|---:|---:|---:|---:|---:|")?;
             for l in &r.layers {
+                let alt = l
+                    .resize_conv_ms_per_batch
+                    .map_or_else(|| "–".to_string(), |v| format!("{v:.2}"));
                 writeln!(
                     f,
-                    "| {} | {} | {} | {:.1} | {:.3} | {:.2} | {:.1} |",
+                    "| {} | {} | {} | {:.1} | {:.3} | {:.2} | {:.1} | {alt} |",
                     l.name, l.op, l.uses, l.mflop_per_sample, l.share, l.ms_per_batch, l.gflops
                 )?;
             }
@@ -168,6 +171,17 @@ impl fmt::Display for BenchReport {
                 f,
                 "sum of the layers: {ms:.1} ms per batch; the whole step: {:.1} ms",
                 r.batch as f64 / r.repr_samples_per_s * 1e3
+            )?;
+            let (deconv, alt) = r
+                .layers
+                .iter()
+                .filter_map(|l| l.resize_conv_ms_per_batch.map(|a| (l.ms_per_batch, a)))
+                .fold((0.0, 0.0), |(d, a), (ld, la)| (d + ld, a + la));
+            writeln!(
+                f,
+                "transposed convolutions: {deconv:.1} ms per batch; the same maps as resize + \
+                 convolution (stride 1: padded convolution): {alt:.1} ms ({:.2}×)",
+                alt / deconv
             )?;
         }
         Ok(())
