@@ -222,6 +222,15 @@ fn time_median(warmup: usize, reps: usize, mut f: impl FnMut(), device: Device) 
     v[v.len() / 2]
 }
 
+/// `t` laid out channels-last (NHWC strides, same shape) when `channels_last`.
+fn nhwc_if(t: Tensor, channels_last: bool) -> Tensor {
+    if channels_last {
+        t.permute([0, 2, 3, 1]).contiguous().permute([0, 3, 1, 2])
+    } else {
+        t
+    }
+}
+
 /// Forward + backward of `layer` alone on `batch · uses` inputs; also the layout used:
 /// `channels_last` puts the activations and weights of convolutions in NHWC.
 pub fn time_layer(
@@ -233,13 +242,7 @@ pub fn time_layer(
 ) -> f64 {
     let m = batch as i64 * layer.uses as i64;
     let opts = (Kind::Float, device);
-    let nhwc = |t: Tensor| {
-        if channels_last {
-            t.permute([0, 2, 3, 1]).contiguous().permute([0, 3, 1, 2])
-        } else {
-            t
-        }
-    };
+    let nhwc = |t: Tensor| nhwc_if(t, channels_last);
     let step: Box<dyn FnMut()> = match layer.op {
         Op::Conv(ConvGeom {
             cin,
@@ -295,13 +298,7 @@ pub fn time_resize_conv(
 ) -> f64 {
     let m = batch as i64 * uses as i64;
     let opts = (Kind::Float, device);
-    let nhwc = |t: Tensor| {
-        if channels_last {
-            t.permute([0, 2, 3, 1]).contiguous().permute([0, 3, 1, 2])
-        } else {
-            t
-        }
-    };
+    let nhwc = |t: Tensor| nhwc_if(t, channels_last);
     let (h, w) = g.out_size();
     let x = nhwc(Tensor::rand([m, g.cout, h, w], opts)).set_requires_grad(true);
     let wt = nhwc(Tensor::randn([g.cin, g.cout, g.k, g.k], opts) * 0.05).set_requires_grad(true);

@@ -270,6 +270,14 @@ mod tests {
     use super::*;
     use tch::Tensor;
 
+    /// `n` images at the model's size, byte `i` of image `k` being `(i·a + k·b) mod 256`.
+    fn patterned_images(model: &ModelConfig, n: usize, a: usize, b: usize) -> Vec<Vec<u8>> {
+        let len = (model.height() * model.width() * 3) as usize;
+        (0..n)
+            .map(|k| (0..len).map(|i| ((i * a + k * b) % 256) as u8).collect())
+            .collect()
+    }
+
     #[test]
     fn an_exported_policy_loads_back_and_acts_the_same() {
         let _g = crate::data::fixture::torch_lock();
@@ -284,14 +292,7 @@ mod tests {
                 let _ = t.g_add_(&noise);
             }
         });
-        let (h, w) = (model.height() as usize, model.width() as usize);
-        let imgs: Vec<Vec<u8>> = (0..3)
-            .map(|k| {
-                (0..h * w * 3)
-                    .map(|i| ((i * 7 + k * 31) % 256) as u8)
-                    .collect()
-            })
-            .collect();
+        let imgs = patterned_images(&model, 3, 7, 31);
         let refs: Vec<&[u8]> = imgs.iter().map(Vec::as_slice).collect();
         let tmp = tempfile::tempdir().unwrap();
         let file = tmp.path().join("p.safetensors");
@@ -321,13 +322,7 @@ mod tests {
         let model = ModelConfig::quick();
         let p = Policy::new(&model, 2, "center", Device::Cpu).unwrap();
         let (h, w) = (model.height() as usize, model.width() as usize);
-        let imgs: Vec<Vec<u8>> = (0..4)
-            .map(|k| {
-                (0..h * w * 3)
-                    .map(|i| ((i * 13 + k * 101) % 256) as u8)
-                    .collect()
-            })
-            .collect();
+        let imgs = patterned_images(&model, 4, 13, 101);
         let refs: Vec<&[u8]> = imgs.iter().map(Vec::as_slice).collect();
         let acted = p.act(&refs).unwrap();
         let unit = Tensor::from_slice(&imgs.concat())
