@@ -303,23 +303,25 @@ pub fn time_resize_conv(
     let x = nhwc(Tensor::rand([m, g.cout, h, w], opts)).set_requires_grad(true);
     let wt = nhwc(Tensor::randn([g.cin, g.cout, g.k, g.k], opts) * 0.05).set_requires_grad(true);
     let b = Tensor::zeros([g.cin], opts).set_requires_grad(true);
-    let (k, s) = (g.k, g.s);
     let step = move || {
-        let y = if s == 1 {
-            x.conv2d(&wt, Some(&b), [1, 1], [k - 1, k - 1], [1, 1], 1)
-        } else {
-            x.upsample_nearest2d([g.h, g.w], None, None).conv2d(
-                &wt,
-                Some(&b),
-                [1, 1],
-                [(k - 1) / 2, (k - 1) / 2],
-                [1, 1],
-                1,
-            )
-        };
-        y.sum(Kind::Float).backward();
+        resize_conv(&x, &wt, Some(&b), g)
+            .sum(Kind::Float)
+            .backward();
     };
     time_median(1, reps, step, device)
+}
+
+/// The plain-convolution form of `g`'s transposed convolution timed by [`time_resize_conv`]:
+/// `x` `[m, cout, h', w']` → `[m, cin, h, w]`, weights `[cin, cout, k, k]`.
+fn resize_conv(x: &Tensor, wt: &Tensor, b: Option<&Tensor>, g: ConvGeom) -> Tensor {
+    let k = g.k;
+    if g.s == 1 {
+        x.conv2d(wt, b, [1, 1], [k - 1, k - 1], [1, 1], 1)
+    } else {
+        let p = (k - 1) / 2;
+        x.upsample_nearest2d([g.h, g.w], None, None)
+            .conv2d(wt, b, [1, 1], [p, p], [1, 1], 1)
+    }
 }
 
 /// Per-layer table for one model and camera count.
@@ -439,19 +441,7 @@ mod tests {
                 let (h, w) = g.out_size();
                 let x = Tensor::zeros([1, g.cout, h, w], (Kind::Float, Device::Cpu));
                 let wt = Tensor::zeros([g.cin, g.cout, g.k, g.k], (Kind::Float, Device::Cpu));
-                let y = if g.s == 1 {
-                    x.conv2d(&wt, None::<Tensor>, [1, 1], [g.k - 1, g.k - 1], [1, 1], 1)
-                } else {
-                    let p = (g.k - 1) / 2;
-                    x.upsample_nearest2d([g.h, g.w], None, None).conv2d(
-                        &wt,
-                        None::<Tensor>,
-                        [1, 1],
-                        [p, p],
-                        [1, 1],
-                        1,
-                    )
-                };
+                let y = resize_conv(&x, &wt, None, g);
                 assert_eq!(y.size(), vec![1, g.cin, g.h, g.w], "{g:?}");
             }
         }

@@ -310,7 +310,7 @@ impl ConvGeom {
 /// images' own order. Inference takes this path: oneDNN's convolutions run on channels-last
 /// input without reordering it, and on the CPU the bytes are converted in one pass here instead
 /// of four tensor passes (permute, to float, / 255, 2x − 1). PilotNet at b = 16, 2 threads:
-/// 0.64–0.75 of the time of `[0, 1]` NCHW input (README, Speed).
+/// 0.88–0.93 of the time of `[0, 1]` NCHW input (README, Speed).
 pub fn images_to_signed_tensor(
     images: &[&[u8]],
     h: usize,
@@ -325,23 +325,17 @@ pub fn images_to_signed_tensor(
         )));
     }
     let shape = [images.len() as i64, h as i64, w as i64, 3];
-    let nhwc = if device == Device::Cpu {
-        let mut f = Vec::with_capacity(images.len() * len);
-        for im in images {
-            f.extend(im.iter().map(|&b| f32::from(b) * (2.0 / 255.0) - 1.0));
-        }
-        Tensor::from_slice(&f).view(shape)
-    } else {
-        // One byte per pixel channel crosses to the device; it converts there.
-        let bytes: Vec<u8> = images.concat();
-        Tensor::from_slice(&bytes)
-            .view(shape)
-            .to_device(device)
-            .to_kind(Kind::Float)
-            * (2.0 / 255.0)
-            - 1.0
-    };
-    Ok(nhwc.permute([0, 3, 1, 2]))
+    if device != Device::Cpu {
+        // One byte per pixel channel crosses to the device; it converts there (the permuted
+        // view keeps the channels-last strides).
+        let bytes = Tensor::from_slice(&images.concat()).view(shape);
+        return Ok(u8_hwc_to_float(&bytes, device) * 2.0 - 1.0);
+    }
+    let mut f = Vec::with_capacity(images.len() * len);
+    for im in images {
+        f.extend(im.iter().map(|&b| f32::from(b) * (2.0 / 255.0) - 1.0));
+    }
+    Ok(Tensor::from_slice(&f).view(shape).permute([0, 3, 1, 2]))
 }
 
 /// `[..., H, W, 3]` u8 → `[..., 3, H, W]` float in `[0, 1]` on `device` (the byte transfer happens
