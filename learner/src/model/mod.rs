@@ -122,6 +122,22 @@ pub struct ModelConfig {
     /// the feature maps that the encoder's last `n` convolutions take in: the quick encoder ends
     /// at 1 × 17, so a mirror has to grow every image row out of one (not in the paper).
     pub decoder_skips: usize,
+    /// The decoder's last activation: `sigmoid` (default) or `linear` (not in the paper).
+    pub decoder_output: DecoderOutput,
+}
+
+/// How the decoder's last layer turns into pixels.
+#[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq, Eq, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum DecoderOutput {
+    /// `sigmoid(conv + bias)`: images in `(0, 1)`. A pixel near 0 or 1 sits where the sigmoid
+    /// is flat, so its error reaches the weights scaled by `σ'` (0.05 at 0.95 against 0.25 at
+    /// 0.5): saturated colours are learned slowest.
+    #[default]
+    Sigmoid,
+    /// `conv + bias`, unbounded, the error reaching every pixel's weights alike; clamped to
+    /// `[0, 1]` only where images are shown.
+    Linear,
 }
 
 impl Default for ModelConfig {
@@ -137,6 +153,7 @@ impl Default for ModelConfig {
             normalize_embedding: false,
             decoder_mean_init: true,
             decoder_skips: 0,
+            decoder_output: DecoderOutput::Sigmoid,
         }
     }
 }
@@ -480,6 +497,7 @@ pub struct Decoder {
     start: [i64; 3],
     layers: Vec<ConvT>,
     image_bias: Tensor,
+    output: DecoderOutput,
 }
 
 impl Decoder {
@@ -523,6 +541,7 @@ impl Decoder {
             start,
             layers,
             image_bias,
+            output: cfg.decoder_output,
         })
     }
 
@@ -532,10 +551,13 @@ impl Decoder {
     /// quick ground dataset with L_rc alone: a random last layer on a mean-colour bias started
     /// at 2.1× the images' spread and needed ~300 Adam steps just to get back to 1.
     pub fn set_output_mean(&mut self, mean: &Tensor) {
-        let logit = mean.clamp(1e-3, 1.0 - 1e-3).logit(None);
+        let bias = match self.output {
+            DecoderOutput::Sigmoid => mean.clamp(1e-3, 1.0 - 1e-3).logit(None),
+            DecoderOutput::Linear => mean.shallow_clone(),
+        };
         tch::no_grad(|| {
             self.image_bias.copy_(
-                &logit
+                &bias
                     .to_kind(Kind::Float)
                     .to_device(self.image_bias.device()),
             );
@@ -546,7 +568,8 @@ impl Decoder {
         });
     }
 
-    /// Embeddings `[N, D]` → images `[N, 3, H, W]` in `(0, 1)`.
+    /// Embeddings `[N, D]` → images `[N, 3, H, W]`: in `(0, 1)` with the sigmoid output,
+    /// unbounded with the linear one.
     pub fn forward(&self, z: &Tensor) -> Tensor {
         let n = z.size()[0];
         let mut h =
@@ -566,7 +589,11 @@ impl Decoder {
                 [1, 1],
             );
             h = if i == last {
-                (h + &self.image_bias).sigmoid()
+                let h = h + &self.image_bias;
+                match self.output {
+                    DecoderOutput::Sigmoid => h.sigmoid(),
+                    DecoderOutput::Linear => h,
+                }
             } else {
                 h.relu()
             };
@@ -1202,8 +1229,9 @@ mod tests {
         // Every decoder the quick encoder allows: the mirror, and those that skip the mirrors
         // of its last 1–3 convolutions.
         for skips in 0..4 {
-            decoder_draws_the_mean_image_and_learns(skips);
+            decoder_draws_the_mean_image_and_learns(skips, DecoderOutput::Sigmoid);
         }
+        decoder_draws_the_mean_image_and_learns(0, DecoderOutput::Linear);
         let too_many = ModelConfig {
             decoder_skips: 4,
             ..ModelConfig::quick()
@@ -1218,11 +1246,12 @@ mod tests {
         assert_eq!(ModelConfig::quick().decoder_start().unwrap(), [48, 1, 17]);
     }
 
-    fn decoder_draws_the_mean_image_and_learns(skips: usize) {
+    fn decoder_draws_the_mean_image_and_learns(skips: usize, output: DecoderOutput) {
         let _g = crate::data::fixture::torch_lock();
         tch::manual_seed(3);
         let cfg = ModelConfig {
             decoder_skips: skips,
+            decoder_output: output,
             ..ModelConfig::quick()
         };
         let mut m = RepresentationModel::new(&cfg, 3, Device::Cpu).unwrap();

@@ -238,6 +238,14 @@ fn method_departures(md: &mut String, c: &crate::experiment::config::ExperimentC
              because each pair costs a decoder pass.\n"
         );
     }
+    if c.model.decoder_output == crate::model::DecoderOutput::Linear {
+        let _ = writeln!(
+            md,
+            "Not in the paper: the decoder's last layer had no sigmoid (`model.decoder_output = \"linear\"`), so that \
+             saturated colours reach its weights with the same gradient as the others; its images were clamped to [0, 1] \
+             only where shown.\n"
+        );
+    }
     let fit = &c.representation.map_fit;
     if fit.epochs > 0 {
         let _ = writeln!(
