@@ -79,13 +79,26 @@ pub fn gradient_shares(
     GradientShares { norms }
 }
 
-/// Held-out split for the probes: whole episodes, every fourth `(sim, episode, route)` in sorted
-/// order (consecutive steps are near-copies, so a split by sample would leak). With fewer than
-/// two episodes, the last quarter of the samples.
+/// Held-out split for the probes: whole episodes, every fourth in the dataset's canonical order
+/// (DAgger iteration, theme, route, then the job, simulator and episode that break ties):
+/// consecutive steps are near-copies, so a split by sample would leak. With fewer than two
+/// episodes, the last quarter of the samples.
+///
+/// The key leads with what a run decides, not with which simulator the scheduler gave an
+/// episode to: sorted by simulator first, two runs of the same routes held out different
+/// routes, and the same trained network read a decoder error of 0.62 in one and 0.64 in the
+/// other (flying city, 2026-12-24).
 pub fn held_out(data: &Dataset, indices: &[usize]) -> Vec<bool> {
     let key = |i: usize| {
         let m = data.meta(i);
-        (m.sim_id.clone(), m.episode, m.route)
+        (
+            m.dagger_iteration,
+            m.theme.clone(),
+            m.route,
+            m.job.clone(),
+            m.sim_id.clone(),
+            m.episode,
+        )
     };
     let mut keys: Vec<_> = indices.iter().map(|&i| key(i)).collect();
     keys.sort();
@@ -472,7 +485,64 @@ pub fn decoder_ratio(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::data::dataset::tests::{meta, sim_info};
+    use crate::data::dataset::{DatasetSpec, Sample};
     use tch::Device;
+
+    /// Eight one-step episodes of routes 1–8, route `r` driven by simulator `sim_of(r)` as its
+    /// `episode_of(r)`-th episode.
+    fn eight_routes(
+        dir: &std::path::Path,
+        sim_of: fn(u64) -> &'static str,
+        episode_of: fn(u64) -> u64,
+    ) -> Dataset {
+        let spec = DatasetSpec {
+            camera_names: vec!["left".into(), "center".into(), "right".into()],
+            height: 2,
+            width: 3,
+            n_actions: 1,
+            family: Some("ground".into()),
+        };
+        let mut ds = Dataset::open_or_create(dir, &spec).unwrap();
+        for sim in ["a", "b"] {
+            ds.register_sim(&sim_info(
+                sim,
+                &["left", "center", "right"],
+                &[0.05, 0.0, -0.05],
+            ))
+            .unwrap();
+        }
+        for route in [5u64, 2, 8, 1, 7, 3, 6, 4] {
+            let mut m = meta(sim_of(route), 0);
+            m.route = route;
+            m.episode = episode_of(route);
+            ds.append(Sample {
+                images: vec![route as u8; 3 * 2 * 3 * 3],
+                expert_action: vec![route as f32],
+                meta: m,
+            })
+            .unwrap();
+            ds.commit().unwrap();
+        }
+        ds
+    }
+
+    #[test]
+    fn the_held_out_routes_do_not_depend_on_which_simulator_drove_them() {
+        let held_routes = |ds: &Dataset| -> Vec<u64> {
+            let all: Vec<usize> = (0..ds.len()).collect();
+            let h = held_out(ds, &all);
+            all.iter()
+                .filter(|&&i| h[i])
+                .map(|&i| ds.meta(i).route)
+                .collect()
+        };
+        let (d1, d2) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+        let one = eight_routes(d1.path(), |r| if r % 2 == 0 { "a" } else { "b" }, |r| r / 2);
+        let other = eight_routes(d2.path(), |r| if r < 5 { "b" } else { "a" }, |r| 8 - r);
+        assert_eq!(held_routes(&one), vec![4, 8]);
+        assert_eq!(held_routes(&other), vec![4, 8]);
+    }
 
     #[test]
     fn ridge_reads_a_linear_target_and_not_noise() {
