@@ -136,7 +136,9 @@ pub enum DecoderOutput {
     #[default]
     Sigmoid,
     /// `conv + bias`, unbounded, the error reaching every pixel's weights alike; clamped to
-    /// `[0, 1]` only where images are shown.
+    /// `[0, 1]` only where images are shown. Measured on the flying city data (2026-12-24,
+    /// README): decoder error / spread 0.66 against the sigmoid's 0.64, so the flat ends of the
+    /// sigmoid are not what holds that decoder back.
     Linear,
 }
 
