@@ -114,6 +114,14 @@ pub struct SampleMeta {
     pub job: String,
 }
 
+impl SampleMeta {
+    /// Where the sample's episode sorts in a dataset: by what a run decides (DAgger iteration,
+    /// theme, route), never by which simulator the scheduler gave it to.
+    pub fn episode_order(&self) -> (u32, &str, u64) {
+        (self.dagger_iteration, self.theme.as_str(), self.route)
+    }
+}
+
 /// One multi-camera sample to append.
 #[derive(Clone, Debug)]
 pub struct Sample {
@@ -429,10 +437,8 @@ impl Dataset {
     /// arrival order. A learner that writes one episode per chunk thus gets the same sample
     /// indices from the same episodes in every run.
     fn push_chunk(&mut self, c: Chunk) {
-        fn key(c: &Chunk) -> Option<(u32, &str, u64, u64)> {
-            c.metas
-                .first()
-                .map(|m| (m.dagger_iteration, m.theme.as_str(), m.route, m.step))
+        fn key(c: &Chunk) -> Option<((u32, &str, u64), u64)> {
+            c.metas.first().map(|m| (m.episode_order(), m.step))
         }
         let k = key(&c);
         let at = self.chunks.partition_point(|o| key(o) <= k);

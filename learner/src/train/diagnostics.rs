@@ -79,8 +79,9 @@ pub fn gradient_shares(
     GradientShares { norms }
 }
 
-/// Held-out split for the probes: whole episodes, every fourth in the dataset's canonical order
-/// (DAgger iteration, theme, route, then the job, simulator and episode that break ties):
+/// Held-out split for the probes: whole episodes, every fourth in the dataset's own order
+/// ([`SampleMeta::episode_order`](crate::data::dataset::SampleMeta::episode_order), then the
+/// job, simulator and episode that break ties):
 /// consecutive steps are near-copies, so a split by sample would leak. With fewer than two
 /// episodes, the last quarter of the samples.
 ///
@@ -89,19 +90,20 @@ pub fn gradient_shares(
 /// routes, and the same trained network read a decoder error of 0.62 in one and 0.64 in the
 /// other (flying city, 2026-12-24).
 pub fn held_out(data: &Dataset, indices: &[usize]) -> Vec<bool> {
-    let key = |i: usize| {
-        let m = data.meta(i);
-        (
-            m.dagger_iteration,
-            m.theme.clone(),
-            m.route,
-            m.job.clone(),
-            m.sim_id.clone(),
-            m.episode,
-        )
-    };
-    let mut keys: Vec<_> = indices.iter().map(|&i| key(i)).collect();
-    keys.sort();
+    let per_sample: Vec<_> = indices
+        .iter()
+        .map(|&i| {
+            let m = data.meta(i);
+            (
+                m.episode_order(),
+                m.job.as_str(),
+                m.sim_id.as_str(),
+                m.episode,
+            )
+        })
+        .collect();
+    let mut keys = per_sample.clone();
+    keys.sort_unstable();
     keys.dedup();
     if keys.len() < 2 {
         let cut = indices.len() - indices.len() / 4;
@@ -109,9 +111,9 @@ pub fn held_out(data: &Dataset, indices: &[usize]) -> Vec<bool> {
     }
     // With 2 or 3 episodes, the last one.
     let stride = keys.len().min(4);
-    indices
+    per_sample
         .iter()
-        .map(|&i| keys.binary_search(&key(i)).unwrap_or(0) % stride == stride - 1)
+        .map(|k| keys.binary_search(k).unwrap_or(0) % stride == stride - 1)
         .collect()
 }
 
