@@ -289,6 +289,13 @@ fn run_over_processes_survives_a_killed_simulator_and_records_a_param_set() {
         report.contains("Reconstructions on `rural` images"),
         "{report}"
     );
+    // The decoder's error split by scale, before and after training.
+    assert!(
+        report.contains(
+            "| the images' 4×4 block means: share of the spread; decoder error / their spread |"
+        ),
+        "{report}"
+    );
     let log = std::fs::read_to_string(&log).unwrap();
     assert!(
         log.contains("episode lost with its simulator"),

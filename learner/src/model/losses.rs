@@ -377,6 +377,73 @@ pub fn reconstruction_ratio(model: &RepresentationModel, images: &Tensor) -> f64
     })
 }
 
+/// The decoder's error of [`reconstruction_ratio`] split by scale: each image (and its
+/// reconstruction) is the sum of its `block × block` block means (the coarse part, what a
+/// picture `block` times smaller shows) and what is left within the blocks (the fine part:
+/// edges, window grids, lane marks). The block-mean projection is orthogonal, so both the
+/// spread and the error split exactly into the two parts, and the total ratio is
+/// `coarse_share · coarse_ratio + (1 − coarse_share) · fine_ratio`: it shows which scale the
+/// decoder misses and how low the total can go while the fine part stays undrawn.
+#[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq)]
+pub struct ScaleSplit {
+    /// Side of the blocks in pixels (edge blocks are cut to the image).
+    pub block: i64,
+    /// The coarse part's share of the images' spread.
+    pub coarse_share: f64,
+    /// Error / spread of the coarse part.
+    pub coarse_ratio: f64,
+    /// Error / spread of the fine part.
+    pub fine_ratio: f64,
+}
+
+impl ScaleSplit {
+    /// The total error / spread the two parts add up to.
+    pub fn total(&self) -> f64 {
+        self.coarse_share * self.coarse_ratio + (1.0 - self.coarse_share) * self.fine_ratio
+    }
+}
+
+/// `x: [B, C, H, W]` → its block means, spread back over each block.
+fn block_means(x: &Tensor, block: i64) -> Tensor {
+    let s = x.size();
+    let (h, w) = (s[2], s[3]);
+    x.avg_pool2d(
+        [block, block],
+        [block, block],
+        [0, 0],
+        true,
+        false,
+        None::<i64>,
+    )
+    .repeat_interleave_self_int(block, 2, None::<i64>)
+    .repeat_interleave_self_int(block, 3, None::<i64>)
+    .narrow(2, 0, h)
+    .narrow(3, 0, w)
+}
+
+/// [`ScaleSplit`] of the decoder's error on real images `images: [B, 3, H, W]`.
+pub fn reconstruction_split(
+    model: &RepresentationModel,
+    images: &Tensor,
+    block: i64,
+) -> ScaleSplit {
+    tch::no_grad(|| {
+        let err = model.decoder.forward(&model.encode(images)) - images;
+        let dev = images - images.mean_dim(0, true, Kind::Float);
+        let sq = |t: &Tensor| t.square().sum(Kind::Double).double_value(&[]);
+        let (err_c, dev_c) = (block_means(&err, block), block_means(&dev, block));
+        let (ec, ef) = (sq(&err_c), sq(&(&err - &err_c)));
+        let (sc, sf) = (sq(&dev_c), sq(&(&dev - &dev_c)));
+        let ratio = |e: f64, s: f64| e / s.max(1e-12);
+        ScaleSplit {
+            block,
+            coarse_share: ratio(sc, sc + sf),
+            coarse_ratio: ratio(ec, sc),
+            fine_ratio: ratio(ef, sf),
+        }
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -525,6 +592,37 @@ mod tests {
             .map(|p| p.grad().square().sum(Kind::Double).double_value(&[]))
             .sum();
         assert!(encoder_grad < 1e-12, "{encoder_grad}");
+    }
+
+    #[test]
+    fn scale_split_adds_up_to_the_ratio_and_sees_fine_detail() {
+        let _g = crate::data::fixture::torch_lock();
+        tch::manual_seed(4);
+        let m = RepresentationModel::new(&small_cfg(), 3, Device::Cpu).unwrap();
+        // 30 × 95: edge blocks cut to the image.
+        let x = Tensor::rand([6, 3, 30, 95], (Kind::Float, Device::Cpu));
+        let cfg = ModelConfig {
+            image_height: Some(30),
+            image_width: Some(95),
+            ..small_cfg()
+        };
+        let m30 = RepresentationModel::new(&cfg, 3, Device::Cpu).unwrap();
+        let split = reconstruction_split(&m30, &x, 4);
+        let total = reconstruction_ratio(&m30, &x);
+        assert!(
+            (split.total() - total).abs() < 1e-5 * total,
+            "{split:?} vs {total}"
+        );
+        // Images constant on 4 × 4 blocks have no fine part.
+        let coarse = block_means(&batch(&m, 4).select(1, 0), 4);
+        let split = reconstruction_split(&m, &coarse, 4);
+        assert!((split.coarse_share - 1.0).abs() < 1e-9, "{split:?}");
+        // Block means of block means are themselves, and the projection is orthogonal.
+        let y = Tensor::rand([2, 3, 10, 13], (Kind::Float, Device::Cpu));
+        let p = block_means(&y, 4);
+        assert!(f64::try_from((&block_means(&p, 4) - &p).abs().max()).unwrap() < 1e-6);
+        let dot = f64::try_from((&p * (&y - &p)).sum(Kind::Double)).unwrap();
+        assert!(dot.abs() < 1e-5, "{dot}");
     }
 
     #[test]

@@ -63,9 +63,14 @@ pub fn write_run_report(
             Ok(Some(r)) => family_notes.push((
                 family,
                 format!(
-                    "Reconstructions on `{}` images, the representation's own theme; the decoder's error on real center \
-                     images is {r:.2} of their spread (1: no better than decoding the mean image).",
-                    cfg.themes.of(family).representation
+                    "Reconstructions on `{}` images, the representation's own theme; columns: real left, decoded \
+                     M_c→left(z_c), real center, decoded M_c→right(z_c), real right. On 64 samples spread over the \
+                     whole dataset (training episodes included; the held-out figures are in the table above), \
+                     error / spread (1: no better than the mean image): the decoder on the center images {:.2}, \
+                     the side images decoded from the center's embedding through the maps {:.2}.",
+                    cfg.themes.of(family).representation,
+                    r.center,
+                    r.sides
                 ),
             )),
             Ok(None) => {}
@@ -76,13 +81,13 @@ pub fn write_run_report(
 }
 
 /// The reconstruction plot of `family`'s first representation, on the data it was trained on
-/// (where its maps and decoder can be judged); returns the decoder's error ratio.
+/// (where its maps and decoder can be judged); returns the errors of what it draws.
 fn reconstructions(
     dir: &Path,
     cfg: &ExperimentConfig,
     family: Family,
     device: tch::Device,
-) -> Result<Option<f64>> {
+) -> Result<Option<ReconstructionErrors>> {
     let th = cfg.themes.of(family);
     let data = Dataset::open(
         dir.join("data")
@@ -786,30 +791,23 @@ Quarantined during the run; their episodes ran on the others and nothing they se
 /// all-cameras and augmented setups), one line.
 pub fn labels_note(data: &Dataset) -> Option<String> {
     let names: Vec<String> = data.spec().camera_names.clone();
-    let per_sim: Vec<String> = data
-        .sims()
-        .map(|info| {
-            let cams: Vec<String> = info
-                .cameras
-                .iter()
-                .filter(|c| c.label_correction.iter().any(|&v| v != 0.0))
-                .map(|c| {
-                    let v: Vec<String> = c
-                        .label_correction
-                        .iter()
-                        .map(|v| format!("{v:+.4}"))
-                        .collect();
-                    format!("{} ⟨{}⟩", c.name, v.join(", "))
-                })
-                .collect();
-            format!(
-                "`{}` ({}): {}",
-                info.sim_id,
-                info.simulator,
-                cams.join(", ")
-            )
-        })
-        .collect();
+    let declared = data.sims().map(|info| {
+        let cams: Vec<String> = info
+            .cameras
+            .iter()
+            .filter(|c| c.label_correction.iter().any(|&v| v != 0.0))
+            .map(|c| {
+                let v: Vec<String> = c
+                    .label_correction
+                    .iter()
+                    .map(|v| format!("{v:+.4}"))
+                    .collect();
+                format!("{} ⟨{}⟩", c.name, v.join(", "))
+            })
+            .collect();
+        (info.sim_id.clone(), info.simulator.clone(), cams.join(", "))
+    });
+    let per_sim = group_declarations(declared);
     (!per_sim.is_empty()).then(|| {
         format!(
             "Label corrections declared by the simulators (added to the expert's action for each camera of {}): {}.",
@@ -817,6 +815,48 @@ pub fn labels_note(data: &Dataset) -> Option<String> {
             per_sim.join("; ")
         )
     })
+}
+
+/// `(sim id, simulator kind, declaration)` → one entry per kind and declaration, in order of
+/// first appearance, naming its simulators (more than three: the first and last by their
+/// number, and how many): a run's sixteen embedded flyers declare the same and are one entry.
+fn group_declarations(declared: impl Iterator<Item = (String, String, String)>) -> Vec<String> {
+    let mut groups: Vec<((String, String), Vec<String>)> = Vec::new();
+    for (id, simulator, what) in declared {
+        let key = (simulator, what);
+        match groups.iter_mut().find(|(k, _)| *k == key) {
+            Some((_, ids)) => ids.push(id),
+            None => groups.push((key, vec![id])),
+        }
+    }
+    // `emb-flying-2` before `emb-flying-10`: the trailing number compared as a number.
+    let natural = |id: &String| {
+        let prefix = id.trim_end_matches(|c: char| c.is_ascii_digit());
+        let n: u64 = id[prefix.len()..].parse().unwrap_or(0);
+        (prefix.to_string(), n, id.clone())
+    };
+    groups
+        .into_iter()
+        .map(|((simulator, what), mut ids)| {
+            ids.sort_by_key(natural);
+            let who = match ids.as_slice() {
+                [first, .., last] if ids.len() > 3 => {
+                    format!(
+                        "`{first}` … `{last}` ({} simulators, {simulator})",
+                        ids.len()
+                    )
+                }
+                _ => format!(
+                    "{} ({simulator})",
+                    ids.iter()
+                        .map(|i| format!("`{i}`"))
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                ),
+            };
+            format!("{who}: {what}")
+        })
+        .collect()
 }
 
 /// The paired comparisons of `family`: equivariant against every other setup, and the share of
@@ -941,6 +981,22 @@ fn probe_rows(md: &mut String, d: &crate::train::diagnostics::RepresentationDiag
         "| decoder error / image spread | {:.2} | {:.2} |",
         b.decoder_ratio, a.decoder_ratio
     );
+    if let (Some(sb), Some(sa)) = (b.decoder_split, a.decoder_split) {
+        let _ = writeln!(
+            md,
+            "| the images' {k}×{k} block means: share of the spread; decoder error / their spread | {:.0} %; {:.2} | {:.0} %; {:.2} |",
+            100.0 * sb.coarse_share,
+            sb.coarse_ratio,
+            100.0 * sa.coarse_share,
+            sa.coarse_ratio,
+            k = sa.block
+        );
+        let _ = writeln!(
+            md,
+            "| what lies within the blocks: decoder error / its spread | {:.2} | {:.2} |",
+            sb.fine_ratio, sa.fine_ratio
+        );
+    }
 }
 
 /// The representation diagnostics of `models/rep-<name>-diagnostics.json` as a markdown note
@@ -1177,16 +1233,25 @@ pub fn plot_trajectories(dir: &Path, results: &Results, family: Family) -> Resul
     Ok(())
 }
 
-/// Real side-camera images beside those decoded from M_{c→side}(Z_c), for a few samples.
-/// Returns the decoder's [`crate::model::losses::reconstruction_ratio`] on up to 64 real center images
-/// spread over `data` (`None` when the rig has no center, left and right cameras).
+/// Error / spread of what [`plot_reconstructions`] draws, on up to 64 samples spread over its
+/// dataset.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ReconstructionErrors {
+    /// The decoder's [`crate::model::losses::reconstruction_ratio`] on the center images.
+    pub center: f64,
+    /// The left and right images decoded from M_{c→side}(z_c) against the real ones.
+    pub sides: f64,
+}
+
+/// Real side-camera images beside those decoded from M_{c→side}(Z_c), for a few samples;
+/// `None` when the rig has no center, left and right cameras.
 pub fn plot_reconstructions(
     dir: &Path,
     family: Family,
     model: &RepresentationModel,
     data: &Dataset,
     samples: usize,
-) -> Result<Option<f64>> {
+) -> Result<Option<ReconstructionErrors>> {
     let spec = data.spec();
     let (Some(c), Some(l), Some(r)) = (
         spec.camera_index("center"),
@@ -1257,16 +1322,60 @@ pub fn plot_reconstructions(
         .map_err(|e| LearnerError::Image(e.to_string()))?;
     let m = data.len().min(64);
     let spread: Vec<usize> = (0..m).map(|k| k * data.len() / m).collect();
-    let x = data
-        .batch_images(&spread, &[c], model.device())
-        .select(1, 0);
-    Ok(Some(crate::model::losses::reconstruction_ratio(model, &x)))
+    let x = data.batch_images(&spread, &[c, l, r], model.device());
+    let center = x.select(1, 0);
+    let sides = tch::no_grad(|| -> Result<f64> {
+        let z = model.encode(&center);
+        let (mut err, mut var) = (0.0_f64, 0.0_f64);
+        for (k, side) in [(1, l), (2, r)] {
+            let map = model
+                .learned_map(c, side)
+                .ok_or_else(|| LearnerError::NotFound("learned map".into()))?;
+            let real = x.select(1, k);
+            let sq = |t: tch::Tensor| t.square().sum(tch::Kind::Double).double_value(&[]);
+            err += sq(model.decoder.forward(&map.forward(&z)) - &real);
+            var += sq(&real - real.mean_dim(0, true, tch::Kind::Float));
+        }
+        Ok(err / var.max(1e-12))
+    })?;
+    Ok(Some(ReconstructionErrors {
+        center: crate::model::losses::reconstruction_ratio(model, &center),
+        sides,
+    }))
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::report::statistics::tests::{results, row};
+
+    #[test]
+    fn identical_declarations_share_one_entry_in_number_order() {
+        let e =
+            |id: &str, kind: &str, what: &str| (id.to_string(), kind.to_string(), what.to_string());
+        let mut declared: Vec<_> = (0..16)
+            .map(|k| {
+                e(
+                    &format!("emb-flying-{k}"),
+                    "builtin-flying",
+                    "left ⟨+0.0162⟩",
+                )
+            })
+            .collect();
+        // The dataset lists its simulators by id as text: 0, 1, 10, 11, …, 9.
+        declared.sort();
+        declared.push(e("jsbsim-a", "jsbsim", "left ⟨+0.0100⟩"));
+        declared.push(e("jsbsim-b", "jsbsim", "left ⟨+0.0100⟩"));
+        declared.push(e("odd", "builtin-flying", "left ⟨+0.0300⟩"));
+        assert_eq!(
+            group_declarations(declared.into_iter()),
+            [
+                "`emb-flying-0` … `emb-flying-15` (16 simulators, builtin-flying): left ⟨+0.0162⟩",
+                "`jsbsim-a`, `jsbsim-b` (jsbsim): left ⟨+0.0100⟩",
+                "`odd` (builtin-flying): left ⟨+0.0300⟩",
+            ]
+        );
+    }
     use crate::rollout::simpool::{QuarantineKind, Quarantined};
 
     #[test]

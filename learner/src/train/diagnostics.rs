@@ -422,9 +422,20 @@ impl RepresentationDiagnostics {
             self.after.probe
         );
         tracing::info!(
-            "{family}/{theme} decoder error / image spread on held-out images: {:.2} untrained, {:.2} trained",
+            "{family}/{theme} decoder error / image spread on held-out images: {:.2} untrained, {:.2} trained{}",
             self.before.decoder_ratio,
-            self.after.decoder_ratio
+            self.after.decoder_ratio,
+            self.after
+                .decoder_split
+                .map(|s| format!(
+                    " ({}×{} block means {:.0} % of the spread, their error {:.2}; within the blocks {:.2})",
+                    s.block,
+                    s.block,
+                    100.0 * s.coarse_share,
+                    s.coarse_ratio,
+                    s.fine_ratio
+                ))
+                .unwrap_or_default()
         );
         let (l, t) = self.maps_joint.means();
         tracing::info!(
@@ -441,9 +452,18 @@ impl RepresentationDiagnostics {
 #[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq)]
 pub struct Snapshot {
     pub probe: ProbeReport,
-    /// [`decoder_ratio`] on held-out images of every camera.
+    /// The decoder's error ratio ([`losses::reconstruction_ratio`]) on held-out images of
+    /// every camera (at most 256 samples).
     pub decoder_ratio: f64,
+    /// The same error split into 4 × 4-pixel block means and what lies within the blocks
+    /// (absent from diagnostics written before 2026-12-24).
+    #[serde(default)]
+    pub decoder_split: Option<losses::ScaleSplit>,
 }
+
+/// Side of the blocks that [`Snapshot::decoder_split`] splits the images by: 4 pixels, an
+/// eighth of the quick network's image height.
+pub const SPLIT_BLOCK: i64 = 4;
 
 impl Snapshot {
     /// `z: [N, n_cams, D]`, the embeddings of `indices` by `model`.
@@ -455,21 +475,22 @@ impl Snapshot {
         val: &[bool],
         center: usize,
     ) -> Result<Self> {
+        let images = held_out_images(model, data, indices, val);
         Ok(Snapshot {
             probe: viewpoint_probe(data, indices, z, center, val)?,
-            decoder_ratio: decoder_ratio(model, data, indices, val),
+            decoder_ratio: losses::reconstruction_ratio(model, &images),
+            decoder_split: Some(losses::reconstruction_split(model, &images, SPLIT_BLOCK)),
         })
     }
 }
 
-/// Decoder error ratio ([`losses::reconstruction_ratio`]) over every camera of the validation
-/// samples (at most 256).
-pub fn decoder_ratio(
+/// Every camera's image of at most 256 validation samples spread over them, `[N, 3, H, W]`.
+fn held_out_images(
     model: &RepresentationModel,
     data: &Dataset,
     indices: &[usize],
     val: &[bool],
-) -> f64 {
+) -> Tensor {
     let v: Vec<usize> = indices
         .iter()
         .zip(val)
@@ -481,7 +502,7 @@ pub fn decoder_ratio(
     let cams: Vec<usize> = (0..model.n_cams).collect();
     let x = data.batch_images(&pick, &cams, model.device());
     let s = x.size();
-    losses::reconstruction_ratio(model, &x.view([s[0] * s[1], s[2], s[3], s[4]]))
+    x.view([s[0] * s[1], s[2], s[3], s[4]])
 }
 
 #[cfg(test)]
