@@ -818,8 +818,8 @@ pub fn labels_note(data: &Dataset) -> Option<String> {
 }
 
 /// `(sim id, simulator kind, declaration)` → one entry per kind and declaration, in order of
-/// first appearance, naming its simulators (more than three: the first and last by their
-/// number, and how many): a run's sixteen embedded flyers declare the same and are one entry.
+/// first appearance, naming its simulators: a run's sixteen embedded flyers declare the same
+/// and are one entry.
 fn group_declarations(declared: impl Iterator<Item = (String, String, String)>) -> Vec<String> {
     let mut groups: Vec<((String, String), Vec<String>)> = Vec::new();
     for (id, simulator, what) in declared {
@@ -829,34 +829,62 @@ fn group_declarations(declared: impl Iterator<Item = (String, String, String)>) 
             None => groups.push((key, vec![id])),
         }
     }
-    // `emb-flying-2` before `emb-flying-10`: the trailing number compared as a number.
-    let natural = |id: &String| {
-        let prefix = id.trim_end_matches(|c: char| c.is_ascii_digit());
-        let n: u64 = id[prefix.len()..].parse().unwrap_or(0);
-        (prefix.to_string(), n, id.clone())
-    };
     groups
         .into_iter()
-        .map(|((simulator, what), mut ids)| {
-            ids.sort_by_key(natural);
-            let who = match ids.as_slice() {
-                [first, .., last] if ids.len() > 3 => {
-                    format!(
-                        "`{first}` … `{last}` ({} simulators, {simulator})",
-                        ids.len()
-                    )
-                }
-                _ => format!(
-                    "{} ({simulator})",
-                    ids.iter()
-                        .map(|i| format!("`{i}`"))
-                        .collect::<Vec<_>>()
-                        .join(", ")
-                ),
+        .map(|((simulator, what), ids)| {
+            let who = match ids.len() {
+                1 => format!("{} ({simulator})", id_list(&ids)),
+                n => format!("{} ({n} simulators, {simulator})", id_list(&ids)),
             };
             format!("{who}: {what}")
         })
         .collect()
+}
+
+/// Simulator ids, those that differ only by a trailing number written once with their numbers
+/// in runs: `emb-flying-{0–3, 5, 9}`, in number order (`2` before `10`).
+fn id_list(ids: &[String]) -> String {
+    let mut numbered: Vec<(String, Vec<u64>)> = Vec::new();
+    let mut plain = Vec::new();
+    for id in ids {
+        let prefix = id.trim_end_matches(|c: char| c.is_ascii_digit());
+        match id[prefix.len()..].parse::<u64>() {
+            // A leading zero would not survive being written back as a number.
+            Ok(n) if n.to_string() == id[prefix.len()..] => {
+                match numbered.iter_mut().find(|(p, _)| p == prefix) {
+                    Some((_, ns)) => ns.push(n),
+                    None => numbered.push((prefix.to_string(), vec![n])),
+                }
+            }
+            _ => plain.push(format!("`{id}`")),
+        }
+    }
+    let mut out: Vec<String> = numbered
+        .into_iter()
+        .map(|(prefix, mut ns)| {
+            ns.sort_unstable();
+            if let [n] = ns.as_slice() {
+                return format!("`{prefix}{n}`");
+            }
+            let mut runs: Vec<String> = Vec::new();
+            let mut k = 0;
+            while k < ns.len() {
+                let mut j = k;
+                while j + 1 < ns.len() && ns[j + 1] == ns[j] + 1 {
+                    j += 1;
+                }
+                runs.push(if j == k {
+                    ns[k].to_string()
+                } else {
+                    format!("{}–{}", ns[k], ns[j])
+                });
+                k = j + 1;
+            }
+            format!("`{prefix}{{{}}}`", runs.join(", "))
+        })
+        .collect();
+    out.extend(plain);
+    out.join(", ")
 }
 
 /// The paired comparisons of `family`: equivariant against every other setup, and the share of
@@ -1348,12 +1376,14 @@ pub fn plot_reconstructions(
 mod tests {
     use super::*;
     use crate::report::statistics::tests::{results, row};
+    use crate::rollout::simpool::{QuarantineKind, Quarantined};
 
     #[test]
     fn identical_declarations_share_one_entry_in_number_order() {
         let e =
             |id: &str, kind: &str, what: &str| (id.to_string(), kind.to_string(), what.to_string());
-        let mut declared: Vec<_> = (0..16)
+        let mut declared: Vec<_> = [0, 1, 2, 3, 5, 9, 10, 11]
+            .iter()
             .map(|k| {
                 e(
                     &format!("emb-flying-{k}"),
@@ -1362,21 +1392,21 @@ mod tests {
                 )
             })
             .collect();
-        // The dataset lists its simulators by id as text: 0, 1, 10, 11, …, 9.
+        // The dataset lists its simulators by id as text: 0, 1, 10, 11, 2, …
         declared.sort();
         declared.push(e("jsbsim-a", "jsbsim", "left ⟨+0.0100⟩"));
         declared.push(e("jsbsim-b", "jsbsim", "left ⟨+0.0100⟩"));
-        declared.push(e("odd", "builtin-flying", "left ⟨+0.0300⟩"));
+        declared.push(e("odd-7", "builtin-flying", "left ⟨+0.0300⟩"));
+        declared.push(e("sim-07", "builtin-flying", "left ⟨+0.0300⟩"));
         assert_eq!(
             group_declarations(declared.into_iter()),
             [
-                "`emb-flying-0` … `emb-flying-15` (16 simulators, builtin-flying): left ⟨+0.0162⟩",
-                "`jsbsim-a`, `jsbsim-b` (jsbsim): left ⟨+0.0100⟩",
-                "`odd` (builtin-flying): left ⟨+0.0300⟩",
+                "`emb-flying-{0–3, 5, 9–11}` (8 simulators, builtin-flying): left ⟨+0.0162⟩",
+                "`jsbsim-a`, `jsbsim-b` (2 simulators, jsbsim): left ⟨+0.0100⟩",
+                "`odd-7`, `sim-07` (2 simulators, builtin-flying): left ⟨+0.0300⟩",
             ]
         );
     }
-    use crate::rollout::simpool::{QuarantineKind, Quarantined};
 
     #[test]
     fn the_report_gives_how_the_maps_carry_into_the_policy_theme() {
