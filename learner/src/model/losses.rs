@@ -595,7 +595,7 @@ mod tests {
     }
 
     #[test]
-    fn scale_split_adds_up_to_the_ratio_and_sees_fine_detail() {
+    fn scale_split_adds_up_to_the_ratio_and_is_an_orthogonal_projection() {
         let _g = crate::data::fixture::torch_lock();
         tch::manual_seed(4);
         let m = RepresentationModel::new(&small_cfg(), 3, Device::Cpu).unwrap();
