@@ -365,16 +365,33 @@ pub fn predicted_shift_agreement(
 /// The decoder's error on real images `images: [B, 3, H, W]` relative to their spread over
 /// the batch: `‖I − p(z(I))‖² / ‖I − mean(I)‖²` (1: no better than decoding the mean image).
 pub fn reconstruction_ratio(model: &RepresentationModel, images: &Tensor) -> f64 {
+    let rec = tch::no_grad(|| model.decoder.forward(&model.encode(images)));
+    error_ratio(&rec, images)
+}
+
+/// `‖target − pred‖² / ‖target − mean(target)‖²`, the mean over the batch (dim 0): the
+/// ratio of [`reconstruction_ratio`] for any prediction of images.
+pub fn error_ratio(pred: &Tensor, target: &Tensor) -> f64 {
     tch::no_grad(|| {
-        let err = (model.decoder.forward(&model.encode(images)) - images)
-            .square()
-            .sum(Kind::Float);
-        let spread = (images - images.mean_dim(0, true, Kind::Float))
-            .square()
-            .sum(Kind::Float)
-            .clamp_min(1e-12);
-        (err / spread).double_value(&[])
+        let (err, spread) = error_sums(pred, target);
+        (err / spread.clamp_min(1e-12)).double_value(&[])
     })
+}
+
+/// The two sums of [`error_ratio`], for ratios pooled over several batches.
+pub fn error_and_spread(pred: &Tensor, target: &Tensor) -> (f64, f64) {
+    tch::no_grad(|| {
+        let (err, spread) = error_sums(pred, target);
+        (err.double_value(&[]), spread.double_value(&[]))
+    })
+}
+
+fn error_sums(pred: &Tensor, target: &Tensor) -> (Tensor, Tensor) {
+    let err = (pred - target).square().sum(Kind::Float);
+    let spread = (target - target.mean_dim(0, true, Kind::Float))
+        .square()
+        .sum(Kind::Float);
+    (err, spread)
 }
 
 /// The decoder's error of [`reconstruction_ratio`] split by scale: each image (and its
@@ -421,14 +438,10 @@ fn block_means(x: &Tensor, block: i64) -> Tensor {
     .narrow(3, 0, w)
 }
 
-/// [`ScaleSplit`] of the decoder's error on real images `images: [B, 3, H, W]`.
-pub fn reconstruction_split(
-    model: &RepresentationModel,
-    images: &Tensor,
-    block: i64,
-) -> ScaleSplit {
+/// [`ScaleSplit`] of the error of `reconstruction` on real images `images: [B, 3, H, W]`.
+pub fn scale_split(images: &Tensor, reconstruction: &Tensor, block: i64) -> ScaleSplit {
     tch::no_grad(|| {
-        let err = model.decoder.forward(&model.encode(images)) - images;
+        let err = reconstruction - images;
         let dev = images - images.mean_dim(0, true, Kind::Float);
         let sq = |t: &Tensor| t.square().sum(Kind::Double).double_value(&[]);
         let (err_c, dev_c) = (block_means(&err, block), block_means(&dev, block));
@@ -607,7 +620,8 @@ mod tests {
             ..small_cfg()
         };
         let m30 = RepresentationModel::new(&cfg, 3, Device::Cpu).unwrap();
-        let split = reconstruction_split(&m30, &x, 4);
+        let rec = tch::no_grad(|| m30.decoder.forward(&m30.encode(&x)));
+        let split = scale_split(&x, &rec, 4);
         let total = reconstruction_ratio(&m30, &x);
         assert!(
             (split.total() - total).abs() < 1e-5 * total,
@@ -615,7 +629,8 @@ mod tests {
         );
         // Images constant on 4 × 4 blocks have no fine part.
         let coarse = block_means(&batch(&m, 4).select(1, 0), 4);
-        let split = reconstruction_split(&m, &coarse, 4);
+        let rec = tch::no_grad(|| m.decoder.forward(&m.encode(&coarse)));
+        let split = scale_split(&coarse, &rec, 4);
         assert!((split.coarse_share - 1.0).abs() < 1e-9, "{split:?}");
         // Block means of block means are themselves, and the projection is orthogonal.
         let y = Tensor::rand([2, 3, 10, 13], (Kind::Float, Device::Cpu));

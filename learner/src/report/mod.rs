@@ -8,7 +8,7 @@ use crate::error::{IoContext, LearnerError, Result};
 use crate::experiment::evaluation::{aggregate, Aggregate, EvalRow, OpenLoop, Results, SideAnswer};
 use crate::experiment::keys::dataset_name;
 use crate::experiment::{representation_name, representation_path, ExperimentConfig};
-use crate::model::RepresentationModel;
+use crate::model::{losses, RepresentationModel};
 use bridge::wire::Family;
 use plotters::prelude::*;
 use std::fmt::Write as _;
@@ -1265,7 +1265,7 @@ pub fn plot_trajectories(dir: &Path, results: &Results, family: Family) -> Resul
 /// dataset.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct ReconstructionErrors {
-    /// The decoder's [`crate::model::losses::reconstruction_ratio`] on the center images.
+    /// The decoder's [`losses::reconstruction_ratio`] on the center images.
     pub center: f64,
     /// The left and right images decoded from M_{c→side}(z_c) against the real ones.
     pub sides: f64,
@@ -1352,23 +1352,21 @@ pub fn plot_reconstructions(
     let spread: Vec<usize> = (0..m).map(|k| k * data.len() / m).collect();
     let x = data.batch_images(&spread, &[c, l, r], model.device());
     let center = x.select(1, 0);
-    let sides = tch::no_grad(|| -> Result<f64> {
-        let z = model.encode(&center);
-        let (mut err, mut var) = (0.0_f64, 0.0_f64);
-        for (k, side) in [(1, l), (2, r)] {
-            let map = model
-                .learned_map(c, side)
-                .ok_or_else(|| LearnerError::NotFound("learned map".into()))?;
-            let real = x.select(1, k);
-            let sq = |t: tch::Tensor| t.square().sum(tch::Kind::Double).double_value(&[]);
-            err += sq(model.decoder.forward(&map.forward(&z)) - &real);
-            var += sq(&real - real.mean_dim(0, true, tch::Kind::Float));
-        }
-        Ok(err / var.max(1e-12))
-    })?;
+    let z = tch::no_grad(|| model.encode(&center));
+    let (mut err, mut var) = (0.0, 0.0);
+    for (k, side) in [(1, l), (2, r)] {
+        let map = model
+            .learned_map(c, side)
+            .ok_or_else(|| LearnerError::NotFound("learned map".into()))?;
+        let decoded = tch::no_grad(|| model.decoder.forward(&map.forward(&z)));
+        let (e, v) = losses::error_and_spread(&decoded, &x.select(1, k));
+        err += e;
+        var += v;
+    }
+    let rec = tch::no_grad(|| model.decoder.forward(&z));
     Ok(Some(ReconstructionErrors {
-        center: crate::model::losses::reconstruction_ratio(model, &center),
-        sides,
+        center: losses::error_ratio(&rec, &center),
+        sides: err / f64::max(var, 1e-12),
     }))
 }
 

@@ -476,10 +476,11 @@ impl Snapshot {
         center: usize,
     ) -> Result<Self> {
         let images = held_out_images(model, data, indices, val);
+        let rec = tch::no_grad(|| model.decoder.forward(&model.encode(&images)));
         Ok(Snapshot {
             probe: viewpoint_probe(data, indices, z, center, val)?,
-            decoder_ratio: losses::reconstruction_ratio(model, &images),
-            decoder_split: Some(losses::reconstruction_split(model, &images, SPLIT_BLOCK)),
+            decoder_ratio: losses::error_ratio(&rec, &images),
+            decoder_split: Some(losses::scale_split(&images, &rec, SPLIT_BLOCK)),
         })
     }
 }
