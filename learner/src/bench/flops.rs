@@ -195,6 +195,9 @@ pub struct LayerTiming {
     /// For a transposed convolution: the same map from input to output size done the other
     /// way ([`time_resize_conv`]), milliseconds per batch, forward + backward.
     pub resize_conv_ms_per_batch: Option<f64>,
+    /// For a strided transposed convolution: the same function as one stride-1 convolution
+    /// and a pixel shuffle ([`time_phases`]), milliseconds per batch, forward + backward.
+    pub phases_ms_per_batch: Option<f64>,
 }
 
 /// Waits for queued CUDA work, so that timings cover it (nothing to wait for on the CPU).
@@ -311,6 +314,33 @@ pub fn time_resize_conv(
     time_median(1, reps, step, device)
 }
 
+/// A strided transposed convolution computed by [`conv_transpose2d_phases`] (the decoder's
+/// form where it is faster), forward + backward on `batch · uses` inputs, seconds (median of
+/// `reps`).
+pub fn time_phases(
+    g: ConvGeom,
+    batch: usize,
+    uses: u64,
+    device: Device,
+    reps: usize,
+    channels_last: bool,
+) -> f64 {
+    let m = batch as i64 * uses as i64;
+    let opts = (Kind::Float, device);
+    let nhwc = |t: Tensor| nhwc_if(t, channels_last);
+    let (h, w) = g.out_size();
+    let x = nhwc(Tensor::rand([m, g.cout, h, w], opts)).set_requires_grad(true);
+    let wt = nhwc(Tensor::randn([g.cout, g.cin, g.k, g.k], opts) * 0.05).set_requires_grad(true);
+    let b = Tensor::zeros([g.cin], opts).set_requires_grad(true);
+    let pad = g.transposed_padding();
+    let step = move || {
+        conv_transpose2d_phases(&x, &wt, Some(&b), g.s, pad)
+            .sum(Kind::Float)
+            .backward();
+    };
+    time_median(1, reps, step, device)
+}
+
 /// The plain-convolution form of `g`'s transposed convolution timed by [`time_resize_conv`]:
 /// `x` `[m, cout, h', w']` → `[m, cin, h, w]`, weights `[cin, cout, k, k]`.
 fn resize_conv(x: &Tensor, wt: &Tensor, b: Option<&Tensor>, g: ConvGeom) -> Tensor {
@@ -322,6 +352,63 @@ fn resize_conv(x: &Tensor, wt: &Tensor, b: Option<&Tensor>, g: ConvGeom) -> Tens
         x.upsample_nearest2d([g.h, g.w], None, None)
             .conv2d(wt, b, [1, 1], [p, p], [1, 1], 1)
     }
+}
+
+/// A strided transposed convolution as one stride-1 convolution at its input's resolution and a
+/// pixel shuffle ("phases", sub-pixel convolution): the same function and parameters, only the
+/// order of the sums differs. Every output pixel of one parity class (`s²` classes) takes the
+/// same `⌈k/s⌉²` taps of the kernel, so the transposed convolution is a plain convolution with
+/// `s²·C_out` output channels and `⌈k/s⌉ × ⌈k/s⌉` kernels whose channels then interleave into
+/// pixels; `(⌈k/s⌉·s / k)²` times the multiply-adds (1.44 for 5 × 5 at stride 2: the extra ones
+/// multiply zero taps), twelve output channels instead of three in the decoders' last layers.
+/// Computes `x.conv_transpose2d(w, b, [s, s], [0, 0], output_padding, 1, [1, 1])` for `x` `[N,
+/// C_in, h, w]` and `w` `[C_in, C_out, k_h, k_w]`; gradients reach `x`, `w` and `b` through it.
+/// Timed against the transposed convolution by [`time_phases`].
+fn conv_transpose2d_phases(
+    x: &Tensor,
+    w: &Tensor,
+    b: Option<&Tensor>,
+    stride: i64,
+    output_padding: [i64; 2],
+) -> Tensor {
+    let s = stride;
+    let (size, ws) = (x.size(), w.size());
+    let (h, wd) = (size[2], size[3]);
+    let (cin, cout, kh, kw) = (ws[0], ws[1], ws[2], ws[3]);
+    // Taps per phase in each direction, and the transposed convolution's output size.
+    let (th, tw) = ((kh + s - 1) / s, (kw + s - 1) / s);
+    let (oh, ow) = (
+        (h - 1) * s + kh + output_padding[0],
+        (wd - 1) * s + kw + output_padding[1],
+    );
+    // Output row `s·m + r` sums input rows `m − t` (t = 0 … th − 1) times kernel row `r + s·t`;
+    // as a correlation over input rows `m − (th − 1) + u` that is kernel row `r + s·(th − 1 − u)`
+    // (zero where that passes the kernel's end).
+    let taps = |t: i64| -> Vec<i64> {
+        (0..s)
+            .flat_map(|r| (0..t).map(move |u| r + s * (t - 1 - u)))
+            .collect()
+    };
+    let dev = w.device();
+    let rows = Tensor::from_slice(&taps(th)).to_device(dev);
+    let cols = Tensor::from_slice(&taps(tw)).to_device(dev);
+    // The kernel padded with zeros to s·t taps: rows and columns past its end are missing taps.
+    let padded = w.constant_pad_nd([0, s * tw - kw, 0, s * th - kh]);
+    let phases = padded
+        .index_select(2, &rows)
+        .index_select(3, &cols)
+        .view([cin, cout, s, th, s, tw])
+        .permute([1, 2, 4, 0, 3, 5])
+        .reshape([cout * s * s, cin, th, tw]);
+    let bias = b.map(|b| b.repeat_interleave_self_int(s * s, 0, None::<i64>));
+    // Phase rows m = 0 … ⌈oh / s⌉ − 1; the input is padded so the convolution yields all of them
+    // (⌈oh / s⌉ ≥ h because k ≥ 1).
+    let (mh, mw) = ((oh + s - 1) / s, (ow + s - 1) / s);
+    let xp = x.constant_pad_nd([tw - 1, mw - wd, th - 1, mh - h]);
+    xp.conv2d(&phases, bias.as_ref(), [1, 1], [0, 0], [1, 1], 1)
+        .pixel_shuffle(s)
+        .narrow(2, 0, oh)
+        .narrow(3, 0, ow)
 }
 
 /// Per-layer table for one model and camera count.
@@ -351,6 +438,12 @@ pub fn layer_timings(
                 resize_conv_ms_per_batch: match l.op {
                     Op::ConvT(g) => {
                         Some(time_resize_conv(g, batch, l.uses, device, reps, channels_last) * 1e3)
+                    }
+                    _ => None,
+                },
+                phases_ms_per_batch: match l.op {
+                    Op::ConvT(g) if g.s > 1 => {
+                        Some(time_phases(g, batch, l.uses, device, reps, channels_last) * 1e3)
                     }
                     _ => None,
                 },
@@ -467,10 +560,58 @@ mod tests {
                     "{}",
                     l.name
                 );
+                assert_eq!(
+                    l.phases_ms_per_batch.is_some_and(|v| v > 0.0),
+                    l.op.contains("deconv") && !l.op.contains("/1 "),
+                    "{}",
+                    l.name
+                );
             }
             let share: f64 = t.iter().map(|l| l.share).sum();
             assert!((share - 1.0).abs() < 1e-9);
         }
         assert!(matmul_gflops(64, 2, Device::Cpu) > 0.0);
+    }
+
+    fn phases_match(cin: i64, cout: i64, k: i64, s: i64, h: i64, w: i64, op: [i64; 2]) {
+        let opts = (Kind::Double, Device::Cpu);
+        let x = Tensor::randn([2, cin, h, w], opts).set_requires_grad(true);
+        let wt = Tensor::randn([cin, cout, k, k], opts).set_requires_grad(true);
+        let b = Tensor::randn([cout], opts).set_requires_grad(true);
+        let want = x.conv_transpose2d(&wt, Some(&b), [s, s], [0, 0], op, 1, [1, 1]);
+        let got = conv_transpose2d_phases(&x, &wt, Some(&b), s, op);
+        assert_eq!(got.size(), want.size(), "k {k} s {s} {h}x{w} op {op:?}");
+        let err = (&got - &want).abs().max().double_value(&[]);
+        assert!(
+            err < 1e-10,
+            "forward differs by {err} (k {k} s {s} {h}x{w})"
+        );
+        // The same gradients for a random upstream gradient.
+        let g = Tensor::randn(want.size(), opts);
+        let grads = |y: &Tensor| {
+            Tensor::run_backward(&[(y * &g).sum(Kind::Double)], &[&x, &wt, &b], false, false)
+        };
+        for (a, e) in grads(&got).iter().zip(grads(&want).iter()) {
+            let err = (a - e).abs().max().double_value(&[]);
+            assert!(
+                err < 1e-10,
+                "gradient differs by {err} (k {k} s {s} {h}x{w})"
+            );
+        }
+    }
+
+    #[test]
+    fn phases_equal_the_transposed_convolution() {
+        let _g = crate::data::fixture::torch_lock();
+        // The decoders' own layers (PilotNet and quick) and odd shapes around them.
+        phases_match(24, 3, 5, 2, 31, 98, [1, 1]);
+        phases_match(16, 3, 5, 2, 14, 46, [1, 1]);
+        phases_match(36, 24, 5, 2, 14, 47, [0, 1]);
+        phases_match(32, 16, 5, 2, 5, 21, [1, 1]);
+        phases_match(4, 2, 3, 2, 4, 5, [0, 1]);
+        phases_match(3, 5, 4, 2, 3, 3, [1, 0]);
+        phases_match(2, 3, 5, 3, 4, 2, [2, 1]);
+        phases_match(3, 2, 3, 1, 5, 4, [0, 0]);
+        phases_match(2, 2, 1, 2, 3, 3, [1, 1]);
     }
 }

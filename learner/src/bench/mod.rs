@@ -153,16 +153,17 @@ impl fmt::Display for BenchReport {
             )?;
             writeln!(
                 f,
-                "| layer | op | uses | MFLOP/sample | share | ms/batch | GFLOP/s | as resize + conv, ms/batch |"
+                "| layer | op | uses | MFLOP/sample | share | ms/batch | GFLOP/s | as resize + conv, ms/batch | as phases + shuffle, ms/batch |"
             )?;
-            writeln!(f, "|---|---|---:|---:|---:|---:|---:|---:|")?;
+            writeln!(f, "|---|---|---:|---:|---:|---:|---:|---:|---:|")?;
+            let ms_or_dash =
+                |v: Option<f64>| v.map_or_else(|| "–".to_string(), |v| format!("{v:.2}"));
             for l in &r.layers {
-                let alt = l
-                    .resize_conv_ms_per_batch
-                    .map_or_else(|| "–".to_string(), |v| format!("{v:.2}"));
+                let alt = ms_or_dash(l.resize_conv_ms_per_batch);
+                let phases = ms_or_dash(l.phases_ms_per_batch);
                 writeln!(
                     f,
-                    "| {} | {} | {} | {:.1} | {:.3} | {:.2} | {:.1} | {alt} |",
+                    "| {} | {} | {} | {:.1} | {:.3} | {:.2} | {:.1} | {alt} | {phases} |",
                     l.name, l.op, l.uses, l.mflop_per_sample, l.share, l.ms_per_batch, l.gflops
                 )?;
             }
