@@ -85,6 +85,11 @@ pub struct VariantBench {
     pub flops_per_sample: u64,
     /// `flops_per_sample · repr_samples_per_s`.
     pub repr_gflops: f64,
+    /// Each timed representation step's GFLOP/s over the fp32 matrix-product rate measured
+    /// right after it (best of 3), median and range over the steps; empty when the matrix
+    /// product is skipped. This machine's speed wanders by a third within minutes, so a rate
+    /// measured once per run and a training timed at another moment do not make a ratio.
+    pub peak_share_steps: Vec<f64>,
     /// Each layer alone, when asked for.
     pub layers: Vec<LayerTiming>,
 }
@@ -101,9 +106,10 @@ pub struct BenchReport {
 }
 
 impl BenchReport {
-    /// Representation training's achieved rate as a share of the matrix-product rate.
+    /// Representation training's achieved rate as a share of the matrix-product rate: the
+    /// median over its steps of each step against the rate measured right after it.
     pub fn peak_share(&self, row: &VariantBench) -> Option<f64> {
-        (self.matmul_gflops > 0.0).then(|| row.repr_gflops / self.matmul_gflops)
+        (!row.peak_share_steps.is_empty()).then(|| median(row.peak_share_steps.clone()))
     }
 }
 
@@ -113,7 +119,8 @@ impl fmt::Display for BenchReport {
         if self.matmul_gflops > 0.0 {
             writeln!(
                 f,
-                "fp32 matrix product {n}×{n}: {:.1} GFLOP/s (best of the run)",
+                "fp32 matrix product {n}×{n}: {:.1} GFLOP/s (best of the run; \"of matmul\": the \
+                 median over the timed steps of each against the rate measured right after it)",
                 self.matmul_gflops,
                 n = self.matmul_n
             )?;
@@ -124,9 +131,18 @@ impl fmt::Display for BenchReport {
         )?;
         writeln!(f, "|---|---|---|---|---|---|---|---|---|---|---|---|---|")?;
         for r in &self.rows {
-            let share = self
-                .peak_share(r)
-                .map_or_else(|| "-".to_string(), |x| format!("{x:.2}"));
+            let share = self.peak_share(r).map_or_else(
+                || "-".to_string(),
+                |x| {
+                    let lo = r
+                        .peak_share_steps
+                        .iter()
+                        .copied()
+                        .fold(f64::INFINITY, f64::min);
+                    let hi = r.peak_share_steps.iter().copied().fold(0.0, f64::max);
+                    format!("{x:.2} ({lo:.2}–{hi:.2})")
+                },
+            );
             writeln!(
                 f,
                 "| {} | 3x{}x{} | {} | {} | {} | {:.1} | {:.1} | {:.3} | {:.1} | {share} | {:.0} | {:.2} | {:.2} |",
@@ -232,12 +248,25 @@ pub fn bench_variant(variant: Variant, o: &BenchOptions) -> Result<VariantBench>
         repr_step();
     }
     sync(dev);
-    let t = Instant::now();
+    let flops_per_sample: u64 = flops::representation_layers_drawn(&cfg, o.n_cams, o.eq_rc_pairs)?
+        .iter()
+        .map(flops::Layer::train_flops)
+        .sum();
+    let step_flops = flops_per_sample as f64 * o.batch as f64;
+    let mut repr_s = 0.0;
+    let mut peak_share_steps = Vec::new();
     for _ in 0..o.repr_steps {
+        let t = Instant::now();
         repr_step();
+        sync(dev);
+        let dt = t.elapsed().as_secs_f64();
+        repr_s += dt;
+        if o.matmul_n > 0 {
+            let peak = flops::matmul_gflops(o.matmul_n, 3, dev);
+            peak_share_steps.push(step_flops / dt / 1e9 / peak);
+        }
     }
-    sync(dev);
-    let repr_sps = (o.repr_steps as f64 * o.batch as f64) / t.elapsed().as_secs_f64();
+    let repr_sps = (o.repr_steps as f64 * o.batch as f64) / repr_s;
 
     // Policy learning on embeddings.
     let mut policy = Policy::new(&cfg, o.n_actions, "bench", dev)?;
@@ -277,10 +306,6 @@ pub fn bench_variant(variant: Variant, o: &BenchOptions) -> Result<VariantBench>
     };
     let l1 = lat(1)?;
     let l16 = lat(16)?;
-    let flops_per_sample: u64 = flops::representation_layers_drawn(&cfg, o.n_cams, o.eq_rc_pairs)?
-        .iter()
-        .map(flops::Layer::train_flops)
-        .sum();
     let layers = if o.layers {
         flops::layer_timings(&cfg, o.n_cams, o.batch, dev, 5, o.channels_last)?
     } else {
@@ -289,6 +314,7 @@ pub fn bench_variant(variant: Variant, o: &BenchOptions) -> Result<VariantBench>
     Ok(VariantBench {
         flops_per_sample,
         repr_gflops: flops_per_sample as f64 * repr_sps / 1e9,
+        peak_share_steps,
         layers,
         variant,
         height: h,
