@@ -215,16 +215,20 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
-/// Benchmarks one variant.
-pub fn bench_variant(variant: Variant, o: &BenchOptions) -> Result<VariantBench> {
-    let cfg = ModelConfig {
-        variant,
-        ..ModelConfig::default()
-    };
+/// Representation training of `cfg`: samples/s over the timed steps and each step's share of
+/// the matrix-product rate measured right after it.
+struct ReprBench {
+    samples_per_s: f64,
+    peak_share_steps: Vec<f64>,
+    flops_per_sample: u64,
+    parameters: i64,
+}
+
+fn bench_representation(cfg: &ModelConfig, o: &BenchOptions) -> Result<ReprBench> {
     let (h, w) = (cfg.height(), cfg.width());
     let dev = o.device;
     tch::manual_seed(0);
-    let model = RepresentationModel::new(&cfg, o.n_cams, dev)?;
+    let model = RepresentationModel::new(cfg, o.n_cams, dev)?;
     let mut adam = Adam::new(&model.vs, AdamConfig::default());
     let b = o.batch as i64;
     let n = o.n_cams as i64;
@@ -248,7 +252,7 @@ pub fn bench_variant(variant: Variant, o: &BenchOptions) -> Result<VariantBench>
         repr_step();
     }
     sync(dev);
-    let flops_per_sample: u64 = flops::representation_layers_drawn(&cfg, o.n_cams, o.eq_rc_pairs)?
+    let flops_per_sample: u64 = flops::representation_layers_drawn(cfg, o.n_cams, o.eq_rc_pairs)?
         .iter()
         .map(flops::Layer::train_flops)
         .sum();
@@ -267,6 +271,25 @@ pub fn bench_variant(variant: Variant, o: &BenchOptions) -> Result<VariantBench>
         }
     }
     let repr_sps = (o.repr_steps as f64 * o.batch as f64) / repr_s;
+    Ok(ReprBench {
+        samples_per_s: repr_sps,
+        peak_share_steps,
+        flops_per_sample,
+        parameters: model.parameter_count(),
+    })
+}
+
+/// Benchmarks one variant.
+pub fn bench_variant(variant: Variant, o: &BenchOptions) -> Result<VariantBench> {
+    let cfg = ModelConfig {
+        variant,
+        ..ModelConfig::default()
+    };
+    let (h, w) = (cfg.height(), cfg.width());
+    let dev = o.device;
+    let b = o.batch as i64;
+    let repr = bench_representation(&cfg, o)?;
+    let repr_sps = repr.samples_per_s;
 
     // Policy learning on embeddings.
     let mut policy = Policy::new(&cfg, o.n_actions, "bench", dev)?;
@@ -312,16 +335,16 @@ pub fn bench_variant(variant: Variant, o: &BenchOptions) -> Result<VariantBench>
         Vec::new()
     };
     Ok(VariantBench {
-        flops_per_sample,
-        repr_gflops: flops_per_sample as f64 * repr_sps / 1e9,
-        peak_share_steps,
+        flops_per_sample: repr.flops_per_sample,
+        repr_gflops: repr.flops_per_sample as f64 * repr_sps / 1e9,
+        peak_share_steps: repr.peak_share_steps,
         layers,
         variant,
         height: h,
         width: w,
         n_cams: o.n_cams,
         batch: o.batch,
-        parameters: model.parameter_count(),
+        parameters: repr.parameters,
         repr_samples_per_s: repr_sps,
         repr_images_per_s: repr_sps * o.n_cams as f64,
         policy_samples_per_s: pol_sps,

@@ -35,6 +35,11 @@ pub struct LossWeights {
     /// default: every pair): each pair costs a decoder pass, and with five cameras the twenty
     /// pairs' decodes are most of the training's time.
     pub eq_rc_pairs: Option<usize>,
+    /// λ2 rises linearly from 0 to its value over this many epochs of training (default 0:
+    /// from the start, the paper's). Not in the paper: in flight L_eq took 65–100 % of the
+    /// encoder's gradient for the first four epochs while the reconstruction stayed at the mean
+    /// image's error.
+    pub eq_warmup_epochs: f64,
 }
 
 /// The form of L_eq's per-pair term.
@@ -64,6 +69,22 @@ impl Default for LossWeights {
             eq_rc: 1.0,
             eq_form: EqForm::default(),
             eq_rc_pairs: None,
+            eq_warmup_epochs: 0.0,
+        }
+    }
+}
+
+impl LossWeights {
+    /// The weights after `epochs_done` epochs of training: λ2 on its warm-up ramp.
+    pub fn at_epoch(&self, epochs_done: f64) -> Self {
+        let ramp = if self.eq_warmup_epochs > 0.0 {
+            (epochs_done / self.eq_warmup_epochs).min(1.0)
+        } else {
+            1.0
+        };
+        Self {
+            eq: self.eq * ramp,
+            ..*self
         }
     }
 }
@@ -480,6 +501,21 @@ mod tests {
 
     /// The decoder is compared with the targets, the encoder sees the inputs: L_rc by hand,
     /// and L_eq (embeddings only) the same whatever the targets.
+    #[test]
+    fn the_eq_weight_rises_over_its_warm_up_and_stays() {
+        let w = LossWeights {
+            eq: 0.1,
+            eq_warmup_epochs: 4.0,
+            ..LossWeights::default()
+        };
+        assert_eq!(w.at_epoch(0.0).eq, 0.0);
+        assert!((w.at_epoch(1.0).eq - 0.025).abs() < 1e-12);
+        assert_eq!(w.at_epoch(4.0).eq, 0.1);
+        assert_eq!(w.at_epoch(20.0).eq, 0.1);
+        assert_eq!(w.at_epoch(1.0).rc, w.rc);
+        assert_eq!(LossWeights::default().at_epoch(0.0), LossWeights::default());
+    }
+
     #[test]
     fn decoded_images_are_compared_with_the_targets() {
         let _g = crate::data::fixture::torch_lock();

@@ -117,6 +117,12 @@ pub struct ModelConfig {
     /// set to the mean image and its last layer starts at zero, so the untrained decoder draws
     /// the mean image (error / spread 1) and learns only what differs from it. Default true.
     pub decoder_mean_init: bool,
+    /// With `decoder_mean_init`, the decoder's last layer starts at this multiple of its
+    /// default (Kaiming-uniform) weights instead of zero (default 0: the untrained decoder
+    /// draws exactly the mean image). With zero weights no reconstruction gradient passes the
+    /// last layer until its weights have grown, so the decoder's term reaches the encoder
+    /// late (not in the paper, which does not say how its decoder starts).
+    pub decoder_last_init: f64,
     /// Mirrors of the encoder's last convolutions that the decoder leaves out (default 0: it
     /// mirrors every one, as the paper's). With `n` its first layer draws, from the embedding,
     /// the feature maps that the encoder's last `n` convolutions take in: the quick encoder ends
@@ -154,6 +160,7 @@ impl Default for ModelConfig {
             policy_hidden: vec![100, 50, 10],
             normalize_embedding: false,
             decoder_mean_init: true,
+            decoder_last_init: 0.0,
             decoder_skips: 0,
             decoder_output: DecoderOutput::Sigmoid,
         }
@@ -500,6 +507,7 @@ pub struct Decoder {
     layers: Vec<ConvT>,
     image_bias: Tensor,
     output: DecoderOutput,
+    last_init: f64,
 }
 
 impl Decoder {
@@ -544,12 +552,14 @@ impl Decoder {
             layers,
             image_bias,
             output: cfg.decoder_output,
+            last_init: cfg.decoder_last_init,
         })
     }
 
     /// Starts the decoder at `mean` (`[3, H, W]` in `[0, 1]`, the training images' mean):
-    /// the per-pixel bias becomes its logit and the last layer's weights and bias zero, so the
-    /// untrained decoder draws exactly the mean image whatever the embedding. Measured on the
+    /// the per-pixel bias becomes its logit and the last layer's bias zero and its weights zero
+    /// (or `model.decoder_last_init` times their initial draw), so the untrained decoder draws
+    /// exactly (or nearly) the mean image whatever the embedding. Measured on the
     /// quick ground dataset with L_rc alone: a random last layer on a mean-colour bias started
     /// at 2.1× the images' spread and needed ~300 Adam steps just to get back to 1.
     pub fn set_output_mean(&mut self, mean: &Tensor) {
@@ -564,7 +574,12 @@ impl Decoder {
                     .to_device(self.image_bias.device()),
             );
             if let Some(last) = self.layers.last_mut() {
-                let _ = last.ws.zero_();
+                // zero_ (not a product with 0) keeps the default's weights +0.0 as before.
+                let _ = if self.last_init == 0.0 {
+                    last.ws.zero_()
+                } else {
+                    last.ws.g_mul_scalar_(self.last_init)
+                };
                 let _ = last.bs.zero_();
             }
         });
@@ -1276,6 +1291,41 @@ mod tests {
         opt.backward_step(&before);
         let after = tch::no_grad(|| loss(&m));
         assert!(after.double_value(&[]) < before.double_value(&[]));
+    }
+
+    /// With the last layer zeroed no reconstruction gradient reaches the encoder at the start;
+    /// with `decoder_last_init` it does, and the decoder still starts near the mean image.
+    #[test]
+    fn decoder_last_init_lets_the_reconstruction_reach_the_encoder() {
+        let _g = crate::data::fixture::torch_lock();
+        let encoder_grad = |scale: f64| {
+            tch::manual_seed(3);
+            let cfg = ModelConfig {
+                decoder_last_init: scale,
+                ..ModelConfig::quick()
+            };
+            let mut m = RepresentationModel::new(&cfg, 3, Device::Cpu).unwrap();
+            let (h, w) = (cfg.height(), cfg.width());
+            let mean = Tensor::rand([3, h, w], (Kind::Float, Device::Cpu)) * 0.8 + 0.1;
+            m.decoder.set_output_mean(&mean);
+            let x = Tensor::rand([4, 3, h, w], (Kind::Float, Device::Cpu));
+            let y = m.decoder.forward(&m.encode(&x));
+            let from_mean = (&y - mean.unsqueeze(0)).abs().max().double_value(&[]);
+            (&y - &x).square().mean(Kind::Float).backward();
+            let g: f64 = m
+                .encoder
+                .parameters()
+                .iter()
+                .map(|p| p.grad().abs().sum(Kind::Double).double_value(&[]))
+                .sum();
+            (g, from_mean)
+        };
+        let (g0, d0) = encoder_grad(0.0);
+        assert_eq!(g0, 0.0);
+        assert!(d0 < 1e-5, "{d0}");
+        let (g1, d1) = encoder_grad(0.1);
+        assert!(g1 > 0.0);
+        assert!(d1 > 0.0 && d1 < 0.1, "{d1}");
     }
 
     #[test]

@@ -619,6 +619,7 @@ mod tests {
             eq_rc: 0.0,
             eq_form: crate::model::losses::EqForm::Spread,
             eq_rc_pairs: None,
+            eq_warmup_epochs: 0.0,
         };
         let g1 = gradient_shares(&m, &x, &w);
         assert!(g1.norms[0] > 0.0 && g1.norms[1] > 0.0 && g1.norms[2] == 0.0);

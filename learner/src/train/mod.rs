@@ -253,15 +253,16 @@ struct LoopArgs<'a> {
     cfg: &'a TrainConfig,
     ckpt_dir: Option<&'a Path>,
     config_json: serde_json::Value,
-    /// Measured at the start of every epoch and logged with it (representation training).
-    grad_shares: Option<&'a dyn Fn() -> GradientShares>,
+    /// Measured at the start of every epoch (given the epochs done, for the loss weights of
+    /// that point) and logged with it (representation training).
+    grad_shares: Option<&'a dyn Fn(f64) -> GradientShares>,
 }
 
-fn run_loop(
-    vs: &mut VarStore,
-    args: LoopArgs<'_>,
-    loss: &dyn Fn(&[usize]) -> LossTerms,
-) -> Result<TrainReport> {
+/// One batch's loss terms, given the batch's sample indices and how many epochs of training
+/// precede it (fractional within an epoch; a loss whose weights follow a schedule reads it).
+type BatchLoss<'a> = dyn Fn(&[usize], f64) -> LossTerms + 'a;
+
+fn run_loop(vs: &mut VarStore, args: LoopArgs<'_>, loss: &BatchLoss<'_>) -> Result<TrainReport> {
     let cfg = args.cfg;
     if cfg.batch_size == 0 {
         return Err(LearnerError::Config("batch_size must be ≥ 1".into()));
@@ -287,7 +288,7 @@ fn run_loop(
         let order = epoch_order(&args.train, cfg.seed, run.st.epoch);
         let t_epoch = Instant::now();
         let shares = match args.grad_shares {
-            Some(f) if run.st.batch_in_epoch == 0 => Some(f()),
+            Some(f) if run.st.batch_in_epoch == 0 => Some(f(run.st.epoch as f64)),
             _ => None,
         };
         if !run.epoch(&order, loss)? {
@@ -307,7 +308,7 @@ fn run_loop(
         n_train: args.train.len(),
         n_val: args.val.len(),
         elapsed_s: st.elapsed_s,
-        final_grad_shares: args.grad_shares.map(|f| f()),
+        final_grad_shares: args.grad_shares.map(|f| f(st.epoch as f64)),
     })
 }
 
@@ -398,7 +399,7 @@ impl Run<'_, '_> {
 
     /// The rest of the current epoch in `order`; false when a step or time budget stopped it
     /// (a checkpoint is saved first).
-    fn epoch(&mut self, order: &[usize], loss: &dyn Fn(&[usize]) -> LossTerms) -> Result<bool> {
+    fn epoch(&mut self, order: &[usize], loss: &BatchLoss<'_>) -> Result<bool> {
         let (cfg, kind) = (self.args.cfg, self.args.kind);
         let bs = cfg.batch_size;
         let n_batches = order.len().div_ceil(bs);
@@ -423,7 +424,7 @@ impl Run<'_, '_> {
             let b = self.st.batch_in_epoch;
             let idx = &order[b * bs..((b + 1) * bs).min(order.len())];
             self.adam.zero_grad();
-            let terms = loss(idx);
+            let terms = loss(idx, self.st.step as f64 / n_batches as f64);
             terms.total.backward();
             self.adam.cfg.lr = cfg.lr_schedule.lr(cfg.adam.lr, self.st.step, total_steps);
             self.adam.step();
@@ -453,7 +454,7 @@ impl Run<'_, '_> {
     /// checkpoints the start of the next.
     fn close_epoch(
         &mut self,
-        loss: &dyn Fn(&[usize]) -> LossTerms,
+        loss: &BatchLoss<'_>,
         shares: Option<GradientShares>,
         t_epoch: Instant,
     ) -> Result<()> {
@@ -461,7 +462,8 @@ impl Run<'_, '_> {
         let st = &mut self.st;
         let mut train = LossValues::default();
         train.add_scaled(&st.epoch_sum, 1.0 / st.epoch_batches.max(1) as f64);
-        let val = (!args.val.is_empty()).then(|| evaluate(&args.val, cfg.batch_size, loss));
+        let done = (st.epoch + 1) as f64;
+        let val = (!args.val.is_empty()).then(|| evaluate(&args.val, cfg.batch_size, done, loss));
         let line = format!(
             "{} epoch {}/{}: train {train}{}{}",
             args.kind,
@@ -494,11 +496,14 @@ impl Run<'_, '_> {
 }
 
 /// Mean loss terms over `items` (no gradient), weighted by batch size.
-fn evaluate(items: &[usize], bs: usize, loss: &dyn Fn(&[usize]) -> LossTerms) -> LossValues {
+fn evaluate(items: &[usize], bs: usize, epochs_done: f64, loss: &BatchLoss<'_>) -> LossValues {
     tch::no_grad(|| {
         let mut acc = LossValues::default();
         for b in items.chunks(bs) {
-            acc.add_scaled(&loss(b).values(), b.len() as f64 / items.len() as f64);
+            acc.add_scaled(
+                &loss(b, epochs_done).values(),
+                b.len() as f64 / items.len() as f64,
+            );
         }
         acc
     })
@@ -628,7 +633,7 @@ pub fn train_representation_model<'a>(
     let mut vs = std::mem::replace(&mut model.vs, VarStore::new(device));
     let m: &RepresentationModel = model;
     let held: std::collections::HashSet<usize> = val.iter().copied().collect();
-    let loss = |idx: &[usize]| {
+    let loss = |idx: &[usize], epochs_done: f64| {
         let x = dataset.batch_images(idx, &cams, device);
         // The batch's own samples draw its L_eq-rc pairs, so a resumed run draws the same.
         let draw = idx
@@ -647,7 +652,8 @@ pub fn train_representation_model<'a>(
             JitterTarget::Jittered => inputs,
             JitterTarget::Original => &x,
         };
-        let terms = losses::representation_losses_drawn(m, (inputs, targets), &weights, draw);
+        let w = weights.at_epoch(epochs_done);
+        let terms = losses::representation_losses_drawn(m, (inputs, targets), &w, draw);
         match theme_rc.filter(|t| !t.dataset.is_empty()) {
             Some(t) => {
                 // As many of its images as the batch has samples, chosen by the batch's own
@@ -670,9 +676,9 @@ pub fn train_representation_model<'a>(
         .take(cfg.train.batch_size.max(1))
         .copied()
         .collect();
-    let shares = || {
+    let shares = |epochs_done: f64| {
         let x = dataset.batch_images(&probe_batch, &cams, device);
-        diagnostics::gradient_shares(m, &x, &weights)
+        diagnostics::gradient_shares(m, &x, &weights.at_epoch(epochs_done))
     };
     let args = LoopArgs {
         kind: "representation",
@@ -1014,7 +1020,7 @@ pub fn train_policy_head(
     }
     let mut vs = std::mem::replace(&mut policy.vs, VarStore::new(device));
     let p: &Policy = policy;
-    let loss = |idx: &[usize]| {
+    let loss = |idx: &[usize], _: f64| {
         let rows: Vec<i64> = idx.iter().map(|&i| i as i64).collect();
         let rows = Tensor::from_slice(&rows).to_device(device);
         let pred = p.head.forward_normalized(&z.index_select(0, &rows));
