@@ -38,7 +38,9 @@ pub struct LossWeights {
     /// λ2 rises linearly from 0 to its value over this many epochs of training (default 0:
     /// from the start, the paper's). Not in the paper: in flight L_eq took 65–100 % of the
     /// encoder's gradient for the first four epochs while the reconstruction stayed at the mean
-    /// image's error.
+    /// image's error. Over 5 epochs (2026-12-24, README) that plateau is gone, but the decoder
+    /// ends at 0.60 of the images' spread against 0.62 in the city and 0.47 against 0.46 on
+    /// rural roads: off in every preset.
     pub eq_warmup_epochs: f64,
 }
 
@@ -499,8 +501,6 @@ mod tests {
         )
     }
 
-    /// The decoder is compared with the targets, the encoder sees the inputs: L_rc by hand,
-    /// and L_eq (embeddings only) the same whatever the targets.
     #[test]
     fn the_eq_weight_rises_over_its_warm_up_and_stays() {
         let w = LossWeights {
@@ -516,6 +516,8 @@ mod tests {
         assert_eq!(LossWeights::default().at_epoch(0.0), LossWeights::default());
     }
 
+    /// The decoder is compared with the targets, the encoder sees the inputs: L_rc by hand,
+    /// and L_eq (embeddings only) the same whatever the targets.
     #[test]
     fn decoded_images_are_compared_with_the_targets() {
         let _g = crate::data::fixture::torch_lock();

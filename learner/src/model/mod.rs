@@ -120,8 +120,9 @@ pub struct ModelConfig {
     /// With `decoder_mean_init`, the decoder's last layer starts at this multiple of its
     /// default (Kaiming-uniform) weights instead of zero (default 0: the untrained decoder
     /// draws exactly the mean image). With zero weights no reconstruction gradient passes the
-    /// last layer until its weights have grown, so the decoder's term reaches the encoder
-    /// late (not in the paper, which does not say how its decoder starts).
+    /// last layer at the first step (not in the paper, which does not say how its decoder
+    /// starts). Measured on flight's city data (2026-12-24, README): at 0.1 the decoder ends at
+    /// 0.63 of the images' spread against 0.62, and the slow first epochs stay.
     pub decoder_last_init: f64,
     /// Mirrors of the encoder's last convolutions that the decoder leaves out (default 0: it
     /// mirrors every one, as the paper's). With `n` its first layer draws, from the embedding,
