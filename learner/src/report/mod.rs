@@ -233,6 +233,28 @@ fn feature_maps_departure(
     !featured.is_empty()
 }
 
+/// The paragraphs of [`method_departures`] on how the representation's training starts: λ2's
+/// warm-up and the decoder's last layer, when either differs from the paper's.
+fn start_departures(md: &mut String, c: &crate::experiment::config::ExperimentConfig) {
+    let warmup = c.representation.loss.eq_warmup_epochs;
+    if warmup > 0.0 {
+        let _ = writeln!(
+            md,
+            "Not in the paper: λ2 (L_eq's weight) rose linearly from 0 over the first {warmup} epochs of the representation's \
+             training (`representation.loss.eq_warmup_epochs`): at full weight from the start, L_eq took most of the \
+             encoder's gradient in flight's first epochs while the reconstruction stayed at the mean image's error.\n"
+        );
+    }
+    if c.model.decoder_mean_init && c.model.decoder_last_init != 0.0 {
+        let _ = writeln!(
+            md,
+            "Not in the paper: the decoder's last layer started at {} times its initial draw instead of zero \
+             (`model.decoder_last_init`).\n",
+            c.model.decoder_last_init
+        );
+    }
+}
+
 /// The departures from the paper's method this run's configuration chose, one paragraph each.
 fn method_departures(md: &mut String, c: &crate::experiment::config::ExperimentConfig) {
     if let Some(k) = c.representation.loss.eq_rc_pairs {
@@ -243,6 +265,7 @@ fn method_departures(md: &mut String, c: &crate::experiment::config::ExperimentC
              because each pair costs a decoder pass.\n"
         );
     }
+    start_departures(md, c);
     if c.model.decoder_output == crate::model::DecoderOutput::Linear {
         let _ = writeln!(
             md,
@@ -1375,6 +1398,23 @@ mod tests {
     use super::*;
     use crate::report::statistics::tests::{results, row};
     use crate::rollout::simpool::{QuarantineKind, Quarantined};
+
+    #[test]
+    fn the_report_names_the_warm_up_and_the_last_layer_start_only_when_they_ran() {
+        let mut c = crate::experiment::config::ExperimentConfig::default();
+        let mut md = String::new();
+        method_departures(&mut md, &c);
+        assert!(
+            !md.contains("eq_warmup_epochs") && !md.contains("decoder_last_init"),
+            "{md}"
+        );
+        c.representation.loss.eq_warmup_epochs = 5.0;
+        c.model.decoder_last_init = 0.1;
+        let mut md = String::new();
+        method_departures(&mut md, &c);
+        assert!(md.contains("over the first 5 epochs"), "{md}");
+        assert!(md.contains("0.1 times its initial draw"), "{md}");
+    }
 
     #[test]
     fn identical_declarations_share_one_entry_in_number_order() {
