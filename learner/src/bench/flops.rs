@@ -299,24 +299,20 @@ pub fn time_resize_conv(
     reps: usize,
     channels_last: bool,
 ) -> f64 {
-    let m = batch as i64 * uses as i64;
-    let opts = (Kind::Float, device);
-    let nhwc = |t: Tensor| nhwc_if(t, channels_last);
-    let (h, w) = g.out_size();
-    let x = nhwc(Tensor::rand([m, g.cout, h, w], opts)).set_requires_grad(true);
-    let wt = nhwc(Tensor::randn([g.cin, g.cout, g.k, g.k], opts) * 0.05).set_requires_grad(true);
-    let b = Tensor::zeros([g.cin], opts).set_requires_grad(true);
-    let step = move || {
-        resize_conv(&x, &wt, Some(&b), g)
-            .sum(Kind::Float)
-            .backward();
-    };
-    time_median(1, reps, step, device)
+    let weights = [g.cin, g.cout, g.k, g.k];
+    let form = move |x: &Tensor, wt: &Tensor, b: &Tensor| resize_conv(x, wt, Some(b), g);
+    time_deconv_form(
+        g,
+        (batch, uses),
+        device,
+        (reps, channels_last),
+        weights,
+        form,
+    )
 }
 
-/// A strided transposed convolution computed by [`conv_transpose2d_phases`] (the decoder's
-/// form where it is faster), forward + backward on `batch · uses` inputs, seconds (median of
-/// `reps`).
+/// A strided transposed convolution computed by [`conv_transpose2d_phases`], forward +
+/// backward on `batch · uses` inputs, seconds (median of `reps`).
 pub fn time_phases(
     g: ConvGeom,
     batch: usize,
@@ -325,19 +321,40 @@ pub fn time_phases(
     reps: usize,
     channels_last: bool,
 ) -> f64 {
+    let pad = g.transposed_padding();
+    let weights = [g.cout, g.cin, g.k, g.k];
+    let form = move |x: &Tensor, wt: &Tensor, b: &Tensor| {
+        conv_transpose2d_phases(x, wt, Some(b), g.s, pad)
+    };
+    time_deconv_form(
+        g,
+        (batch, uses),
+        device,
+        (reps, channels_last),
+        weights,
+        form,
+    )
+}
+
+/// Forward + backward of `form` in place of `g`'s transposed convolution: input the feature
+/// maps `g` starts from, weights of shape `weights`, a bias per output channel; seconds,
+/// median of `reps`.
+fn time_deconv_form(
+    g: ConvGeom,
+    (batch, uses): (usize, u64),
+    device: Device,
+    (reps, channels_last): (usize, bool),
+    weights: [i64; 4],
+    form: impl Fn(&Tensor, &Tensor, &Tensor) -> Tensor + 'static,
+) -> f64 {
     let m = batch as i64 * uses as i64;
     let opts = (Kind::Float, device);
     let nhwc = |t: Tensor| nhwc_if(t, channels_last);
     let (h, w) = g.out_size();
     let x = nhwc(Tensor::rand([m, g.cout, h, w], opts)).set_requires_grad(true);
-    let wt = nhwc(Tensor::randn([g.cout, g.cin, g.k, g.k], opts) * 0.05).set_requires_grad(true);
+    let wt = nhwc(Tensor::randn(weights, opts) * 0.05).set_requires_grad(true);
     let b = Tensor::zeros([g.cin], opts).set_requires_grad(true);
-    let pad = g.transposed_padding();
-    let step = move || {
-        conv_transpose2d_phases(&x, &wt, Some(&b), g.s, pad)
-            .sum(Kind::Float)
-            .backward();
-    };
+    let step = move || form(&x, &wt, &b).sum(Kind::Float).backward();
     time_median(1, reps, step, device)
 }
 

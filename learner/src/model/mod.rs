@@ -1264,6 +1264,15 @@ mod tests {
         assert_eq!(ModelConfig::quick().decoder_start().unwrap(), [48, 1, 17]);
     }
 
+    /// A 3-camera model of `cfg` whose decoder starts at a random mean image, and that image.
+    fn started_at_a_mean_image(cfg: &ModelConfig) -> (RepresentationModel, Tensor) {
+        let mut m = RepresentationModel::new(cfg, 3, Device::Cpu).unwrap();
+        let mean =
+            Tensor::rand([3, cfg.height(), cfg.width()], (Kind::Float, Device::Cpu)) * 0.8 + 0.1;
+        m.decoder.set_output_mean(&mean);
+        (m, mean)
+    }
+
     fn decoder_draws_the_mean_image_and_learns(skips: usize, output: DecoderOutput) {
         let _g = crate::data::fixture::torch_lock();
         tch::manual_seed(3);
@@ -1272,10 +1281,8 @@ mod tests {
             decoder_output: output,
             ..ModelConfig::quick()
         };
-        let mut m = RepresentationModel::new(&cfg, 3, Device::Cpu).unwrap();
+        let (m, mean) = started_at_a_mean_image(&cfg);
         let (h, w) = (cfg.height(), cfg.width());
-        let mean = Tensor::rand([3, h, w], (Kind::Float, Device::Cpu)) * 0.8 + 0.1;
-        m.decoder.set_output_mean(&mean);
         let z = Tensor::randn([4, cfg.embedding()], (Kind::Float, Device::Cpu));
         let y = tch::no_grad(|| m.decoder.forward(&z));
         assert_eq!(y.size(), [4, 3, h, w], "decoder_skips = {skips}");
@@ -1305,10 +1312,8 @@ mod tests {
                 decoder_last_init: scale,
                 ..ModelConfig::quick()
             };
-            let mut m = RepresentationModel::new(&cfg, 3, Device::Cpu).unwrap();
+            let (m, mean) = started_at_a_mean_image(&cfg);
             let (h, w) = (cfg.height(), cfg.width());
-            let mean = Tensor::rand([3, h, w], (Kind::Float, Device::Cpu)) * 0.8 + 0.1;
-            m.decoder.set_output_mean(&mean);
             let x = Tensor::rand([4, 3, h, w], (Kind::Float, Device::Cpu));
             let y = m.decoder.forward(&m.encode(&x));
             let from_mean = (&y - mean.unsqueeze(0)).abs().max().double_value(&[]);
