@@ -62,6 +62,12 @@ fn bench_loop_runs_every_simulator_count() {
         ],
         &[],
     );
+    // The machine the figures came from heads them (`cli::machine`).
+    assert!(
+        out.lines()
+            .any(|l| l.starts_with("machine: ") && l.contains(" logical cores")),
+        "{out}"
+    );
     let rows = rows(&out);
     assert_eq!(rows.len(), 2, "{out}");
     for (row, sims) in rows.iter().zip([1u64, 3]) {

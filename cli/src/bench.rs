@@ -61,7 +61,10 @@ impl BenchCommand {
     pub async fn run(self) -> Result<()> {
         match self {
             BenchCommand::Host(h) => h.run().await?,
-            BenchCommand::Loop(args) => run(args).await?,
+            BenchCommand::Loop(args) => {
+                println!("{}", crate::machine::describe());
+                run(args).await?;
+            }
             BenchCommand::Train {
                 device,
                 cameras,
@@ -94,7 +97,7 @@ impl BenchCommand {
                 if json {
                     println!("{}", serde_json::to_string_pretty(&report)?);
                 } else {
-                    println!("{report}");
+                    println!("{}\n{report}", crate::machine::describe());
                     if let Some((faults, sys)) = learner::alloc::process_faults() {
                         let kept = learner::alloc::keeps_freed_memory();
                         println!(

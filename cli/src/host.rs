@@ -74,6 +74,7 @@ pub enum HostBench {
 
 impl HostBench {
     pub async fn run(self) -> Result<()> {
+        println!("{}", crate::machine::describe());
         match self {
             HostBench::Bridge {
                 messages,

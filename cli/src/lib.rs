@@ -5,6 +5,7 @@
 
 pub mod fuzz;
 pub mod host;
+pub mod machine;
 pub mod process;
 pub mod recording;
 pub mod serve;
