@@ -193,10 +193,10 @@ pub struct LayerTiming {
     pub ms_per_batch: f64,
     pub gflops: f64,
     /// For a transposed convolution: the same map from input to output size done the other
-    /// way ([`time_resize_conv`]), milliseconds per batch, forward + backward.
+    /// way ([`DeconvForm::ResizeConv`]), milliseconds per batch, forward + backward.
     pub resize_conv_ms_per_batch: Option<f64>,
     /// For a strided transposed convolution: the same function as one stride-1 convolution
-    /// and a pixel shuffle ([`time_phases`]), milliseconds per batch, forward + backward.
+    /// and a pixel shuffle ([`DeconvForm::Phases`]), milliseconds per batch, forward + backward.
     pub phases_ms_per_batch: Option<f64>,
 }
 
@@ -286,79 +286,52 @@ pub fn time_layer(
     time_median(1, reps, step, device)
 }
 
-/// A transposed convolution's job done as a plain convolution, forward + backward on
-/// `batch · uses` inputs, seconds (median of `reps`): at stride 1 the convolution with padding
-/// k − 1 (the transposed one's own arithmetic, the same multiply-adds); at stride s > 1 a
-/// nearest-neighbour resize to the output size, then a k×k convolution with "same" padding
-/// (resize-convolution; s² times the multiply-adds, on the fast convolution path).
-pub fn time_resize_conv(
-    g: ConvGeom,
-    batch: usize,
-    uses: u64,
-    device: Device,
-    reps: usize,
-    channels_last: bool,
-) -> f64 {
-    let weights = [g.cin, g.cout, g.k, g.k];
-    let form = move |x: &Tensor, wt: &Tensor, b: &Tensor| resize_conv(x, wt, Some(b), g);
-    time_deconv_form(
-        g,
-        (batch, uses),
-        device,
-        (reps, channels_last),
-        weights,
-        form,
-    )
+/// Another way to compute a transposed convolution's map, timed beside it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum DeconvForm {
+    /// At stride 1 the convolution with padding k − 1 (the transposed one's own arithmetic,
+    /// the same multiply-adds); at stride s > 1 a nearest-neighbour resize to the output size,
+    /// then a k×k convolution with "same" padding (resize-convolution; s² times the
+    /// multiply-adds, on the fast convolution path).
+    ResizeConv,
+    /// [`conv_transpose2d_phases`]: the same function as one stride-1 convolution and a pixel
+    /// shuffle (strided layers only).
+    Phases,
 }
 
-/// A strided transposed convolution computed by [`conv_transpose2d_phases`], forward +
-/// backward on `batch · uses` inputs, seconds (median of `reps`).
-pub fn time_phases(
-    g: ConvGeom,
-    batch: usize,
-    uses: u64,
-    device: Device,
-    reps: usize,
-    channels_last: bool,
-) -> f64 {
-    let pad = g.transposed_padding();
-    let weights = [g.cout, g.cin, g.k, g.k];
-    let form = move |x: &Tensor, wt: &Tensor, b: &Tensor| {
-        conv_transpose2d_phases(x, wt, Some(b), g.s, pad)
-    };
-    time_deconv_form(
-        g,
-        (batch, uses),
-        device,
-        (reps, channels_last),
-        weights,
-        form,
-    )
-}
-
-/// Forward + backward of `form` in place of `g`'s transposed convolution: input the feature
-/// maps `g` starts from, weights of shape `weights`, a bias per output channel; seconds,
-/// median of `reps`.
-fn time_deconv_form(
+/// Forward + backward of `form` in place of `g`'s transposed convolution on `batch · uses`
+/// inputs (the feature maps `g` starts from, a bias per output channel), seconds, median of
+/// `reps`.
+pub fn time_deconv_as(
+    form: DeconvForm,
     g: ConvGeom,
     (batch, uses): (usize, u64),
     device: Device,
     (reps, channels_last): (usize, bool),
-    weights: [i64; 4],
-    form: impl Fn(&Tensor, &Tensor, &Tensor) -> Tensor + 'static,
 ) -> f64 {
     let m = batch as i64 * uses as i64;
     let opts = (Kind::Float, device);
     let nhwc = |t: Tensor| nhwc_if(t, channels_last);
     let (h, w) = g.out_size();
+    let weights = match form {
+        DeconvForm::ResizeConv => [g.cin, g.cout, g.k, g.k],
+        DeconvForm::Phases => [g.cout, g.cin, g.k, g.k],
+    };
     let x = nhwc(Tensor::rand([m, g.cout, h, w], opts)).set_requires_grad(true);
     let wt = nhwc(Tensor::randn(weights, opts) * 0.05).set_requires_grad(true);
     let b = Tensor::zeros([g.cin], opts).set_requires_grad(true);
-    let step = move || form(&x, &wt, &b).sum(Kind::Float).backward();
+    let pad = g.transposed_padding();
+    let step = move || {
+        let y = match form {
+            DeconvForm::ResizeConv => resize_conv(&x, &wt, Some(&b), g),
+            DeconvForm::Phases => conv_transpose2d_phases(&x, &wt, Some(&b), g.s, pad),
+        };
+        y.sum(Kind::Float).backward();
+    };
     time_median(1, reps, step, device)
 }
 
-/// The plain-convolution form of `g`'s transposed convolution timed by [`time_resize_conv`]:
+/// The plain-convolution form of `g`'s transposed convolution ([`DeconvForm::ResizeConv`]):
 /// `x` `[m, cout, h', w']` → `[m, cin, h, w]`, weights `[cin, cout, k, k]`.
 fn resize_conv(x: &Tensor, wt: &Tensor, b: Option<&Tensor>, g: ConvGeom) -> Tensor {
     let k = g.k;
@@ -380,7 +353,7 @@ fn resize_conv(x: &Tensor, wt: &Tensor, b: Option<&Tensor>, g: ConvGeom) -> Tens
 /// multiply zero taps), twelve output channels instead of three in the decoders' last layers.
 /// Computes `x.conv_transpose2d(w, b, [s, s], [0, 0], output_padding, 1, [1, 1])` for `x` `[N,
 /// C_in, h, w]` and `w` `[C_in, C_out, k_h, k_w]`; gradients reach `x`, `w` and `b` through it.
-/// Timed against the transposed convolution by [`time_phases`].
+/// Timed against the transposed convolution by [`time_deconv_as`] ([`DeconvForm::Phases`]).
 fn conv_transpose2d_phases(
     x: &Tensor,
     w: &Tensor,
@@ -442,6 +415,9 @@ pub fn layer_timings(
     Ok(layers
         .iter()
         .map(|l| {
+            let as_ms = |form, g| {
+                time_deconv_as(form, g, (batch, l.uses), device, (reps, channels_last)) * 1e3
+            };
             let s = time_layer(l, batch, device, reps, channels_last);
             let flops = l.train_flops() as f64 * batch as f64;
             LayerTiming {
@@ -453,15 +429,11 @@ pub fn layer_timings(
                 ms_per_batch: s * 1e3,
                 gflops: flops / s / 1e9,
                 resize_conv_ms_per_batch: match l.op {
-                    Op::ConvT(g) => {
-                        Some(time_resize_conv(g, batch, l.uses, device, reps, channels_last) * 1e3)
-                    }
+                    Op::ConvT(g) => Some(as_ms(DeconvForm::ResizeConv, g)),
                     _ => None,
                 },
                 phases_ms_per_batch: match l.op {
-                    Op::ConvT(g) if g.s > 1 => {
-                        Some(time_phases(g, batch, l.uses, device, reps, channels_last) * 1e3)
-                    }
+                    Op::ConvT(g) if g.s > 1 => Some(as_ms(DeconvForm::Phases, g)),
                     _ => None,
                 },
             }
