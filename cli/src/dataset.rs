@@ -35,6 +35,27 @@ pub enum DatasetCommand {
         #[arg(long, default_value_t = 0)]
         seed: u64,
     },
+    /// How a saved representation's maps out of the center camera carry into another dataset
+    /// (another theme, routes or simulator): the held-out shift ratio ‖M(Z_c) − Z_j‖² /
+    /// ‖Z_c − Z_j‖² per camera of the learned and translation maps, raw and carried by each
+    /// alignment, on the whole target and per route, as a run's report measures them on its
+    /// policy theme.
+    Transfer {
+        /// The target dataset the maps are measured on.
+        dir: std::path::PathBuf,
+        /// The representation (`models/rep-*.ot` of a run or of `dataset representation`).
+        #[arg(long)]
+        model: std::path::PathBuf,
+        /// The dataset the representation was trained on (its translation map and moments).
+        #[arg(long)]
+        source: std::path::PathBuf,
+        /// Experiment preset (TOML) the representation was trained with (its model settings).
+        #[arg(long)]
+        config: Option<std::path::PathBuf>,
+        /// Override a config value (repeatable).
+        #[arg(long = "set", value_name = "KEY=VALUE")]
+        set: Vec<String>,
+    },
 }
 
 pub fn run(op: DatasetCommand) -> Result<()> {
@@ -46,6 +67,13 @@ pub fn run(op: DatasetCommand) -> Result<()> {
             out,
             seed,
         } => representation_cmd(&dir, config.as_deref(), &set, &out, seed),
+        DatasetCommand::Transfer {
+            dir,
+            model,
+            source,
+            config,
+            set,
+        } => transfer_cmd(&dir, &model, &source, config.as_deref(), &set),
         DatasetCommand::Verify { dir } => {
             let d = learner::Dataset::open(&dir)
                 .with_context(|| format!("opening {}", dir.display()))?;
@@ -137,6 +165,71 @@ fn representation_cmd(
         learner::experiment::representation_path(out, family, &theme, seed).display()
     );
     Ok(())
+}
+
+fn transfer_cmd(
+    dir: &std::path::Path,
+    model: &std::path::Path,
+    source: &std::path::Path,
+    config: Option<&std::path::Path>,
+    set: &[String],
+) -> Result<()> {
+    let cfg = learner::experiment::config::ExperimentConfig::load(config, set)?;
+    if cfg.threads > 0 {
+        tch::set_num_threads(cfg.threads);
+    }
+    let device = learner::model::device::resolve(cfg.device)?;
+    let open = |d: &std::path::Path| {
+        learner::Dataset::open(d).with_context(|| format!("opening {}", d.display()))
+    };
+    let (src, target) = (open(source)?, open(dir)?);
+    let m = learner::experiment::measure_map_transfer(&cfg, model, &src, &target, device)?;
+    println!(
+        "shift ratio ‖M(Z_c) − Z_j‖² / ‖Z_c − Z_j‖² (1: no better than no change), {} samples of {}",
+        target.len(),
+        dir.display()
+    );
+    println!(
+        "center camera's per-dimension spread, target / source: {:.2} (mean over dimensions)",
+        m.spread_ratio
+    );
+    for (cam, g) in m.cameras.iter().zip(&m.geometry) {
+        println!(
+            "{cam}: mean ‖Z_j − Z_c‖ source {:.3}, target {:.3} (×{:.2}); the source's mean shift stretched ×{:.2} by center-moments",
+            g.shift_source,
+            g.shift_target,
+            g.shift_target / g.shift_source.max(1e-12),
+            g.moments_stretch
+        );
+    }
+    print_transfer_table("whole target", &m.cameras, &m.whole);
+    for (route, n, maps) in &m.by_route {
+        print_transfer_table(&format!("route {route} ({n} samples)"), &m.cameras, maps);
+    }
+    Ok(())
+}
+
+/// One table: a row per map, a column per camera (ratio, cos, length).
+fn print_transfer_table(
+    title: &str,
+    cameras: &[String],
+    maps: &learner::experiment::MapAgreements,
+) {
+    println!("\n{title}");
+    let width = maps.iter().map(|(n, _)| n.len()).max().unwrap_or(0).max(3);
+    print!("{:width$}", "map");
+    for c in cameras {
+        print!("  {c:>22}");
+    }
+    println!();
+    for (name, agreements) in maps {
+        print!("{name:width$}");
+        for a in agreements {
+            let cell = format!("{:.2} (cos {:.2}, ×{:.2})", a.ratio, a.cos, a.length);
+            print!("  {cell:>22}");
+        }
+        println!();
+    }
 }
 
 /// Where `a` and `b` first differ, ignoring which simulator (and its episode counter)

@@ -750,7 +750,12 @@ impl Experiment {
                     crate::model::losses::shift_agreement(t, &z, c),
                 ));
             }
-            measured.extend(self.carried_transfer(ood, ood_cache, policy_data, &z, c)?);
+            measured.extend(carried_transfer(
+                &self.cfg.representation,
+                (ood, ood_cache),
+                policy_data,
+                |m| crate::model::losses::shift_agreement(m, &z, c),
+            )?);
             // One set per representation: a rerun of this one (a resume) replaces its own.
             self.state
                 .map_transfer
@@ -787,50 +792,6 @@ impl Experiment {
             ood: encoded,
             in_dist,
         })
-    }
-
-    /// The learned and translation maps of `ood` carried into the policy theme by every
-    /// alignment (whichever the policies use, so the report shows what each changes), and the
-    /// used one again with its shifts projected when `representation.subspace` asks for it:
-    /// their agreement with the real shifts of `z` (the policy data's embeddings) out of `c`.
-    fn carried_transfer(
-        &self,
-        ood: &RepresentationModel,
-        ood_cache: &EmbeddingCache,
-        policy_data: &Dataset,
-        z: &Tensor,
-        c: usize,
-    ) -> Result<Vec<(String, Vec<crate::model::losses::ShiftAgreement>)>> {
-        let mut out = Vec::new();
-        let rep = &self.cfg.representation;
-        let projected = rep.subspace.map(|share| (rep.align, share));
-        if let Some(t) = ood.translation() {
-            for align in MapAlignment::CARRIED {
-                let suffix = align.transfer_suffix().unwrap_or_default();
-                let share = projected.filter(|&(a, _)| a == align).map(|(_, s)| s);
-                for subspace in std::iter::once(None).chain(share.map(Some)) {
-                    let target = setups::camera_moments(
-                        ood_cache,
-                        policy_data,
-                        POLICY_CAMERA,
-                        align,
-                        subspace,
-                    )?;
-                    let maps: [(&str, &dyn crate::model::EmbeddingMap); 2] =
-                        [("learned", ood), ("translation", t)];
-                    for (name, inner) in maps {
-                        if let Some(a) = setups::carried(inner, ood, target.as_ref())? {
-                            let tail = if subspace.is_some() { "-subspace" } else { "" };
-                            out.push((
-                                format!("{name}-{suffix}{tail}"),
-                                crate::model::losses::shift_agreement(&a, z, c),
-                            ));
-                        }
-                    }
-                }
-            }
-        }
-        Ok(out)
     }
 
     /// One setup of one seed: its policy at every DAgger iteration, each evaluated; the
@@ -1099,6 +1060,193 @@ pub fn train_representation_stage<'a>(
     Ok(model)
 }
 
+/// The learned and translation maps of `ood` carried into the policy theme by every
+/// alignment (whichever the policies use, so the report shows what each changes), and the
+/// used one again with its shifts projected when `representation.subspace` asks for it, each
+/// measured by `measure` (the policy data's embeddings out of the center camera, in a run).
+/// The target moments come from `policy_data`'s center camera, encoded in `ood_cache`.
+fn carried_transfer<T>(
+    rep: &config::RepresentationSection,
+    (ood, ood_cache): (&RepresentationModel, &EmbeddingCache),
+    policy_data: &Dataset,
+    measure: impl Fn(&dyn crate::model::EmbeddingMap) -> T,
+) -> Result<Vec<(String, T)>> {
+    let mut out = Vec::new();
+    let projected = rep.subspace.map(|share| (rep.align, share));
+    if let Some(t) = ood.translation() {
+        for align in MapAlignment::CARRIED {
+            let suffix = align.transfer_suffix().unwrap_or_default();
+            let share = projected.filter(|&(a, _)| a == align).map(|(_, s)| s);
+            for subspace in std::iter::once(None).chain(share.map(Some)) {
+                let target =
+                    setups::camera_moments(ood_cache, policy_data, POLICY_CAMERA, align, subspace)?;
+                let maps: [(&str, &dyn crate::model::EmbeddingMap); 2] =
+                    [("learned", ood), ("translation", t)];
+                for (name, inner) in maps {
+                    if let Some(a) = setups::carried(inner, ood, target.as_ref())? {
+                        let tail = if subspace.is_some() { "-subspace" } else { "" };
+                        out.push((format!("{name}-{suffix}{tail}"), measure(&a)));
+                    }
+                }
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// How a representation's maps out of the center camera carry into another dataset
+/// ([`measure_map_transfer`]): every map the run measures, on the whole target and on each of
+/// its routes.
+pub struct MapTransferMeasure {
+    pub cameras: Vec<String>,
+    /// Map name (`learned`, `translation`, `learned-aligned`, …) → agreement per camera but
+    /// the center, on every target sample.
+    pub whole: MapAgreements,
+    /// Route → its sample count and the same agreements on its samples alone (the carried
+    /// maps' target moments still from the whole target, as a run places them).
+    pub by_route: Vec<(u64, usize, MapAgreements)>,
+    /// Per camera but the center, in the order of `cameras`: how the two themes place it.
+    pub geometry: Vec<ShiftGeometry>,
+    /// The center camera's per-dimension spread, target over source, averaged over dimensions.
+    pub spread_ratio: f64,
+}
+
+/// Each map's name with its agreement per camera.
+pub type MapAgreements = Vec<(String, Vec<crate::model::losses::ShiftAgreement>)>;
+
+/// How far one camera's embeddings lie from the center camera's in the source and in the
+/// target, and how much the center-moments alignment stretches the source's shift: whether
+/// carrying by the center camera's spread gives the target's shifts their length.
+#[derive(Clone, Copy, Debug)]
+pub struct ShiftGeometry {
+    /// Mean ‖Z_j − Z_c‖ over the source's samples.
+    pub shift_source: f64,
+    /// The same over the target's.
+    pub shift_target: f64,
+    /// The source's mean shift, each dimension scaled by the target's center-camera spread
+    /// over the source's (as `center-moments` carries it), its length over the unscaled one.
+    pub moments_stretch: f64,
+}
+
+/// The maps of the representation saved at `model_path` (trained on `source`, whose
+/// embeddings give the translation map and the representation theme's moments, as a run
+/// loads it) measured on `target`'s embeddings, as the run's report measures them on the
+/// policy theme: raw and carried by each alignment of `cfg.representation`.
+pub fn measure_map_transfer(
+    cfg: &ExperimentConfig,
+    model_path: &std::path::Path,
+    source: &Dataset,
+    target: &Dataset,
+    device: tch::Device,
+) -> Result<MapTransferMeasure> {
+    let (ss, ts) = (source.spec(), target.spec());
+    if ss.camera_names != ts.camera_names || (ss.width, ss.height) != (ts.width, ts.height) {
+        return Err(LearnerError::Config(format!(
+            "the source's cameras {:?} at {}x{} are not the target's {:?} at {}x{}",
+            ss.camera_names, ss.width, ss.height, ts.camera_names, ts.width, ts.height
+        )));
+    }
+    let c = ts.camera_index(POLICY_CAMERA).ok_or_else(|| {
+        LearnerError::NotFound(format!("camera {POLICY_CAMERA:?} in the target dataset"))
+    })?;
+    let mut model = RepresentationModel::new(&cfg.model, ts.n_cams(), device)?;
+    model.load(model_path)?;
+    train::fit_translation_on(&mut model, source, None)?;
+    let all: Vec<usize> = (0..target.len()).collect();
+    let cache = EmbeddingCache::compute(&model, target, &all, 256, true)?;
+    let z = cache.z.to_device(device);
+    let mut routes: BTreeMap<u64, Vec<i64>> = BTreeMap::new();
+    for (i, m) in target.metas().enumerate() {
+        routes.entry(m.route).or_default().push(i as i64);
+    }
+    let z_routes: Vec<(u64, usize, Tensor)> = routes
+        .into_iter()
+        .map(|(r, idx)| {
+            let n = idx.len();
+            let idx = Tensor::from_slice(&idx).to_device(z.device());
+            (r, n, z.index_select(0, &idx))
+        })
+        .collect();
+    let measure = |m: &dyn crate::model::EmbeddingMap| {
+        let whole = crate::model::losses::shift_agreement(m, &z, c);
+        let parts: Vec<_> = z_routes
+            .iter()
+            .map(|(_, _, zr)| crate::model::losses::shift_agreement(m, zr, c))
+            .collect();
+        (whole, parts)
+    };
+    let src_all: Vec<usize> = (0..source.len()).collect();
+    let zs = EmbeddingCache::compute(&model, source, &src_all, 256, true)?
+        .z
+        .to_device(device);
+    let (geometry, spread_ratio) = shift_geometry(&zs, &z, c);
+    let mut measured = vec![("learned".to_string(), measure(&model))];
+    if let Some(t) = model.translation() {
+        measured.push(("translation".to_string(), measure(t)));
+    }
+    measured.extend(carried_transfer(
+        &cfg.representation,
+        (&model, &cache),
+        target,
+        measure,
+    )?);
+    let by_route = z_routes
+        .iter()
+        .enumerate()
+        .map(|(k, (r, n, _))| {
+            let maps = measured
+                .iter()
+                .map(|(name, (_, parts))| (name.clone(), parts[k].clone()))
+                .collect();
+            (*r, *n, maps)
+        })
+        .collect();
+    Ok(MapTransferMeasure {
+        cameras: ts
+            .camera_names
+            .iter()
+            .enumerate()
+            .filter(|&(j, _)| j != c)
+            .map(|(_, n)| n.clone())
+            .collect(),
+        whole: measured.into_iter().map(|(n, (w, _))| (n, w)).collect(),
+        by_route,
+        geometry,
+        spread_ratio,
+    })
+}
+
+/// [`ShiftGeometry`] of every camera but `c` between the embeddings `zs` (source) and `zt`
+/// (target), `[N, n, D]` each, and the center camera's mean spread ratio.
+fn shift_geometry(zs: &Tensor, zt: &Tensor, c: usize) -> (Vec<ShiftGeometry>, f64) {
+    tch::no_grad(|| {
+        let std = |z: &Tensor| z.select(1, c as i64).std_dim(0, false, false);
+        let scale = std(zt) / std(zs).clamp_min(1e-12);
+        let spread_ratio = scale.mean(tch::Kind::Float).double_value(&[]);
+        let mean_norm = |t: &Tensor| {
+            t.norm_scalaropt_dim(2, [1i64].as_slice(), false)
+                .mean(tch::Kind::Float)
+                .double_value(&[])
+        };
+        let n = zs.size()[1] as usize;
+        let geometry = (0..n)
+            .filter(|&j| j != c)
+            .map(|j| {
+                let shift = |z: &Tensor| z.select(1, j as i64) - z.select(1, c as i64);
+                let (ss, st) = (shift(zs), shift(zt));
+                let mean_shift = ss.mean_dim(0, false, tch::Kind::Float);
+                let stretched = (&mean_shift * &scale).norm().double_value(&[]);
+                ShiftGeometry {
+                    shift_source: mean_norm(&ss),
+                    shift_target: mean_norm(&st),
+                    moments_stretch: stretched / mean_shift.norm().double_value(&[]).max(1e-12),
+                }
+            })
+            .collect();
+        (geometry, spread_ratio)
+    })
+}
+
 /// Logs what a fit of `what` to the frozen encoder did (validation shift ratio per camera,
 /// before → after) and writes its report to `file`.
 fn record_map_fit(
@@ -1233,5 +1381,139 @@ mod tests {
         assert_eq!(beta(dagger_mixture(0.5, 1)), 0.5);
         assert_eq!(beta(dagger_mixture(0.5, 3)), 0.125);
         assert_eq!(beta(dagger_mixture(0.0, 2)), 0.0);
+    }
+
+    /// The fixture's scenes, re-coloured, stored as two episodes of routes 9 and 7.
+    fn two_route_target(dir: &std::path::Path, per_route: usize) -> Dataset {
+        use rand::SeedableRng;
+        let spec = DatasetSpec {
+            camera_names: vec!["left".into(), "center".into(), "right".into()],
+            height: crate::data::fixture::H as u32,
+            width: crate::data::fixture::W as u32,
+            n_actions: 1,
+            family: Some("ground".into()),
+        };
+        let mut ds = Dataset::open_or_create(dir, &spec).unwrap();
+        ds.register_sim(&crate::data::dataset::tests::sim_info(
+            "fx",
+            &["left", "center", "right"],
+            &[0.05, 0.0, -0.05],
+        ))
+        .unwrap();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        for route in [9u64, 7] {
+            for k in 0..per_route {
+                let (mut images, a) = crate::data::fixture::scene(&mut rng);
+                images.iter_mut().for_each(|v| *v = 255 - *v / 2);
+                let mut meta = crate::data::dataset::tests::meta("fx", k as u64);
+                meta.route = route;
+                meta.theme = "night".into();
+                ds.append(Sample {
+                    images,
+                    expert_action: vec![a],
+                    meta,
+                })
+                .unwrap();
+            }
+            ds.commit().unwrap();
+        }
+        ds
+    }
+
+    /// `dataset transfer` measures what a run measures: the maps' agreement on the whole
+    /// target and on each route's samples alone, and where source and target are the same
+    /// data, the same shifts and no stretch.
+    #[test]
+    fn map_transfer_measures_the_whole_target_and_each_route() {
+        use crate::data::fixture;
+        let _guard = fixture::torch_lock();
+        let dir = tempfile::tempdir().unwrap();
+        let source = fixture::dataset(&dir.path().join("src"), 48, 1);
+        let target = two_route_target(&dir.path().join("dst"), 12);
+        let mut cfg = ExperimentConfig::default();
+        cfg.model = fixture::test_model_cfg();
+        cfg.representation.align = MapAlignment::CenterMoments;
+        let device = tch::Device::Cpu;
+        let mut model = train::init_representation(&cfg.model, 0, &source, device).unwrap();
+        let path = dir.path().join("rep.ot");
+        model.save(&path).unwrap();
+
+        let m = measure_map_transfer(&cfg, &path, &source, &target, device).unwrap();
+        assert_eq!(m.cameras, ["left", "right"]);
+        let names: Vec<&str> = m.whole.iter().map(|(n, _)| n.as_str()).collect();
+        for expected in [
+            "learned",
+            "translation",
+            "learned-aligned",
+            "translation-aligned",
+        ] {
+            assert!(names.contains(&expected), "{names:?}");
+        }
+        let routes: Vec<(u64, usize)> = m.by_route.iter().map(|(r, n, _)| (*r, *n)).collect();
+        assert_eq!(routes, [(7, 12), (9, 12)]);
+
+        // The same figures computed here, from the model as a run loads it.
+        train::fit_translation_on(&mut model, &source, None).unwrap();
+        let all: Vec<usize> = (0..target.len()).collect();
+        let z = EmbeddingCache::compute(&model, &target, &all, 256, true)
+            .unwrap()
+            .z;
+        // The fresh maps predict no change: the translation map is the one with figures.
+        let learned = crate::model::losses::shift_agreement(&model, &z, 1);
+        assert_eq!(m.whole[0].1, learned);
+        let t = model.translation().unwrap();
+        let translation = crate::model::losses::shift_agreement(t, &z, 1);
+        assert_eq!(m.whole[1].1, translation);
+        let route7: Vec<i64> = target
+            .metas()
+            .enumerate()
+            .filter(|(_, meta)| meta.route == 7)
+            .map(|(i, _)| i as i64)
+            .collect();
+        let z7 = z.index_select(0, &Tensor::from_slice(&route7));
+        let translation7 = crate::model::losses::shift_agreement(t, &z7, 1);
+        assert_eq!(m.by_route[0].2[1].1, translation7);
+        assert_ne!(
+            translation7, translation,
+            "a route alone is not the whole target"
+        );
+
+        let same = measure_map_transfer(&cfg, &path, &source, &source, device).unwrap();
+        assert!(
+            (same.spread_ratio - 1.0).abs() < 1e-5,
+            "{}",
+            same.spread_ratio
+        );
+        for g in &same.geometry {
+            assert!((g.shift_source - g.shift_target).abs() < 1e-5, "{g:?}");
+            assert!((g.moments_stretch - 1.0).abs() < 1e-5, "{g:?}");
+        }
+    }
+
+    /// The stretch is the source's mean shift scaled by the target's spread over the source's,
+    /// per dimension.
+    #[test]
+    fn shift_geometry_scales_the_mean_shift_by_the_spread_ratio() {
+        // Source: center camera (index 1) at ±1 in both dimensions, camera 0 shifted by (3, 4).
+        let center = [[1f32, 1.], [-1., -1.], [1., -1.], [-1., 1.]];
+        let build = |scale: [f32; 2], shift: [f32; 2]| {
+            let mut z = Vec::new();
+            for c in center {
+                let zc = [c[0] * scale[0], c[1] * scale[1]];
+                z.extend_from_slice(&[zc[0] + shift[0], zc[1] + shift[1]]);
+                z.extend_from_slice(&zc);
+            }
+            Tensor::from_slice(&z).view([4, 2, 2])
+        };
+        let zs = build([1., 1.], [3., 4.]);
+        // Target: spread ×3 in the first dimension only, shifts half as long.
+        let zt = build([3., 1.], [1.5, 2.]);
+        let (geometry, spread) = shift_geometry(&zs, &zt, 1);
+        assert!((spread - 2.0).abs() < 1e-5, "{spread}");
+        let g = geometry[0];
+        assert!((g.shift_source - 5.0).abs() < 1e-5, "{g:?}");
+        assert!((g.shift_target - 2.5).abs() < 1e-5, "{g:?}");
+        let stretched = (9f64 * 9. + 16.).sqrt() / 5.0;
+        assert!((g.moments_stretch - stretched).abs() < 1e-5, "{g:?}");
     }
 }
