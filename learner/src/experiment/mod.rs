@@ -1430,8 +1430,10 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let source = fixture::dataset(&dir.path().join("src"), 48, 1);
         let target = two_route_target(&dir.path().join("dst"), 12);
-        let mut cfg = ExperimentConfig::default();
-        cfg.model = fixture::test_model_cfg();
+        let mut cfg = ExperimentConfig {
+            model: fixture::test_model_cfg(),
+            ..Default::default()
+        };
         cfg.representation.align = MapAlignment::CenterMoments;
         let device = tch::Device::Cpu;
         let mut model = train::init_representation(&cfg.model, 0, &source, device).unwrap();

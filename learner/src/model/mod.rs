@@ -756,6 +756,24 @@ pub struct EmbeddingMoments {
     /// these embeddings' variance ([`Self::with_subspace`]): where an [`AlignedMap`] into this
     /// theme keeps its predicted shifts.
     pub subspace: Option<Tensor>,
+    /// How an [`AlignedMap`] into this theme gives the carried shift its length.
+    pub length: ShiftLength,
+}
+
+/// Where the length of a carried shift comes from ([`AlignedMap`]). A theme's per-dimension
+/// spread over a dataset measures how varied its scenes are as much as how far its cameras
+/// stand apart, and which of the two it measures changes with the routes a dataset holds.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum ShiftLength {
+    /// Scaled per dimension by the target's spread over the source's (`center-moments`).
+    #[default]
+    Spread,
+    /// As the map predicts it at the source's mean: the embedding moved by the difference of
+    /// the means alone (`center-mean`).
+    AtSourceMean,
+    /// The spread-carried shift's direction, with the length of the shift the map predicts
+    /// applied where the target embedding lies, unmoved (`center-direction`).
+    InPlace,
 }
 
 /// The leading principal directions of `z` (`[N, D]`) holding at least `share` of its
@@ -809,6 +827,7 @@ impl EmbeddingMoments {
             covariance: None,
             motion: None,
             subspace: None,
+            length: ShiftLength::Spread,
         })
     }
 
@@ -861,7 +880,8 @@ impl EmbeddingMoments {
 ///   dimension, and the shift the map predicts there is added to the embedding as it is, scaled
 ///   by `motion_t / motion_s`: its direction from the source's frame, its length by how far the
 ///   target theme's embeddings move per step of motion against the source theme's;
-/// - neither: per dimension both ways.
+/// - its [`ShiftLength`]: how long the carried shift is;
+/// - none of these: per dimension both ways.
 pub struct AlignedMap<'a> {
     pub inner: &'a dyn EmbeddingMap,
     pub source: &'a EmbeddingMoments,
@@ -878,13 +898,25 @@ impl AlignedMap<'_> {
             let p = self.inner.map(&((z - &mt).matmul(&there) + &ms), from, to);
             return (p - ms).matmul(&back) + mt;
         }
+        if self.target.length == ShiftLength::AtSourceMean {
+            let at_source = z - &mt + &ms;
+            return self.inner.map(&at_source, from, to) - ms + mt;
+        }
         let (ss, st) = (self.source.std.to_device(d), self.target.std.to_device(d));
         let at_source = (z - &mt) / &st * &ss + &ms;
         let p = self.inner.map(&at_source, from, to);
         if let (Some(source), Some(target)) = (self.source.motion, self.target.motion) {
             return z + (p - at_source) * (target / source.max(1e-12));
         }
-        (p - ms) / ss * st + mt
+        let carried = (p - ms) / ss * st + mt;
+        if self.target.length == ShiftLength::InPlace {
+            let norm = |t: &Tensor| t.norm_scalaropt_dim(2, [-1i64].as_slice(), true);
+            let shift = &carried - z;
+            let own = norm(&(self.inner.map(z, from, to) - z));
+            // An unmoved carried shift has no direction to give a length to.
+            return z + &shift * own / norm(&shift).clamp_min(1e-12);
+        }
+        carried
     }
 }
 
@@ -1443,6 +1475,49 @@ mod tests {
         };
         let want = Tensor::from_slice(&[13f32, 3.]).view([1, 2]);
         assert!(moved.map(&z, 1, 2).allclose(&want, 1e-5, 1e-5, false));
+        // By the mean alone: the translation's shift (1, 1) as fitted, whatever the spreads.
+        let mean_only = EmbeddingMoments {
+            length: ShiftLength::AtSourceMean,
+            ..EmbeddingMoments::fit(&tgt)
+        };
+        let by_mean = AlignedMap {
+            inner: &t,
+            source: &ms,
+            target: &mean_only,
+        };
+        let want = Tensor::from_slice(&[11f32, 1.]).view([1, 2]);
+        assert!(by_mean.map(&z, 1, 2).allclose(&want, 1e-5, 1e-5, false));
+        // A map that depends on where it acts is evaluated at the source's mean: M(z) = 2z,
+        // at z − μ_t + μ_s = (1, 1) predicts a shift of (1, 1), added to z.
+        struct Double;
+        impl EmbeddingMap for Double {
+            fn map(&self, z: &Tensor, _: usize, _: usize) -> Tensor {
+                z * 2.0
+            }
+        }
+        let doubled = AlignedMap {
+            inner: &Double,
+            source: &ms,
+            target: &mean_only,
+        };
+        assert!(doubled.map(&z, 1, 2).allclose(&want, 1e-5, 1e-5, false));
+        // In place: the spread-carried shift's direction, (2, 0.5) as above, with the length
+        // of the shift the map predicts at z itself: √2 for the translation, 10 for M(z) = 2z.
+        let in_place = EmbeddingMoments {
+            length: ShiftLength::InPlace,
+            ..EmbeddingMoments::fit(&tgt)
+        };
+        let unit = [2f32 / 4.25f32.sqrt(), 0.5 / 4.25f32.sqrt()];
+        for (inner, length) in [(&t as &dyn EmbeddingMap, 2f32.sqrt()), (&Double, 10.0)] {
+            let a = AlignedMap {
+                inner,
+                source: &ms,
+                target: &in_place,
+            };
+            let want =
+                Tensor::from_slice(&[10.0 + unit[0] * length, unit[1] * length]).view([1, 2]);
+            assert!(a.map(&z, 1, 2).allclose(&want, 1e-5, 1e-5, false));
+        }
         // Equal moments: the map itself.
         let same = AlignedMap {
             inner: &t,

@@ -284,39 +284,7 @@ fn method_departures(md: &mut String, c: &crate::experiment::config::ExperimentC
         );
     }
     let featured = feature_maps_departure(md, c);
-    match c.representation.align {
-        crate::experiment::config::MapAlignment::None => {}
-        crate::experiment::config::MapAlignment::CenterMoments => {
-            let _ = writeln!(
-                md,
-                "Not in the paper: the maps fitted in the representation's theme (learned and translation) were applied to the \
-                 policy theme's embeddings through its center camera's embedding moments (`representation.align = \"center-moments\"`): \
-                 standardised with the policy theme's per-dimension mean and spread, placed at the representation theme's, mapped, \
-                 and brought back. Only the center camera of the policy theme is used.\n"
-            );
-        }
-        crate::experiment::config::MapAlignment::CenterCovariance => {
-            let _ = writeln!(
-                md,
-                "Not in the paper: the maps fitted in the representation's theme (learned and translation) were applied to the \
-                 policy theme's embeddings through its center camera's embedding covariance (`representation.align = \"center-covariance\"`, \
-                 CORAL): whitened with the policy theme's mean and covariance, coloured with the representation theme's, mapped, \
-                 and brought back (covariances shrunk by {} towards their mean eigenvalue). Only the center camera of the policy \
-                 theme is used.\n",
-                crate::model::COVARIANCE_SHRINKAGE
-            );
-        }
-        crate::experiment::config::MapAlignment::CenterMotion => {
-            let _ = writeln!(
-                md,
-                "Not in the paper: the maps fitted in the representation's theme (learned and translation) were applied to the \
-                 policy theme's embeddings placed at the representation theme's center-camera moments, and the shift they predict \
-                 there was added with its length scaled by how far the center camera's embedding moves per step of motion in the \
-                 policy theme against the representation theme (`representation.align = \"center-motion\"`). Only the center \
-                 camera of the policy theme is used.\n"
-            );
-        }
-    }
+    alignment_departure(md, c);
     colour_jitter_departure(md, c);
     if let Some(share) = c.representation.subspace {
         let _ = writeln!(
@@ -342,6 +310,62 @@ fn method_departures(md: &mut String, c: &crate::experiment::config::ExperimentC
              center-camera images (L_rc alone, weighted {w}; `representation.policy_theme_rc`), so that their encoder had \
              seen the scenes the maps are carried into. The policy theme's side cameras were not used.\n"
         );
+    }
+}
+
+/// How the report says the fitted maps were carried into the policy theme (`representation.align`).
+fn alignment_departure(md: &mut String, c: &crate::experiment::config::ExperimentConfig) {
+    match c.representation.align {
+        crate::experiment::config::MapAlignment::None => {}
+        crate::experiment::config::MapAlignment::CenterMoments => {
+            let _ = writeln!(
+                md,
+                "Not in the paper: the maps fitted in the representation's theme (learned and translation) were applied to the \
+                 policy theme's embeddings through its center camera's embedding moments (`representation.align = \"center-moments\"`): \
+                 standardised with the policy theme's per-dimension mean and spread, placed at the representation theme's, mapped, \
+                 and brought back. Only the center camera of the policy theme is used.\n"
+            );
+        }
+        crate::experiment::config::MapAlignment::CenterCovariance => {
+            let _ = writeln!(
+                md,
+                "Not in the paper: the maps fitted in the representation's theme (learned and translation) were applied to the \
+                 policy theme's embeddings through its center camera's embedding covariance (`representation.align = \"center-covariance\"`, \
+                 CORAL): whitened with the policy theme's mean and covariance, coloured with the representation theme's, mapped, \
+                 and brought back (covariances shrunk by {} towards their mean eigenvalue). Only the center camera of the policy \
+                 theme is used.\n",
+                crate::model::COVARIANCE_SHRINKAGE
+            );
+        }
+        crate::experiment::config::MapAlignment::CenterMean => {
+            let _ = writeln!(
+                md,
+                "Not in the paper: the maps fitted in the representation's theme (learned and translation) were applied to the \
+                 policy theme's embeddings moved by the difference of the two themes' center-camera means, and the shift they \
+                 predict there was added as it is (`representation.align = \"center-mean\"`): the spreads are not used. Only \
+                 the center camera of the policy theme is used.\n"
+            );
+        }
+        crate::experiment::config::MapAlignment::CenterDirection => {
+            let _ = writeln!(
+                md,
+                "Not in the paper: the maps fitted in the representation's theme (learned and translation) were applied to the \
+                 policy theme's embeddings through its center camera's embedding moments, as `center-moments` does, and each \
+                 carried shift was given the length of the shift the map predicts where the policy theme's embedding lies \
+                 (`representation.align = \"center-direction\"`): the spreads' ratio measures how varied each theme's scenes \
+                 are as much as how far its cameras stand apart. Only the center camera of the policy theme is used.\n"
+            );
+        }
+        crate::experiment::config::MapAlignment::CenterMotion => {
+            let _ = writeln!(
+                md,
+                "Not in the paper: the maps fitted in the representation's theme (learned and translation) were applied to the \
+                 policy theme's embeddings placed at the representation theme's center-camera moments, and the shift they predict \
+                 there was added with its length scaled by how far the center camera's embedding moves per step of motion in the \
+                 policy theme against the representation theme (`representation.align = \"center-motion\"`). Only the center \
+                 camera of the policy theme is used.\n"
+            );
+        }
     }
 }
 
@@ -401,6 +425,12 @@ fn map_transfer_lines(md: &mut String, results: &Results, family: Family) {
             MapAlignment::CenterCovariance => "embedding covariance (whitening and colouring)",
             MapAlignment::CenterMotion => {
                 "embedding moments, the shift's length scaled by the motion yardstick"
+            }
+            MapAlignment::CenterMean => {
+                "embedding mean (the shift's length as the map predicts it)"
+            }
+            MapAlignment::CenterDirection => {
+                "embedding moments, the shift's length that of the map where the embedding lies"
             }
             MapAlignment::CenterMoments | MapAlignment::None => "embedding moments",
         };

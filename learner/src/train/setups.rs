@@ -285,14 +285,22 @@ pub enum MapAlignment {
     /// Placed by the center camera's moments, the shift's length scaled by the center camera's
     /// motion yardstick ([`motion_yardstick`]) in the two themes.
     CenterMotion,
+    /// Moved by the center camera's mean alone, the shift the map predicts at the source's
+    /// mean kept as it is: the spreads are not used.
+    CenterMean,
+    /// The shift's direction as `center-moments` carries it, its length that of the shift
+    /// the map predicts where the policy theme's embedding lies.
+    CenterDirection,
 }
 
 impl MapAlignment {
     /// The alignments every out-of-distribution run measures, whichever its policies use.
-    pub const CARRIED: [Self; 3] = [
+    pub const CARRIED: [Self; 5] = [
         Self::CenterMoments,
         Self::CenterCovariance,
         Self::CenterMotion,
+        Self::CenterMean,
+        Self::CenterDirection,
     ];
 
     /// The name in a config (`representation.align`).
@@ -302,6 +310,8 @@ impl MapAlignment {
             Self::CenterMoments => "center-moments",
             Self::CenterCovariance => "center-covariance",
             Self::CenterMotion => "center-motion",
+            Self::CenterMean => "center-mean",
+            Self::CenterDirection => "center-direction",
         }
     }
 
@@ -314,6 +324,8 @@ impl MapAlignment {
             Self::CenterMoments => Some("aligned"),
             Self::CenterCovariance => Some("covariance"),
             Self::CenterMotion => Some("motion"),
+            Self::CenterMean => Some("mean"),
+            Self::CenterDirection => Some("direction"),
         }
     }
 }
@@ -386,6 +398,14 @@ pub fn camera_moments(
         MapAlignment::None => None,
         MapAlignment::CenterMoments => Some(EmbeddingMoments::fit(&z)),
         MapAlignment::CenterCovariance => Some(EmbeddingMoments::fit_with_covariance(&z)),
+        MapAlignment::CenterMean => Some(EmbeddingMoments {
+            length: crate::model::ShiftLength::AtSourceMean,
+            ..EmbeddingMoments::fit(&z)
+        }),
+        MapAlignment::CenterDirection => Some(EmbeddingMoments {
+            length: crate::model::ShiftLength::InPlace,
+            ..EmbeddingMoments::fit(&z)
+        }),
         MapAlignment::CenterMotion => {
             let mut m = EmbeddingMoments::fit(&z);
             m.motion = Some(motion_yardstick(cache, dataset, c).ok_or_else(|| {
@@ -763,6 +783,7 @@ mod tests {
             covariance: None,
             motion: None,
             subspace: None,
+            length: crate::model::ShiftLength::Spread,
         };
         // The learned maps start as the identity, which any alignment leaves as it is: move
         // them off it first.
