@@ -66,6 +66,11 @@ pub struct SideAnswer {
     /// Per camera: mean of π(z_c + P d) − π(z_c), with d = z_j − z_c the real shift and P the
     /// projection on the predicted shift's direction.
     pub along: Vec<Vec<f64>>,
+    /// Per camera: mean of π(z_c + (I − P) d) − π(z_c), the answer to what of the real shift
+    /// lies across the predicted one: where along is right and the real camera's answer is
+    /// not, this is what takes it away. Empty in results written before it was measured.
+    #[serde(default)]
+    pub across: Vec<Vec<f64>>,
 }
 
 impl SideAnswer {
@@ -82,7 +87,8 @@ impl SideAnswer {
             let d = (act(x) - &at_center).mean_dim(0i64, false, Kind::Double);
             (0..n_act).map(|k| d.double_value(&[k as i64])).collect()
         };
-        let (mut predicted, mut along) = (
+        let (mut predicted, mut along, mut across) = (
+            vec![vec![0.0; n_act]; n_cams],
             vec![vec![0.0; n_act]; n_cams],
             vec![vec![0.0; n_act]; n_cams],
         );
@@ -96,10 +102,16 @@ impl SideAnswer {
                     .norm_scalaropt_dim(2, [1i64].as_slice(), true)
                     .clamp_min(1e-12);
             let length = (&real * &unit).sum_dim_intlist([1i64].as_slice(), true, Kind::Float);
+            let projected = length * unit;
             predicted[j] = mean_change(&p);
-            along[j] = mean_change(&(&zc + length * unit));
+            along[j] = mean_change(&(&zc + &projected));
+            across[j] = mean_change(&(&zc + &real - projected));
         }
-        SideAnswer { predicted, along }
+        SideAnswer {
+            predicted,
+            along,
+            across,
+        }
     }
 }
 
@@ -375,7 +387,7 @@ mod tests {
 
     /// With a linear head the answers are its weights times the shifts: a predicted shift twice
     /// the real one's length is answered twice as much as the real shift along it, and a real
-    /// shift perpendicular to the predicted one gets nothing along it.
+    /// shift perpendicular to the predicted one gets nothing along it and all of it across.
     #[test]
     fn side_answer_takes_the_real_shift_along_the_predicted_one() {
         let _g = crate::data::fixture::torch_lock();
@@ -401,9 +413,15 @@ mod tests {
         assert!(close(a.along[0][0], w(0)), "{a:?}");
         assert!(close(a.predicted[2][0], 0.5 * w(2)), "{a:?}");
         assert!(close(a.along[2][0], 0.0), "{a:?}");
+        assert!(close(a.across[0][0], 0.0), "{a:?}");
+        assert!(close(a.across[2][0], w(1)), "{a:?}");
         assert_eq!(
-            (a.predicted[1].clone(), a.along[1].clone()),
-            (vec![0.0], vec![0.0])
+            (
+                a.predicted[1].clone(),
+                a.along[1].clone(),
+                a.across[1].clone()
+            ),
+            (vec![0.0], vec![0.0], vec![0.0])
         );
     }
 

@@ -768,17 +768,22 @@ fn side_answer_table(
         md,
         "\nThe same frames through each setup's own rows for the other cameras (the maps' predictions from the center camera's embedding; \
          the real embeddings for all-cameras): \"predicted\" is the policy's mean change of action on them, what its labels taught it; \
-         \"along\" is its change when the center embedding is moved by the real camera's shift projected on the predicted shift's direction. \
+         \"along\" is its change when the center embedding is moved by the real camera's shift projected on the predicted shift's direction, \
+         \"across\" by what of the real shift is left (the real camera's own answer is in the table above). \
          A policy answering its predicted rows with the declared correction and the real camera with less learned its labels; \
          its maps' shift is not the real one.\n"
     );
     let _ = write!(md, "| setup | iteration | seeds |");
     for &c in cams {
-        let _ = write!(md, " predicted {0} | real {0} along it |", names[c]);
+        let _ = write!(
+            md,
+            " predicted {0} | real {0} along it | real {0} across it |",
+            names[c]
+        );
     }
     let _ = write!(md, "\n|---|---|---|");
     for _ in cams {
-        let _ = write!(md, "---|---|");
+        let _ = write!(md, "---|---|---|");
     }
     let _ = writeln!(md);
     for (it, setup) in agg.iter().map(|a| (a.iteration, a.setup.as_str())) {
@@ -793,9 +798,14 @@ fn side_answer_table(
         let mean = |f: &dyn Fn(&SideAnswer) -> &[f64]| elementwise_mean(&group, f);
         let _ = write!(md, "| {setup} | {it} | {} |", group.len());
         for &c in cams {
+            let across = if group.iter().all(|s| s.across.len() > c) {
+                vector(&mean(&|s| &s.across[c]))
+            } else {
+                "–".to_string()
+            };
             let _ = write!(
                 md,
-                " {} | {} |",
+                " {} | {} | {across} |",
                 vector(&mean(&|s| &s.predicted[c])),
                 vector(&mean(&|s| &s.along[c]))
             );
