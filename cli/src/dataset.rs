@@ -39,7 +39,7 @@ pub enum DatasetCommand {
     /// (another theme, routes or simulator): the held-out shift ratio ‖M(Z_c) − Z_j‖² /
     /// ‖Z_c − Z_j‖² per camera of the learned and translation maps, raw and carried by each
     /// alignment, on the whole target and per route, as a run's report measures them on its
-    /// policy theme.
+    /// policy theme (the maps on the embeddings; not a feature-space warp).
     Transfer {
         /// The target dataset the maps are measured on.
         dir: std::path::PathBuf,

@@ -1131,7 +1131,8 @@ pub struct ShiftGeometry {
 /// The maps of the representation saved at `model_path` (trained on `source`, whose
 /// embeddings give the translation map and the representation theme's moments, as a run
 /// loads it) measured on `target`'s embeddings, as the run's report measures them on the
-/// policy theme: raw and carried by each alignment of `cfg.representation`.
+/// policy theme: raw and carried by each alignment of `cfg.representation`. The maps on the
+/// embeddings only: a feature-space warp (`map_space = "features"`) is not measured here.
 pub fn measure_map_transfer(
     cfg: &ExperimentConfig,
     model_path: &std::path::Path,
