@@ -164,6 +164,10 @@ fn assert_expert_row_and_open_loop(r: &serde_json::Value, run_dir: &Path, report
         "translation-covariance",
         "learned-motion",
         "translation-motion",
+        "learned-mean",
+        "translation-mean",
+        "learned-direction",
+        "translation-direction",
     ] {
         let got: Vec<&serde_json::Value> = transfer.iter().filter(|m| m["map"] == map).collect();
         assert_eq!(got.len(), 2, "{map}: {transfer:?}");
@@ -180,6 +184,51 @@ fn assert_expert_row_and_open_loop(r: &serde_json::Value, run_dir: &Path, report
     }
     assert!(report.contains("(shift ratio"), "{report}");
     assert!(report.contains("| expert |"), "{report}");
+}
+
+/// `equibridge dataset transfer` on the run's own data and representation prints, for the whole
+/// target, the map-transfer figures the run wrote to `results.json`.
+fn assert_transfer_reproduces_the_run(r: &serde_json::Value, run_dir: &Path) {
+    let path = |p: &str| run_dir.join(p).display().to_string();
+    let out = std::process::Command::new(bin())
+        .args(["dataset", "transfer", &path("data/ground-urban")])
+        .args(["--model", &path("models/rep-ground-rural-s0.ot")])
+        .args(["--source", &path("data/ground-rural")])
+        .args(["--config", &path("config.toml")])
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{text}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let whole: Vec<&str> = text
+        .lines()
+        .skip_while(|l| *l != "whole target")
+        .take_while(|l| !l.is_empty())
+        .collect();
+    let transfer = r["map_transfer"].as_array().unwrap();
+    for map in [
+        "learned",
+        "translation",
+        "learned-aligned",
+        "learned-direction",
+    ] {
+        let want: Vec<String> = transfer
+            .iter()
+            .filter(|m| m["map"] == map)
+            .map(|m| format!("{:.2}", m["ratio"].as_f64().unwrap()))
+            .collect();
+        let line = whole
+            .iter()
+            .find(|l| l.split_whitespace().next() == Some(map))
+            .unwrap_or_else(|| panic!("no {map} row in {text}"));
+        // Each camera's cell is "ratio (cos c, ×l)": four words.
+        let got: Vec<&str> = line.split_whitespace().skip(1).step_by(4).collect();
+        assert_eq!(got, want, "{map}: {text}");
+    }
+    assert!(text.contains("\nroute 1 ("), "{text}");
 }
 
 #[test]
@@ -317,6 +366,7 @@ fn run_over_processes_survives_a_killed_simulator_and_records_a_param_set() {
         );
     }
     assert!(fit["steps"].as_u64().unwrap() > 0, "{fit}");
+    assert_transfer_reproduces_the_run(&r, &run_dir);
     for png in [
         "cte_ground.png",
         "trajectory_ground.png",

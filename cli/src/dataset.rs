@@ -36,7 +36,7 @@ pub enum DatasetCommand {
         seed: u64,
     },
     /// How a saved representation's maps out of the center camera carry into another dataset
-    /// (another theme, routes or simulator): the held-out shift ratio ‖M(Z_c) − Z_j‖² /
+    /// (another theme, routes or simulator): the shift ratio ‖M(Z_c) − Z_j‖² /
     /// ‖Z_c − Z_j‖² per camera of the learned and translation maps, raw and carried by each
     /// alignment, on the whole target and per route, as a run's report measures them on its
     /// policy theme (the maps on the embeddings; not a feature-space warp).
@@ -132,6 +132,20 @@ pub fn run(op: DatasetCommand) -> Result<()> {
     }
 }
 
+/// The experiment config of `config` with `set` applied, its thread count in force, and its
+/// device.
+fn experiment_config(
+    config: Option<&std::path::Path>,
+    set: &[String],
+) -> Result<(learner::experiment::config::ExperimentConfig, tch::Device)> {
+    let cfg = learner::experiment::config::ExperimentConfig::load(config, set)?;
+    if cfg.threads > 0 {
+        tch::set_num_threads(cfg.threads);
+    }
+    let device = learner::model::device::resolve(cfg.device)?;
+    Ok((cfg, device))
+}
+
 fn representation_cmd(
     dir: &std::path::Path,
     config: Option<&std::path::Path>,
@@ -139,11 +153,7 @@ fn representation_cmd(
     out: &std::path::Path,
     seed: u64,
 ) -> Result<()> {
-    let cfg = learner::experiment::config::ExperimentConfig::load(config, set)?;
-    if cfg.threads > 0 {
-        tch::set_num_threads(cfg.threads);
-    }
-    let device = learner::model::device::resolve(cfg.device)?;
+    let (cfg, device) = experiment_config(config, set)?;
     let data = learner::Dataset::open(dir).with_context(|| format!("opening {}", dir.display()))?;
     let family: bridge::wire::Family = data
         .spec()
@@ -174,11 +184,7 @@ fn transfer_cmd(
     config: Option<&std::path::Path>,
     set: &[String],
 ) -> Result<()> {
-    let cfg = learner::experiment::config::ExperimentConfig::load(config, set)?;
-    if cfg.threads > 0 {
-        tch::set_num_threads(cfg.threads);
-    }
-    let device = learner::model::device::resolve(cfg.device)?;
+    let (cfg, device) = experiment_config(config, set)?;
     let open = |d: &std::path::Path| {
         learner::Dataset::open(d).with_context(|| format!("opening {}", d.display()))
     };
