@@ -18,6 +18,23 @@ const SETUPS: [&str; 6] = [
     "translation-map",
 ];
 
+/// Every map a run measures on the policy theme: learned and translation, as fitted and carried
+/// by each alignment.
+const TRANSFER_MAPS: [&str; 12] = [
+    "learned",
+    "translation",
+    "learned-aligned",
+    "translation-aligned",
+    "learned-covariance",
+    "translation-covariance",
+    "learned-motion",
+    "translation-motion",
+    "learned-mean",
+    "translation-mean",
+    "learned-direction",
+    "translation-direction",
+];
+
 fn tiny_config(dir: &Path, collect_steps: u32) -> std::path::PathBuf {
     let cfg = format!(
         r#"
@@ -155,20 +172,7 @@ fn assert_expert_row_and_open_loop(r: &serde_json::Value, run_dir: &Path, report
     // The rural maps, learned and translation, as fitted and aligned both ways, on the urban
     // data: both side cameras.
     let transfer = r["map_transfer"].as_array().unwrap();
-    for map in [
-        "learned",
-        "translation",
-        "learned-aligned",
-        "translation-aligned",
-        "learned-covariance",
-        "translation-covariance",
-        "learned-motion",
-        "translation-motion",
-        "learned-mean",
-        "translation-mean",
-        "learned-direction",
-        "translation-direction",
-    ] {
+    for map in TRANSFER_MAPS {
         let got: Vec<&serde_json::Value> = transfer.iter().filter(|m| m["map"] == map).collect();
         assert_eq!(got.len(), 2, "{map}: {transfer:?}");
         for m in got {
@@ -209,12 +213,7 @@ fn assert_transfer_reproduces_the_run(r: &serde_json::Value, run_dir: &Path) {
         .take_while(|l| !l.is_empty())
         .collect();
     let transfer = r["map_transfer"].as_array().unwrap();
-    for map in [
-        "learned",
-        "translation",
-        "learned-aligned",
-        "learned-direction",
-    ] {
+    for map in TRANSFER_MAPS {
         let want: Vec<String> = transfer
             .iter()
             .filter(|m| m["map"] == map)

@@ -1152,7 +1152,10 @@ pub fn measure_map_transfer(
     })?;
     let mut model = RepresentationModel::new(&cfg.model, ts.n_cams(), device)?;
     model.load(model_path)?;
-    train::fit_translation_on(&mut model, source, None)?;
+    // The source's embeddings serve twice: the translation map and moments, and the geometry.
+    let src_all: Vec<usize> = (0..source.len()).collect();
+    let src_cache = EmbeddingCache::compute(&model, source, &src_all, 256, true)?;
+    train::fit_translation_from(&mut model, &src_cache, source, c);
     let all: Vec<usize> = (0..target.len()).collect();
     let cache = EmbeddingCache::compute(&model, target, &all, 256, true)?;
     let z = cache.z.to_device(device);
@@ -1176,11 +1179,7 @@ pub fn measure_map_transfer(
             .collect();
         (whole, parts)
     };
-    let src_all: Vec<usize> = (0..source.len()).collect();
-    let zs = EmbeddingCache::compute(&model, source, &src_all, 256, true)?
-        .z
-        .to_device(device);
-    let (geometry, spread_ratio) = shift_geometry(&zs, &z, c);
+    let (geometry, spread_ratio) = shift_geometry(&src_cache.z.to_device(device), &z, c);
     let mut measured = vec![("learned".to_string(), measure(&model))];
     if let Some(t) = model.translation() {
         measured.push(("translation".to_string(), measure(t)));

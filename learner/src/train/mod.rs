@@ -585,9 +585,20 @@ pub fn fit_translation_on(
         None => (0..dataset.len()).collect(),
     };
     let cache = EmbeddingCache::compute(model, dataset, &all, 256, true)?;
-    model.fit_translation(&cache.z, c);
-    model.set_center_motion(setups::motion_yardstick(&cache, dataset, c));
+    fit_translation_from(model, &cache, dataset, c);
     Ok(())
+}
+
+/// [`fit_translation_on`] from embeddings `cache` of `dataset` already computed with `model`
+/// (`c`: the center camera).
+pub fn fit_translation_from(
+    model: &mut RepresentationModel,
+    cache: &EmbeddingCache,
+    dataset: &Dataset,
+    c: usize,
+) {
+    model.fit_translation(&cache.z, c);
+    model.set_center_motion(setups::motion_yardstick(cache, dataset, c));
 }
 
 /// A representation model as training starts it: weights drawn after `tch::manual_seed(seed)`,
