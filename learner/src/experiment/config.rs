@@ -168,6 +168,17 @@ pub struct RepresentationSection {
     pub policy_theme_rc: f64,
 }
 
+/// `[augment]`: the rows the setups add for the other cameras.
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq, Default)]
+#[serde(default, deny_unknown_fields)]
+pub struct AugmentSection {
+    /// Not in the paper: each other camera's row also comes part of the way there, for each
+    /// fraction α (in (0, 1)), its label moved by α of the camera's correction
+    /// (`train::setups::SetupConfig::shift_fractions`; empty, the default: the paper's rows
+    /// alone). Every setup with such rows gets them, the baselines and all-cameras included.
+    pub shift_fractions: Vec<f32>,
+}
+
 pub use crate::train::setups::{MapAlignment, MapSpace};
 
 /// `representation.map_space`: one space for every family (`"embedding"`, `"features"`) or one
@@ -301,6 +312,8 @@ pub struct ExperimentConfig {
     pub model: ModelConfig,
     pub representation: RepresentationSection,
     pub policy: TrainConfig,
+    /// How the setups' rows for the other cameras are laid out for the policy.
+    pub augment: AugmentSection,
     pub collect: RoutesConfig,
     pub eval: EvalConfig,
     pub dagger: DaggerConfig,
@@ -334,6 +347,7 @@ impl Default for ExperimentConfig {
             model: ModelConfig::default(),
             representation: RepresentationSection::default(),
             policy: TrainConfig::default(),
+            augment: AugmentSection::default(),
             collect: RoutesConfig::default(),
             eval: EvalConfig::default(),
             dagger: DaggerConfig::default(),
@@ -447,6 +461,17 @@ impl ExperimentConfig {
                 "representation.policy_theme_rc = {w}: must be a finite weight >= 0"
             )));
         }
+        if let Some(a) = self
+            .augment
+            .shift_fractions
+            .iter()
+            .find(|a| !(**a > 0.0 && **a < 1.0))
+        {
+            return Err(LearnerError::Config(format!(
+                "augment.shift_fractions holds {a}: each must lie in (0, 1) (the whole way is \
+                 the setup's own row)"
+            )));
+        }
         if let Some(share) = self.representation.subspace {
             if !(share > 0.0 && share <= 1.0) {
                 return Err(LearnerError::Config(format!(
@@ -537,6 +562,10 @@ mod tests {
         };
         assert!(w("-0.5").is_err() && w("nan").is_err());
         assert_eq!(w("0.5").unwrap().representation.policy_theme_rc, 0.5);
+        let parts =
+            |v: &str| ExperimentConfig::load(None, &[format!("augment.shift_fractions={v}")]);
+        assert!(parts("[0.5, 1.0]").is_err() && parts("[0]").is_err());
+        assert_eq!(parts("[0.5]").unwrap().augment.shift_fractions, vec![0.5]);
         // A share of variance, and only with an alignment to carry the maps by.
         let sub = |v: &str, align: &str| {
             ExperimentConfig::load(

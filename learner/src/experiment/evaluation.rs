@@ -71,9 +71,22 @@ pub struct SideAnswer {
     /// not, this is what takes it away. Empty in results written before it was measured.
     #[serde(default)]
     pub across: Vec<Vec<f64>>,
+    /// For each of [`SideAnswer::PARTS`], per camera: mean of π(z_c + α (p_j − z_c)) − π(z_c),
+    /// the answer to that part of the predicted shift. A head whose answer grows in proportion
+    /// corrects a small displacement by a small amount; one that answers the whole shift and
+    /// not its parts corrects only the displacement of the camera it was shown. Empty in
+    /// results written before it was measured.
+    #[serde(default)]
+    pub part_predicted: Vec<Vec<Vec<f64>>>,
+    /// The same on the real shift: mean of π(z_c + α (z_j − z_c)) − π(z_c).
+    #[serde(default)]
+    pub part_real: Vec<Vec<Vec<f64>>>,
 }
 
 impl SideAnswer {
+    /// The parts of a shift at which `part_predicted` and `part_real` are measured.
+    pub const PARTS: [f64; 2] = [0.25, 0.5];
+
     /// `z`: `[N, n_cams, D]`, the real embeddings of the frames; `side`: the setup's rows for
     /// every camera but `center`, in the dataset's order, `[N, D]` each.
     pub fn measure(head: &PolicyNet, z: &Tensor, side: &[Tensor], center: usize) -> SideAnswer {
@@ -92,11 +105,17 @@ impl SideAnswer {
             vec![vec![0.0; n_act]; n_cams],
             vec![vec![0.0; n_act]; n_cams],
         );
+        let mut part_predicted = vec![vec![vec![0.0; n_act]; n_cams]; Self::PARTS.len()];
+        let mut part_real = part_predicted.clone();
         let others = (0..n_cams).filter(|&j| j != center);
         for (j, p) in others.zip(side) {
             let p = p.to_device(dev);
             let real = z.select(1, j as i64).to_device(dev) - &zc;
             let shift = &p - &zc;
+            for (k, &a) in Self::PARTS.iter().enumerate() {
+                part_predicted[k][j] = mean_change(&(&zc + &shift * a));
+                part_real[k][j] = mean_change(&(&zc + &real * a));
+            }
             let unit = &shift
                 / shift
                     .norm_scalaropt_dim(2, [1i64].as_slice(), true)
@@ -111,6 +130,8 @@ impl SideAnswer {
             predicted,
             along,
             across,
+            part_predicted,
+            part_real,
         }
     }
 }
@@ -423,6 +444,12 @@ mod tests {
             ),
             (vec![0.0], vec![0.0], vec![0.0])
         );
+        // A linear head answers a part of a shift with that part of its answer.
+        for (k, &part) in SideAnswer::PARTS.iter().enumerate() {
+            assert!(close(a.part_predicted[k][0][0], part * 2.0 * w(0)), "{a:?}");
+            assert!(close(a.part_real[k][0][0], part * w(0)), "{a:?}");
+            assert!(close(a.part_real[k][2][0], part * w(1)), "{a:?}");
+        }
     }
 
     #[test]

@@ -471,6 +471,7 @@ impl Experiment {
         };
         pc.train.seed = seed;
         pc.setup.seed = seed;
+        pc.setup.shift_fractions = self.cfg.augment.shift_fractions.clone();
         pc
     }
 

@@ -311,6 +311,17 @@ fn method_departures(md: &mut String, c: &crate::experiment::config::ExperimentC
              seen the scenes the maps are carried into. The policy theme's side cameras were not used.\n"
         );
     }
+    let parts = &c.augment.shift_fractions;
+    if !parts.is_empty() {
+        let list: Vec<String> = parts.iter().map(|a| a.to_string()).collect();
+        let _ = writeln!(
+            md,
+            "Not in the paper: every row a setup adds for another camera also came part of the way there, at {} of the \
+             shift from the center camera's embedding, its label moved by the same part of the camera's correction \
+             (`augment.shift_fractions`; the baselines and all-cameras too).\n",
+            list.join(", ")
+        );
+    }
 }
 
 /// How the report says the fitted maps were carried into the policy theme (`representation.align`).
@@ -734,6 +745,90 @@ fn open_loop_section(md: &mut String, results: &Results, family: Family) {
         let _ = writeln!(md);
     }
     side_answer_table(md, &rows, &cams, &first.cameras, &agg);
+    shift_parts_table(md, &rows, &cams, &first.cameras, &agg);
+}
+
+/// How each setup's answer grows along a shift: its change of action on a quarter, a half and
+/// the whole of the predicted and the real shift, as a gain on the declared correction (the
+/// answer's component along it over that part of its length; 1: the declared correction, in
+/// proportion). It tells a head that corrects small displacements in proportion from one that
+/// answers only the whole camera offset it was shown.
+fn shift_parts_table(
+    md: &mut String,
+    rows: &[&EvalRow],
+    cams: &[usize],
+    names: &[String],
+    agg: &[Aggregate],
+) {
+    type Pair<'a> = (&'a OpenLoop, &'a SideAnswer);
+    let parts = SideAnswer::PARTS;
+    fn measured<'a>(r: &&'a EvalRow) -> Option<Pair<'a>> {
+        let o = r.open_loop.as_ref()?;
+        let s = o.side.as_ref()?;
+        (s.part_predicted.len() == SideAnswer::PARTS.len()).then_some((o, s))
+    }
+    if !rows.iter().any(|r| measured(r).is_some()) {
+        return;
+    }
+    let fractions: Vec<String> = parts
+        .iter()
+        .map(|a| a.to_string())
+        .chain(["1".to_string()])
+        .collect();
+    let _ = writeln!(
+        md,
+        "\nThe same frames, the center embedding moved by a part ({}) of each setup's predicted shift (\"predicted\") and of the \
+         real camera's (\"real\"): the policy's change of action as a gain on the declared correction (its component along the \
+         correction over that part of the correction's length; 1: the declared correction, in proportion to the displacement).\n",
+        fractions.join(", ")
+    );
+    let _ = write!(md, "| setup | iteration | seeds |");
+    for &c in cams {
+        let _ = write!(md, " predicted {0} | real {0} |", names[c]);
+    }
+    let _ = write!(md, "\n|---|---|---|");
+    for _ in cams {
+        let _ = write!(md, "---|---|");
+    }
+    let _ = writeln!(md);
+    for (it, setup) in agg.iter().map(|a| (a.iteration, a.setup.as_str())) {
+        let pairs: Vec<(&OpenLoop, &SideAnswer)> = rows
+            .iter()
+            .filter(|r| r.iteration == it && r.setup == setup)
+            .filter_map(measured)
+            .collect();
+        let group: Vec<&(&OpenLoop, &SideAnswer)> = pairs.iter().collect();
+        if group.is_empty() {
+            continue;
+        }
+        let _ = write!(md, "| {setup} | {it} | {} |", group.len());
+        for &c in cams {
+            let declared = elementwise_mean(&group, &|(o, _): &Pair| &o.declared[c]);
+            let norm: f64 = declared.iter().map(|d| d * d).sum();
+            let gain = |answer: &[f64], part: f64| -> String {
+                if norm <= 0.0 {
+                    return "–".into();
+                }
+                let along: f64 = answer.iter().zip(&declared).map(|(a, d)| a * d).sum();
+                format!("{:.2}", along / (part * norm))
+            };
+            let cell = |f: &dyn Fn(usize) -> Vec<f64>, whole: Vec<f64>| -> String {
+                let mut g: Vec<String> = parts.iter().enumerate().map(|(k, &a)| gain(&f(k), a)).collect();
+                g.push(gain(&whole, 1.0));
+                g.join(" / ")
+            };
+            let predicted = cell(
+                &|k| elementwise_mean(&group, &|(_, s): &Pair| &s.part_predicted[k][c]),
+                elementwise_mean(&group, &|(_, s): &Pair| &s.predicted[c]),
+            );
+            let real = cell(
+                &|k| elementwise_mean(&group, &|(_, s): &Pair| &s.part_real[k][c]),
+                elementwise_mean(&group, &|(o, _): &Pair| &o.response[c]),
+            );
+            let _ = write!(md, " {predicted} | {real} |");
+        }
+        let _ = writeln!(md);
+    }
 }
 
 /// The mean over `group` (one entry per seed) of the vector `f` picks from each.

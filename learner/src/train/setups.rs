@@ -123,6 +123,11 @@ pub struct SetupConfig {
     pub center_camera: String,
     /// Batch size for encoding images (default 256).
     pub encode_batch: usize,
+    /// Not in the paper: for each fraction α, every row a setup adds for another camera j also
+    /// comes as a row part of the way there: z_c + α (z_j − z_c), labelled (1 − α) y_c + α y_j,
+    /// the correction of a camera α of the way to j to first order (empty, the default: none).
+    /// For the setups without such rows (`center`, `noise-σ`) it changes nothing.
+    pub shift_fractions: Vec<f32>,
 }
 
 impl Default for SetupConfig {
@@ -132,6 +137,7 @@ impl Default for SetupConfig {
             seed: 0,
             center_camera: "center".into(),
             encode_batch: 256,
+            shift_fractions: Vec::new(),
         }
     }
 }
@@ -665,10 +671,17 @@ pub fn build_policy_data(
     }
     if let Some(side) = side_embeddings(setup, model, dataset, (&z, &samples), c, cfg, align)? {
         // `side[k]` holds `others[k]`'s embeddings, labelled with its corrections.
+        let center_labels = acts[0].shallow_clone();
         for (p, &j) in side.into_iter().zip(&others) {
+            let labels = actions_tensor(corrected_labels(dataset, &samples, j)?, n, na);
+            for &a in &cfg.shift_fractions {
+                let a = f64::from(a);
+                zs.push(&zc + (&p - &zc) * a);
+                acts.push(&center_labels * (1.0 - a) + &labels * a);
+                src.extend_from_slice(&samples);
+            }
             zs.push(p);
-            let labels = corrected_labels(dataset, &samples, j)?;
-            acts.push(actions_tensor(labels, n, na));
+            acts.push(labels);
             src.extend_from_slice(&samples);
         }
     }
@@ -838,5 +851,43 @@ mod tests {
         let n2 = build_policy_data(&Setup::Noise(0.1), &m, &ds, &cache, None, &cfg, None).unwrap();
         assert!(n1.z.equal(&n2.z));
         assert!(!n1.z.get(12).equal(&n1.z.get(0)));
+    }
+
+    /// With shift fractions each other camera's rows come first part of the way there, the
+    /// label moved by the same part of the correction; the setups without such rows are as
+    /// before.
+    #[test]
+    fn shift_fractions_add_rows_part_of_the_way() {
+        let _g = crate::data::fixture::torch_lock();
+        tch::set_num_threads(2);
+        let dir = tempfile::tempdir().unwrap();
+        let ds = fixture::dataset(dir.path(), 8, 3);
+        tch::manual_seed(0);
+        let m = RepresentationModel::new(&fixture::test_model_cfg(), 3, Device::Cpu).unwrap();
+        let all: Vec<usize> = (0..8).collect();
+        let cache = EmbeddingCache::compute(&m, &ds, &all, 5, true).unwrap();
+        let cfg = SetupConfig {
+            shift_fractions: vec![0.25, 0.5],
+            ..SetupConfig::default()
+        };
+        let d = build_policy_data(&Setup::AllCameras, &m, &ds, &cache, None, &cfg, None).unwrap();
+        // 8 center rows, then per other camera (left, right) 8 rows at ¼, ½ and the whole way.
+        assert_eq!(d.len(), 8 * 7);
+        let (zc, zl) = (cache.z.get(3).get(1), cache.z.get(3).get(0));
+        let a3 = ds.action(3)[0] as f64;
+        for (block, part) in [(1i64, 0.25f64), (2, 0.5), (3, 1.0)] {
+            let row = block * 8 + 3;
+            let want = &zc + (&zl - &zc) * part;
+            assert!(d.z.get(row).allclose(&want, 1e-5, 1e-6, false), "{part}");
+            // The fixture's left camera is corrected by +0.05.
+            let got = d.actions.double_value(&[row, 0]);
+            assert!((got - (a3 + 0.05 * part)).abs() < 1e-6, "{part}: {got}");
+        }
+        // The right camera's rows follow, corrected by −0.05.
+        let got = d.actions.double_value(&[4 * 8 + 3, 0]);
+        assert!((got - (a3 - 0.05 * 0.25)).abs() < 1e-6, "{got}");
+        assert_eq!(d.sample[4 * 8 + 3], 3);
+        let c = build_policy_data(&Setup::Center, &m, &ds, &cache, None, &cfg, None).unwrap();
+        assert_eq!(c.len(), 8);
     }
 }
