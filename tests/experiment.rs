@@ -148,9 +148,22 @@ fn assert_expert_row_and_open_loop(r: &serde_json::Value, run_dir: &Path, report
         "pushed expert {} m vs undisturbed {undisturbed} m",
         cte(expert[0])
     );
+    let mut sided = 0;
     for row in rows.iter().filter(|x| x["setup"] != "expert") {
         let o = &row["open_loop"];
         assert_eq!(o["frames"], 41, "{}: {o}", row["setup"]);
+        // The setups with rows for the other cameras: their answer to parts of the shifts.
+        if let Some(side) = o.get("side").filter(|s| !s.is_null()) {
+            sided += 1;
+            for key in ["part_predicted", "part_real"] {
+                let parts = side[key].as_array().unwrap();
+                assert_eq!(parts.len(), 2, "{}: {side}", row["setup"]);
+                assert!(
+                    parts[1][0][0].as_f64().is_some_and(f64::is_finite),
+                    "{side}"
+                );
+            }
+        }
         let declared = o["declared"].as_array().unwrap();
         // left, center, right: the left camera's correction steers right (+), the right's left.
         assert!(declared[0][0].as_f64().unwrap() > 0.0, "{o}");
@@ -168,6 +181,11 @@ fn assert_expert_row_and_open_loop(r: &serde_json::Value, run_dir: &Path, report
     assert!(
         report.contains("### Open loop on held-out expert frames"),
         "{report}"
+    );
+    assert!(sided > 0, "no setup answered its side rows");
+    assert!(
+        report.contains("| predicted left | real left |"),
+        "no table of the parts of a shift: {report}"
     );
     // The rural maps, learned and translation, as fitted and aligned both ways, on the urban
     // data: both side cameras.

@@ -813,7 +813,11 @@ fn shift_parts_table(
                 format!("{:.2}", along / (part * norm))
             };
             let cell = |f: &dyn Fn(usize) -> Vec<f64>, whole: Vec<f64>| -> String {
-                let mut g: Vec<String> = parts.iter().enumerate().map(|(k, &a)| gain(&f(k), a)).collect();
+                let mut g: Vec<String> = parts
+                    .iter()
+                    .enumerate()
+                    .map(|(k, &a)| gain(&f(k), a))
+                    .collect();
                 g.push(gain(&whole, 1.0));
                 g.join(" / ")
             };
