@@ -1555,6 +1555,66 @@ mod tests {
         assert!(md.contains("0.1 times its initial draw"), "{md}");
     }
 
+    /// The parts table gives each answer's component along the declared correction over that
+    /// part of the correction, per camera: a head answering a quarter of the shift with a
+    /// sixteenth of the correction (its square) reads 0.25 there.
+    #[test]
+    fn the_parts_table_gives_gains_on_the_declared_correction() {
+        use crate::experiment::evaluation::{OpenLoop, SideAnswer};
+        let decl = vec![vec![0.04, 0.0], vec![0.0, 0.0], vec![-0.04, 0.0]];
+        let scaled = |k: f64| -> Vec<Vec<f64>> {
+            decl.iter()
+                .map(|d| d.iter().map(|x| x * k).collect())
+                .collect()
+        };
+        let mut r = row("equivariant", 0, &[0.3]);
+        r.open_loop = Some(OpenLoop {
+            frames: 10,
+            cameras: vec!["left".into(), "center".into(), "right".into()],
+            center_rmse: vec![0.01, 0.01],
+            // The real cameras get half the correction, and an answer across it that the gain
+            // does not count.
+            response: scaled(0.5).into_iter().map(|v| vec![v[0], 0.3]).collect(),
+            declared: decl.clone(),
+            side: Some(SideAnswer {
+                predicted: scaled(1.0),
+                along: scaled(0.5),
+                across: scaled(0.0),
+                // Predicted: the square of the part; real: in proportion, at half the gain.
+                part_predicted: vec![scaled(0.0625), scaled(0.25)],
+                part_real: vec![scaled(0.125), scaled(0.25)],
+            }),
+        });
+        let mut md = String::new();
+        shift_parts_table(
+            &mut md,
+            &[&r],
+            &[0, 2],
+            &["left".into(), "center".into(), "right".into()],
+            &aggregate(&results(vec![r.clone()]), Family::Ground),
+        );
+        assert!(md.contains("| setup | iteration | seeds | predicted left | real left | predicted right | real right |"), "{md}");
+        assert!(
+            md.contains("| equivariant | 0 | 1 | 0.25 / 0.50 / 1.00 | 0.50 / 0.50 / 0.50 | 0.25 / 0.50 / 1.00 | 0.50 / 0.50 / 0.50 |"),
+            "{md}"
+        );
+        // Results written before the parts were measured give no table.
+        let mut old = r.clone();
+        if let Some(s) = old.open_loop.as_mut().and_then(|o| o.side.as_mut()) {
+            s.part_predicted.clear();
+            s.part_real.clear();
+        }
+        let mut md = String::new();
+        shift_parts_table(
+            &mut md,
+            &[&old],
+            &[0, 2],
+            &[],
+            &aggregate(&results(vec![old.clone()]), Family::Ground),
+        );
+        assert!(md.is_empty(), "{md}");
+    }
+
     #[test]
     fn identical_declarations_share_one_entry_in_number_order() {
         let e =
