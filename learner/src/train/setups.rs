@@ -755,16 +755,30 @@ mod tests {
         );
     }
 
+    /// The fixture's `n`-sample, 3-camera dataset (in the returned directory), a fresh test
+    /// representation seeded 0, and every sample's embeddings through it.
+    fn encoded_fixture(
+        n: usize,
+    ) -> (
+        tempfile::TempDir,
+        Dataset,
+        RepresentationModel,
+        EmbeddingCache,
+    ) {
+        tch::set_num_threads(2);
+        let dir = tempfile::tempdir().unwrap();
+        let ds = fixture::dataset(dir.path(), n, 3);
+        tch::manual_seed(0);
+        let m = RepresentationModel::new(&fixture::test_model_cfg(), 3, Device::Cpu).unwrap();
+        let all: Vec<usize> = (0..n).collect();
+        let cache = EmbeddingCache::compute(&m, &ds, &all, 5, true).unwrap();
+        (dir, ds, m, cache)
+    }
+
     #[test]
     fn every_setup_builds_with_corrected_labels() {
         let _g = crate::data::fixture::torch_lock();
-        tch::set_num_threads(2);
-        let dir = tempfile::tempdir().unwrap();
-        let ds = fixture::dataset(dir.path(), 12, 3);
-        tch::manual_seed(0);
-        let mut m = RepresentationModel::new(&fixture::test_model_cfg(), 3, Device::Cpu).unwrap();
-        let all: Vec<usize> = (0..12).collect();
-        let cache = EmbeddingCache::compute(&m, &ds, &all, 5, true).unwrap();
+        let (_dir, ds, mut m, cache) = encoded_fixture(12);
         assert_eq!(cache.z.size(), vec![12, 3, m.cfg.embedding()]);
         let cfg = SetupConfig::default();
         let sub: Vec<usize> = (2..8).collect();
@@ -859,13 +873,7 @@ mod tests {
     #[test]
     fn shift_fractions_add_rows_part_of_the_way() {
         let _g = crate::data::fixture::torch_lock();
-        tch::set_num_threads(2);
-        let dir = tempfile::tempdir().unwrap();
-        let ds = fixture::dataset(dir.path(), 8, 3);
-        tch::manual_seed(0);
-        let m = RepresentationModel::new(&fixture::test_model_cfg(), 3, Device::Cpu).unwrap();
-        let all: Vec<usize> = (0..8).collect();
-        let cache = EmbeddingCache::compute(&m, &ds, &all, 5, true).unwrap();
+        let (_dir, ds, m, cache) = encoded_fixture(8);
         let cfg = SetupConfig {
             shift_fractions: vec![0.25, 0.5],
             ..SetupConfig::default()
