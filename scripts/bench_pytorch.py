@@ -3,8 +3,8 @@ mirrored decoder with its per-pixel output bias, residual maps for every ordered
 policy MLP), the same losses (per-element means; L_eq in the default shift form, each pair's
 error over the two cameras' embedding difference; lambda = 1, 10, 1 as `LossWeights::default`),
 the same Adam (torch.optim.Adam) and batch sizes, on synthetic uint8 data. With --rust-bin it
-first runs `equibridge bench train --json` with the same settings and prints both side by side
-with their ratio. Run through scripts/bench-pytorch."""
+runs `equibridge bench train --json` with the same settings in alternating rounds with its own
+and prints both side by side with the median of the rounds' ratios and their range. Run through scripts/bench-pytorch."""
 import argparse, json, subprocess, time, statistics
 import torch
 import torch.nn as nn
@@ -187,13 +187,25 @@ COLUMNS = [("repr samples/s", "repr_samples_per_s", "{:.1f}", True),
 
 
 def rust_rows(a):
+    # No matrix product between the timed steps (`--matmul-n 0`): PyTorch's loop has none.
     cmd = [a.rust_bin, "bench", "train", "--json", "--device", a.device, "--threads", str(a.threads),
            "--variants", a.variants, "--cameras", str(a.cams), "--batch", str(a.batch),
-           "--repr-steps", str(a.repr_steps)]
-    print("running", " ".join(cmd), flush=True)
+           "--repr-steps", str(a.repr_steps), "--matmul-n", "0"]
     out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
     report = json.loads(out)
     return {r["variant"]: r for r in report["rows"]}, report
+
+
+def matmul_gflops(dev, n=1536, reps=3):
+    a, b = torch.randn(n, n, device=dev), torch.randn(n, n, device=dev)
+    best = float("inf")
+    for _ in range(reps):
+        sync(dev)
+        t = time.perf_counter()
+        a @ b
+        sync(dev)
+        best = min(best, time.perf_counter() - t)
+    return 2 * n ** 3 / best / 1e9
 
 
 def main():
@@ -208,31 +220,55 @@ def main():
     p.add_argument("--policy-steps", type=int, default=200)
     p.add_argument("--latency-runs", type=int, default=30)
     p.add_argument("--warmup", type=int, default=2)
+    # This machine's speed wanders by a third within minutes, so one tch run followed by one
+    # PyTorch run measures the machine as much as the frameworks (ratios 0.80-1.13 over four
+    # such runs). Rounds alternate which goes first (tch, torch, torch, tch, ...), so a drift
+    # that is linear over two rounds cancels, and each ratio comes from two runs seconds apart.
+    p.add_argument("--rounds", type=int, default=5,
+                   help="alternating tch / PyTorch rounds; the ratio of each round, their median and range")
     p.add_argument("--rust-bin", help="equibridge binary to run side by side (its --json output)")
     a = p.parse_args()
     torch.set_num_threads(a.threads)
     dev = torch.device(a.device)
-    rust, report = rust_rows(a) if a.rust_bin else ({}, None)
-    print(f"PyTorch {torch.__version__}, device {dev}, {torch.get_num_threads()} threads")
-    rows = [bench(name, a, dev) for name in a.variants.split(",")]
-    if report:
-        print(f"tch (equibridge): device {report['device']}, {report['threads']} threads; "
-              f"fp32 matmul {report['matmul_gflops']:.1f} GFLOP/s")
+    names = a.variants.split(",")
+    print(f"PyTorch {torch.__version__}, device {dev}, {torch.get_num_threads()} threads; "
+          f"fp32 matmul 1536x1536 {matmul_gflops(dev):.1f} GFLOP/s before", flush=True)
+    torch_rounds, tch_rounds = [], []
+    for r in range(a.rounds):
+        tch_first = r % 4 in (0, 3)
+        if a.rust_bin and tch_first:
+            tch_rounds.append(rust_rows(a)[0])
+        torch_rounds.append({n: bench(n, a, dev) for n in names})
+        if a.rust_bin and not tch_first:
+            tch_rounds.append(rust_rows(a)[0])
+        if a.rust_bin:
+            got = ", ".join(f"{n} {tch_rounds[-1][n]['repr_samples_per_s'] / torch_rounds[-1][n]['repr_samples_per_s']:.2f}"
+                            for n in names)
+            print(f"round {r + 1}/{a.rounds} ({'tch' if tch_first else 'torch'} first): "
+                  f"repr tch / torch {got}", flush=True)
+    print(f"fp32 matmul 1536x1536 {matmul_gflops(dev):.1f} GFLOP/s after; medians over {a.rounds} rounds, "
+          "ratios: the median of the rounds' ratios (range)")
+    rust = bool(tch_rounds)
     head = "| model | input | cams | batch | params (torch / tch) |"
-    for title, _, _, better_high in COLUMNS:
+    for title, _, _, _ in COLUMNS:
         head += f" {title} torch | tch |" + (" tch / torch |" if rust else "")
     print(head)
     print("|" + "---|" * (head.count("|") - 1))
-    for r in rows:
-        t = rust.get(r["variant"])
-        line = (f"| {r['variant']} | 3x{r['height']}x{r['width']} | {r['n_cams']} | {r['batch']} | "
-                f"{r['parameters']} / {t['parameters'] if t else '-'} |")
+    for n in names:
+        r0 = torch_rounds[0][n]
+        line = (f"| {n} | 3x{r0['height']}x{r0['width']} | {r0['n_cams']} | {r0['batch']} | "
+                f"{r0['parameters']} / {tch_rounds[0][n]['parameters'] if rust else '-'} |")
         for _, key, fmt, better_high in COLUMNS:
-            line += " " + fmt.format(r[key]) + " | " + (fmt.format(t[key]) if t else "-") + " |"
+            tv = statistics.median(x[n][key] for x in torch_rounds)
+            line += " " + fmt.format(tv) + " | "
             if rust:
+                line += fmt.format(statistics.median(x[n][key] for x in tch_rounds)) + " |"
                 # Ratios read "how many times PyTorch's speed": above 1 means tch is faster.
-                ratio = t[key] / r[key] if better_high else r[key] / t[key]
-                line += f" {ratio:.2f} |"
+                ratios = [t[n][key] / p[n][key] if better_high else p[n][key] / t[n][key]
+                          for t, p in zip(tch_rounds, torch_rounds)]
+                line += f" {statistics.median(ratios):.2f} ({min(ratios):.2f}–{max(ratios):.2f}) |"
+            else:
+                line += "- |"
         print(line, flush=True)
 
 

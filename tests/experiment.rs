@@ -209,14 +209,15 @@ fn assert_expert_row_and_open_loop(r: &serde_json::Value, run_dir: &Path, report
 }
 
 /// `equibridge dataset transfer` on the run's own data and representation prints, for the whole
-/// target, the map-transfer figures the run wrote to `results.json`.
+/// target, the map-transfer figures the run wrote to `results.json`, and with `--feature-maps`
+/// a row for feature-space maps fitted on the source.
 fn assert_transfer_reproduces_the_run(r: &serde_json::Value, run_dir: &Path) {
     let path = |p: &str| run_dir.join(p).display().to_string();
     let out = std::process::Command::new(bin())
         .args(["dataset", "transfer", &path("data/ground-urban")])
         .args(["--model", &path("models/rep-ground-rural-s0.ot")])
         .args(["--source", &path("data/ground-rural")])
-        .args(["--config", &path("config.toml")])
+        .args(["--config", &path("config.toml"), "--feature-maps"])
         .output()
         .unwrap();
     let text = String::from_utf8_lossy(&out.stdout);
@@ -246,6 +247,12 @@ fn assert_transfer_reproduces_the_run(r: &serde_json::Value, run_dir: &Path) {
         assert_eq!(got, want, "{map}: {text}");
     }
     assert!(text.contains("\nroute 1 ("), "{text}");
+    assert!(
+        whole
+            .iter()
+            .any(|l| l.split_whitespace().next() == Some("warp")),
+        "no warp row in {text}"
+    );
 }
 
 #[test]

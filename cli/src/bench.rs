@@ -48,6 +48,11 @@ pub enum BenchCommand {
         /// L_eq-rc on this many ordered camera pairs drawn per batch (`representation.loss.eq_rc_pairs`; default: all).
         #[arg(long)]
         eq_rc_pairs: Option<usize>,
+        /// Side of the square fp32 matrix product timed after every representation step, for
+        /// training's share of the machine's rate (0: none; scripts/bench-pytorch passes 0 so
+        /// that tch and PyTorch do the same work between their steps).
+        #[arg(long, default_value_t = 1536)]
+        matmul_n: i64,
         /// Print the figures as JSON (for scripts/bench-pytorch).
         #[arg(long)]
         json: bool,
@@ -75,6 +80,7 @@ impl BenchCommand {
                 layers,
                 channels_last,
                 eq_rc_pairs,
+                matmul_n,
                 json,
             } => {
                 let device = learner::parse_device(&device)?;
@@ -89,6 +95,7 @@ impl BenchCommand {
                     layers,
                     channels_last,
                     eq_rc_pairs,
+                    matmul_n,
                     ..Default::default()
                 };
                 let report =

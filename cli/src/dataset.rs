@@ -55,6 +55,10 @@ pub enum DatasetCommand {
         /// Override a config value (repeatable).
         #[arg(long = "set", value_name = "KEY=VALUE")]
         set: Vec<String>,
+        /// Also fit feature-space maps on the source (`representation.warp_layer`, `warp_form`,
+        /// `map_fit`) and measure them on the target as fitted, in the row `warp`.
+        #[arg(long)]
+        feature_maps: bool,
     },
 }
 
@@ -73,7 +77,14 @@ pub fn run(op: DatasetCommand) -> Result<()> {
             source,
             config,
             set,
-        } => transfer_cmd(&dir, &model, &source, config.as_deref(), &set),
+            feature_maps,
+        } => transfer_cmd(
+            &dir,
+            (&model, &source),
+            config.as_deref(),
+            &set,
+            feature_maps,
+        ),
         DatasetCommand::Verify { dir } => {
             let d = learner::Dataset::open(&dir)
                 .with_context(|| format!("opening {}", dir.display()))?;
@@ -179,17 +190,23 @@ fn representation_cmd(
 
 fn transfer_cmd(
     dir: &std::path::Path,
-    model: &std::path::Path,
-    source: &std::path::Path,
+    (model, source): (&std::path::Path, &std::path::Path),
     config: Option<&std::path::Path>,
     set: &[String],
+    feature_maps: bool,
 ) -> Result<()> {
     let (cfg, device) = experiment_config(config, set)?;
     let open = |d: &std::path::Path| {
         learner::Dataset::open(d).with_context(|| format!("opening {}", d.display()))
     };
     let (src, target) = (open(source)?, open(dir)?);
-    let m = learner::experiment::measure_map_transfer(&cfg, model, &src, &target, device)?;
+    let m = learner::experiment::measure_map_transfer(
+        &cfg,
+        model,
+        (&src, &target),
+        feature_maps,
+        device,
+    )?;
     println!(
         "shift ratio ‖M(Z_c) − Z_j‖² / ‖Z_c − Z_j‖² (1: no better than no change), {} samples of {}",
         target.len(),

@@ -150,6 +150,10 @@ pub struct RepresentationSection {
     /// last feature maps). An earlier layer has more rows, so a sideways move of the camera
     /// can move the near ground further than the horizon.
     pub warp_layer: Option<usize>,
+    /// Not in the paper: with `map_space = "features"`, what the feature maps' maps may move:
+    /// `"rows"` (the default: each row's columns, sideways moves) or `"positions"` (every
+    /// position from every other, so a camera moved up or down too).
+    pub warp_form: WarpForm,
     /// Not in the paper: the shifts of the carried maps (learned and translation, and the
     /// feature maps with `map_space = "features"`) kept in the principal subspace that holds
     /// this share of the policy theme's center-camera embedding variance (`None`, the default:
@@ -179,6 +183,7 @@ pub struct AugmentSection {
     pub shift_fractions: Vec<f32>,
 }
 
+pub use crate::model::warp::WarpForm;
 pub use crate::train::setups::{MapAlignment, MapSpace};
 
 /// `representation.map_space`: one space for every family (`"embedding"`, `"features"`) or one
@@ -589,6 +594,14 @@ mod tests {
         let n = c.model.variant.conv_layers().len();
         assert!(layer("0").is_err() && layer(&(n + 1).to_string()).is_err());
         assert_eq!(layer("2").unwrap().representation.warp_layer, Some(2));
+        let form =
+            |v: &str| ExperimentConfig::load(None, &[format!("representation.warp_form={v}")]);
+        assert_eq!(c.representation.warp_form, WarpForm::Rows);
+        assert_eq!(
+            form("\"positions\"").unwrap().representation.warp_form,
+            WarpForm::Positions
+        );
+        assert!(form("\"columns\"").is_err());
         // One field of a table neither the defaults' file nor the preset spells out.
         let c2 =
             ExperimentConfig::load(None, &["themes.flying.representation=city".into()]).unwrap();

@@ -1132,13 +1132,15 @@ pub struct ShiftGeometry {
 /// The maps of the representation saved at `model_path` (trained on `source`, whose
 /// embeddings give the translation map and the representation theme's moments, as a run
 /// loads it) measured on `target`'s embeddings, as the run's report measures them on the
-/// policy theme: raw and carried by each alignment of `cfg.representation`. The maps on the
-/// embeddings only: a feature-space warp (`map_space = "features"`) is not measured here.
+/// policy theme: raw and carried by each alignment of `cfg.representation`. With
+/// `feature_maps`, also feature-space maps (`representation.warp_layer` and `warp_form`) fitted
+/// here on `source` with `representation.map_fit`'s settings, applied to the target as fitted
+/// (as a run applies them), named `warp`.
 pub fn measure_map_transfer(
     cfg: &ExperimentConfig,
     model_path: &std::path::Path,
-    source: &Dataset,
-    target: &Dataset,
+    (source, target): (&Dataset, &Dataset),
+    feature_maps: bool,
     device: tch::Device,
 ) -> Result<MapTransferMeasure> {
     let (ss, ts) = (source.spec(), target.spec());
@@ -1164,6 +1166,7 @@ pub fn measure_map_transfer(
     for (i, m) in target.metas().enumerate() {
         routes.entry(m.route).or_default().push(i as i64);
     }
+    let route_indices: Vec<Vec<i64>> = routes.values().cloned().collect();
     let z_routes: Vec<(u64, usize, Tensor)> = routes
         .into_iter()
         .map(|(r, idx)| {
@@ -1182,6 +1185,40 @@ pub fn measure_map_transfer(
     };
     let (geometry, spread_ratio) = shift_geometry(&src_cache.z.to_device(device), &z, c);
     let mut measured = vec![("learned".to_string(), measure(&model))];
+    if feature_maps {
+        let form = (
+            c,
+            cfg.representation.warp_layer,
+            cfg.representation.warp_form,
+        );
+        let (warp, _) =
+            train::fit_feature_warp(&mut model, source, form, &cfg.representation.map_fit, 0)?;
+        let predicted = setups::warp_predictions(&warp, &model, target, &all, 256);
+        let targets = warp.targets();
+        let on = |zs: &Tensor, idx: Option<&Tensor>| {
+            crate::model::losses::predicted_shift_agreement(zs, c, |j| {
+                // `predicted_shift_agreement` asks for every camera but `c`, and the warp maps
+                // out of `c` to every other.
+                let k = targets.iter().position(|&t| t == j);
+                let k = k.expect("every camera but c is a target");
+                match idx {
+                    Some(i) => predicted[k].index_select(0, i),
+                    None => predicted[k].shallow_clone(),
+                }
+            })
+        };
+        let parts = z_routes.iter().map(|(_, _, zr)| zr).collect::<Vec<_>>();
+        let idx: Vec<Tensor> = route_indices
+            .iter()
+            .map(|i| Tensor::from_slice(i))
+            .collect();
+        let by_route = parts
+            .iter()
+            .zip(&idx)
+            .map(|(zr, i)| on(zr, Some(i)))
+            .collect();
+        measured.push(("warp".to_string(), (on(&z, None), by_route)));
+    }
     if let Some(t) = model.translation() {
         measured.push(("translation".to_string(), measure(t)));
     }
@@ -1269,7 +1306,8 @@ fn record_map_fit(
 
 /// Gives `model` its feature-space maps, fitted on its own `data` (`representation.map_fit`'s
 /// settings), so that its equivariant setup uses them: loaded from `rep-<name>-warp.ot`
-/// (`-warp<k>.ot` with `representation.warp_layer = k`) when an
+/// (`-warp<k>.ot` with `representation.warp_layer = k`, `-positions` after it with
+/// `representation.warp_form = "positions"`) when an
 /// earlier seed or invocation fitted them, else fitted and saved there with the fit's report
 /// (`rep-<name>-warp-fit.json`). A dataset without the policy camera has nothing to map from.
 fn attach_feature_warp(
@@ -1285,21 +1323,25 @@ fn attach_feature_warp(
         return Ok(());
     };
     let name = representation_name(family, theme, seed);
-    let layers = cfg.representation.warp_layer;
-    // Maps on another layer have other shapes: each layer's have their own files.
-    let stem = match layers {
-        Some(k) => format!("rep-{name}-warp{k}"),
-        None => format!("rep-{name}-warp"),
-    };
+    let (layers, form) = (cfg.representation.warp_layer, cfg.representation.warp_form);
+    // Maps on another layer or of another form have other shapes: each has its own files.
+    let layer = layers.map_or_else(String::new, |k| k.to_string());
+    let stem = format!("rep-{name}-warp{layer}{}", form.file_suffix());
     let path = dir.join("models").join(format!("{stem}.ot"));
     if path.exists() {
-        let mut warp = FeatureWarp::new(&model.cfg, model.n_cams, c, layers, model.device())?;
+        let mut warp =
+            FeatureWarp::new(&model.cfg, model.n_cams, c, (layers, form), model.device())?;
         warp.load(&path)?;
         model.set_warp(warp);
         return Ok(());
     }
-    let (warp, r) =
-        train::fit_feature_warp(model, data, (c, layers), &cfg.representation.map_fit, seed)?;
+    let (warp, r) = train::fit_feature_warp(
+        model,
+        data,
+        (c, layers, form),
+        &cfg.representation.map_fit,
+        seed,
+    )?;
     let file = dir.join("models").join(format!("{stem}-fit.json"));
     let names = &data.spec().camera_names;
     record_map_fit(&r, names, (family, theme), "feature-space maps", &file)?;
@@ -1441,7 +1483,7 @@ mod tests {
         let path = dir.path().join("rep.ot");
         model.save(&path).unwrap();
 
-        let m = measure_map_transfer(&cfg, &path, &source, &target, device).unwrap();
+        let m = measure_map_transfer(&cfg, &path, (&source, &target), false, device).unwrap();
         assert_eq!(m.cameras, ["left", "right"]);
         let names: Vec<&str> = m.whole.iter().map(|(n, _)| n.as_str()).collect();
         for expected in [
@@ -1481,7 +1523,13 @@ mod tests {
             "a route alone is not the whole target"
         );
 
-        let same = measure_map_transfer(&cfg, &path, &source, &source, device).unwrap();
+        // With feature maps: fitted on the source, so on the source itself they explain part
+        // of every camera's shift, on the whole and on every route.
+        let same = measure_map_transfer(&cfg, &path, (&source, &source), true, device).unwrap();
+        let (name, warp) = &same.whole[1];
+        assert_eq!(name, "warp");
+        assert!(warp.iter().all(|a| a.ratio < 1.0), "{warp:?}");
+        assert!(same.by_route.iter().all(|(_, _, maps)| maps[1].0 == "warp"));
         assert!(
             (same.spread_ratio - 1.0).abs() < 1e-5,
             "{}",

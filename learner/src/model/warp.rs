@@ -17,10 +17,38 @@
 //! predicted embedding of camera `j`, so the policy sees it exactly as it sees a real one. The
 //! quick encoder's last feature maps have one row, where a camera moved sideways cannot move
 //! the near ground further than the horizon; an earlier layer has rows to do that.
+//!
+//! A camera moved up or down (flight's top and bottom cameras) moves features between rows,
+//! which no mixing within a row can express. [`WarpForm::Positions`] (`representation.warp_form
+//! = "positions"`) mixes every position of the feature maps with every other instead: one
+//! `(h·w) × (h·w)` matrix per target camera, still the same for every channel, so still
+//! independent of what the scene shows.
 
 use crate::error::{LearnerError, Result};
 use crate::model::{Encoder, ModelConfig};
+use serde::{Deserialize, Serialize};
 use tch::{nn, Device, Kind, Tensor};
+
+/// What a feature-space map may move (`representation.warp_form`).
+#[derive(Serialize, Deserialize, Clone, Copy, Debug, Default, PartialEq, Eq)]
+#[serde(rename_all = "kebab-case")]
+pub enum WarpForm {
+    /// Each row's columns mixed by the row's own matrix: sideways moves and their parallax.
+    #[default]
+    Rows,
+    /// Every position mixed with every other: moves in any direction, rows included.
+    Positions,
+}
+
+impl WarpForm {
+    /// The suffix of the maps' file names, so that maps of another form are never loaded.
+    pub fn file_suffix(self) -> &'static str {
+        match self {
+            Self::Rows => "",
+            Self::Positions => "-positions",
+        }
+    }
+}
 
 /// The feature-space maps out of one camera to every other camera of a rig.
 pub struct FeatureWarp {
@@ -28,8 +56,10 @@ pub struct FeatureWarp {
     from: usize,
     /// How many of the encoder's convolutions come before the maps.
     layers: usize,
-    /// Per target camera (`None` for `from`): the row mixings `[h, w, w]` (row r, output column
-    /// k, input column m), stored transposed for the product.
+    form: WarpForm,
+    /// Per target camera (`None` for `from`): with [`WarpForm::Rows`] the row mixings `[h, w,
+    /// w]` (row r, output column k, input column m), with [`WarpForm::Positions`] one mixing
+    /// `[h·w, h·w]` of the row-major positions; stored transposed for the product.
     mix_t: Vec<Option<Tensor>>,
     /// Per target camera: `[C, h, w]`.
     bias: Vec<Option<Tensor>>,
@@ -40,19 +70,20 @@ impl std::fmt::Debug for FeatureWarp {
         f.debug_struct("FeatureWarp")
             .field("from", &self.from)
             .field("layers", &self.layers)
+            .field("form", &self.form)
             .field("cameras", &self.mix_t.len())
             .finish_non_exhaustive()
     }
 }
 
 impl FeatureWarp {
-    /// Identity maps out of camera `from` for a rig of `n_cams` cameras and `cfg`'s encoder, on
-    /// the feature maps after its first `layers` convolutions (`None`: all of them).
+    /// Identity maps of `form` out of camera `from` for a rig of `n_cams` cameras and `cfg`'s
+    /// encoder, on the feature maps after its first `layers` convolutions (`None`: all of them).
     pub fn new(
         cfg: &ModelConfig,
         n_cams: usize,
         from: usize,
-        layers: Option<usize>,
+        (layers, form): (Option<usize>, WarpForm),
         device: Device,
     ) -> Result<Self> {
         if from >= n_cams {
@@ -66,10 +97,19 @@ impl FeatureWarp {
         let c = cfg.variant.conv_layers()[layers - 1].0;
         let vs = nn::VarStore::new(device);
         let root = vs.root();
-        let eye = Tensor::eye(w, (Kind::Float, device))
-            .unsqueeze(0)
-            .expand([h, w, w], false)
-            .contiguous();
+        let (eye, mix_shape) = match form {
+            WarpForm::Rows => (
+                Tensor::eye(w, (Kind::Float, device))
+                    .unsqueeze(0)
+                    .expand([h, w, w], false)
+                    .contiguous(),
+                vec![h, w, w],
+            ),
+            WarpForm::Positions => (
+                Tensor::eye(h * w, (Kind::Float, device)),
+                vec![h * w, h * w],
+            ),
+        };
         let (mut mix_t, mut bias) = (Vec::new(), Vec::new());
         for j in 0..n_cams {
             if j == from {
@@ -78,7 +118,7 @@ impl FeatureWarp {
                 continue;
             }
             let p = &root / format!("w{from}_{j}");
-            let m = p.var("mix_t", &[h, w, w], nn::Init::Const(0.0));
+            let m = p.var("mix_t", &mix_shape, nn::Init::Const(0.0));
             tch::no_grad(|| {
                 let mut m = m.shallow_clone();
                 m.copy_(&eye);
@@ -90,6 +130,7 @@ impl FeatureWarp {
             vs,
             from,
             layers,
+            form,
             mix_t,
             bias,
         })
@@ -116,6 +157,11 @@ impl FeatureWarp {
         self.layers
     }
 
+    /// What the maps may move.
+    pub fn form(&self) -> WarpForm {
+        self.form
+    }
+
     /// The cameras the maps lead to, in rig order.
     pub fn targets(&self) -> Vec<usize> {
         (0..self.mix_t.len()).filter(|&j| j != self.from).collect()
@@ -127,8 +173,13 @@ impl FeatureWarp {
         match (self.mix_t.get(to), self.bias.get(to)) {
             (Some(Some(m)), Some(Some(b))) => {
                 let s = f.size();
-                // [N, C, h, 1, w] · [h, w, w] → [N, C, h, 1, w]: row r by its own matrix.
-                f.unsqueeze(3).matmul(m).view([s[0], s[1], s[2], s[3]]) + b
+                let mixed = match self.form {
+                    // [N, C, h, 1, w] · [h, w, w] → [N, C, h, 1, w]: row r by its own matrix.
+                    WarpForm::Rows => f.unsqueeze(3).matmul(m),
+                    // [N, C, h·w] · [h·w, h·w]: every position from every position.
+                    WarpForm::Positions => f.reshape([s[0], s[1], s[2] * s[3]]).matmul(m),
+                };
+                mixed.view([s[0], s[1], s[2], s[3]]) + b
             }
             _ => f.shallow_clone(),
         }
@@ -156,7 +207,7 @@ mod tests {
     fn starts_as_the_identity_and_mixes_columns_per_row() {
         let _g = crate::data::fixture::torch_lock();
         let cfg = ModelConfig::quick();
-        let w = FeatureWarp::new(&cfg, 3, 1, None, Device::Cpu).unwrap();
+        let w = FeatureWarp::new(&cfg, 3, 1, (None, WarpForm::Rows), Device::Cpu).unwrap();
         assert_eq!(w.layers(), 4);
         assert_eq!(w.targets(), vec![0, 2]);
         let f = Tensor::randn([2, 48, 1, 17], (Kind::Float, Device::Cpu));
@@ -173,9 +224,9 @@ mod tests {
         assert!(out
             .narrow(3, 0, 16)
             .allclose(&f.narrow(3, 1, 16), 1e-6, 1e-6, false));
-        assert!(FeatureWarp::new(&cfg, 3, 3, None, Device::Cpu).is_err());
-        assert!(FeatureWarp::new(&cfg, 3, 1, Some(0), Device::Cpu).is_err());
-        assert!(FeatureWarp::new(&cfg, 3, 1, Some(5), Device::Cpu).is_err());
+        assert!(FeatureWarp::new(&cfg, 3, 3, (None, WarpForm::Rows), Device::Cpu).is_err());
+        assert!(FeatureWarp::new(&cfg, 3, 1, (Some(0), WarpForm::Rows), Device::Cpu).is_err());
+        assert!(FeatureWarp::new(&cfg, 3, 1, (Some(5), WarpForm::Rows), Device::Cpu).is_err());
     }
 
     /// On an earlier layer the maps have one mixing per row of that layer, and at the start
@@ -186,7 +237,7 @@ mod tests {
         let cfg = ModelConfig::quick();
         let vs = nn::VarStore::new(Device::Cpu);
         let enc = Encoder::new(&vs.root(), &cfg).unwrap();
-        let w = FeatureWarp::new(&cfg, 3, 1, Some(2), Device::Cpu).unwrap();
+        let w = FeatureWarp::new(&cfg, 3, 1, (Some(2), WarpForm::Rows), Device::Cpu).unwrap();
         // 32×96 → 14×46 → 5×21 after two convolutions.
         assert_eq!(w.mix_t[0].as_ref().unwrap().size(), vec![5, 21, 21]);
         assert_eq!(w.bias[2].as_ref().unwrap().size(), vec![32, 5, 21]);
@@ -196,5 +247,35 @@ mod tests {
         assert!(w
             .predict(&enc, &f, 0)
             .allclose(&enc.forward(&x), 1e-5, 1e-5, false));
+    }
+
+    /// With every position mixed, a map can move a feature one row down, which no row mixing
+    /// can; at the start it is the identity and predicts what the encoder gives.
+    #[test]
+    fn the_positions_form_moves_features_between_rows() {
+        let _g = crate::data::fixture::torch_lock();
+        let cfg = ModelConfig::quick();
+        let vs = nn::VarStore::new(Device::Cpu);
+        let enc = Encoder::new(&vs.root(), &cfg).unwrap();
+        let w = FeatureWarp::new(&cfg, 5, 0, (Some(2), WarpForm::Positions), Device::Cpu).unwrap();
+        assert_eq!(w.form(), WarpForm::Positions);
+        assert_eq!(w.mix_t[1].as_ref().unwrap().size(), vec![105, 105]);
+        let x = Tensor::rand([2, 3, 32, 96], (Kind::Float, Device::Cpu));
+        let f = w.features(&enc, &x);
+        assert!(w
+            .predict(&enc, &f, 3)
+            .allclose(&enc.forward(&x), 1e-5, 1e-5, false));
+        // out[r, k] = in[r − 1, k]: position p takes position p − 21 (one row of 21 up).
+        let down = Tensor::eye(105, (Kind::Float, Device::Cpu)).roll([21], [0]);
+        tch::no_grad(|| {
+            let mut m = w.mix_t[4].as_ref().unwrap().shallow_clone();
+            m.copy_(&down.transpose(0, 1));
+        });
+        let out = w.warp(&f, 4);
+        assert!(out
+            .narrow(2, 1, 4)
+            .allclose(&f.narrow(2, 0, 4), 1e-6, 1e-6, false));
+        assert_eq!(WarpForm::Rows.file_suffix(), "");
+        assert_eq!(WarpForm::Positions.file_suffix(), "-positions");
     }
 }

@@ -219,10 +219,19 @@ fn feature_maps_departure(
             }
             None => "last feature maps".to_string(),
         };
+        let form = match c.representation.warp_form {
+            crate::model::warp::WarpForm::Rows => {
+                "per row of the feature maps one mixing of their columns"
+            }
+            crate::model::warp::WarpForm::Positions => {
+                "one mixing of every position of the feature maps with every other, rows included \
+                 (`representation.warp_form = \"positions\"`)"
+            }
+        };
         let _ = writeln!(
             md,
             "Not in the paper ({}): the equivariant rows predicted the other cameras' embeddings with maps on the encoder's \
-             {layer} (`representation.map_space = \"features\"`): per row of the feature maps one mixing of their columns, \
+             {layer} (`representation.map_space = \"features\"`): {form}, \
              the same for every channel, plus a constant per feature, fitted to the frozen encoder on the representation's own \
              data with `representation.map_fit`'s settings, and the rest of the encoder on the result. A sideways move \
              of the camera resamples the columns of translation-equivariant features whatever the scene, so these maps are \

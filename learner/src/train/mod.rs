@@ -19,7 +19,7 @@ use crate::data::dataset::Dataset;
 use crate::error::{LearnerError, Result};
 use crate::model::losses::{self, LossTerms, LossValues, LossWeights};
 use crate::model::policy::Policy;
-use crate::model::warp::FeatureWarp;
+use crate::model::warp::{FeatureWarp, WarpForm};
 use crate::model::{ModelConfig, RepresentationModel};
 use crate::train::optim::{Adam, AdamConfig};
 use checkpoint::{CheckpointState, EpochLog};
@@ -889,14 +889,14 @@ fn fit_keeping_best(
 }
 
 /// Fits feature-space maps out of camera `from` ([`FeatureWarp`], after the encoder's first
-/// `layers` convolutions, `None`: all) to `model`'s frozen encoder on every sample of `dataset`
+/// `layers` convolutions, `None`: all; moving what `form` allows) to `model`'s frozen encoder on every sample of `dataset`
 /// (the representation's own data), with `cfg`'s settings: the squared error of the embeddings
 /// they predict, through the rest of the encoder, against the real ones of every other camera;
 /// the epoch with the best validation shift ratio is kept. Deterministic for a given `seed`.
 pub fn fit_feature_warp(
     model: &mut RepresentationModel,
     dataset: &Dataset,
-    (from, layers): (usize, Option<usize>),
+    (from, layers, form): (usize, Option<usize>, WarpForm),
     cfg: &MapFitConfig,
     seed: u64,
 ) -> Result<(FeatureWarp, MapFitReport)> {
@@ -909,7 +909,7 @@ pub fn fit_feature_warp(
         )));
     }
     let device = model.device();
-    let warp = FeatureWarp::new(&model.cfg, n, from, layers, device)?;
+    let warp = FeatureWarp::new(&model.cfg, n, from, (layers, form), device)?;
     let to = warp.targets();
     // The encoder is frozen: its feature maps of the `from` camera and every camera's
     // embeddings are computed once.
@@ -1455,16 +1455,24 @@ mod tests {
             },
             ..MapFitConfig::default()
         };
-        let (warp, r) = fit_feature_warp(&mut model, &own, (1, None), &cfg, 0).expect("fit");
+        let (warp, r) =
+            fit_feature_warp(&mut model, &own, (1, None, WarpForm::Rows), &cfg, 0).expect("fit");
         // The same fit on the feature maps after the second convolution.
         let (early, r_early) =
-            fit_feature_warp(&mut model, &own, (1, Some(2)), &cfg, 0).expect("fit");
+            fit_feature_warp(&mut model, &own, (1, Some(2), WarpForm::Rows), &cfg, 0).expect("fit");
         assert_eq!(early.layers(), 2);
-        for r in [&r, &r_early] {
+        // And with every position of those feature maps mixed.
+        let (positions, r_positions) =
+            fit_feature_warp(&mut model, &own, (1, Some(2), WarpForm::Positions), &cfg, 0)
+                .expect("fit");
+        assert_eq!(positions.form(), WarpForm::Positions);
+        // A mixing of all 5 × 21 positions has 105² weights where the rows have 5 × 21², and in
+        // these 240 steps it is still falling at the last epoch (0.37 / 0.34 on 2026-12-24).
+        for (r, most) in [(&r, 0.3), (&r_early, 0.3), (&r_positions, 0.5)] {
             assert_eq!(r.to, [0, 2]);
             for (&b, &a) in r.ratio_before.iter().zip(&r.ratio_after) {
                 assert!((b - 1.0).abs() < 1e-5, "identity maps score 1, got {b}");
-                assert!(a < 0.3, "the fit explains too little of the shift: {r:?}");
+                assert!(a < most, "the fit explains too little of the shift: {r:?}");
             }
         }
         for (name, old) in &before {
