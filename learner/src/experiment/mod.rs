@@ -1166,58 +1166,28 @@ pub fn measure_map_transfer(
     for (i, m) in target.metas().enumerate() {
         routes.entry(m.route).or_default().push(i as i64);
     }
-    let route_indices: Vec<Vec<i64>> = routes.values().cloned().collect();
-    let z_routes: Vec<(u64, usize, Tensor)> = routes
+    // Each route's embeddings, and its sample indices (on the CPU, as the warp's predictions).
+    let z_routes: Vec<(u64, usize, Tensor, Tensor)> = routes
         .into_iter()
         .map(|(r, idx)| {
             let n = idx.len();
-            let idx = Tensor::from_slice(&idx).to_device(z.device());
-            (r, n, z.index_select(0, &idx))
+            let idx = Tensor::from_slice(&idx);
+            (r, n, z.index_select(0, &idx.to_device(z.device())), idx)
         })
         .collect();
     let measure = |m: &dyn crate::model::EmbeddingMap| {
         let whole = crate::model::losses::shift_agreement(m, &z, c);
         let parts: Vec<_> = z_routes
             .iter()
-            .map(|(_, _, zr)| crate::model::losses::shift_agreement(m, zr, c))
+            .map(|(_, _, zr, _)| crate::model::losses::shift_agreement(m, zr, c))
             .collect();
         (whole, parts)
     };
     let (geometry, spread_ratio) = shift_geometry(&src_cache.z.to_device(device), &z, c);
     let mut measured = vec![("learned".to_string(), measure(&model))];
     if feature_maps {
-        let form = (
-            c,
-            cfg.representation.warp_layer,
-            cfg.representation.warp_form,
-        );
-        let (warp, _) =
-            train::fit_feature_warp(&mut model, source, form, &cfg.representation.map_fit, 0)?;
-        let predicted = setups::warp_predictions(&warp, &model, target, &all, 256);
-        let targets = warp.targets();
-        let on = |zs: &Tensor, idx: Option<&Tensor>| {
-            crate::model::losses::predicted_shift_agreement(zs, c, |j| {
-                // `predicted_shift_agreement` asks for every camera but `c`, and the warp maps
-                // out of `c` to every other.
-                let k = targets.iter().position(|&t| t == j);
-                let k = k.expect("every camera but c is a target");
-                match idx {
-                    Some(i) => predicted[k].index_select(0, i),
-                    None => predicted[k].shallow_clone(),
-                }
-            })
-        };
-        let parts = z_routes.iter().map(|(_, _, zr)| zr).collect::<Vec<_>>();
-        let idx: Vec<Tensor> = route_indices
-            .iter()
-            .map(|i| Tensor::from_slice(i))
-            .collect();
-        let by_route = parts
-            .iter()
-            .zip(&idx)
-            .map(|(zr, i)| on(zr, Some(i)))
-            .collect();
-        measured.push(("warp".to_string(), (on(&z, None), by_route)));
+        let warp = warp_transfer(cfg, &mut model, (source, target), c, (&z, &z_routes))?;
+        measured.push(("warp".to_string(), warp));
     }
     if let Some(t) = model.translation() {
         measured.push(("translation".to_string(), measure(t)));
@@ -1231,7 +1201,7 @@ pub fn measure_map_transfer(
     let by_route = z_routes
         .iter()
         .enumerate()
-        .map(|(k, (r, n, _))| {
+        .map(|(k, (r, n, _, _))| {
             let maps = measured
                 .iter()
                 .map(|(name, (_, parts))| (name.clone(), parts[k].clone()))
@@ -1252,6 +1222,45 @@ pub fn measure_map_transfer(
         geometry,
         spread_ratio,
     })
+}
+
+type Agreement = crate::model::losses::ShiftAgreement;
+
+/// Agreement on `target` (whole, then per route of `z_routes`) of feature-space maps out of
+/// camera `c` fitted on `source` as a run fits them.
+fn warp_transfer(
+    cfg: &ExperimentConfig,
+    model: &mut RepresentationModel,
+    (source, target): (&Dataset, &Dataset),
+    c: usize,
+    (z, z_routes): (&Tensor, &[(u64, usize, Tensor, Tensor)]),
+) -> Result<(Vec<Agreement>, Vec<Vec<Agreement>>)> {
+    let form = (
+        c,
+        cfg.representation.warp_layer,
+        cfg.representation.warp_form,
+    );
+    let (warp, _) = train::fit_feature_warp(model, source, form, &cfg.representation.map_fit, 0)?;
+    let all: Vec<usize> = (0..target.len()).collect();
+    let predicted = setups::warp_predictions(&warp, model, target, &all, 256);
+    let targets = warp.targets();
+    let on = |zs: &Tensor, idx: Option<&Tensor>| {
+        crate::model::losses::predicted_shift_agreement(zs, c, |j| {
+            // `predicted_shift_agreement` asks for every camera but `c`, and the warp maps out
+            // of `c` to every other.
+            let k = targets.iter().position(|&t| t == j);
+            let k = k.expect("every camera but c is a target");
+            match idx {
+                Some(i) => predicted[k].index_select(0, i),
+                None => predicted[k].shallow_clone(),
+            }
+        })
+    };
+    let by_route = z_routes
+        .iter()
+        .map(|(_, _, zr, idx)| on(zr, Some(idx)))
+        .collect();
+    Ok((on(z, None), by_route))
 }
 
 /// [`ShiftGeometry`] of every camera but `c` between the embeddings `zs` (source) and `zt`
