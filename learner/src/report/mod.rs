@@ -959,7 +959,9 @@ Quarantined during the run; their episodes ran on the others and nothing they se
 }
 
 /// The label corrections the simulators of `data` declared (they label the side cameras of the
-/// all-cameras and augmented setups), one line.
+/// all-cameras and augmented setups), one line. Only the simulators that delivered episodes of
+/// `data` are named: with more simulators than collection routes the others never declared
+/// labels for it, and listing them would claim what was not used.
 pub fn labels_note(data: &Dataset) -> Option<String> {
     let names: Vec<String> = data.spec().camera_names.clone();
     let declared = data.sims().map(|info| {
@@ -981,7 +983,7 @@ pub fn labels_note(data: &Dataset) -> Option<String> {
     let per_sim = group_declarations(declared);
     (!per_sim.is_empty()).then(|| {
         format!(
-            "Label corrections declared by the simulators (added to the expert's action for each camera of {}): {}.",
+            "Label corrections declared by the simulators that delivered the policy's training data (added to the expert's action for each camera of {}): {}.",
             names.join("/"),
             per_sim.join("; ")
         )
