@@ -47,7 +47,7 @@ pub fn write_run_report(
             .join(dataset_name(family, &cfg.themes.of(family).policy));
         if let Some(n) = Dataset::open(&policy_data)
             .ok()
-            .and_then(|d| labels_note(&d))
+            .and_then(|d| labels_note(&d, "the policy's training data"))
         {
             family_notes.push((
                 family,
@@ -959,10 +959,10 @@ Quarantined during the run; their episodes ran on the others and nothing they se
 }
 
 /// The label corrections the simulators of `data` declared (they label the side cameras of the
-/// all-cameras and augmented setups), one line. Only the simulators that delivered episodes of
-/// `data` are named: with more simulators than collection routes the others never declared
-/// labels for it, and listing them would claim what was not used.
-pub fn labels_note(data: &Dataset) -> Option<String> {
+/// all-cameras and augmented setups), one line; `what` names `data` in it. Only the simulators
+/// that delivered episodes of `data` are named: with more simulators than collection routes the
+/// others never declared labels for it, and listing them would claim what was not used.
+pub fn labels_note(data: &Dataset, what: &str) -> Option<String> {
     let names: Vec<String> = data.spec().camera_names.clone();
     let declared = data.sims().map(|info| {
         let cams: Vec<String> = info
@@ -983,7 +983,7 @@ pub fn labels_note(data: &Dataset) -> Option<String> {
     let per_sim = group_declarations(declared);
     (!per_sim.is_empty()).then(|| {
         format!(
-            "Label corrections declared by the simulators that delivered the policy's training data (added to the expert's action for each camera of {}): {}.",
+            "Label corrections declared by the simulators that delivered {what} (added to the expert's action for each camera of {}): {}.",
             names.join("/"),
             per_sim.join("; ")
         )
