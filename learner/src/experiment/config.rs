@@ -181,6 +181,11 @@ pub struct AugmentSection {
     /// (`train::setups::SetupConfig::shift_fractions`; empty, the default: the paper's rows
     /// alone). Every setup with such rows gets them, the baselines and all-cameras included.
     pub shift_fractions: Vec<f32>,
+    /// A diagnostic, not the method: the cameras whose `equivariant` rows are their recorded
+    /// embeddings instead of the maps' predictions
+    /// (`train::setups::SetupConfig::recorded_cameras`; empty, the default). Every family run
+    /// must have them; the report says so above its tables.
+    pub recorded_cameras: Vec<String>,
 }
 
 pub use crate::model::warp::WarpForm;
@@ -571,6 +576,8 @@ mod tests {
             |v: &str| ExperimentConfig::load(None, &[format!("augment.shift_fractions={v}")]);
         assert!(parts("[0.5, 1.0]").is_err() && parts("[0]").is_err());
         assert_eq!(parts("[0.5]").unwrap().augment.shift_fractions, vec![0.5]);
+        let rec = ExperimentConfig::load(None, &["augment.recorded_cameras=[\"top\"]".into()]);
+        assert_eq!(rec.unwrap().augment.recorded_cameras, vec!["top".to_string()]);
         // A share of variance, and only with an alignment to carry the maps by.
         let sub = |v: &str, align: &str| {
             ExperimentConfig::load(

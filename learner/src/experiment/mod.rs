@@ -472,6 +472,7 @@ impl Experiment {
         pc.train.seed = seed;
         pc.setup.seed = seed;
         pc.setup.shift_fractions = self.cfg.augment.shift_fractions.clone();
+        pc.setup.recorded_cameras = self.cfg.augment.recorded_cameras.clone();
         pc
     }
 

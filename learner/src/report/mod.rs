@@ -320,6 +320,17 @@ fn method_departures(md: &mut String, c: &crate::experiment::config::ExperimentC
              seen the scenes the maps are carried into. The policy theme's side cameras were not used.\n"
         );
     }
+    let recorded = &c.augment.recorded_cameras;
+    if !recorded.is_empty() {
+        let _ = writeln!(
+            md,
+            "**A diagnostic, not the method**: the `equivariant` rows of {} were their recorded embeddings in the policy \
+             theme, as `all-cameras` has them, not the maps' predictions (`augment.recorded_cameras`); the other \
+             cameras' rows were predicted. What this run's equivariant row gains over a run without it is what those \
+             cameras' maps cost.\n",
+            recorded.join(", ")
+        );
+    }
     let parts = &c.augment.shift_fractions;
     if !parts.is_empty() {
         let list: Vec<String> = parts.iter().map(|a| a.to_string()).collect();

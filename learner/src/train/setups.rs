@@ -128,6 +128,10 @@ pub struct SetupConfig {
     /// the correction of a camera α of the way to j to first order (empty, the default: none).
     /// For the setups without such rows (`center`, `noise-σ`) it changes nothing.
     pub shift_fractions: Vec<f32>,
+    /// A diagnostic, not the method: the `equivariant` rows of these cameras are their
+    /// recorded embeddings, as `all-cameras` has them, instead of the maps' predictions, so
+    /// that what each camera's map costs can be measured on its own (empty, the default).
+    pub recorded_cameras: Vec<String>,
 }
 
 impl Default for SetupConfig {
@@ -138,6 +142,7 @@ impl Default for SetupConfig {
             center_camera: "center".into(),
             encode_batch: 256,
             shift_fractions: Vec::new(),
+            recorded_cameras: Vec::new(),
         }
     }
 }
@@ -589,18 +594,21 @@ pub fn side_embeddings(
     };
     Ok(Some(match setup {
         Setup::Center | Setup::Noise(_) => return Ok(None),
-        Setup::Equivariant => match warped_side(model, dataset, samples, c, cfg)? {
-            // Feature maps are applied as fitted; with a subspace their shifts are kept in it
-            // like the carried maps'.
-            Some(side) => match align.and_then(|a| a.subspace.as_ref()) {
-                Some(basis) => side
-                    .iter()
-                    .map(|p| crate::model::shift_in_subspace(&zc, p, basis))
-                    .collect(),
-                None => side,
-            },
-            None => mapped(model, true)?,
-        },
+        Setup::Equivariant => {
+            let side = match warped_side(model, dataset, samples, c, cfg)? {
+                // Feature maps are applied as fitted; with a subspace their shifts are kept in
+                // it like the carried maps'.
+                Some(side) => match align.and_then(|a| a.subspace.as_ref()) {
+                    Some(basis) => side
+                        .iter()
+                        .map(|p| crate::model::shift_in_subspace(&zc, p, basis))
+                        .collect(),
+                    None => side,
+                },
+                None => mapped(model, true)?,
+            };
+            with_recorded_cameras(side, z, dataset, &others, &cfg.recorded_cameras)?
+        }
         Setup::RandomMap => {
             let r = RandomMap::new(
                 n_cams,
@@ -622,6 +630,31 @@ pub fn side_embeddings(
         }
         Setup::AllCameras => others.iter().map(|&j| z.select(1, j as i64)).collect(),
     }))
+}
+
+/// `side` (the rows of `others`, in order) with the rows of the cameras named in `recorded`
+/// replaced by their recorded embeddings from `z` (`[N, n_cams, D]`).
+fn with_recorded_cameras(
+    mut side: Vec<Tensor>,
+    z: &Tensor,
+    dataset: &Dataset,
+    others: &[usize],
+    recorded: &[String],
+) -> Result<Vec<Tensor>> {
+    for name in recorded {
+        let j = dataset.spec().camera_index(name).ok_or_else(|| {
+            LearnerError::Config(format!(
+                "augment.recorded_cameras names camera {name:?}, which this data lacks"
+            ))
+        })?;
+        let k = others.iter().position(|&o| o == j).ok_or_else(|| {
+            LearnerError::Config(format!(
+                "augment.recorded_cameras names {name:?}, the policy's own camera"
+            ))
+        })?;
+        side[k] = z.select(1, j as i64);
+    }
+    Ok(side)
 }
 
 /// Builds the pairs of `setup` for `indices` (default: all samples of `cache`), which must all be
@@ -870,6 +903,35 @@ mod tests {
     /// With shift fractions each other camera's rows come first part of the way there, the
     /// label moved by the same part of the correction; the setups without such rows are as
     /// before.
+    #[test]
+    fn recorded_cameras_replace_only_their_own_predicted_rows() {
+        let _g = crate::data::fixture::torch_lock();
+        let (_dir, ds, m, cache) = encoded_fixture(8);
+        let plain = SetupConfig::default();
+        let cfg = SetupConfig {
+            recorded_cameras: vec!["right".into()],
+            ..SetupConfig::default()
+        };
+        let p = build_policy_data(&Setup::Equivariant, &m, &ds, &cache, None, &plain, None).unwrap();
+        let d = build_policy_data(&Setup::Equivariant, &m, &ds, &cache, None, &cfg, None).unwrap();
+        assert_eq!(d.len(), 8 * 3);
+        // Center rows, then left (still predicted), then right (recorded).
+        let left = d.z.narrow(0, 8, 8);
+        assert!(left.allclose(&p.z.narrow(0, 8, 8), 1e-6, 1e-7, false));
+        let right = cache.z.select(1, 2);
+        assert!(d.z.narrow(0, 16, 8).allclose(&right, 1e-6, 1e-7, false));
+        assert!(!p.z.narrow(0, 16, 8).allclose(&right, 1e-6, 1e-7, false));
+        assert!(d.actions.allclose(&p.actions, 1e-7, 1e-8, false));
+        for bad in ["top", "center"] {
+            let cfg = SetupConfig {
+                recorded_cameras: vec![bad.into()],
+                ..SetupConfig::default()
+            };
+            let e = build_policy_data(&Setup::Equivariant, &m, &ds, &cache, None, &cfg, None);
+            assert!(e.is_err(), "{bad}");
+        }
+    }
+
     #[test]
     fn shift_fractions_add_rows_part_of_the_way() {
         let _g = crate::data::fixture::torch_lock();
