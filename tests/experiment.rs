@@ -255,6 +255,51 @@ fn assert_transfer_reproduces_the_run(r: &serde_json::Value, run_dir: &Path) {
     );
 }
 
+/// `equibridge compare` on the run and a copy of its results in which every equivariant
+/// episode went 0.1 m wider: that setup moves by exactly +0.100, every other by nothing.
+fn assert_compare_pairs_the_runs_episodes(r: &serde_json::Value, run_dir: &Path) {
+    let mut changed = r.clone();
+    for row in changed["rows"].as_array_mut().unwrap() {
+        if row["setup"] == "equivariant" {
+            for e in row["episodes"].as_array_mut().unwrap() {
+                e["mean_cte_m"] = (e["mean_cte_m"].as_f64().unwrap() + 0.1).into();
+            }
+        }
+    }
+    let other = tempfile::tempdir().unwrap();
+    let file = other.path().join("changed.json");
+    std::fs::write(&file, serde_json::to_vec(&changed).unwrap()).unwrap();
+    let out = std::process::Command::new(bin())
+        .arg("compare")
+        .arg(run_dir)
+        .arg(&file)
+        .args(["--family", "ground", "--resamples", "200"])
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{text}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let rows: Vec<Vec<&str>> = text
+        .lines()
+        .filter(|l| l.starts_with("| ground |"))
+        .map(|l| l.split('|').map(str::trim).collect())
+        .collect();
+    assert!(rows.len() >= 4, "{text}");
+    for cells in &rows {
+        let want = if cells[3] == "equivariant" {
+            "**+0.100 [+0.100, +0.100]**"
+        } else {
+            "+0.000 [+0.000, +0.000]"
+        };
+        assert_eq!(cells[7], want, "{text}");
+    }
+    assert!(rows.iter().any(|c| c[3] == "equivariant"), "{text}");
+    assert!(text.contains("of the center → all-cameras gap"), "{text}");
+}
+
 #[test]
 fn run_over_processes_survives_a_killed_simulator_and_records_a_param_set() {
     let tmp = tempfile::tempdir().unwrap();
@@ -391,6 +436,7 @@ fn run_over_processes_survives_a_killed_simulator_and_records_a_param_set() {
     }
     assert!(fit["steps"].as_u64().unwrap() > 0, "{fit}");
     assert_transfer_reproduces_the_run(&r, &run_dir);
+    assert_compare_pairs_the_runs_episodes(&r, &run_dir);
     for png in [
         "cte_ground.png",
         "trajectory_ground.png",

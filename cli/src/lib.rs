@@ -13,6 +13,8 @@ pub mod serve;
 #[cfg(feature = "learner")]
 pub mod bench;
 #[cfg(feature = "learner")]
+pub mod compare;
+#[cfg(feature = "learner")]
 pub mod dataset;
 #[cfg(feature = "learner")]
 pub mod drive;

@@ -1,8 +1,9 @@
 //! `equibridge`: the whole command line (experiments, learner, datasets, benchmarks, and
-//! everything `equibridge-sim` does). Every subcommand takes the shared Zenoh flags.
+//! everything `equibridge-sim` does). Every subcommand that joins a Zenoh session takes the
+//! shared Zenoh flags.
 
 use clap::{Parser, Subcommand};
-use cli::{bench, dataset, drive, host, run};
+use cli::{bench, compare, dataset, drive, host, run};
 
 #[derive(Parser)]
 #[command(
@@ -39,6 +40,8 @@ enum Command {
         #[command(subcommand)]
         op: dataset::DatasetCommand,
     },
+    /// Two or more runs of one draw, setup by setup, paired per episode (no Zenoh).
+    Compare(compare::CompareArgs),
     #[command(flatten)]
     Host(host::HostCommand),
 }
@@ -67,6 +70,7 @@ fn main() -> std::process::ExitCode {
             Command::Bench { what } => what.run().await,
             Command::Drive(args) => drive::run(args).await,
             Command::Dataset { op } => tokio::task::block_in_place(|| dataset::run(op)),
+            Command::Compare(args) => tokio::task::block_in_place(|| compare::run(args)),
             Command::Host(h) => h.run().await,
         }
     })
@@ -99,5 +103,15 @@ mod tests {
         // The host's commands and benchmarks are there too.
         assert!(Cli::try_parse_from(["equibridge", "sim", "--count", "2"]).is_ok());
         assert!(Cli::try_parse_from(["equibridge", "bench", "render"]).is_ok());
+        assert!(Cli::try_parse_from(["equibridge", "compare", "runs/a"]).is_err());
+        assert!(Cli::try_parse_from([
+            "equibridge",
+            "compare",
+            "runs/a",
+            "runs/b",
+            "--family",
+            "flying"
+        ])
+        .is_ok());
     }
 }

@@ -186,10 +186,14 @@ pub struct AugmentSection {
     /// (`train::setups::SetupConfig::recorded_cameras`; empty, the default). Every family run
     /// must have them; the report says so above its tables.
     pub recorded_cameras: Vec<String>,
+    /// With `recorded_cameras`: `"whole"` (the default: the recorded embedding), `"length"` (the
+    /// predicted shift's direction at the recorded shift's length) or `"direction"` (the recorded
+    /// direction at the predicted length), to split a map's cost between the two.
+    pub recorded_part: RecordedPart,
 }
 
 pub use crate::model::warp::WarpForm;
-pub use crate::train::setups::{MapAlignment, MapSpace};
+pub use crate::train::setups::{MapAlignment, MapSpace, RecordedPart};
 
 /// `representation.map_space`: one space for every family (`"embedding"`, `"features"`) or one
 /// per family (`{ ground = "features", flying = "embedding" }`, each `"embedding"` unless set).
@@ -482,6 +486,14 @@ impl ExperimentConfig {
                  the setup's own row)"
             )));
         }
+        if self.augment.recorded_part != RecordedPart::Whole
+            && self.augment.recorded_cameras.is_empty()
+        {
+            return Err(LearnerError::Config(
+                "augment.recorded_part needs augment.recorded_cameras (the cameras it applies to)"
+                    .into(),
+            ));
+        }
         if let Some(share) = self.representation.subspace {
             if !(share > 0.0 && share <= 1.0) {
                 return Err(LearnerError::Config(format!(
@@ -576,8 +588,13 @@ mod tests {
             |v: &str| ExperimentConfig::load(None, &[format!("augment.shift_fractions={v}")]);
         assert!(parts("[0.5, 1.0]").is_err() && parts("[0]").is_err());
         assert_eq!(parts("[0.5]").unwrap().augment.shift_fractions, vec![0.5]);
+        let part = ExperimentConfig::load(None, &["augment.recorded_part=\"length\"".into()]);
+        assert!(part.is_err(), "a part of no camera");
         let rec = ExperimentConfig::load(None, &["augment.recorded_cameras=[\"top\"]".into()]);
-        assert_eq!(rec.unwrap().augment.recorded_cameras, vec!["top".to_string()]);
+        assert_eq!(
+            rec.unwrap().augment.recorded_cameras,
+            vec!["top".to_string()]
+        );
         // A share of variance, and only with an alignment to carry the maps by.
         let sub = |v: &str, align: &str| {
             ExperimentConfig::load(

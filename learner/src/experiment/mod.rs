@@ -473,6 +473,7 @@ impl Experiment {
         pc.setup.seed = seed;
         pc.setup.shift_fractions = self.cfg.augment.shift_fractions.clone();
         pc.setup.recorded_cameras = self.cfg.augment.recorded_cameras.clone();
+        pc.setup.recorded_part = self.cfg.augment.recorded_part;
         pc
     }
 

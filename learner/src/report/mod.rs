@@ -324,11 +324,19 @@ fn method_departures(md: &mut String, c: &crate::experiment::config::ExperimentC
     if !recorded.is_empty() {
         let _ = writeln!(
             md,
-            "**A diagnostic, not the method**: the `equivariant` rows of {} were their recorded embeddings in the policy \
-             theme, as `all-cameras` has them, not the maps' predictions (`augment.recorded_cameras`); the other \
-             cameras' rows were predicted. What this run's equivariant row gains over a run without it is what those \
-             cameras' maps cost.\n",
-            recorded.join(", ")
+            "**A diagnostic, not the method**: the `equivariant` rows of {} were {} in the policy theme, as \
+             `all-cameras` has them, not the maps' predictions (`augment.recorded_cameras`, `augment.recorded_part = \
+             \"{}\"`); the other cameras' rows were predicted. What this run's equivariant row gains over a run without \
+             it is what that part of those cameras' maps costs.\n",
+            recorded.join(", "),
+            match c.augment.recorded_part {
+                crate::experiment::config::RecordedPart::Whole => "their recorded embeddings",
+                crate::experiment::config::RecordedPart::Length =>
+                    "the maps' predicted shifts brought to the recorded shifts' length",
+                crate::experiment::config::RecordedPart::Direction =>
+                    "the recorded shifts' direction at the maps' predicted length",
+            },
+            c.augment.recorded_part.as_str()
         );
     }
     let parts = &c.augment.shift_fractions;
@@ -1100,6 +1108,7 @@ fn paired_section(md: &mut String, stats: &crate::report::statistics::Statistics
             match p.metric {
                 crate::report::statistics::Metric::Cte => "cross-track error (m)",
                 crate::report::statistics::Metric::Interventions => "interventions per episode",
+                crate::report::statistics::Metric::Lateral => "horizontal distance (m)",
             },
             p.subject,
             p.other,

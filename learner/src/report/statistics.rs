@@ -29,6 +29,10 @@ pub enum Metric {
     Cte,
     /// Interventions in the episode.
     Interventions,
+    /// Mean horizontal distance to the reference path while the policy drives, m, from the
+    /// episode's trajectory (every `trajectory_stride`-th step; every step in the presets): in
+    /// flight the part of the cross-track error that is not vertical, on the ground all of it.
+    Lateral,
 }
 
 /// `subject − other` in the mean of `metric` over shared episodes; negative: `subject` stays
@@ -98,13 +102,27 @@ fn units(results: &Results, metric: Metric) -> BTreeMap<(Family, String, u32), U
             .or_default();
         for e in &r.episodes {
             let v = match metric {
-                Metric::Cte => e.mean_cte_m,
-                Metric::Interventions => f64::from(e.interventions),
+                Metric::Cte => Some(e.mean_cte_m),
+                Metric::Interventions => Some(f64::from(e.interventions)),
+                Metric::Lateral => lateral_error(&e.trajectory),
             };
-            u.insert((r.seed, e.seed), v);
+            if let Some(v) = v {
+                u.insert((r.seed, e.seed), v);
+            }
         }
     }
     out
+}
+
+/// The mean horizontal distance between the vehicle and its reference point over the points of
+/// `trajectory` where the policy drove; `None` without such points.
+fn lateral_error(trajectory: &[crate::rollout::simpool::TrajPoint]) -> Option<f64> {
+    let d: Vec<f64> = trajectory
+        .iter()
+        .filter(|p| !p.intervening)
+        .map(|p| f64::from(p.x - p.ref_x).hypot(f64::from(p.y - p.ref_y)))
+        .collect();
+    (!d.is_empty()).then(|| d.iter().sum::<f64>() / d.len() as f64)
 }
 
 /// The units all of `sets` share, grouped by seed: `[(seed, [route, ...]), ...]`.
@@ -208,6 +226,54 @@ pub fn compute(results: &Results, resamples: usize, seed: u64) -> Statistics {
         }
     }
     stats
+}
+
+/// One setup of two runs on the same draw (seeds, routes, pushes): `run − baseline`, paired per
+/// (seed, route) episode, with each run's mean over the episodes they share.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct AcrossRuns {
+    /// `subject` and `other` are both the setup's name.
+    pub difference: PairedDifference,
+    pub baseline_mean: f64,
+    pub run_mean: f64,
+}
+
+/// Every `(family, setup, iteration)` evaluated in both `baseline` and `run`, compared in
+/// `metric` on the episodes both have (a config change compared on the same draw: only what it
+/// changed should move, and by how much is what this measures); `resamples` bootstrap draws from
+/// a ChaCha stream of `seed`.
+pub fn across_runs(
+    baseline: &Results,
+    run: &Results,
+    metric: Metric,
+    resamples: usize,
+    seed: u64,
+) -> Vec<AcrossRuns> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let base = units(baseline, metric);
+    let mut out = Vec::new();
+    for ((family, setup, it), ru) in units(run, metric) {
+        let Some(bu) = base.get(&(family, setup.clone(), it)) else {
+            continue;
+        };
+        let Some(d) = paired(&ru, bu, resamples, &mut rng) else {
+            continue;
+        };
+        let keys = flatten(&shared(&[&ru, bu]));
+        out.push(AcrossRuns {
+            baseline_mean: mean_over(bu, &keys),
+            run_mean: mean_over(&ru, &keys),
+            difference: PairedDifference {
+                metric,
+                family,
+                iteration: it,
+                subject: setup.clone(),
+                other: setup,
+                ..d
+            },
+        });
+    }
+    out
 }
 
 /// `subject − other` over their shared units (family, names and metric left for the caller).
@@ -392,6 +458,63 @@ pub(crate) mod tests {
         assert_eq!((n.seeds, n.episodes), (1, 2));
         // No all-cameras rows: no gap to close.
         assert!(s.gap_closed.is_empty());
+    }
+
+    #[test]
+    fn two_runs_are_compared_setup_by_setup_on_the_episodes_they_share() {
+        let base: Vec<EvalRow> = (0..3)
+            .flat_map(|seed| {
+                [
+                    row("center", seed, &[0.4, 0.5, 0.6]),
+                    row("equivariant", seed, &[0.3, 0.2, 0.4]),
+                ]
+            })
+            .collect();
+        let mut run = base.clone();
+        // The run changed the equivariant rows only: 0.05 m closer on every episode, and it
+        // has an extra setup and a route the baseline lacks.
+        for r in run.iter_mut().filter(|r| r.setup == "equivariant") {
+            for e in &mut r.episodes {
+                e.mean_cte_m -= 0.05;
+            }
+        }
+        run.push(row("all-cameras", 0, &[0.1, 0.1, 0.1]));
+        let mut elsewhere = run[1].episodes[0].clone();
+        elsewhere.seed = 999;
+        elsewhere.mean_cte_m = 5.0;
+        run[1].episodes.push(elsewhere);
+        let c = across_runs(&results(base), &results(run), Metric::Cte, 400, 3);
+        assert_eq!(c.len(), 2, "only the setups both runs have");
+        let eq = c
+            .iter()
+            .find(|a| a.difference.subject == "equivariant")
+            .unwrap();
+        assert_eq!((eq.difference.seeds, eq.difference.episodes), (3, 9));
+        assert!((eq.difference.mean + 0.05).abs() < 1e-12, "{eq:?}");
+        assert!((eq.difference.lo + 0.05).abs() < 1e-9 && (eq.difference.hi + 0.05).abs() < 1e-9);
+        assert!((eq.baseline_mean - 0.3).abs() < 1e-12 && (eq.run_mean - 0.25).abs() < 1e-12);
+        let center = c.iter().find(|a| a.difference.subject == "center").unwrap();
+        assert!(center.difference.mean.abs() < 1e-12 && !center.difference.separated());
+    }
+
+    #[test]
+    fn the_lateral_metric_reads_the_trajectory_where_the_policy_drove() {
+        use crate::rollout::simpool::TrajPoint;
+        let at = |dx: f32, dy: f32, intervening: bool| TrajPoint {
+            x: 10.0 + dx,
+            y: 5.0 + dy,
+            ref_x: 10.0,
+            ref_y: 5.0,
+            intervening,
+        };
+        let mut r = row("equivariant", 0, &[0.9, 0.9]);
+        r.episodes[0].trajectory =
+            vec![at(0.3, 0.4, false), at(0.0, 0.1, false), at(9.0, 9.0, true)];
+        let u = units(&results(vec![r]), Metric::Lateral);
+        let u = &u[&(Family::Ground, "equivariant".to_string(), 0)];
+        // (0.5 + 0.1) / 2; the episode without a trajectory has no value.
+        assert_eq!(u.len(), 1);
+        assert!((u[&(0, 100)] - 0.3).abs() < 1e-6, "{u:?}");
     }
 
     #[test]

@@ -132,6 +132,34 @@ pub struct SetupConfig {
     /// recorded embeddings, as `all-cameras` has them, instead of the maps' predictions, so
     /// that what each camera's map costs can be measured on its own (empty, the default).
     pub recorded_cameras: Vec<String>,
+    /// What of the recorded shift those rows take (`whole`, the default).
+    pub recorded_part: RecordedPart,
+}
+
+/// What of a recorded camera's shift `z_j − z_c` the diagnostic rows of
+/// [`SetupConfig::recorded_cameras`] take, so that a map's cost can be split into its
+/// direction's and its length's.
+#[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq, Eq, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum RecordedPart {
+    /// The recorded embedding itself.
+    #[default]
+    Whole,
+    /// The predicted shift's direction at the recorded shift's length.
+    Length,
+    /// The recorded shift's direction at the predicted shift's length.
+    Direction,
+}
+
+impl RecordedPart {
+    /// The name in a config (`augment.recorded_part`).
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::Whole => "whole",
+            Self::Length => "length",
+            Self::Direction => "direction",
+        }
+    }
 }
 
 impl Default for SetupConfig {
@@ -143,6 +171,7 @@ impl Default for SetupConfig {
             encode_batch: 256,
             shift_fractions: Vec::new(),
             recorded_cameras: Vec::new(),
+            recorded_part: RecordedPart::Whole,
         }
     }
 }
@@ -607,7 +636,7 @@ pub fn side_embeddings(
                 },
                 None => mapped(model, true)?,
             };
-            with_recorded_cameras(side, z, dataset, &others, &cfg.recorded_cameras)?
+            with_recorded_cameras(side, (z, &zc), dataset, &others, cfg)?
         }
         Setup::RandomMap => {
             let r = RandomMap::new(
@@ -632,16 +661,17 @@ pub fn side_embeddings(
     }))
 }
 
-/// `side` (the rows of `others`, in order) with the rows of the cameras named in `recorded`
-/// replaced by their recorded embeddings from `z` (`[N, n_cams, D]`).
+/// `side` (the rows of `others`, in order) with the rows of the cameras named in
+/// `cfg.recorded_cameras` replaced by their recorded embeddings from `z` (`[N, n_cams, D]`), or
+/// by the part of their shift from the center camera's `zc` that `cfg.recorded_part` asks for.
 fn with_recorded_cameras(
     mut side: Vec<Tensor>,
-    z: &Tensor,
+    (z, zc): (&Tensor, &Tensor),
     dataset: &Dataset,
     others: &[usize],
-    recorded: &[String],
+    cfg: &SetupConfig,
 ) -> Result<Vec<Tensor>> {
-    for name in recorded {
+    for name in &cfg.recorded_cameras {
         let j = dataset.spec().camera_index(name).ok_or_else(|| {
             LearnerError::Config(format!(
                 "augment.recorded_cameras names camera {name:?}, which this data lacks"
@@ -652,7 +682,19 @@ fn with_recorded_cameras(
                 "augment.recorded_cameras names {name:?}, the policy's own camera"
             ))
         })?;
-        side[k] = z.select(1, j as i64);
+        let recorded = z.select(1, j as i64);
+        side[k] = match cfg.recorded_part {
+            RecordedPart::Whole => recorded,
+            part => {
+                let (real, predicted) = (&recorded - zc, &side[k] - zc);
+                let norm = |t: &Tensor| t.norm_scalaropt_dim(2.0, [1], true).clamp_min(1e-12);
+                let (direction, length) = match part {
+                    RecordedPart::Length => (&predicted / norm(&predicted), norm(&real)),
+                    _ => (&real / norm(&real), norm(&predicted)),
+                };
+                zc + direction * length
+            }
+        };
     }
     Ok(side)
 }
@@ -912,7 +954,8 @@ mod tests {
             recorded_cameras: vec!["right".into()],
             ..SetupConfig::default()
         };
-        let p = build_policy_data(&Setup::Equivariant, &m, &ds, &cache, None, &plain, None).unwrap();
+        let p =
+            build_policy_data(&Setup::Equivariant, &m, &ds, &cache, None, &plain, None).unwrap();
         let d = build_policy_data(&Setup::Equivariant, &m, &ds, &cache, None, &cfg, None).unwrap();
         assert_eq!(d.len(), 8 * 3);
         // Center rows, then left (still predicted), then right (recorded).
@@ -922,6 +965,43 @@ mod tests {
         assert!(d.z.narrow(0, 16, 8).allclose(&right, 1e-6, 1e-7, false));
         assert!(!p.z.narrow(0, 16, 8).allclose(&right, 1e-6, 1e-7, false));
         assert!(d.actions.allclose(&p.actions, 1e-7, 1e-8, false));
+        // The parts, on predictions that move: the predicted direction at the recorded length,
+        // and the other way round.
+        tch::manual_seed(3);
+        let z = Tensor::randn([8, 3, 6], (Kind::Float, Device::Cpu));
+        let zc = z.select(1, 1);
+        let predicted = Tensor::randn([8, 6], (Kind::Float, Device::Cpu));
+        let real = z.select(1, 2) - &zc;
+        let norm = |t: &Tensor| t.norm_scalaropt_dim(2.0, [1], false);
+        let cos = |a: &Tensor, b: &Tensor| {
+            (a * b).sum_dim_intlist([1i64].as_slice(), false, Kind::Float) / (norm(a) * norm(b))
+        };
+        let part = |p: RecordedPart| {
+            let cfg = SetupConfig {
+                recorded_cameras: vec!["right".into()],
+                recorded_part: p,
+                ..SetupConfig::default()
+            };
+            let side = vec![
+                Tensor::zeros([8, 6], (Kind::Float, Device::Cpu)),
+                &zc + &predicted,
+            ];
+            let out = with_recorded_cameras(side, (&z, &zc), &ds, &[0, 2], &cfg).unwrap();
+            assert_eq!(
+                out[0].abs().sum(Kind::Float).double_value(&[]),
+                0.0,
+                "left kept"
+            );
+            &out[1] - &zc
+        };
+        let ones = Tensor::ones([8], (Kind::Float, Device::Cpu));
+        let length = part(RecordedPart::Length);
+        assert!(norm(&length).allclose(&norm(&real), 1e-4, 1e-6, false));
+        assert!(cos(&length, &predicted).allclose(&ones, 1e-4, 1e-5, false));
+        let direction = part(RecordedPart::Direction);
+        assert!(cos(&direction, &real).allclose(&ones, 1e-4, 1e-5, false));
+        assert!(norm(&direction).allclose(&norm(&predicted), 1e-4, 1e-6, false));
+        assert!(part(RecordedPart::Whole).allclose(&real, 1e-6, 1e-7, false));
         for bad in ["top", "center"] {
             let cfg = SetupConfig {
                 recorded_cameras: vec![bad.into()],
