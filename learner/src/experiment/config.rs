@@ -192,6 +192,28 @@ pub struct AugmentSection {
     pub recorded_part: RecordedPart,
 }
 
+impl AugmentSection {
+    fn validate(&self) -> Result<()> {
+        if let Some(a) = self
+            .shift_fractions
+            .iter()
+            .find(|a| !(**a > 0.0 && **a < 1.0))
+        {
+            return Err(LearnerError::Config(format!(
+                "augment.shift_fractions holds {a}: each must lie in (0, 1) (the whole way is \
+                 the setup's own row)"
+            )));
+        }
+        if self.recorded_part != RecordedPart::Whole && self.recorded_cameras.is_empty() {
+            return Err(LearnerError::Config(
+                "augment.recorded_part needs augment.recorded_cameras (the cameras it applies to)"
+                    .into(),
+            ));
+        }
+        Ok(())
+    }
+}
+
 pub use crate::model::warp::WarpForm;
 pub use crate::train::setups::{MapAlignment, MapSpace, RecordedPart};
 
@@ -475,25 +497,7 @@ impl ExperimentConfig {
                 "representation.policy_theme_rc = {w}: must be a finite weight >= 0"
             )));
         }
-        if let Some(a) = self
-            .augment
-            .shift_fractions
-            .iter()
-            .find(|a| !(**a > 0.0 && **a < 1.0))
-        {
-            return Err(LearnerError::Config(format!(
-                "augment.shift_fractions holds {a}: each must lie in (0, 1) (the whole way is \
-                 the setup's own row)"
-            )));
-        }
-        if self.augment.recorded_part != RecordedPart::Whole
-            && self.augment.recorded_cameras.is_empty()
-        {
-            return Err(LearnerError::Config(
-                "augment.recorded_part needs augment.recorded_cameras (the cameras it applies to)"
-                    .into(),
-            ));
-        }
+        self.augment.validate()?;
         if let Some(share) = self.representation.subspace {
             if !(share > 0.0 && share <= 1.0) {
                 return Err(LearnerError::Config(format!(
