@@ -4,26 +4,19 @@
 //! libgomp's spin count for themselves (`learner::omp`).
 #![allow(clippy::unwrap_used, clippy::too_many_lines)] // tests: a panic is how they fail, a scenario reads top to bottom
 
-use equibridge_e2e::{bin, prefix};
+use equibridge_e2e::{bin, prefix, stdout_of_success};
 use std::process::Command;
 
 fn run(args: &[&str], env: &[(&str, &str)]) -> String {
-    let out = Command::new(bin())
-        .args(args)
-        // What `learner::omp` reads comes from the test alone.
-        .env_remove("GOMP_SPINCOUNT")
-        .env_remove("OMP_WAIT_POLICY")
-        .env_remove("EQUIBRIDGE_GOMP")
-        .envs(env.iter().copied())
-        .output()
-        .expect("start equibridge");
-    let text = String::from_utf8_lossy(&out.stdout).to_string();
-    assert!(
-        out.status.success(),
-        "{args:?}: {}\n{text}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    text
+    stdout_of_success(
+        Command::new(bin())
+            .args(args)
+            // What `learner::omp` reads comes from the test alone.
+            .env_remove("GOMP_SPINCOUNT")
+            .env_remove("OMP_WAIT_POLICY")
+            .env_remove("EQUIBRIDGE_GOMP")
+            .envs(env.iter().copied()),
+    )
 }
 
 /// Table rows of `| a | b | … |` lines that start with a number.

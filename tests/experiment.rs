@@ -213,19 +213,18 @@ fn assert_expert_row_and_open_loop(r: &serde_json::Value, run_dir: &Path, report
 /// a row for feature-space maps fitted on the source.
 fn assert_transfer_reproduces_the_run(r: &serde_json::Value, run_dir: &Path) {
     let path = |p: &str| run_dir.join(p).display().to_string();
-    let out = std::process::Command::new(bin())
-        .args(["dataset", "transfer", &path("data/ground-urban")])
-        .args(["--model", &path("models/rep-ground-rural-s0.ot")])
-        .args(["--source", &path("data/ground-rural")])
-        .args(["--config", &path("config.toml"), "--feature-maps"])
-        .output()
-        .unwrap();
-    let text = String::from_utf8_lossy(&out.stdout);
-    assert!(
-        out.status.success(),
-        "{text}{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    let text = equibridge_ok([
+        "dataset".to_string(),
+        "transfer".into(),
+        path("data/ground-urban"),
+        "--model".into(),
+        path("models/rep-ground-rural-s0.ot"),
+        "--source".into(),
+        path("data/ground-rural"),
+        "--config".into(),
+        path("config.toml"),
+        "--feature-maps".into(),
+    ]);
     let whole: Vec<&str> = text
         .lines()
         .skip_while(|l| *l != "whole target")
@@ -269,19 +268,16 @@ fn assert_compare_pairs_the_runs_episodes(r: &serde_json::Value, run_dir: &Path)
     let other = tempfile::tempdir().unwrap();
     let file = other.path().join("changed.json");
     std::fs::write(&file, serde_json::to_vec(&changed).unwrap()).unwrap();
-    let out = std::process::Command::new(bin())
-        .arg("compare")
-        .arg(run_dir)
-        .arg(&file)
-        .args(["--family", "ground", "--resamples", "200"])
-        .output()
-        .unwrap();
-    let text = String::from_utf8_lossy(&out.stdout);
-    assert!(
-        out.status.success(),
-        "{text}{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    let os = std::ffi::OsStr::new;
+    let text = equibridge_ok([
+        os("compare"),
+        run_dir.as_os_str(),
+        file.as_os_str(),
+        os("--family"),
+        os("ground"),
+        os("--resamples"),
+        os("200"),
+    ]);
     let rows: Vec<Vec<&str>> = text
         .lines()
         .filter(|l| l.starts_with("| ground |"))

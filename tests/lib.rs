@@ -173,6 +173,28 @@ pub fn client_flags(prefix: &str, port: u16) -> Vec<String> {
     client_args(prefix, port).to_args()
 }
 
+/// Runs `cmd`, which must succeed (its arguments and stderr in the failure), and returns its
+/// stdout.
+pub fn stdout_of_success(cmd: &mut Command) -> String {
+    let out = cmd.output().unwrap_or_else(|e| panic!("{cmd:?}: {e}"));
+    let text = String::from_utf8_lossy(&out.stdout).into_owned();
+    assert!(
+        out.status.success(),
+        "{cmd:?}: {}\n{text}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    text
+}
+
+/// Runs `equibridge ARGS…`, which must succeed, and returns its stdout.
+pub fn equibridge_ok<I, S>(args: I) -> String
+where
+    I: IntoIterator<Item = S>,
+    S: AsRef<std::ffi::OsStr>,
+{
+    stdout_of_success(Command::new(bin()).args(args))
+}
+
 /// Runs `equibridge dataset OP DIR`; returns whether it succeeded and its stdout.
 pub fn dataset_cmd(op: &str, dir: &std::path::Path) -> (bool, String) {
     let out = Command::new(bin())
