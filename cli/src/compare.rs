@@ -4,7 +4,7 @@
 
 use anyhow::{bail, Context, Result};
 use bridge::wire::Family;
-use clap::{Args, ValueEnum};
+use clap::Args;
 use learner::experiment::evaluation::Results;
 use learner::report::statistics::{self, AcrossRuns, GapClosed, Metric};
 use std::fmt::Write as _;
@@ -20,43 +20,20 @@ pub struct CompareArgs {
     /// Only these setups (repeatable; default: every setup both runs have).
     #[arg(long = "setup", value_name = "NAME")]
     pub setups: Vec<String>,
-    /// Only this family.
-    #[arg(long, value_parser = parse_family)]
+    /// Only this family (ground or flying).
+    #[arg(long)]
     pub family: Option<Family>,
-    /// What is compared per episode.
-    #[arg(long, value_enum, default_value_t = MetricArg::Cte)]
-    pub metric: MetricArg,
+    /// What is compared per episode: cte (mean cross-track error, m), interventions (per
+    /// episode) or lateral (mean horizontal distance to the path, m, from the trajectories:
+    /// flight's cross-track error less its vertical part).
+    #[arg(long, default_value = "cte")]
+    pub metric: Metric,
     /// Bootstrap resamples.
     #[arg(long, default_value_t = 2000)]
     pub resamples: usize,
     /// Print JSON instead of markdown tables.
     #[arg(long)]
     pub json: bool,
-}
-
-#[derive(Clone, Copy, Debug, ValueEnum)]
-pub enum MetricArg {
-    /// Mean cross-track error, m.
-    Cte,
-    /// Interventions per episode.
-    Interventions,
-    /// Mean horizontal distance to the path, m (flight's cross-track error less its vertical
-    /// part), from the episodes' trajectories.
-    Lateral,
-}
-
-impl From<MetricArg> for Metric {
-    fn from(m: MetricArg) -> Self {
-        match m {
-            MetricArg::Cte => Metric::Cte,
-            MetricArg::Interventions => Metric::Interventions,
-            MetricArg::Lateral => Metric::Lateral,
-        }
-    }
-}
-
-fn parse_family(s: &str) -> std::result::Result<Family, String> {
-    s.parse()
 }
 
 /// Reads `path/results.json`, or `path` itself when it is a file.
@@ -78,7 +55,7 @@ struct Compared {
 }
 
 pub fn run(args: CompareArgs) -> Result<()> {
-    let metric = Metric::from(args.metric);
+    let metric = args.metric;
     let base = load_results(&args.baseline)?;
     let keep_family = |f: Family| args.family.is_none_or(|want| want == f);
     let keep_setup = |s: &str| args.setups.is_empty() || args.setups.iter().any(|w| w == s);
@@ -140,11 +117,7 @@ fn markdown(
     compared: &[Compared],
     metric: Metric,
 ) -> String {
-    let unit = match metric {
-        Metric::Cte => "CTE m",
-        Metric::Interventions => "interventions per episode",
-        Metric::Lateral => "horizontal distance to the path, m",
-    };
+    let unit = metric.label();
     let mut md = String::new();
     let _ = writeln!(md, "Baseline: {baseline}. Paired per (seed, route) episode, run − baseline, {unit}, 95 % hierarchical bootstrap (bold: the interval excludes zero).\n");
     let gap_line = |md: &mut String, name: &str, gaps: &[GapClosed]| {

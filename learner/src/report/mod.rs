@@ -329,13 +329,7 @@ fn method_departures(md: &mut String, c: &crate::experiment::config::ExperimentC
              \"{}\"`); the other cameras' rows were predicted. What this run's equivariant row gains over a run without \
              it is what that part of those cameras' maps costs.\n",
             recorded.join(", "),
-            match c.augment.recorded_part {
-                crate::experiment::config::RecordedPart::Whole => "their recorded embeddings",
-                crate::experiment::config::RecordedPart::Length =>
-                    "the maps' predicted shifts brought to the recorded shifts' length",
-                crate::experiment::config::RecordedPart::Direction =>
-                    "the recorded shifts' direction at the maps' predicted length",
-            },
+            c.augment.recorded_part.describe(),
             c.augment.recorded_part.as_str()
         );
     }
@@ -1105,11 +1099,7 @@ fn paired_section(md: &mut String, stats: &crate::report::statistics::Statistics
             md,
             "| {} | {} | {} − {} | {} | {:+.3} | [{:+.3}, {:+.3}] | {} |",
             p.iteration,
-            match p.metric {
-                crate::report::statistics::Metric::Cte => "cross-track error (m)",
-                crate::report::statistics::Metric::Interventions => "interventions per episode",
-                crate::report::statistics::Metric::Lateral => "horizontal distance (m)",
-            },
+            p.metric.label(),
             p.subject,
             p.other,
             p.episodes,

@@ -35,6 +35,42 @@ pub enum Metric {
     Lateral,
 }
 
+impl Metric {
+    /// Every metric, in the order the report lists them.
+    pub const ALL: [Self; 3] = [Self::Cte, Self::Interventions, Self::Lateral];
+
+    /// The name on a command line and in `results.json`.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::Cte => "cte",
+            Self::Interventions => "interventions",
+            Self::Lateral => "lateral",
+        }
+    }
+
+    /// What a value of it measures, with its unit, as tables head it.
+    pub fn label(self) -> &'static str {
+        match self {
+            Self::Cte => "cross-track error (m)",
+            Self::Interventions => "interventions per episode",
+            Self::Lateral => "horizontal distance (m)",
+        }
+    }
+}
+
+impl std::str::FromStr for Metric {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        Self::ALL
+            .into_iter()
+            .find(|m| m.as_str() == s)
+            .ok_or_else(|| {
+                let names: Vec<&str> = Self::ALL.iter().map(|m| m.as_str()).collect();
+                format!("unknown metric {s:?} (expected {})", names.join(", "))
+            })
+    }
+}
+
 /// `subject − other` in the mean of `metric` over shared episodes; negative: `subject` stays
 /// closer to the path (or is taken over less often).
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
@@ -117,12 +153,17 @@ fn units(results: &Results, metric: Metric) -> BTreeMap<(Family, String, u32), U
 /// The mean horizontal distance between the vehicle and its reference point over the points of
 /// `trajectory` where the policy drove; `None` without such points.
 fn lateral_error(trajectory: &[crate::rollout::simpool::TrajPoint]) -> Option<f64> {
-    let d: Vec<f64> = trajectory
-        .iter()
-        .filter(|p| !p.intervening)
-        .map(|p| f64::from(p.x - p.ref_x).hypot(f64::from(p.y - p.ref_y)))
-        .collect();
-    (!d.is_empty()).then(|| d.iter().sum::<f64>() / d.len() as f64)
+    let (sum, n) =
+        trajectory
+            .iter()
+            .filter(|p| !p.intervening)
+            .fold((0.0, 0usize), |(sum, n), p| {
+                (
+                    sum + f64::from(p.x - p.ref_x).hypot(f64::from(p.y - p.ref_y)),
+                    n + 1,
+                )
+            });
+    (n > 0).then(|| sum / n as f64)
 }
 
 /// The units all of `sets` share, grouped by seed: `[(seed, [route, ...]), ...]`.

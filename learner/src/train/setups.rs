@@ -160,6 +160,15 @@ impl RecordedPart {
             Self::Direction => "direction",
         }
     }
+
+    /// What the rows were, as the report says it.
+    pub fn describe(self) -> &'static str {
+        match self {
+            Self::Whole => "their recorded embeddings",
+            Self::Length => "the maps' predicted shifts brought to the recorded shifts' length",
+            Self::Direction => "the recorded shifts' direction at the maps' predicted length",
+        }
+    }
 }
 
 impl Default for SetupConfig {
